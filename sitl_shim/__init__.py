@@ -1,0 +1,1 @@
+"""sitl_shim: a simulated quadrotor (plant, IMU, faults, LADRC firmware loop)."""

@@ -1,0 +1,221 @@
+"""Scenario runner: pure, seeded runs of the simulated vehicle (paper Sec. 4).
+
+:func:`run_scenario` runs one scenario; :func:`run_batch` advances N of them
+together as arrays (the leading axis of every kernel array), in parallel over
+the machine's cores, for Monte Carlo speed. Both go through the same compiled
+per-scenario loop with the same seeded inputs, so a scenario gives the same
+trace, bit for bit, alone or inside any batch.
+
+Only the passive controller (``pftc``: the LADRC firmware on its own
+measurement) runs here; the active controller closes the loop through the
+companion's diagnoser, which lives above this package
+(:mod:`aftc_companion`), and plugs in through :class:`sitl_shim.vehicle.Vehicle`'s
+external-pitch hook.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from . import kernel as K
+from .faults import FaultSpec
+from .metrics import ScenarioMetrics, compute_metrics
+from .params import SimulationParams
+from .vehicle import build_vehicle_arrays, draw_noise, fault_table, schedule_table
+
+__all__ = [
+    "ReferenceStep",
+    "GustStep",
+    "ScenarioConfig",
+    "Trace",
+    "ScenarioResult",
+    "run_scenario",
+    "run_batch",
+    "DEFAULT_REFERENCE",
+]
+
+MAX_DURATION_S = 3600.0
+
+
+class ReferenceStep(BaseModel):
+    """The pitch reference takes ``pitch_rad`` from ``t_s`` on."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    t_s: float = Field(ge=0, le=MAX_DURATION_S, description="Step time (s).")
+    pitch_rad: float = Field(ge=-math.radians(60), le=math.radians(60), description="Reference pitch (rad), within +-60 deg.")
+
+
+class GustStep(BaseModel):
+    """An external pitch moment of ``moment_nm`` acts from ``t_s`` on (Fig. 5b)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    t_s: float = Field(ge=0, le=MAX_DURATION_S, description="Onset time (s).")
+    moment_nm: float = Field(ge=-5, le=5, description="Pitch moment disturbance (N m).")
+
+
+#: Sec. 4: 10 deg, changed to 8 deg at 2 s.
+DEFAULT_REFERENCE = (
+    ReferenceStep(t_s=0.0, pitch_rad=math.radians(10.0)),
+    ReferenceStep(t_s=2.0, pitch_rad=math.radians(8.0)),
+)
+
+
+class ScenarioConfig(BaseModel):
+    """One simulated flight: controller, seed, schedule of references, faults and gusts."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    controller: Literal["pftc", "aftc"] = Field("pftc", description="pftc: LADRC alone; aftc: with the companion's diagnoser and compensation.")
+    seed: int = Field(0, ge=0, lt=2**63, description="Seed of the model perturbation and the sensor noise.")
+    duration_s: float = Field(3.0, gt=0, le=MAX_DURATION_S, description="Run length (s). Paper Sec. 4: 3 s.")
+    reference: tuple[ReferenceStep, ...] = Field(DEFAULT_REFERENCE, description="Pitch reference steps.")
+    faults: tuple[FaultSpec, ...] = Field((), description="Pitch-sensor faults, in any order.")
+    gusts: tuple[GustStep, ...] = Field((), description="Pitch moment disturbance steps.")
+    sim: SimulationParams = Field(default_factory=SimulationParams, description="Vehicle, IMU and firmware parameters.")
+
+    @model_validator(mode="after")
+    def _check(self) -> ScenarioConfig:
+        if len(self.faults) > 16:
+            raise ValueError("faults: at most 16 per scenario")
+        return self
+
+    @property
+    def n_steps(self) -> int:
+        """Number of firmware steps in the run."""
+        return int(round(self.duration_s / self.sim.firmware.dt_s))
+
+
+@dataclass(frozen=True)
+class Trace:
+    """Per-step record of a run: ``data[k, j]`` is channel ``names[j]`` at step k."""
+
+    data: np.ndarray
+    names: tuple[str, ...] = K.TRACE_NAMES
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[:, self.names.index(name)]
+
+    def save(self, path: str | Path) -> None:
+        """Write as CSV (header of channel names) or, for a ``.npz`` path, as NumPy arrays."""
+        path = Path(path)
+        if path.suffix == ".npz":
+            np.savez_compressed(path, **{n: self.data[:, i] for i, n in enumerate(self.names)})
+        else:
+            np.savetxt(path, self.data, delimiter=",", header=",".join(self.names), comments="", fmt="%.9g")
+
+
+@dataclass
+class ScenarioResult:
+    """Traces, metrics and (for aftc) confirmed diagnoses of one run."""
+
+    config: ScenarioConfig
+    trace: Trace
+    metrics: ScenarioMetrics
+    detections: list[dict] = field(default_factory=list)
+    factors: np.ndarray | None = None
+
+    def to_json(self) -> dict:
+        """The ``aftc simulate --json`` document."""
+        return {
+            "controller": self.config.controller,
+            "seed": self.config.seed,
+            "duration_s": self.config.duration_s,
+            "faults": [f.to_json() for f in sorted(self.config.faults, key=lambda f: f.t_s)],
+            "reference": [{"t_s": r.t_s, "pitch_deg": math.degrees(r.pitch_rad)} for r in self.config.reference],
+            "gusts": [{"t_s": g.t_s, "moment_nm": g.moment_nm} for g in self.config.gusts],
+            "detections": list(self.detections),
+            "metrics": self.metrics.to_json(),
+        }
+
+
+def scenario_metrics(config: ScenarioConfig, trace: Trace) -> ScenarioMetrics:
+    """Metrics of a finished run of ``config``."""
+    d = trace.data
+    return compute_metrics(
+        d[:, K.T_TIME],
+        d[:, K.T_PITCH_TRUE],
+        d[:, K.T_REF],
+        d[:, K.T_REF_TD],
+        [(r.t_s, r.pitch_rad) for r in config.reference],
+        [f.t_s for f in config.faults],
+        config.sim.firmware.dt_s,
+    )
+
+
+def _require_pftc(configs: Sequence[ScenarioConfig]) -> None:
+    for c in configs:
+        if c.controller != "pftc":
+            raise ValueError(
+                "sitl_shim runs the passive controller only; run controller='aftc' through "
+                "aftc_companion (which closes the loop with the diagnoser)"
+            )
+
+
+def run_batch(configs: Sequence[ScenarioConfig]) -> list[ScenarioResult]:
+    """Run N passive-controller scenarios together; same results as one by one.
+
+    All scenarios must share one step count (duration and dt).
+    """
+    configs = list(configs)
+    if not configs:
+        return []
+    _require_pftc(configs)
+    n_steps = configs[0].n_steps
+    if any(c.n_steps != n_steps for c in configs):
+        raise ValueError("run_batch: every scenario must have the same number of steps")
+    n = len(configs)
+    n_faults = max(1, max(len(c.faults) for c in configs))
+    n_refs_max = max(1, max(len(c.reference) for c in configs))
+    n_gusts_max = max(1, max(len(c.gusts) for c in configs))
+    x = np.empty((n, K.N_X))
+    fw = np.empty((n, K.N_FW))
+    sens = np.empty((n, K.N_S))
+    p = np.empty((n, K.N_PARAMS))
+    faults = np.empty((n, n_faults, 3))
+    fault_state = np.full((n, n_faults), np.nan)
+    refs = np.empty((n, n_refs_max, 2))
+    gusts = np.empty((n, n_gusts_max, 2))
+    n_refs = np.empty(n, dtype=np.int64)
+    n_gusts = np.empty(n, dtype=np.int64)
+    noise = np.empty((n, n_steps, K.N_NOISE), dtype=np.float32)
+    factors = []
+    noise_rngs = []
+    for i, c in enumerate(configs):
+        arr = build_vehicle_arrays(c.sim, c.seed)
+        noise_rngs.append(arr.noise_rng)
+        x[i], fw[i], sens[i], p[i] = arr.x, arr.fw, arr.sens, arr.p
+        factors.append(arr.factors)
+        faults[i] = fault_table(c.faults, c.sim.firmware.dt_s, rows=n_faults)
+        refs[i] = schedule_table([(r.t_s, r.pitch_rad) for r in c.reference], rows=n_refs_max)
+        gusts[i] = schedule_table([(g.t_s, g.moment_nm) for g in c.gusts], rows=n_gusts_max)
+        n_refs[i] = len(c.reference)
+        n_gusts[i] = len(c.gusts)
+    # the draws release the GIL: fill the per-scenario noise on every core
+    with ThreadPoolExecutor(max_workers=min(n, os.cpu_count() or 1)) as pool:
+        list(pool.map(lambda i: draw_noise(noise_rngs[i], n_steps, out=noise[i]), range(n)))
+    trace = np.empty((n, n_steps, K.N_TRACE))
+    if n == 1:
+        K.run_one(x[0], fw[0], sens[0], p[0], faults[0], fault_state[0], refs[0], n_refs[0], gusts[0], n_gusts[0], noise[0], trace[0])
+    else:
+        K.run_batch_kernel(x, fw, sens, p, faults, fault_state, refs, n_refs, gusts, n_gusts, noise, trace)
+    results = []
+    for i, c in enumerate(configs):
+        tr = Trace(trace[i])
+        results.append(ScenarioResult(config=c, trace=tr, metrics=scenario_metrics(c, tr), factors=factors[i]))
+    return results
+
+
+def run_scenario(config: ScenarioConfig) -> ScenarioResult:
+    """Run one passive-controller scenario (pure: same config, same result)."""
+    return run_batch([config])[0]

@@ -1,0 +1,341 @@
+"""The simulated vehicle: seeded set-up of the kernel arrays and a stepwise API.
+
+:func:`build_vehicle_arrays` turns parameters, a seed and a scenario schedule
+into the flat arrays of :mod:`sitl_shim.kernel`. :class:`Vehicle` advances one
+step at a time in two phases, :meth:`Vehicle.sense` then
+:meth:`Vehicle.actuate`, so that a companion can hand back its compensated
+pitch for the very sample it just read (the external-pitch hook, used in
+process and, later, over MAVLink in lockstep).
+
+Seeding. A scenario seed feeds one :class:`numpy.random.SeedSequence`, spawned
+into two streams: the first draws the model perturbation (Sec. 4: 10 %
+uncertainty) and the gyro turn-on bias, the second the per-step sensor noise.
+Noise is always drawn in blocks of :data:`NOISE_BLOCK_STEPS` steps, whatever
+the caller, so the stepwise vehicle, a single scenario and a member of a batch
+see the same numbers for the same seed, bit for bit.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from aftc_companion.control import leso_gains, pd_gains
+from . import kernel as K
+from .faults import FaultSpec
+from .params import SimulationParams
+
+__all__ = [
+    "NOISE_BLOCK_STEPS",
+    "MAX_FAULTS",
+    "VehicleArrays",
+    "build_vehicle_arrays",
+    "fault_table",
+    "schedule_table",
+    "draw_noise",
+    "Vehicle",
+]
+
+NOISE_BLOCK_STEPS = 1000
+MAX_FAULTS = 16
+
+_PERTURBED = (K.P_MASS, K.P_JX, K.P_JY, K.P_JZ, K.P_JR, K.P_KF, K.P_KM, K.P_DX, K.P_DY, K.P_DZ)
+
+
+def pack_params(sim: SimulationParams, factors: np.ndarray) -> np.ndarray:
+    """Parameter vector of the kernel: plant scaled by ``factors``, firmware nominal."""
+    p = _nominal_params(sim).copy()
+    p[list(_PERTURBED)] *= factors
+    p[K.P_INV_MASS] = 1.0 / p[K.P_MASS]
+    p[K.P_INV_JX] = 1.0 / p[K.P_JX]
+    p[K.P_INV_JY] = 1.0 / p[K.P_JY]
+    p[K.P_INV_JZ] = 1.0 / p[K.P_JZ]
+    return p
+
+
+@functools.lru_cache(maxsize=64)
+def _nominal_params(sim: SimulationParams) -> np.ndarray:
+    """Unperturbed parameter vector (cached per parameter set; read-only)."""
+    pl, imu, fwp = sim.plant, sim.imu, sim.firmware
+    p = np.zeros(K.N_PARAMS)
+    arm_d = pl.arm_length_m / math.sqrt(2.0)  # X configuration moment arm
+    p[K.P_MASS] = pl.mass_kg
+    p[K.P_JX] = pl.inertia_x_kgm2
+    p[K.P_JY] = pl.inertia_y_kgm2
+    p[K.P_JZ] = pl.inertia_z_kgm2
+    p[K.P_JR] = pl.rotor_inertia_kgm2
+    p[K.P_KF] = pl.thrust_coeff_n_s2
+    p[K.P_KM] = pl.torque_coeff_nm_s2
+    p[K.P_ARM] = arm_d
+    p[K.P_DX] = pl.drag_x_n_s2_m2
+    p[K.P_DY] = pl.drag_y_n_s2_m2
+    p[K.P_DZ] = pl.drag_z_n_s2_m2
+    p[K.P_WN] = pl.rotor_natural_freq_rad_s
+    p[K.P_ZETA] = pl.rotor_damping
+    p[K.P_WMIN] = pl.rotor_speed_min_rad_s
+    p[K.P_WMAX] = pl.rotor_speed_max_rad_s
+    p[K.P_G] = pl.gravity_m_s2
+    p[K.P_MASS_N] = pl.mass_kg
+    p[K.P_JX_N] = pl.inertia_x_kgm2
+    p[K.P_JY_N] = pl.inertia_y_kgm2
+    p[K.P_JZ_N] = pl.inertia_z_kgm2
+    p[K.P_KF_N] = pl.thrust_coeff_n_s2
+    p[K.P_KM_N] = pl.torque_coeff_nm_s2
+    p[K.P_ARM_N] = arm_d
+    p[K.P_B0_PITCH] = 1.0 / p[K.P_JY_N]  # Eq. 10: b = 1/J_y for u = pitch moment
+    p[K.P_B0_ROLL] = 1.0 / p[K.P_JX_N]
+    p[K.P_B0_YAW] = 1.0 / p[K.P_JZ_N]
+    p[K.P_B0_ALT] = 1.0 / p[K.P_MASS_N]
+    p[K.P_PITCH_KP], p[K.P_PITCH_KD] = pd_gains(fwp.pitch_omega_c_rad_s)
+    p[K.P_PITCH_B1], p[K.P_PITCH_B2], p[K.P_PITCH_B3] = leso_gains(fwp.pitch_omega_o_rad_s)
+    p[K.P_TD_SPEED] = fwp.pitch_td_speed_rad_s
+    p[K.P_ROLL_KP], p[K.P_ROLL_KD] = pd_gains(fwp.roll_omega_c_rad_s)
+    p[K.P_ROLL_B1], p[K.P_ROLL_B2], p[K.P_ROLL_B3] = leso_gains(fwp.roll_omega_o_rad_s)
+    p[K.P_YAW_KP], p[K.P_YAW_KD] = pd_gains(fwp.yaw_omega_c_rad_s)
+    p[K.P_YAW_B1], p[K.P_YAW_B2], p[K.P_YAW_B3] = leso_gains(fwp.yaw_omega_o_rad_s)
+    p[K.P_ALT_KP], p[K.P_ALT_KD] = pd_gains(fwp.altitude_omega_c_rad_s)
+    p[K.P_ALT_B1], p[K.P_ALT_B2], p[K.P_ALT_B3] = leso_gains(fwp.altitude_omega_o_rad_s)
+    p[K.P_EXT_TIMEOUT] = fwp.external_pitch_timeout_s
+    p[K.P_DT] = fwp.dt_s
+    p[K.P_ACT_WN] = pl.rotor_natural_freq_rad_s  # nominal: the firmware knows the rotor model
+    p[K.P_ACT_ZETA] = pl.rotor_damping
+    p[K.P_ACT_ON] = 1.0 if fwp.leso_actuator_model else 0.0
+    p[K.P_N_PITCH] = imu.pitch_noise_rad
+    p[K.P_N_RY] = imu.roll_yaw_noise_rad
+    p[K.P_N_GYRO] = imu.gyro_noise_rad_s
+    p[K.P_N_GYRO_WALK] = imu.gyro_bias_walk_rad_s_sqrt_s * math.sqrt(fwp.dt_s)
+    p[K.P_N_ACC] = imu.accel_noise_m_s2
+    p[K.P_N_ALT] = imu.altitude_noise_m
+    p.flags.writeable = False
+    return p
+
+
+def fault_table(faults: Sequence[FaultSpec], dt_s: float, rows: int | None = None) -> np.ndarray:
+    """Kernel fault table (kind, SI size, onset step), sorted by onset, padded to ``rows``."""
+    rows = len(faults) if rows is None else rows
+    if len(faults) > rows:
+        raise ValueError(f"at most {rows} faults are supported, got {len(faults)}")
+    table = np.zeros((max(rows, 1), 3))
+    ordered = sorted(faults, key=lambda f: f.t_s)  # stable: equal onsets keep their order
+    for i, f in enumerate(ordered):
+        table[i, K.F_KIND] = int(f.kind)
+        table[i, K.F_SIZE] = np.nan if f.value is None else f.value
+        table[i, K.F_ONSET_STEP] = onset_step(f.t_s, dt_s)
+    return table
+
+
+def onset_step(t_s: float, dt_s: float) -> int:
+    """First step index k whose time k dt is at or after ``t_s``."""
+    return int(math.ceil(t_s / dt_s - 1e-9))
+
+
+def schedule_table(steps: Sequence[tuple[float, float]], rows: int | None = None) -> np.ndarray:
+    """Rows of (t_s, value) sorted by time, padded with +inf times to ``rows``."""
+    rows = len(steps) if rows is None else rows
+    table = np.full((max(rows, 1), 2), np.inf)
+    table[:, 1] = 0.0
+    for i, (t, v) in enumerate(sorted(steps, key=lambda s: s[0])):
+        table[i] = (t, v)
+    return table
+
+
+def draw_noise(rng: np.random.Generator, n_steps: int, out: np.ndarray | None = None) -> np.ndarray:
+    """Standard-normal sensor noise, (n_steps, N_NOISE) float32, drawn in whole blocks.
+
+    float32 halves the cost of the draw; the kernel scales each draw by its
+    float64 standard deviation. With ``out`` (float32, C-contiguous, shape
+    (n_steps, N_NOISE)) the draw lands there directly when ``n_steps`` is a
+    whole number of blocks.
+    """
+    blocks = -(-n_steps // NOISE_BLOCK_STEPS)
+    if out is not None and blocks * NOISE_BLOCK_STEPS == n_steps:
+        rng.standard_normal(out=out, dtype=np.float32)
+        return out
+    noise = rng.standard_normal((blocks * NOISE_BLOCK_STEPS, K.N_NOISE), dtype=np.float32)[:n_steps]
+    if out is not None:
+        out[:] = noise
+        return out
+    return noise
+
+
+@dataclass
+class VehicleArrays:
+    """Initial kernel arrays of one vehicle (see :mod:`sitl_shim.kernel`)."""
+
+    x: np.ndarray
+    fw: np.ndarray
+    sens: np.ndarray
+    p: np.ndarray
+    factors: np.ndarray
+    noise_rng: np.random.Generator
+
+
+def build_vehicle_arrays(sim: SimulationParams, seed: int) -> VehicleArrays:
+    """Seeded initial state: perturbed plant, hover rotor speeds, firmware at rest."""
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    param_ss, noise_ss = np.random.SeedSequence(seed).spawn(2)
+    prng = np.random.default_rng(param_ss)
+    u = sim.uncertainty
+    factors = prng.uniform(1.0 - u, 1.0 + u, size=len(_PERTURBED))
+    gyro_bias = prng.normal(0.0, 1.0, size=3) * sim.imu.gyro_bias_rad_s
+    p = pack_params(sim, factors)
+    x = np.zeros(K.N_X)
+    w_hover = math.sqrt(p[K.P_MASS_N] * p[K.P_G] / (4.0 * p[K.P_KF_N]))  # nominal hover, as the mixer commands
+    x[K.X_W : K.X_W + 4] = w_hover
+    fw = np.zeros(K.N_FW)
+    fw[K.FW_WCMD : K.FW_WCMD + 4] = w_hover
+    fw[K.FW_EXT_STAMP] = np.nan
+    sens = np.zeros(K.N_S)
+    sens[K.S_GYRO_BIAS : K.S_GYRO_BIAS + 3] = gyro_bias
+    return VehicleArrays(x=x, fw=fw, sens=sens, p=p, factors=factors, noise_rng=np.random.default_rng(noise_ss))
+
+
+class Vehicle:
+    """A simulated vehicle advanced one firmware step at a time.
+
+    Each step is ``sample = vehicle.sense()`` (the IMU and attitude outputs of
+    step k) followed by ``vehicle.actuate(external_pitch_rad)`` (hook,
+    firmware, integration to step k+1). :meth:`step` does both. Faults can be
+    injected and cleared while running.
+
+    Parameters
+    ----------
+    sim : vehicle, IMU and firmware parameters.
+    seed : scenario seed (model perturbation and noise).
+    reference : pitch reference steps, (t_s, pitch_rad) pairs.
+    faults : faults to inject at their onset times.
+    gusts : pitch-moment steps, (t_s, moment_nm) pairs.
+    """
+
+    def __init__(
+        self,
+        sim: SimulationParams | None = None,
+        seed: int = 0,
+        reference: Sequence[tuple[float, float]] = (),
+        faults: Sequence[FaultSpec] = (),
+        gusts: Sequence[tuple[float, float]] = (),
+    ) -> None:
+        self.sim = SimulationParams() if sim is None else sim
+        self.seed = seed
+        arrays = build_vehicle_arrays(self.sim, seed)
+        self._x, self._fw, self._sens, self._p = arrays.x, arrays.fw, arrays.sens, arrays.p
+        self.factors = arrays.factors
+        self._noise_rng = arrays.noise_rng
+        self._noise = np.empty((0, K.N_NOISE), dtype=np.float32)
+        self._noise_base = 0
+        self._refs = schedule_table(reference)
+        self._n_refs = len(reference)
+        self._gusts = schedule_table(gusts)
+        self._n_gusts = len(gusts)
+        self._faults: list[FaultSpec] = []
+        self._ordered: list[FaultSpec] = []
+        self._fault_table = np.zeros((MAX_FAULTS, 3))
+        self._fault_state = np.full(MAX_FAULTS, np.nan)
+        self._work = np.empty((5, K.N_X))
+        self._row = np.zeros(K.N_TRACE)
+        self._k = 0
+        self._sensed = False
+        for f in faults:
+            self.inject_fault(f)
+
+    @property
+    def dt_s(self) -> float:
+        """Firmware step (s)."""
+        return float(self._p[K.P_DT])
+
+    @property
+    def step_index(self) -> int:
+        """Index k of the step that :meth:`sense` samples next (or has sampled)."""
+        return self._k
+
+    @property
+    def time_s(self) -> float:
+        """Time of step k (s)."""
+        return self._k * self.dt_s
+
+    @property
+    def faults(self) -> tuple[FaultSpec, ...]:
+        """Faults injected so far, in onset order."""
+        return tuple(sorted(self._faults, key=lambda f: f.t_s))
+
+    def inject_fault(self, fault: FaultSpec) -> None:
+        """Add a fault; its onset may be now or later (a past onset acts from now)."""
+        if len(self._faults) >= MAX_FAULTS:
+            raise ValueError(f"at most {MAX_FAULTS} faults per vehicle")
+        self._faults.append(fault)
+        self._rebuild_fault_table()
+
+    def clear_faults(self) -> None:
+        """Remove every fault: the sensor is healthy again from the next sample."""
+        self._faults.clear()
+        self._rebuild_fault_table()
+
+    def _rebuild_fault_table(self) -> None:
+        held = {id(f): s for f, s in zip(self._ordered, self._fault_state)}
+        self._ordered = sorted(self._faults, key=lambda f: f.t_s)
+        self._fault_table[:] = fault_table(self._ordered, self.dt_s, rows=MAX_FAULTS)
+        self._fault_state[:] = np.nan
+        for i, f in enumerate(self._ordered):
+            self._fault_state[i] = held.get(id(f), np.nan)
+
+    def set_reference(self, reference: Sequence[tuple[float, float]]) -> None:
+        """Replace the pitch reference schedule, (t_s, pitch_rad) pairs."""
+        self._refs = schedule_table(reference)
+        self._n_refs = len(reference)
+
+    def _noise_row(self, k: int) -> np.ndarray:
+        i = k - self._noise_base
+        if i >= self._noise.shape[0]:
+            self._noise_base += self._noise.shape[0]
+            self._noise = draw_noise(self._noise_rng, NOISE_BLOCK_STEPS)
+            i = k - self._noise_base
+        return self._noise[i]
+
+    def sense(self) -> np.ndarray:
+        """Sample step k's sensors; returns the trace row (read-only view, see ``TRACE_NAMES``)."""
+        if self._sensed:
+            raise RuntimeError("sense() called twice without actuate()")
+        K.vehicle_sense(self._k, self._x, self._sens, self._fault_table, self._fault_state, self._p, self._noise_row(self._k), self._row)
+        self._sensed = True
+        view = self._row.view()
+        view.flags.writeable = False
+        return view
+
+    def actuate(self, external_pitch_rad: float | None = None, external_stamp_s: float | None = None) -> np.ndarray:
+        """Run the firmware for step k and integrate to k+1.
+
+        ``external_pitch_rad`` is the companion's pitch for the sample stamped
+        ``external_stamp_s`` (default: this step's time); the firmware keeps
+        the last one and uses it while the freshness rule holds.
+        """
+        if not self._sensed:
+            raise RuntimeError("actuate() called before sense()")
+        if external_pitch_rad is None:
+            value, stamp = 0.0, math.nan
+        else:
+            value = float(external_pitch_rad)
+            stamp = self.time_s if external_stamp_s is None else float(external_stamp_s)
+            if not (math.isfinite(value) and math.isfinite(stamp)):
+                raise ValueError("external pitch and its stamp must be finite")
+        K.vehicle_actuate(self._k, self._x, self._fw, self._p, self._refs, self._n_refs, self._gusts, self._n_gusts, value, stamp, self._row, self._work)
+        self._k += 1
+        self._sensed = False
+        view = self._row.view()
+        view.flags.writeable = False
+        return view
+
+    def step(self, external_pitch_rad: float | None = None) -> np.ndarray:
+        """``sense()`` then ``actuate()``; returns the completed trace row of step k."""
+        self.sense()
+        return self.actuate(external_pitch_rad)
+
+    @property
+    def b0_pitch(self) -> float:
+        """Nominal pitch input gain 1/J_y used by the firmware (1/(kg m^2))."""
+        return float(self._p[K.P_B0_PITCH])
+
