@@ -1,0 +1,215 @@
+"""The ``aftc`` command line: an edge that uses both the core and the shim.
+
+Sub-commands::
+
+    aftc simulate   one seeded scenario in process (the contract in docs/simulate.md)
+    aftc bench      speed benchmarks (prints what it measured)
+
+Bad arguments get a one-line error naming the argument and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+
+__all__ = ["main", "build_parser"]
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose errors are one line: ``aftc simulate: error: argument --x: ...``."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _arg_type(fn, what: str):
+    """Wrap a parser so its ValueError becomes argparse's one-line message."""
+
+    def parse(text: str):
+        try:
+            return fn(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parse.__name__ = what
+    return parse
+
+
+def _parse_fault(text: str):
+    from sitl_shim.faults import parse_fault
+
+    return parse_fault(text)
+
+
+def _finite(text: str, what: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise ValueError(f"{what} must be a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{what} must be finite, got {text!r}")
+    return v
+
+
+def _parse_reference(text: str):
+    """``DEG@T,DEG@T...`` -> ((t_s, pitch_rad), ...)."""
+    steps = []
+    for part in text.split(","):
+        if "@" not in part:
+            raise ValueError(f"expected DEG@T[,DEG@T...], got {part.strip()!r}")
+        deg_s, t_s = part.split("@", 1)
+        deg = _finite(deg_s.strip(), "DEG")
+        t = _finite(t_s.strip(), "T")
+        if not -60.0 <= deg <= 60.0:
+            raise ValueError(f"DEG must be within +-60, got {deg:g}")
+        if not 0.0 <= t <= 3600.0:
+            raise ValueError(f"T must be within [0, 3600] s, got {t:g}")
+        steps.append((t, math.radians(deg)))
+    times = [t for t, _ in steps]
+    if len(set(times)) != len(times):
+        raise ValueError("two reference steps at the same time")
+    return tuple(sorted(steps))
+
+
+def _parse_gust(text: str):
+    """``NM@T`` -> (t_s, moment_nm)."""
+    if "@" not in text:
+        raise ValueError(f"expected NM@T, got {text!r}")
+    nm_s, t_s = text.split("@", 1)
+    nm = _finite(nm_s.strip(), "NM")
+    t = _finite(t_s.strip(), "T")
+    if not -5.0 <= nm <= 5.0:
+        raise ValueError(f"NM must be within +-5 N m, got {nm:g}")
+    if not 0.0 <= t <= 3600.0:
+        raise ValueError(f"T must be within [0, 3600] s, got {t:g}")
+    return (t, nm)
+
+
+def _bounded(lo: float, hi: float, what: str, kind=float):
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a {'whole ' if kind is int else ''}number, got {text!r}") from None
+        if not (lo <= v <= hi) or (kind is float and not math.isfinite(v)):
+            raise argparse.ArgumentTypeError(f"{what} must be within [{lo:g}, {hi:g}], got {text}")
+        return v
+
+    parse.__name__ = what
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="aftc", description="Sensor-fault-tolerant attitude companion for quadrotors.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    sim = sub.add_parser("simulate", help="run one seeded fault scenario in process", description="Run one seeded scenario of the simulated quadrotor (paper Sec. 4 defaults).")
+    sim.add_argument("--controller", choices=("pftc", "aftc"), default="pftc", help="pftc: LADRC alone (default); aftc: with diagnosis and compensation")
+    sim.add_argument("--fault", action="append", default=[], type=_arg_type(_parse_fault, "fault"), metavar="KIND:SIZE@T", help="hard_over:DEG@T, stuck:DEG@T or stuck:hold@T, slow_varying:GAIN@T, outlier:DEG@T; repeatable")
+    sim.add_argument("--reference", type=_arg_type(_parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default 10@0,8@2)")
+    sim.add_argument("--gust", action="append", default=[], type=_arg_type(_parse_gust, "gust"), metavar="NM@T", help="pitch moment step from T on (Fig. 5b: 0.01@1.5); repeatable")
+    sim.add_argument("--duration", type=_bounded(0.05, 3600.0, "duration"), default=3.0, metavar="S", help="run length in seconds (default 3)")
+    sim.add_argument("--seed", type=_bounded(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")
+    sim.add_argument("--uncertainty", type=_bounded(0.0, 0.49, "uncertainty"), default=None, metavar="FRACTION", help="model parameter uncertainty (default 0.10, paper Sec. 4)")
+    sim.add_argument("--noise-scale", type=_bounded(0.0, 100.0, "noise-scale"), default=1.0, metavar="X", help="scale every IMU noise figure (default 1; 0 = noise-free)")
+    sim.add_argument("--json", metavar="PATH", help="write the result document (- for stdout)")
+    sim.add_argument("--trace", metavar="PATH", help="write the per-step trace (.csv, or .npz)")
+
+    bench = sub.add_parser("bench", help="speed benchmarks (prints what it measured)", description="Benchmarks; each prints what it measured.")
+    bench.add_argument("suite", choices=("sim",), nargs="?", default="sim", help="sim: scenario runner speed (default)")
+    bench.add_argument("--batch", type=_bounded(1, 4096, "batch", int), default=256, metavar="N", help="batch size for the aggregate run (default 256)")
+    bench.add_argument("--repeat", type=_bounded(1, 1000, "repeat", int), default=20, metavar="N", help="repetitions of the single-scenario run (default 20)")
+    return parser
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from sitl_shim.params import ImuParams, SimulationParams
+    from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, ScenarioConfig, run_scenario
+
+    imu = ImuParams()
+    if args.noise_scale != 1.0:
+        imu = ImuParams(**{k: v * args.noise_scale for k, v in imu.model_dump().items()})
+    sim_kwargs = {"imu": imu}
+    if args.uncertainty is not None:
+        sim_kwargs["uncertainty"] = args.uncertainty
+    reference = DEFAULT_REFERENCE if args.reference is None else tuple(ReferenceStep(t_s=t, pitch_rad=r) for t, r in args.reference)
+    config = ScenarioConfig(
+        controller=args.controller,
+        seed=args.seed,
+        duration_s=args.duration,
+        reference=reference,
+        faults=tuple(args.fault),
+        gusts=tuple(GustStep(t_s=t, moment_nm=nm) for t, nm in args.gust),
+        sim=SimulationParams(**sim_kwargs),
+    )
+    if config.controller == "aftc":
+        print("aftc simulate: error: argument --controller: 'aftc' needs the diagnoser, which is not built yet", file=sys.stderr)
+        return EXIT_USAGE
+    result = run_scenario(config)
+    doc = result.to_json()
+    if args.json == "-":
+        json.dump(doc, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        _print_summary(doc)
+        if args.json:
+            with open(args.json, "w", encoding="utf-8") as fh:
+                json.dump(doc, fh, indent=2)
+                fh.write("\n")
+    if args.trace:
+        result.trace.save(args.trace)
+    return 0
+
+
+def _fmt(v, unit: str = "", digits: int = 3) -> str:
+    return "null" if v is None else f"{v:.{digits}f}{unit}"
+
+
+def _print_summary(doc: dict) -> None:
+    faults = ", ".join(f"{f['kind']} {('hold' if f['size'] is None else format(f['size'], 'g'))} @ {f['t_s']:g} s" for f in doc["faults"]) or "none"
+    m = doc["metrics"]
+    print(f"controller {doc['controller']}  seed {doc['seed']}  duration {doc['duration_s']:g} s  faults: {faults}")
+    for d in doc["detections"]:
+        size = "" if d.get("size_est") is None else f" size {d['size_est']:.4g}"
+        print(f"  detected {d['kind']} at {d['t_s']:.3f} s{size}")
+    print(
+        "  settling "
+        + _fmt(m["settling_time_s"], " s")
+        + "  fault settling "
+        + _fmt(m["fault_settling_time_s"], " s")
+        + "  overshoot "
+        + _fmt(m["overshoot_pct"], " %", 2)
+        + "  steady-state error "
+        + _fmt(m["steady_state_error_deg"], " deg")
+        + "  max error "
+        + _fmt(m["max_abs_error_deg"], " deg")
+        + "  IAE "
+        + _fmt(m["iae_deg_s"], " deg s")
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "simulate":
+            return _simulate(args)
+        if args.command == "bench":
+            from .bench import run_bench
+
+            return run_bench(args)
+    except BrokenPipeError:  # e.g. piped into head
+        return 0
+    parser.error(f"unknown command {args.command!r}")
+    return EXIT_USAGE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
