@@ -1,0 +1,690 @@
+"""Wavelet-packet features of the residual signal (paper Sec. 3.2, Eq. 16).
+
+The diagnoser describes each window of a residual signal with statistics of
+its level-3 wavelet-packet components:
+
+* The residual is sampled at ``sample_rate_hz`` (1 kHz). A window holds
+  ``window_s`` = 0.2 s (200 samples) and a new window starts every
+  ``hop_s`` = 0.02 s (20 samples). See :class:`FeatureConfig`.
+* Each window gets a three-level wavelet packet transform with the ``db2``
+  wavelet. Each of the 8 level-3 nodes is then **reconstructed on its own**
+  back to the signal domain, with every other level-3 node set to zero. This
+  is what ``pywt.WaveletPacket(...).reconstruct(update=False)`` returns when
+  only that node's coefficients are kept, trimmed to the window length.
+  Because the transform is linear, the 8 node signals add back up to the
+  window.
+* Eq. 16 computes 9 statistics of each node signal ``x`` (length ``N``):
+
+  ====  ===============  =====================================================
+  idx   name             definition
+  ====  ===============  =====================================================
+  0     ``shape``        rms / abs_mean                      (shape factor)
+  1     ``margin``       max|x| / mean(sqrt|x|)**2           (clearance factor)
+  2     ``pulse``        max|x| / abs_mean                   (impulse factor)
+  3     ``crest``        max|x| / rms                        (crest factor)
+  4     ``abs_mean``     mean|x|
+  5     ``std``          sqrt(mean((x - mean x)**2)), ddof=0 (the paper's
+                         "mean square error")
+  6     ``skew``         m3 / m2**1.5, biased (``scipy.stats.skew`` default)
+  7     ``kurtosis``     m4 / m2**2 - 3: **Fisher (excess)** kurtosis, biased
+                         (``scipy.stats.kurtosis`` default)
+  8     ``mean_square``  mean(x**2)
+  ====  ===============  =====================================================
+
+  Here ``rms = sqrt(mean(x**2))`` and ``m_k`` is the k-th central moment with
+  a divisor of N.
+
+Feature order
+    Node-major: ``features[9*j + s]`` is statistic ``s`` (table above) of node
+    ``j``. The names are ``f"n3_{j}_{stat}"`` (see :data:`FEATURE_NAMES`),
+    which gives 8 x 9 = 72 features for the default config.
+
+Node order
+    pywt's **'natural'** order (left to right in the tree, as in
+    ``WaveletPacket.get_level(3, order="natural")``). It is also the
+    ``(3, j)`` node numbering of MATLAB's ``wpdec``. The paths are in
+    :data:`NODE_PATHS`: ``aaa aad ada add daa dad dda ddd``. Natural order is
+    *not* frequency order. At 1 kHz each node covers a nominal 62.5 Hz band
+    (the db2 filters are short, so neighbouring bands overlap a lot):
+
+    ====  ====  ===============
+    j     path  band (Hz)
+    ====  ====  ===============
+    0     aaa     0.0 -  62.5
+    1     aad    62.5 - 125.0
+    2     ada   187.5 - 250.0
+    3     add   125.0 - 187.5
+    4     daa   437.5 - 500.0
+    5     dad   375.0 - 437.5
+    6     dda   250.0 - 312.5
+    7     ddd   312.5 - 375.0
+    ====  ====  ===============
+
+    (Frequency rank = inverse Gray code of ``j``.)
+
+Extension mode
+    pywt's default, ``"symmetric"`` (half-sample symmetric padding). A sensor
+    bias fault puts a DC offset in the residual. Padding with ``"zero"``
+    would then add an artificial step at both window edges and leak energy
+    into the high-frequency detail nodes. ``"periodization"`` would add a
+    jump wherever the two ends of the window differ. Symmetric padding keeps
+    the window edges continuous. The mode is the :attr:`FeatureConfig.mode`
+    field, and :func:`reference_features` uses the same value.
+
+Degenerate values (never NaN or inf)
+    * A ratio whose denominator is exactly zero (shape, margin, pulse, crest
+      of an all-zero node) is **0**.
+    * skew and kurtosis are **0** when the node signal is constant to
+      floating-point resolution. These are exactly the cases where
+      ``scipy.stats.skew`` or ``scipy.stats.kurtosis`` would return NaN
+      (``m2 <= (eps * mean)**2``) or warn about catastrophic cancellation
+      (``max|x - mean| < 10 * eps * |mean|``).
+    * Round-off flush. In floating point, the detail nodes of a constant
+      window are not exactly zero: they hold noise of about ``1e-16 * |c|``,
+      which would give large, meaningless ratio features (for example a
+      margin factor near 1e3). So a node signal whose peak is at most
+      :data:`NODE_ZERO_RTOL` (``1e-12``) times the window's peak ``max|x|``
+      is set to exactly zero before its statistics are computed. A constant
+      window therefore gives 0 for all 63 detail-node features. Its ``aaa``
+      node gives shape = margin = pulse = crest = 1, abs_mean = ``|c|`` and
+      skew = kurtosis = 0. Any physically meaningful component is many orders
+      of magnitude above this threshold (float32 sensor resolution is about
+      1e-7 relative), so the flush only removes floating-point noise.
+    * With finite input, every feature is finite. Any NaN or inf in the
+      input raises :class:`ValueError`. So does input large enough to
+      overflow ``x**4`` (about ``|x| > 1e76``). Below about ``|x| < 1e-150``
+      the squares underflow and the rms-based features lose accuracy
+      (they stay finite).
+
+Entry points
+    :func:`wavelet_packet_features` is the fast path. It handles a whole
+    batch of windows in one vectorised pass (``pywt.dwt`` and ``pywt.idwt``
+    with ``axis=-1`` on the full array, looping only over the levels).
+    :func:`reference_features` is the plain per-window version, used only to
+    test the fast path. :func:`sliding_windows` is for offline framing and
+    :class:`StreamingWindow` for the real-time path. Both use the same window
+    alignment: window ``i`` covers samples ``i*hop ... i*hop + window - 1``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pywt
+import scipy.stats
+from numpy.lib.stride_tricks import sliding_window_view
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+
+__all__ = [
+    "DEFAULT_CONFIG",
+    "FEATURE_NAMES",
+    "NODE_PATHS",
+    "NODE_ZERO_RTOL",
+    "STAT_NAMES",
+    "FeatureConfig",
+    "StreamingWindow",
+    "feature_names",
+    "node_paths",
+    "reference_features",
+    "sliding_windows",
+    "wavelet_packet_features",
+]
+
+#: The 9 statistics of Eq. 16, in feature order.
+STAT_NAMES: tuple[str, ...] = (
+    "shape",
+    "margin",
+    "pulse",
+    "crest",
+    "abs_mean",
+    "std",
+    "skew",
+    "kurtosis",
+    "mean_square",
+)
+
+#: A node signal with ``max|node| <= NODE_ZERO_RTOL * max|window|`` is treated
+#: as exactly zero (round-off flush; see the module docstring).
+NODE_ZERO_RTOL: float = 1e-12
+
+_N_STATS = len(STAT_NAMES)
+_EPS = float(np.finfo(np.float64).eps)
+# Relative tolerance used to decide that a duration is a whole number of samples.
+_WHOLE_SAMPLES_RTOL = 1e-9
+
+
+# ---------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------
+
+
+def _whole_samples(field: str, seconds: float, info: ValidationInfo) -> float:
+    """Check that ``seconds * sample_rate_hz`` is a positive whole number."""
+    rate = info.data.get("sample_rate_hz")
+    if rate is None:  # sample_rate_hz failed its own validation; already reported
+        return seconds
+    samples = seconds * rate
+    nearest = round(samples)
+    if nearest < 1 or abs(samples - nearest) > _WHOLE_SAMPLES_RTOL * max(1.0, nearest):
+        raise ValueError(
+            f"{field}={seconds!r} s at sample_rate_hz={rate!r} Hz is {samples!r} "
+            f"samples; {field} must be a whole number (>= 1) of samples"
+        )
+    return seconds
+
+
+class FeatureConfig(BaseModel):
+    """Window timing and wavelet-packet settings (paper Sec. 3.2)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    sample_rate_hz: float = Field(
+        1000.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="Sampling rate of the residual signal, Hz.",
+    )
+    window_s: float = Field(
+        0.2,
+        gt=0,
+        allow_inf_nan=False,
+        description="Window length t_w, s. Must be a whole number of samples.",
+    )
+    hop_s: float = Field(
+        0.02,
+        gt=0,
+        allow_inf_nan=False,
+        description="Hop t_s between window starts, s. Must be a whole number of samples.",
+    )
+    wavelet: str = Field(
+        "db2",
+        min_length=1,
+        description="Discrete wavelet name understood by PyWavelets.",
+    )
+    mode: str = Field(
+        "symmetric",
+        min_length=1,
+        description="PyWavelets signal extension mode (pywt default 'symmetric').",
+    )
+    level: int = Field(
+        3,
+        ge=1,
+        le=10,
+        description="Wavelet-packet decomposition level; 2**level nodes are used.",
+    )
+
+    @field_validator("window_s")
+    @classmethod
+    def _window_whole(cls, v: float, info: ValidationInfo) -> float:
+        return _whole_samples("window_s", v, info)
+
+    @field_validator("hop_s")
+    @classmethod
+    def _hop_whole(cls, v: float, info: ValidationInfo) -> float:
+        return _whole_samples("hop_s", v, info)
+
+    @field_validator("wavelet")
+    @classmethod
+    def _known_wavelet(cls, v: str) -> str:
+        if v not in pywt.wavelist(kind="discrete"):
+            raise ValueError(f"wavelet={v!r} is not a discrete PyWavelets wavelet")
+        return v
+
+    @field_validator("mode")
+    @classmethod
+    def _known_mode(cls, v: str) -> str:
+        if v not in pywt.Modes.modes:
+            raise ValueError(f"mode={v!r} is not one of {pywt.Modes.modes}")
+        return v
+
+    @field_validator("level")
+    @classmethod
+    def _level_fits_window(cls, v: int, info: ValidationInfo) -> int:
+        d = info.data
+        if not {"sample_rate_hz", "window_s", "wavelet"} <= d.keys():
+            return v  # an earlier field failed; it is already reported
+        n = round(d["window_s"] * d["sample_rate_hz"])
+        max_level = pywt.dwt_max_level(n, _wavelet(d["wavelet"]).dec_len)
+        if v > max_level:
+            raise ValueError(
+                f"level={v} too deep for a {n}-sample window with {d['wavelet']!r} "
+                f"(max useful level {max_level})"
+            )
+        return v
+
+    @property
+    def window_samples(self) -> int:
+        """Window length in samples (200 by default)."""
+        return round(self.window_s * self.sample_rate_hz)
+
+    @property
+    def hop_samples(self) -> int:
+        """Hop in samples (20 by default)."""
+        return round(self.hop_s * self.sample_rate_hz)
+
+    @property
+    def n_nodes(self) -> int:
+        """Number of wavelet-packet nodes at ``level`` (8 by default)."""
+        return 2**self.level
+
+    @property
+    def n_features(self) -> int:
+        """Features per window: 9 statistics x 2**level nodes (72 by default)."""
+        return _N_STATS * self.n_nodes
+
+
+DEFAULT_CONFIG = FeatureConfig()
+
+
+def node_paths(level: int = 3) -> tuple[str, ...]:
+    """Wavelet-packet node paths at ``level`` in pywt 'natural' order."""
+    return tuple(
+        "".join("ad"[(j >> (level - 1 - b)) & 1] for b in range(level))
+        for j in range(2**level)
+    )
+
+
+def feature_names(config: FeatureConfig = DEFAULT_CONFIG) -> tuple[str, ...]:
+    """Feature names in output order, e.g. ``"n3_0_shape"``, ..., ``"n3_7_mean_square"``."""
+    lv = config.level
+    return tuple(f"n{lv}_{j}_{s}" for j in range(config.n_nodes) for s in STAT_NAMES)
+
+
+#: Level-3 node paths in feature order (pywt 'natural' order).
+NODE_PATHS: tuple[str, ...] = node_paths(DEFAULT_CONFIG.level)
+#: The 72 feature names for :data:`DEFAULT_CONFIG`, in output order.
+FEATURE_NAMES: tuple[str, ...] = feature_names(DEFAULT_CONFIG)
+
+
+# ---------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=None)
+def _wavelet(name: str) -> pywt.Wavelet:
+    return pywt.Wavelet(name)
+
+
+@functools.lru_cache(maxsize=None)
+def _detail_masks(level: int) -> tuple[np.ndarray, ...]:
+    """``masks[s][j]`` is True if node ``j``'s ancestor ``s`` levels up is a 'd' child.
+
+    In natural order, bit ``s`` of the node index tells whether the branch
+    taken at depth ``level - s`` is 'd' (1) or 'a' (0).
+    """
+    j = np.arange(2**level)
+    masks = []
+    for s in range(level):
+        m = ((j >> s) & 1).astype(bool)[:, np.newaxis, np.newaxis]
+        m.flags.writeable = False
+        masks.append(m)
+    return tuple(masks)
+
+
+def _as_windows(windows: object, n: int, *, allow_2d: bool) -> np.ndarray:
+    """Turn the input into a float64 array and validate it (shape, finiteness)."""
+    if np.iscomplexobj(windows):
+        raise ValueError("windows must be real-valued, got complex input")
+    x = np.asarray(windows, dtype=np.float64)
+    ndims = (1, 2) if allow_2d else (1,)
+    if x.ndim not in ndims or x.shape[-1] != n:
+        want = f"({n},) or (n_windows, {n})" if allow_2d else f"({n},)"
+        raise ValueError(f"windows must have shape {want}, got {x.shape}")
+    if not np.isfinite(x).all():
+        bad = np.flatnonzero(~np.isfinite(x.reshape(-1)))
+        raise ValueError(
+            f"windows contain {bad.size} non-finite value(s) (NaN/inf), first at "
+            f"flat index {int(bad[0])}; features of non-finite data are undefined"
+        )
+    return x
+
+
+def _degenerate_moments(max_abs_dev: np.ndarray, m2: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """True where the signal is constant to floating-point resolution.
+
+    This is the union of scipy.stats's two tests: its NaN rule for skew and
+    kurtosis (``m2 <= (eps*mean)**2``) and its catastrophic-cancellation
+    warning (``max|x-mean| < 10*eps*|mean|``). Skew and kurtosis are set to
+    0 there.
+    """
+    abs_mean = np.abs(mean)
+    return (m2 <= (_EPS * abs_mean) ** 2) | (max_abs_dev < 10.0 * _EPS * abs_mean)
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """``num / den``, and 0 where ``den == 0`` (no warning, no NaN/inf)."""
+    return np.divide(num, den, out=np.zeros_like(num), where=den > 0)
+
+
+def _check_finite_output(features: np.ndarray) -> np.ndarray:
+    if not np.isfinite(features).all():
+        raise ValueError(
+            "wavelet-packet features overflowed (non-finite result); input "
+            "magnitude is too large (|x|**4 must fit in float64)"
+        )
+    return features
+
+
+# ---------------------------------------------------------------------------
+# Fast, batch-vectorised path
+# ---------------------------------------------------------------------------
+
+
+def _node_signals(x: np.ndarray, config: FeatureConfig) -> np.ndarray:
+    """Reconstruct each level-``L`` node alone for every window at once.
+
+    ``x``: (n_windows, N). Returns (2**L, n_windows, N), nodes in natural order.
+    """
+    wavelet = _wavelet(config.wavelet)
+    mode = config.mode
+    level = config.level
+
+    # Analysis: every node of a level in one dwt call. Children of natural
+    # node k are 2k ('a') and 2k+1 ('d').
+    coeffs = x[np.newaxis]  # (1, n, N)
+    lengths = [x.shape[-1]]
+    for _ in range(level):
+        a, d = pywt.dwt(coeffs, wavelet, mode, axis=-1)
+        coeffs = np.stack((a, d), axis=1).reshape(-1, *a.shape[1:])
+        lengths.append(a.shape[-1])
+
+    # Synthesis: node j is rebuilt with every other node at zero. One idwt
+    # call per level covers all nodes. Each row goes in as cA or cD,
+    # depending on which branch its ancestor took, and the other input is
+    # zero. Each level's output is trimmed to that level's analysis length,
+    # as pywt does when reconstructing a decomposed WaveletPacket. So node
+    # j's signal equals that packet's reconstruct(update=False) with every
+    # other level-L node zeroed, which is exactly what reference_features
+    # computes.
+    rec = coeffs
+    for s, is_detail in enumerate(_detail_masks(level)):
+        rec = pywt.idwt(
+            np.where(is_detail, 0.0, rec),
+            np.where(is_detail, rec, 0.0),
+            wavelet,
+            mode,
+            axis=-1,
+        )[..., : lengths[level - 1 - s]]
+    return rec
+
+
+def _stats(r: np.ndarray, window_peak: np.ndarray) -> np.ndarray:
+    """The 9 Eq. 16 statistics along the last axis; appended as a new last axis.
+
+    ``r``: node signals (nodes, n_windows, N). ``window_peak``: ``max|x|`` of
+    each window, shape (n_windows,), used for the round-off flush.
+
+    Skew and kurtosis come from central moments in numpy rather than from
+    ``scipy.stats.skew/kurtosis``. The scipy functions cost about 0.4 ms
+    *each* per call, which is over the whole per-window budget. They also
+    return NaN (with a warning) for constant node signals. The formulas
+    match scipy's biased defaults (Fisher kurtosis), and the reference path
+    checks them against scipy.
+    """
+    absr = np.abs(r)
+    peak = absr.max(axis=-1)
+    flush = peak <= NODE_ZERO_RTOL * window_peak  # round-off-only node signals
+    if flush.any():
+        r = np.where(flush[..., np.newaxis], 0.0, r)
+        absr = np.abs(r)
+        peak = np.where(flush, 0.0, peak)
+    abs_mean = absr.mean(axis=-1)
+    mean_sqrt_abs = np.sqrt(absr).mean(axis=-1)
+    mean_square = np.square(r).mean(axis=-1)
+    rms = np.sqrt(mean_square)
+
+    mean = r.mean(axis=-1, keepdims=True)
+    dev = r - mean
+    dev2 = np.square(dev)
+    m2 = dev2.mean(axis=-1)
+    m3 = (dev2 * dev).mean(axis=-1)
+    m4 = np.square(dev2).mean(axis=-1)
+    degenerate = _degenerate_moments(np.abs(dev).max(axis=-1), m2, mean[..., 0])
+    ok = ~degenerate
+    skew = np.divide(m3, m2**1.5, out=np.zeros_like(m3), where=ok)
+    kurt = np.divide(m4, np.square(m2), out=np.full_like(m4, 3.0), where=ok) - 3.0
+
+    return np.stack(
+        (
+            _ratio(rms, abs_mean),  # shape
+            _ratio(peak, np.square(mean_sqrt_abs)),  # margin
+            _ratio(peak, abs_mean),  # pulse
+            _ratio(peak, rms),  # crest
+            abs_mean,
+            np.sqrt(m2),  # std (ddof=0)
+            skew,
+            kurt,
+            mean_square,
+        ),
+        axis=-1,
+    )
+
+
+def wavelet_packet_features(
+    windows: np.ndarray, config: FeatureConfig = DEFAULT_CONFIG
+) -> np.ndarray:
+    """Eq. 16 wavelet-packet features for one window or a batch of windows.
+
+    Parameters
+    ----------
+    windows
+        Shape ``(n_windows, config.window_samples)``, or ``(window_samples,)``
+        for a single window. Must be finite and real.
+    config
+        Window and wavelet settings.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 of shape ``(n_windows, config.n_features)``, or
+        ``(n_features,)`` for 1-D input. Columns follow :func:`feature_names`.
+
+    Raises
+    ------
+    ValueError
+        On a wrong shape, or on NaN/inf in the input (or non-finite results
+        from overflow).
+    """
+    x = _as_windows(windows, config.window_samples, allow_2d=True)
+    single = x.ndim == 1
+    batch = x[np.newaxis] if single else x
+    n_windows = batch.shape[0]
+    if n_windows == 0:
+        return np.empty((0, config.n_features))
+
+    # Overflow (and the inf/inf it leads to) is caught by the finiteness check.
+    with np.errstate(over="ignore", invalid="ignore"):
+        stats = _stats(_node_signals(batch, config), np.abs(batch).max(axis=-1))
+    features = stats.transpose(1, 0, 2).reshape(n_windows, config.n_features)
+    _check_finite_output(features)
+    return features[0] if single else features
+
+
+# ---------------------------------------------------------------------------
+# Reference path (plain, per window; used by the tests)
+# ---------------------------------------------------------------------------
+
+
+def reference_features(window: np.ndarray, config: FeatureConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """Plain, obviously-correct Eq. 16 features of ONE window (test oracle).
+
+    Uses ``pywt.WaveletPacket`` directly. For every level-``L`` node in
+    natural order, a fresh packet of the window is fully decomposed, the
+    data of every *other* level-``L`` node is set to zeros, and the packet
+    is reconstructed with ``reconstruct(update=False)``. The 9 statistics
+    are then computed one node at a time with numpy and
+    ``scipy.stats.skew/kurtosis`` (biased, Fisher), using the
+    degenerate-value rules from the module docstring (round-off flush,
+    zero-denominator ratios, constant-signal skew and kurtosis). Slow, so do
+    not use it on the real-time path.
+
+    Why zero the other nodes rather than build an empty packet holding only
+    the one node? Because the decomposed packet keeps every intermediate
+    node's length, and pywt trims each level's idwt output to that length.
+    An empty ``WaveletPacket(data=None)`` has no intermediate lengths, so
+    only the final output can be trimmed. For the default ``symmetric``
+    mode the two give bit-identical results (the test suite checks this),
+    since the surplus idwt samples only touch the tail. For
+    ``periodization`` with a window length not divisible by ``2**level``,
+    the untrimmed surplus wraps around, and the node signals no longer add
+    up to the window.
+    """
+    n = config.window_samples
+    x = _as_windows(window, n, allow_2d=False)
+    paths = node_paths(config.level)
+    features: list[float] = []
+    for keep in paths:
+        wp = pywt.WaveletPacket(
+            data=x, wavelet=config.wavelet, mode=config.mode, maxlevel=config.level
+        )
+        for node in wp.get_level(config.level, order="natural"):
+            if node.path != keep:
+                node.data = np.zeros_like(node.data)
+        rec = np.asarray(wp.reconstruct(update=False))[:n]
+        if np.max(np.abs(rec)) <= NODE_ZERO_RTOL * np.max(np.abs(x)):
+            rec = np.zeros_like(rec)  # round-off flush
+        with np.errstate(over="ignore", invalid="ignore"):  # caught below
+            features.extend(_reference_stats(rec))
+    return _check_finite_output(np.asarray(features, dtype=np.float64))
+
+
+def _reference_stats(x: np.ndarray) -> list[float]:
+    """The 9 statistics of one node signal, one at a time."""
+
+    def ratio(num: float, den: float) -> float:
+        return num / den if den > 0 else 0.0
+
+    abs_mean = float(np.mean(np.abs(x)))
+    rms = float(np.sqrt(np.mean(x**2)))
+    peak = float(np.max(np.abs(x)))
+    mean_sqrt_abs = float(np.mean(np.sqrt(np.abs(x))))
+    std = float(np.std(x))
+    mean = np.mean(x)
+    m2 = np.mean((x - mean) ** 2)
+    if _degenerate_moments(np.max(np.abs(x - mean)), m2, mean):
+        skew, kurt = 0.0, 0.0
+    else:
+        skew = float(scipy.stats.skew(x))
+        kurt = float(scipy.stats.kurtosis(x, fisher=True, bias=True))
+    return [
+        ratio(rms, abs_mean),
+        ratio(peak, mean_sqrt_abs**2),
+        ratio(peak, abs_mean),
+        ratio(peak, rms),
+        abs_mean,
+        std,
+        skew,
+        kurt,
+        float(np.mean(x**2)),
+    ]
+
+
+# ---------------------------------------------------------------------------
+# Framing: offline (sliding_windows) and real-time (StreamingWindow)
+# ---------------------------------------------------------------------------
+
+
+def sliding_windows(signal: np.ndarray, config: FeatureConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """Read-only strided view of all complete windows of a 1-D signal.
+
+    Window ``i`` is ``signal[i*hop : i*hop + window]``. It ends at sample
+    index ``i*hop + window - 1``, so the first window ends at
+    ``window - 1`` and a new one ends every ``hop`` samples after that.
+    Trailing samples that do not complete another window are dropped.
+    Returns shape ``(n_windows, window)`` with
+    ``n_windows = (len(signal) - window) // hop + 1``, or ``(0, window)`` if
+    the signal is shorter than one window. No data is copied. Pass the result
+    straight to :func:`wavelet_packet_features`.
+    """
+    x = np.asarray(signal)
+    if x.ndim != 1:
+        raise ValueError(f"signal must be 1-D, got shape {x.shape}")
+    w = config.window_samples
+    if x.shape[0] < w:
+        return np.empty((0, w), dtype=x.dtype)
+    return sliding_window_view(x, w)[:: config.hop_samples]
+
+
+class StreamingWindow:
+    """Fixed-size ring buffer of residual samples for the real-time path.
+
+    It gives the same windows, with the same alignment, as
+    :func:`sliding_windows`. :meth:`push` returns True on the sample with
+    index ``window - 1 + k*hop`` (0-based), so the k-th True comes after the
+    sample that ends window ``k``.
+
+    Each sample is written twice, at ``i`` and ``i + window`` in a buffer of
+    length ``2*window``, so the latest window is always one contiguous slice.
+    ``push`` is O(1) and allocates no arrays. ``window`` copies ``window``
+    floats, into ``out`` if one is given.
+    """
+
+    __slots__ = ("_buf", "_head", "_filled", "_until_due", "_w", "_hop")
+
+    def __init__(self, config: FeatureConfig = DEFAULT_CONFIG) -> None:
+        self._w = config.window_samples
+        self._hop = config.hop_samples
+        self._buf = np.zeros(2 * self._w, dtype=np.float64)
+        self.reset()
+
+    @property
+    def window_samples(self) -> int:
+        return self._w
+
+    @property
+    def hop_samples(self) -> int:
+        return self._hop
+
+    @property
+    def is_full(self) -> bool:
+        """True once at least ``window_samples`` samples have been pushed."""
+        return self._filled >= self._w
+
+    def reset(self) -> None:
+        """Discard all samples. The next window is due after ``window_samples`` pushes."""
+        self._buf.fill(0.0)
+        self._head = 0  # index of the oldest sample (= next write position)
+        self._filled = 0
+        self._until_due = self._w
+
+    def push(self, sample: float) -> bool:
+        """Append one sample. Return True if a new window is now due.
+
+        Raises ValueError for NaN or inf, and leaves the buffer and the hop
+        counter unchanged.
+        """
+        value = float(sample)
+        if not math.isfinite(value):
+            raise ValueError(f"residual sample must be finite, got {value!r}")
+        h = self._head
+        self._buf[h] = value
+        self._buf[h + self._w] = value
+        h += 1
+        self._head = 0 if h == self._w else h
+        if self._filled < self._w:
+            self._filled += 1
+        self._until_due -= 1
+        if self._until_due == 0:
+            self._until_due = self._hop
+            return True
+        return False
+
+    def window(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Copy of the latest ``window_samples`` samples, oldest first.
+
+        If ``out`` (float64, shape ``(window_samples,)``) is given, the data
+        is written into it and ``out`` is returned, with no allocation.
+        Raises RuntimeError before the buffer is full.
+        """
+        if self._filled < self._w:
+            raise RuntimeError(
+                f"only {self._filled} of {self._w} samples pushed; no full window yet"
+            )
+        latest = self._buf[self._head : self._head + self._w]
+        if out is None:
+            return latest.copy()
+        np.copyto(out, latest)
+        return out

@@ -1,0 +1,441 @@
+"""Tests for aftc_companion.features (paper Sec. 3.2, Eq. 16)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import pywt
+from pydantic import ValidationError
+
+from aftc_companion.features import (
+    DEFAULT_CONFIG,
+    FEATURE_NAMES,
+    NODE_PATHS,
+    NODE_ZERO_RTOL,
+    STAT_NAMES,
+    FeatureConfig,
+    StreamingWindow,
+    feature_names,
+    node_paths,
+    reference_features,
+    sliding_windows,
+    wavelet_packet_features,
+)
+from aftc_companion.features import _node_signals  # white-box check of reconstruction
+
+SEED = 20240613
+RTOL = 1e-9
+ATOL = 1e-9
+WINDOW = DEFAULT_CONFIG.window_samples  # 200
+HOP = DEFAULT_CONFIG.hop_samples  # 20
+N_FEATURES = 72
+N_NODES = 8
+N_RANDOM_WINDOWS = 25
+BATCH_SIZE = 40
+STREAM_LENGTH = 1234  # not a whole number of hops past the first window
+STEP_INDEX = 83
+IMPULSE_INDEX = 117
+IMPULSE_HEIGHT = 4.0
+RAMP_SLOPE = 0.013
+CONSTANT_LEVELS = (3.7, -0.25, 1e6)
+HUGE_SCALE = 1e100  # x**4 overflows float64
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(SEED)
+
+
+def _reference_batch(windows: np.ndarray, config: FeatureConfig = DEFAULT_CONFIG) -> np.ndarray:
+    return np.stack([reference_features(w, config) for w in windows])
+
+
+def _fresh_packet_single_node(window: np.ndarray, path: str, config: FeatureConfig) -> np.ndarray:
+    """The brief's literal construction: an empty packet holding only one node."""
+    wp = pywt.WaveletPacket(data=window, wavelet=config.wavelet, mode=config.mode, maxlevel=config.level)
+    solo = pywt.WaveletPacket(data=None, wavelet=config.wavelet, mode=config.mode, maxlevel=config.level)
+    solo[path] = wp[path].data
+    return solo.reconstruct(update=False)[: window.shape[-1]]
+
+
+def _shaped_windows() -> dict[str, np.ndarray]:
+    n = np.arange(WINDOW, dtype=np.float64)
+    impulse = np.zeros(WINDOW)
+    impulse[IMPULSE_INDEX] = IMPULSE_HEIGHT
+    return {
+        "step": np.where(n >= STEP_INDEX, 1.0, 0.0),
+        "impulse": impulse,
+        "ramp": RAMP_SLOPE * n - 0.7,
+        "sine_5hz": np.sin(2 * np.pi * 5.0 * n / DEFAULT_CONFIG.sample_rate_hz),
+    }
+
+
+# --------------------------------------------------------------------------- fast == reference
+
+
+def test_fast_matches_reference_random_windows(rng: np.random.Generator) -> None:
+    windows = rng.standard_normal((N_RANDOM_WINDOWS, WINDOW)) * rng.uniform(0.01, 10.0, (N_RANDOM_WINDOWS, 1))
+    np.testing.assert_allclose(
+        wavelet_packet_features(windows), _reference_batch(windows), rtol=RTOL, atol=ATOL
+    )
+
+
+@pytest.mark.parametrize("kind", sorted(_shaped_windows()))
+def test_fast_matches_reference_shaped_window(kind: str) -> None:
+    window = _shaped_windows()[kind]
+    np.testing.assert_allclose(
+        wavelet_packet_features(window), reference_features(window), rtol=RTOL, atol=ATOL
+    )
+
+
+def test_fast_matches_reference_mixed_batch(rng: np.random.Generator) -> None:
+    shaped = np.stack(list(_shaped_windows().values()))
+    noisy = shaped + 0.05 * rng.standard_normal(shaped.shape)
+    batch = np.concatenate(
+        [shaped, noisy, rng.standard_normal((BATCH_SIZE, WINDOW)), np.zeros((1, WINDOW)), np.full((1, WINDOW), 2.5)]
+    )
+    fast = wavelet_packet_features(batch)
+    assert fast.shape == (batch.shape[0], N_FEATURES)
+    np.testing.assert_allclose(fast, _reference_batch(batch), rtol=RTOL, atol=ATOL)
+    # Each row is independent of the others in the batch.
+    np.testing.assert_array_equal(fast[3], wavelet_packet_features(batch[3]))
+
+
+@pytest.mark.parametrize(
+    ("wavelet", "mode", "level", "window_s"),
+    [
+        ("db2", "symmetric", 2, 0.2),
+        ("db4", "periodization", 4, 0.201),  # odd length: trimming at every level matters
+        ("sym5", "zero", 3, 0.157),
+        ("haar", "smooth", 5, 0.256),
+    ],
+)
+def test_fast_matches_reference_other_configs(
+    rng: np.random.Generator, wavelet: str, mode: str, level: int, window_s: float
+) -> None:
+    cfg = FeatureConfig(window_s=window_s, wavelet=wavelet, mode=mode, level=level)
+    windows = rng.standard_normal((5, cfg.window_samples))
+    fast = wavelet_packet_features(windows, cfg)
+    assert fast.shape == (5, cfg.n_features) == (5, 9 * 2**level)
+    np.testing.assert_allclose(fast, _reference_batch(windows, cfg), rtol=RTOL, atol=ATOL)
+
+
+def test_node_signals_match_single_node_wavelet_packet(rng: np.random.Generator) -> None:
+    """For the default (symmetric) config, the vectorised per-node signals equal
+    pywt's "fresh packet holding only that node" reconstruction, and they add
+    back up to the window (perfect reconstruction)."""
+    windows = np.vstack([rng.standard_normal((3, WINDOW)), np.stack(list(_shaped_windows().values()))])
+    nodes = _node_signals(windows, DEFAULT_CONFIG)  # (nodes, n_windows, N)
+    assert nodes.shape == (N_NODES, windows.shape[0], WINDOW)
+    for i, window in enumerate(windows):
+        for j, path in enumerate(NODE_PATHS):
+            np.testing.assert_allclose(
+                nodes[j, i], _fresh_packet_single_node(window, path, DEFAULT_CONFIG), rtol=0, atol=1e-12
+            )
+    np.testing.assert_allclose(nodes.sum(axis=0), windows, rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- statistics definitions
+
+
+def test_statistics_of_aaa_node_by_hand(rng: np.random.Generator) -> None:
+    """Recompute the 9 statistics of node 0 from pywt + textbook formulas."""
+    window = rng.standard_normal(WINDOW)
+    x = _fresh_packet_single_node(window, NODE_PATHS[0], DEFAULT_CONFIG)
+    ax = np.abs(x)
+    rms = math.sqrt(np.mean(x**2))
+    mu = x.mean()
+    m2 = np.mean((x - mu) ** 2)
+    expected = [
+        rms / ax.mean(),
+        ax.max() / np.mean(np.sqrt(ax)) ** 2,
+        ax.max() / ax.mean(),
+        ax.max() / rms,
+        ax.mean(),
+        x.std(),
+        np.mean((x - mu) ** 3) / m2**1.5,
+        np.mean((x - mu) ** 4) / m2**2 - 3.0,  # Fisher (excess) kurtosis
+        np.mean(x**2),
+    ]
+    np.testing.assert_allclose(wavelet_packet_features(window)[:9], expected, rtol=RTOL, atol=ATOL)
+
+
+# --------------------------------------------------------------------------- names and order
+
+
+def test_feature_names_and_node_order() -> None:
+    assert len(FEATURE_NAMES) == N_FEATURES == DEFAULT_CONFIG.n_features
+    assert len(set(FEATURE_NAMES)) == N_FEATURES
+    assert FEATURE_NAMES[0] == "n3_0_shape"
+    assert FEATURE_NAMES[9] == "n3_1_shape"
+    assert FEATURE_NAMES[-1] == "n3_7_mean_square"
+    assert FEATURE_NAMES == feature_names(DEFAULT_CONFIG)
+    assert [FEATURE_NAMES[9 * j + s] for j in range(N_NODES) for s in range(len(STAT_NAMES))] == [
+        f"n3_{j}_{stat}" for j in range(N_NODES) for stat in STAT_NAMES
+    ]
+    wp = pywt.WaveletPacket(data=np.zeros(WINDOW), wavelet="db2", maxlevel=3)
+    assert NODE_PATHS == tuple(n.path for n in wp.get_level(3, order="natural"))
+    assert NODE_PATHS == ("aaa", "aad", "ada", "add", "daa", "dad", "dda", "ddd")
+    # Documented band table: frequency rank of natural node j is the inverse Gray code of j.
+    freq_paths = [n.path for n in wp.get_level(3, order="freq")]
+    assert freq_paths == [NODE_PATHS[k ^ (k >> 1)] for k in range(N_NODES)]
+    assert node_paths(2) == ("aa", "ad", "da", "dd")
+
+
+# --------------------------------------------------------------------------- shapes
+
+
+def test_shapes_1d_and_2d(rng: np.random.Generator) -> None:
+    one = rng.standard_normal(WINDOW)
+    assert wavelet_packet_features(one).shape == (N_FEATURES,)
+    assert wavelet_packet_features(one[np.newaxis]).shape == (1, N_FEATURES)
+    assert wavelet_packet_features(rng.standard_normal((7, WINDOW))).shape == (7, N_FEATURES)
+    assert wavelet_packet_features(np.empty((0, WINDOW))).shape == (0, N_FEATURES)
+    assert reference_features(one).shape == (N_FEATURES,)
+    assert wavelet_packet_features(one).dtype == np.float64
+    # list input and float32 input are accepted
+    np.testing.assert_allclose(wavelet_packet_features(one.tolist()), wavelet_packet_features(one))
+    assert wavelet_packet_features(one.astype(np.float32)).dtype == np.float64
+
+
+@pytest.mark.parametrize(
+    "bad_shape", [(WINDOW - 1,), (3, WINDOW + 1), (2, 3, WINDOW), ()]
+)
+def test_wrong_shape_raises(bad_shape: tuple[int, ...]) -> None:
+    with pytest.raises(ValueError, match="shape"):
+        wavelet_packet_features(np.zeros(bad_shape))
+
+
+def test_complex_input_raises() -> None:
+    with pytest.raises(ValueError, match="real"):
+        wavelet_packet_features(np.zeros(WINDOW, dtype=complex))
+
+
+# --------------------------------------------------------------------------- degenerate input
+
+
+def test_all_zero_window_gives_zero_features() -> None:
+    for f in (wavelet_packet_features(np.zeros(WINDOW)), reference_features(np.zeros(WINDOW))):
+        assert np.isfinite(f).all()
+        np.testing.assert_array_equal(f, np.zeros(N_FEATURES))
+
+
+@pytest.mark.parametrize("level", CONSTANT_LEVELS)
+def test_constant_window_gives_finite_documented_features(level: float) -> None:
+    window = np.full(WINDOW, level)
+    fast = wavelet_packet_features(window)
+    assert np.isfinite(fast).all()
+    np.testing.assert_allclose(fast, reference_features(window), rtol=RTOL, atol=ATOL)
+    by_node = fast.reshape(N_NODES, len(STAT_NAMES))
+    stat = {name: i for i, name in enumerate(STAT_NAMES)}
+    # All detail nodes are round-off only -> flushed to zero -> all features 0.
+    np.testing.assert_array_equal(by_node[1:], 0.0)
+    aaa = by_node[0]
+    for ratio in ("shape", "margin", "pulse", "crest"):
+        assert aaa[stat[ratio]] == pytest.approx(1.0, rel=1e-12)
+    assert aaa[stat["abs_mean"]] == pytest.approx(abs(level), rel=1e-12)
+    assert aaa[stat["mean_square"]] == pytest.approx(level**2, rel=1e-12)
+    assert aaa[stat["std"]] <= 1e-12 * abs(level)
+    assert aaa[stat["skew"]] == 0.0
+    assert aaa[stat["kurtosis"]] == 0.0
+
+
+def test_batch_of_constants_and_zero_rows_is_finite(rng: np.random.Generator) -> None:
+    batch = np.repeat(rng.uniform(-5, 5, (10, 1)), WINDOW, axis=1)
+    batch[::3] = 0.0
+    assert np.isfinite(wavelet_packet_features(batch)).all()
+
+
+def test_small_real_node_content_is_not_flushed() -> None:
+    """A tiny but real component well above the flush threshold is kept."""
+    window = np.full(WINDOW, 1.0)
+    window[IMPULSE_INDEX] += 1e3 * NODE_ZERO_RTOL
+    by_node = wavelet_packet_features(window).reshape(N_NODES, len(STAT_NAMES))
+    assert (by_node[1:, STAT_NAMES.index("abs_mean")] > 0).all()
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_input_raises(rng: np.random.Generator, bad: float) -> None:
+    window = rng.standard_normal(WINDOW)
+    window[STEP_INDEX] = bad
+    with pytest.raises(ValueError, match="non-finite"):
+        wavelet_packet_features(window)
+    batch = rng.standard_normal((4, WINDOW))
+    batch[2, 5] = bad
+    with pytest.raises(ValueError, match="non-finite"):
+        wavelet_packet_features(batch)
+    with pytest.raises(ValueError, match="non-finite"):
+        reference_features(window)
+
+
+def test_overflowing_input_raises_instead_of_inf(rng: np.random.Generator) -> None:
+    huge = HUGE_SCALE * rng.standard_normal(WINDOW)
+    with pytest.raises(ValueError, match="overflow"):
+        wavelet_packet_features(huge)
+    with pytest.raises(ValueError, match="overflow"):
+        reference_features(huge)
+
+
+# --------------------------------------------------------------------------- sliding windows
+
+
+def test_sliding_windows_alignment_default_hop(rng: np.random.Generator) -> None:
+    signal = rng.standard_normal(STREAM_LENGTH)
+    win = sliding_windows(signal)
+    assert win.shape == ((STREAM_LENGTH - WINDOW) // HOP + 1, WINDOW)
+    assert np.shares_memory(win, signal)  # a view, not a copy
+    assert not win.flags.writeable
+    for i in (0, 1, win.shape[0] - 1):
+        end = i * HOP + WINDOW - 1
+        np.testing.assert_array_equal(win[i], signal[end - WINDOW + 1 : end + 1])
+
+
+def test_sliding_windows_hop_of_one_sample(rng: np.random.Generator) -> None:
+    cfg = FeatureConfig(hop_s=1.0 / DEFAULT_CONFIG.sample_rate_hz)
+    assert cfg.hop_samples == 1
+    signal = rng.standard_normal(WINDOW + 30)
+    win = sliding_windows(signal, cfg)
+    assert win.shape == (31, WINDOW)
+    np.testing.assert_array_equal(win[17], signal[17 : 17 + WINDOW])
+    feats = wavelet_packet_features(win, cfg)
+    assert feats.shape == (31, N_FEATURES)
+    np.testing.assert_allclose(feats[17], reference_features(signal[17 : 17 + WINDOW], cfg), rtol=RTOL, atol=ATOL)
+
+
+def test_sliding_windows_short_signal_and_bad_ndim() -> None:
+    assert sliding_windows(np.zeros(WINDOW - 1)).shape == (0, WINDOW)
+    assert sliding_windows(np.zeros(WINDOW)).shape == (1, WINDOW)
+    with pytest.raises(ValueError, match="1-D"):
+        sliding_windows(np.zeros((2, WINDOW)))
+
+
+# --------------------------------------------------------------------------- streaming
+
+
+def _stream(sw: StreamingWindow, signal: np.ndarray) -> list[np.ndarray]:
+    out = []
+    for sample in signal:
+        if sw.push(float(sample)):
+            out.append(sw.window())
+    return out
+
+
+@pytest.mark.parametrize("hop_samples", [HOP, 1, 7, WINDOW, WINDOW + 13])
+def test_streaming_matches_sliding_windows(rng: np.random.Generator, hop_samples: int) -> None:
+    cfg = FeatureConfig(hop_s=hop_samples / DEFAULT_CONFIG.sample_rate_hz)
+    signal = rng.standard_normal(STREAM_LENGTH)
+    streamed = _stream(StreamingWindow(cfg), signal)
+    expected = sliding_windows(signal, cfg)
+    assert len(streamed) == expected.shape[0]
+    np.testing.assert_array_equal(np.array(streamed), expected)
+
+
+def test_streaming_due_indices() -> None:
+    sw = StreamingWindow()
+    due = [i for i in range(STREAM_LENGTH) if sw.push(0.0)]
+    assert due == [WINDOW - 1 + k * HOP for k in range(len(due))]
+    assert due[-1] + HOP >= STREAM_LENGTH
+
+
+def test_streaming_rejects_non_finite_without_corruption(rng: np.random.Generator) -> None:
+    signal = rng.standard_normal(STREAM_LENGTH)
+    sw = StreamingWindow()
+    streamed = []
+    for i, sample in enumerate(signal):
+        if i % 37 == 0:
+            for bad in (math.nan, math.inf, -math.inf):
+                with pytest.raises(ValueError, match="finite"):
+                    sw.push(bad)
+        if sw.push(sample):
+            streamed.append(sw.window())
+    np.testing.assert_array_equal(np.array(streamed), sliding_windows(signal))
+
+
+def test_streaming_window_before_full_reset_and_out(rng: np.random.Generator) -> None:
+    sw = StreamingWindow()
+    assert not sw.is_full
+    with pytest.raises(RuntimeError, match="no full window"):
+        sw.window()
+    signal = rng.standard_normal(WINDOW)
+    flags = [sw.push(s) for s in signal]
+    assert flags == [False] * (WINDOW - 1) + [True]
+    assert sw.is_full
+    out = np.empty(WINDOW)
+    assert sw.window(out=out) is out
+    np.testing.assert_array_equal(out, signal)
+    copy = sw.window()
+    copy[:] = 0.0  # a copy: mutating it does not touch the buffer
+    np.testing.assert_array_equal(sw.window(), signal)
+    sw.reset()
+    assert not sw.is_full
+    with pytest.raises(RuntimeError):
+        sw.window()
+    after_reset = _stream(sw, signal[::-1])
+    assert len(after_reset) == 1
+    np.testing.assert_array_equal(after_reset[0], signal[::-1])
+
+
+def test_streaming_reset_restarts_alignment(rng: np.random.Generator) -> None:
+    sw = StreamingWindow()
+    _stream(sw, rng.standard_normal(WINDOW + 5))  # mid-hop
+    sw.reset()
+    signal = rng.standard_normal(STREAM_LENGTH)
+    np.testing.assert_array_equal(np.array(_stream(sw, signal)), sliding_windows(signal))
+
+
+# --------------------------------------------------------------------------- config
+
+
+def test_config_defaults() -> None:
+    cfg = FeatureConfig()
+    assert (cfg.window_samples, cfg.hop_samples, cfg.n_features) == (WINDOW, HOP, N_FEATURES)
+    assert (cfg.wavelet, cfg.mode, cfg.level) == ("db2", "symmetric", 3)
+    for name in ("sample_rate_hz", "window_s", "hop_s", "wavelet", "mode", "level"):
+        assert FeatureConfig.model_fields[name].description
+
+
+def _error_fields(exc: ValidationError) -> set[str]:
+    return {str(e["loc"][0]) for e in exc.errors()}
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"window_s": 0.2005}, "window_s"),  # 200.5 samples
+        ({"hop_s": 0.0205}, "hop_s"),  # 20.5 samples
+        ({"hop_s": 0.0004}, "hop_s"),  # 0.4 samples
+        ({"window_s": 0.05, "sample_rate_hz": 333.0}, "window_s"),  # 16.65 samples
+        ({"window_s": 0.0}, "window_s"),
+        ({"window_s": -0.2}, "window_s"),
+        ({"hop_s": 0.0}, "hop_s"),
+        ({"sample_rate_hz": 0.0}, "sample_rate_hz"),
+        ({"sample_rate_hz": -1000.0}, "sample_rate_hz"),
+        ({"sample_rate_hz": math.nan}, "sample_rate_hz"),
+        ({"window_s": math.inf}, "window_s"),
+        ({"level": 0}, "level"),
+        ({"level": 7}, "level"),  # too deep for 200 samples with db2
+        ({"wavelet": "not-a-wavelet"}, "wavelet"),
+        ({"wavelet": "morl"}, "wavelet"),  # continuous wavelet
+        ({"mode": "mirror"}, "mode"),
+        ({"bogus": 1}, "bogus"),  # extra="forbid"
+    ],
+)
+def test_config_rejects_bad_values_naming_field(kwargs: dict, field: str) -> None:
+    with pytest.raises(ValidationError) as exc_info:
+        FeatureConfig(**kwargs)
+    assert field in _error_fields(exc_info.value)
+    assert field in str(exc_info.value)
+
+
+def test_config_whole_samples_message_names_field() -> None:
+    with pytest.raises(ValidationError, match=r"window_s must be a whole number"):
+        FeatureConfig(window_s=0.2005)
+
+
+def test_config_is_frozen() -> None:
+    cfg = FeatureConfig()
+    with pytest.raises(ValidationError):
+        cfg.window_s = 0.3  # type: ignore[misc]
+    assert hash(cfg) == hash(FeatureConfig())
