@@ -46,6 +46,7 @@ __all__ = [
     "leso3_update",
     "td_update",
     "ladrc_control",
+    "second_order_lag_update",
     "Leso3",
 ]
 
@@ -96,6 +97,19 @@ def ladrc_control(r, r_dot, z, kp, kd, b0):  # pragma: no cover - compiled
     """LADRC law: u0 = kp (r - z1) + kd (r_dot - z2) (Eq. 11); u = (u0 - z3) / b0."""
     u0 = kp * (r - z[0]) + kd * (r_dot - z[1])  # Eq. 11
     return (u0 - z[2]) / b0  # Fig. 2: disturbance cancellation
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def second_order_lag_update(a, u, omega_n_rad_s, zeta, dt_s):  # pragma: no cover - compiled
+    """One step of the rotor model of Eq. 3, w_n^2 / (s^2 + 2 zeta w_n s + w_n^2), in place.
+
+    ``a`` holds (value, rate). Semi-implicit Euler: rate first, then value.
+    Returns the new value.
+    """
+    acc = omega_n_rad_s * omega_n_rad_s * (u - a[0]) - 2.0 * zeta * omega_n_rad_s * a[1]
+    a[1] = a[1] + dt_s * acc
+    a[0] = a[0] + dt_s * a[1]
+    return a[0]
 
 
 class Leso3:

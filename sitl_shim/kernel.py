@@ -42,7 +42,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from aftc_companion.control import ladrc_control, leso3_update, td_update
+from aftc_companion.control import ladrc_control, leso3_update, second_order_lag_update, td_update
 
 # --- parameter vector ---------------------------------------------------------
 P_MASS, P_JX, P_JY, P_JZ, P_JR, P_KF, P_KM, P_ARM, P_DX, P_DY, P_DZ = range(11)
@@ -401,18 +401,14 @@ def mixer(fw, p, thrust, u_roll, u_pitch, u_yaw):  # pragma: no cover - compiled
 def actuator_model(a, u, p, dt_s):  # pragma: no cover - compiled
     """Nominal rotor model of Eq. 3 applied to a commanded control, in place.
 
-    ``a`` holds (value, rate). Semi-implicit Euler: rate first, then value.
-    Returns the modelled value, what the LESO is fed as the applied control.
+    ``a`` holds (value, rate). Returns the modelled value, what the LESO is
+    fed as the applied control.
     """
     if p[P_ACT_ON] == 0.0:
         a[0] = u
         a[1] = 0.0
         return u
-    wn = p[P_ACT_WN]
-    acc = wn * wn * (u - a[0]) - 2.0 * p[P_ACT_ZETA] * wn * a[1]
-    a[1] = a[1] + dt_s * acc
-    a[0] = a[0] + dt_s * a[1]
-    return a[0]
+    return second_order_lag_update(a, u, p[P_ACT_WN], p[P_ACT_ZETA], dt_s)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
