@@ -115,8 +115,9 @@ KIND_NONE, KIND_HARD_OVER, KIND_STUCK, KIND_SLOW_VARYING, KIND_OUTLIER = 0, 1, 2
     T_GUST,
     T_EXT_USED,
     T_DIST_TRUE,
+    T_U_APPLIED,
     T_ROTOR_CMD,
-) = range(28)
+) = range(29)
 N_TRACE = T_ROTOR_CMD + 4
 TRACE_NAMES = (
     "time_s",
@@ -146,6 +147,7 @@ TRACE_NAMES = (
     "gust_nm",
     "external_pitch_used",
     "total_disturbance_true_rad_s2",
+    "u_pitch_applied_nm",
     "rotor1_cmd_rad_s",
     "rotor2_cmd_rad_s",
     "rotor3_cmd_rad_s",
@@ -305,8 +307,13 @@ def schedule_sum(table, count, t_s):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def vehicle_sense(k, x, sens, faults, fault_state, p, noise, out):  # pragma: no cover - compiled
-    """Phase 1 of step k: sample the IMU and attitude outputs into ``out``."""
+def vehicle_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, out):  # pragma: no cover - compiled
+    """Phase 1 of step k: sample the IMU and attitude outputs into ``out``.
+
+    Also records what a companion needs alongside them: the reference in force
+    and the pitch control the firmware's LESO takes as applied over the last
+    step (``T_U_APPLIED``).
+    """
     dt = p[P_DT]
     t = k * dt
     phi = x[X_EUL]
@@ -357,6 +364,8 @@ def vehicle_sense(k, x, sens, faults, fault_state, p, noise, out):  # pragma: no
     out[T_YAW_MEAS] = psi + p[P_N_RY] * noise[NZ_YAW]
     out[T_ALT_MEAS] = -x[X_POS + 2] + p[P_N_ALT] * noise[NZ_ALT]
     out[T_TIME] = t
+    out[T_REF] = schedule_value(refs, n_refs, t, 0.0)
+    out[T_U_APPLIED] = fw[FW_U_PITCH]
     out[T_PITCH_TRUE] = theta
     out[T_ROLL_TRUE] = phi
     out[T_YAW_TRUE] = psi
@@ -429,7 +438,7 @@ def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_st
     use_ext = (not math.isnan(fw[FW_EXT_STAMP])) and age <= p[P_EXT_TIMEOUT] + 1e-9 and age >= -1e-9
     y_pitch = fw[FW_EXT_VALUE] if use_ext else out[T_PITCH_MEAS]
     # --- pitch: TD (Eq. 9) + LESO (Eq. 8) + LADRC (Eq. 11) ---
-    r = schedule_value(refs, n_refs, t, 0.0)
+    r = out[T_REF]  # written by vehicle_sense
     td = fw[FW_TD : FW_TD + 2]
     td_update(td, r, dt, p[P_TD_SPEED])
     z_p = fw[FW_LESO_PITCH : FW_LESO_PITCH + 3]
@@ -467,7 +476,6 @@ def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_st
     rk4_step(x, fw[FW_WCMD : FW_WCMD + 4], gust, p, dt, work)
     # --- record ---
     out[T_PITCH_FEEDBACK] = y_pitch
-    out[T_REF] = r
     out[T_REF_TD] = td[0]
     out[T_REF_TD_RATE] = td[1]
     out[T_U_PITCH] = fw[FW_U_PITCH]
@@ -486,7 +494,7 @@ def run_one(x, fw, sens, p, faults, fault_state, refs, n_refs, gusts, n_gusts, n
     work = np.empty((5, x.shape[0]))
     for k in range(trace.shape[0]):
         row = trace[k]
-        vehicle_sense(k, x, sens, faults, fault_state, p, noise[k], row)
+        vehicle_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise[k], row)
         vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, 0.0, np.nan, row, work)
 
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aftc_companion.control import leso_gains, pd_gains
+from aftc_companion.samples import ImuSample
 from . import kernel as K
 from .faults import FaultSpec
 from .params import SimulationParams
@@ -38,6 +39,7 @@ __all__ = [
     "schedule_table",
     "draw_noise",
     "Vehicle",
+    "sample_from_row",
 ]
 
 NOISE_BLOCK_STEPS = 1000
@@ -195,6 +197,24 @@ def build_vehicle_arrays(sim: SimulationParams, seed: int) -> VehicleArrays:
     return VehicleArrays(x=x, fw=fw, sens=sens, p=p, factors=factors, noise_rng=np.random.default_rng(noise_ss))
 
 
+def sample_from_row(row: np.ndarray) -> ImuSample:
+    """:class:`ImuSample` of a trace row (after the sense phase of its step)."""
+    return ImuSample(
+        time_s=float(row[K.T_TIME]),
+        pitch_rad=float(row[K.T_PITCH_MEAS]),
+        roll_rad=float(row[K.T_ROLL_MEAS]),
+        yaw_rad=float(row[K.T_YAW_MEAS]),
+        gyro_x_rad_s=float(row[K.T_GYRO_X]),
+        gyro_y_rad_s=float(row[K.T_GYRO_Y]),
+        gyro_z_rad_s=float(row[K.T_GYRO_Z]),
+        accel_x_m_s2=float(row[K.T_ACC_X]),
+        accel_y_m_s2=float(row[K.T_ACC_Y]),
+        accel_z_m_s2=float(row[K.T_ACC_Z]),
+        reference_pitch_rad=float(row[K.T_REF]),
+        u_pitch_nm=float(row[K.T_U_APPLIED]),
+    )
+
+
 class Vehicle:
     """A simulated vehicle advanced one firmware step at a time.
 
@@ -300,7 +320,7 @@ class Vehicle:
         """Sample step k's sensors; returns the trace row (read-only view, see ``TRACE_NAMES``)."""
         if self._sensed:
             raise RuntimeError("sense() called twice without actuate()")
-        K.vehicle_sense(self._k, self._x, self._sens, self._fault_table, self._fault_state, self._p, self._noise_row(self._k), self._row)
+        K.vehicle_sense(self._k, self._x, self._fw, self._sens, self._fault_table, self._fault_state, self._p, self._refs, self._n_refs, self._noise_row(self._k), self._row)
         self._sensed = True
         view = self._row.view()
         view.flags.writeable = False
@@ -328,6 +348,12 @@ class Vehicle:
         view = self._row.view()
         view.flags.writeable = False
         return view
+
+    def sample(self) -> ImuSample:
+        """The companion's view of the step just sensed (call after :meth:`sense`)."""
+        if not self._sensed:
+            raise RuntimeError("sample() needs sense() first")
+        return sample_from_row(self._row)
 
     def step(self, external_pitch_rad: float | None = None) -> np.ndarray:
         """``sense()`` then ``actuate()``; returns the completed trace row of step k."""

@@ -104,7 +104,7 @@ def test_accelerometer_reads_minus_g_in_hover():
     x0, _ = _hover_state(p)
     out = np.zeros(K.N_TRACE)
     noise = np.zeros(K.N_NOISE, dtype=np.float32)
-    K.vehicle_sense(0, x0, np.zeros(K.N_S), np.zeros((1, 3)), np.full(1, np.nan), p, noise, out)
+    K.vehicle_sense(0, x0, np.zeros(K.N_FW), np.zeros(K.N_S), np.zeros((1, 3)), np.full(1, np.nan), p, np.zeros((1, 2)), 0, noise, out)
     assert out[K.T_ACC_Z] == pytest.approx(-p[K.P_G])
     assert out[K.T_ACC_X] == pytest.approx(0.0, abs=1e-12)
     assert out[K.T_GYRO_Y] == 0.0

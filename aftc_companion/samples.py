@@ -1,0 +1,125 @@
+"""Typed samples between the vehicle and the companion core, and their wire precision.
+
+The core consumes one :class:`ImuSample` per firmware step and answers with a
+compensated pitch. Over MAVLink every value travels as float32 (ATTITUDE,
+HIGHRES_IMU, ATTITUDE_TARGET, ACTUATOR_CONTROL_TARGET) and the correction as
+a float32 quaternion (ODOMETRY). :func:`quantize_sample` and
+:func:`correction_roundtrip` apply exactly that precision, so an in-process
+run that uses them sees the very numbers a MAVLink run sees: lockstep over UDP
+and in process agree bit for bit.
+
+Frames and units follow PX4 (FRD body, NED world, radians, seconds).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+__all__ = [
+    "ImuSample",
+    "quantize_sample",
+    "pitch_to_quaternion",
+    "quaternion_to_euler",
+    "correction_roundtrip",
+    "PITCH_MOMENT_SCALE_NM",
+]
+
+#: Full-scale pitch moment of ACTUATOR_CONTROL_TARGET.controls[1] (N m). The
+#: shim publishes u / scale in [-1, 1]; the companion multiplies back.
+#: 4 rotors at ~1100 rad/s give ~0.9 N m about the pitch axis on the assumed
+#: frame, so 1 N m covers the whole authority.
+PITCH_MOMENT_SCALE_NM = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """One firmware step as the companion sees it.
+
+    Attributes
+    ----------
+    time_s : sample time since boot (s); the firmware step k is at k dt.
+    pitch_rad, roll_rad, yaw_rad : measured attitude (ATTITUDE); the pitch may be faulty.
+    gyro_x_rad_s, gyro_y_rad_s, gyro_z_rad_s : body rates (HIGHRES_IMU), FRD.
+    accel_x_m_s2, accel_y_m_s2, accel_z_m_s2 : specific force (HIGHRES_IMU), FRD.
+    reference_pitch_rad : attitude setpoint pitch (ATTITUDE_TARGET), the raw reference r.
+    u_pitch_nm : pitch moment the firmware's LESO takes as applied (ACTUATOR_CONTROL_TARGET).
+    """
+
+    time_s: float
+    pitch_rad: float
+    roll_rad: float
+    yaw_rad: float
+    gyro_x_rad_s: float
+    gyro_y_rad_s: float
+    gyro_z_rad_s: float
+    accel_x_m_s2: float
+    accel_y_m_s2: float
+    accel_z_m_s2: float
+    reference_pitch_rad: float
+    u_pitch_nm: float
+
+    def is_finite(self) -> bool:
+        """True when every field is a finite number."""
+        return all(math.isfinite(getattr(self, f.name)) for f in fields(self))
+
+
+def _f32(x: float) -> float:
+    return float(np.float32(x))
+
+
+def quantize_sample(s: ImuSample) -> ImuSample:
+    """The sample as MAVLink carries it: float32 values, time in whole microseconds.
+
+    The pitch moment goes through its normalised float32 field.
+    """
+    t_us = round(s.time_s * 1e6)
+    return ImuSample(
+        time_s=t_us * 1e-6,
+        pitch_rad=_f32(s.pitch_rad),
+        roll_rad=_f32(s.roll_rad),
+        yaw_rad=_f32(s.yaw_rad),
+        gyro_x_rad_s=_f32(s.gyro_x_rad_s),
+        gyro_y_rad_s=_f32(s.gyro_y_rad_s),
+        gyro_z_rad_s=_f32(s.gyro_z_rad_s),
+        accel_x_m_s2=_f32(s.accel_x_m_s2),
+        accel_y_m_s2=_f32(s.accel_y_m_s2),
+        accel_z_m_s2=_f32(s.accel_z_m_s2),
+        reference_pitch_rad=quaternion_to_euler(pitch_to_quaternion(s.reference_pitch_rad))[1],
+        u_pitch_nm=_f32(s.u_pitch_nm / PITCH_MOMENT_SCALE_NM) * PITCH_MOMENT_SCALE_NM,
+    )
+
+
+def pitch_to_quaternion(pitch_rad: float, roll_rad: float = 0.0, yaw_rad: float = 0.0) -> tuple[float, float, float, float]:
+    """ZYX Euler angles to a float32 quaternion (w, x, y, z), as MAVLink stores it."""
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    q = (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+    return tuple(_f32(v) for v in q)  # type: ignore[return-value]
+
+
+def quaternion_to_euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
+    """(w, x, y, z) to ZYX Euler angles (roll, pitch, yaw) in radians, in float64."""
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not (n > 0 and math.isfinite(n)):
+        raise ValueError("quaternion must be finite and non-zero")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    sinp = max(-1.0, min(1.0, 2 * (w * y - z * x)))
+    pitch = math.asin(sinp)
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def correction_roundtrip(pitch_rad: float, roll_rad: float = 0.0, yaw_rad: float = 0.0) -> float:
+    """The compensated pitch as the firmware decodes it from the ODOMETRY quaternion."""
+    return quaternion_to_euler(pitch_to_quaternion(pitch_rad, roll_rad, yaw_rad))[1]
