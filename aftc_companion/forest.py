@@ -86,13 +86,16 @@ stock float32 graph (0.15 ms per row on the same test), which is not exact.
 from __future__ import annotations
 
 import contextlib
+import gzip
 import hashlib
+import io
 import json
 import math
 import os
 import re
 import tempfile
 import threading
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -738,6 +741,7 @@ class ModelManifest(BaseModel):
     created_utc: AwareDatetime
     onnx_sha256: str = Field(pattern=_SHA256_RE)
     onnx_bytes: int = Field(gt=0)
+    compression: Literal["gzip"] | None = None  # gzip: stored as <name>.onnx.gz; hash and size are of the ONNX bytes
 
     @model_validator(mode="after")
     def _consistent(self) -> ModelManifest:
@@ -789,6 +793,20 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def _gz_path(onnx_path: Path) -> Path:
+    return onnx_path.with_name(onnx_path.name + ".gz")
+
+
+def _gunzip(path: Path, data: bytes, expected_bytes: int) -> bytes:
+    """Decompress, reading at most one byte more than the manifest allows (no gzip bombs)."""
+    try:
+        with gzip.GzipFile(fileobj=io.BytesIO(data)) as fh:
+            out = fh.read(expected_bytes + 1)
+    except (OSError, EOFError, zlib.error) as exc:
+        raise ModelArtifactError(f"{path} is corrupt or modified: not a valid gzip stream ({exc})") from exc
+    return out
+
+
 def _paths(directory: str | os.PathLike[str], name: str) -> tuple[Path, Path]:
     if not isinstance(name, str) or not _NAME_RE.match(name):
         raise ModelArtifactError(
@@ -806,8 +824,13 @@ def save_artifact(
     feature_names: Sequence[str],
     classes: Sequence[int] | None = None,
     training: Mapping[str, Any],
+    compress: bool = False,
 ) -> Path:
     """Write ``<name>.onnx`` and ``<name>.manifest.json`` into ``directory``. Returns the manifest path.
+
+    With ``compress`` the model is stored gzip-compressed as ``<name>.onnx.gz``
+    (tree ensembles shrink about tenfold); the manifest's hash and size stay
+    those of the ONNX bytes, checked after decompression.
 
     ``estimator_or_onnx`` is a fitted forest (compiled here) or bytes from
     :func:`compile_forest`. ``classes`` is optional for classifiers: if given, it must
@@ -872,12 +895,18 @@ def save_artifact(
             created_utc=datetime.now(timezone.utc),
             onnx_sha256=hashlib.sha256(onnx_bytes).hexdigest(),
             onnx_bytes=len(onnx_bytes),
+            compression="gzip" if compress else None,
         )
     except ValidationError as exc:
         raise ValueError(f"invalid manifest: {_format_validation_error(exc)}") from exc
 
     onnx_path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(onnx_path, onnx_bytes)
+    if compress:
+        _atomic_write(_gz_path(onnx_path), gzip.compress(onnx_bytes, compresslevel=6, mtime=0))
+        onnx_path.unlink(missing_ok=True)
+    else:
+        _atomic_write(onnx_path, onnx_bytes)
+        _gz_path(onnx_path).unlink(missing_ok=True)
     _atomic_write(manifest_path, (manifest.model_dump_json(indent=2) + "\n").encode("utf-8"))
     return manifest_path
 
@@ -918,12 +947,16 @@ def load_artifact(
     if manifest.name != name:
         raise ModelArtifactError(f"manifest {manifest_path} is for {manifest.name!r}, not {name!r}")
 
+    if manifest.compression == "gzip":
+        onnx_path = _gz_path(onnx_path)
     try:
         data = onnx_path.read_bytes()
     except FileNotFoundError as exc:
         raise ModelArtifactError(f"missing model file {onnx_path}") from exc
     except OSError as exc:
         raise ModelArtifactError(f"cannot read model file {onnx_path}: {exc}") from exc
+    if manifest.compression == "gzip":
+        data = _gunzip(onnx_path, data, manifest.onnx_bytes)
     digest = hashlib.sha256(data).hexdigest()
     if len(data) != manifest.onnx_bytes or digest != manifest.onnx_sha256:
         raise ModelArtifactError(

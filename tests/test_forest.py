@@ -640,3 +640,24 @@ def test_concurrent_single_row_calls_are_consistent(clf_rt, data):
     with ThreadPoolExecutor(max_workers=4) as pool:
         got = list(pool.map(lambda i: clf_rt.predict_proba(rows[i])[0], range(len(rows))))
     np.testing.assert_array_equal(np.vstack(got), expected)
+
+
+def test_gzip_artifact_round_trip_and_corruption(tmp_path):
+    """Compressed storage: same outputs; a damaged .gz is refused as corrupt."""
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(300, 6))
+    y = (X[:, 0] > 0).astype(int)
+    from sklearn.ensemble import RandomForestClassifier
+
+    clf = RandomForestClassifier(n_estimators=20, random_state=0).fit(X, y)
+    names = [f"f{i}" for i in range(6)]
+    save_artifact(tmp_path, "gz", clf, feature_names=names, training={"t": 1}, compress=True)
+    assert (tmp_path / "gz.onnx.gz").exists() and not (tmp_path / "gz.onnx").exists()
+    rt, man = load_artifact(tmp_path, "gz")
+    assert man.compression == "gzip"
+    np.testing.assert_allclose(rt.predict_proba(X[:50]), clf.predict_proba(X[:50]), atol=1e-5)
+    data = bytearray((tmp_path / "gz.onnx.gz").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (tmp_path / "gz.onnx.gz").write_bytes(bytes(data))
+    with pytest.raises(ModelArtifactError, match="corrupt"):
+        load_artifact(tmp_path, "gz")
