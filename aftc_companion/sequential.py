@@ -232,6 +232,16 @@ class SequentialConfig(BaseModel):
             "outputs)."
         ),
     )
+    any_fault_test: bool = Field(
+        default=False,
+        description=(
+            "Not in the paper. Also run, in the normal state, an SPRT of 'some fault' "
+            "against normal, ln((1 - P_0) / P_0), with the same reset and threshold; when "
+            "it crosses while no single class has, confirm the class with the largest "
+            "statistic. Helps when the forest is sure something is wrong but splits its "
+            "votes between two classes (a 1.3 deg bias against a 1.13 gain at 10 deg)."
+        ),
+    )
 
     @property
     def upper_threshold(self) -> float:
@@ -440,6 +450,7 @@ class SequentialDecider:
         self._kind: FaultKind = FaultKind.NORMAL
         # Index k - 1 holds the statistic of fault k (see DecisionStatus.llr).
         self._llr: NDArray[np.float64] = np.zeros(N_FAULTS)
+        self._llr_any = 0.0
         self._last_t_s: float | None = None
 
     @property
@@ -468,14 +479,22 @@ class SequentialDecider:
         log_p = np.log(p)
 
         previous = self._kind
+        llr_any = self._llr_any
         if previous is FaultKind.NORMAL:
             kind, tested, candidates = self._step_normal(log_p)
+            if cfg.any_fault_test:
+                # ln((1 - P_0) / P_0) with the Eq. 24 normal-state reset
+                llr_any = max(0.0, llr_any + float(np.log1p(-p[0]) - log_p[0]))
+                if kind is FaultKind.NORMAL and llr_any >= cfg.upper_threshold:
+                    order = sorted(FAULT_KINDS, key=lambda k: (-tested[int(k) - 1], int(k)))
+                    kind, candidates = order[0], tuple(order)
         else:
             kind, tested, candidates = self._step_fault(previous, log_p)
 
         # Commit (nothing above mutates self).
         self._last_t_s = t
         self._kind = kind
+        self._llr_any = llr_any if kind is previous else 0.0
         if kind is previous:
             self._llr = tested.copy()
         else:

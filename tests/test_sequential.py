@@ -620,3 +620,17 @@ def test_deciders_are_interchangeable_and_sequential_is_faster(rng: np.random.Ge
         delays[type(decider).__name__] = detected - 100
     assert delays["SequentialDecider"] < MAX_DETECTION_STEPS
     assert delays["SlidingWindowDecider"] == WINDOW_HOPS - 1
+
+
+def test_any_fault_test_confirms_split_evidence_in_one_hop():
+    """The forest is sure of a fault but splits between hard-over and slow-varying."""
+    split = [0.007, 0.537, 0.04, 0.413, 0.003]
+    plain = SequentialDecider(SequentialConfig(any_fault_test=False))
+    assert plain.update(split, 0.02).kind is FaultKind.NORMAL
+    both = SequentialDecider(SequentialConfig(any_fault_test=True))
+    st = both.update(split, 0.02)
+    assert st.changed and st.kind is FaultKind.HARD_OVER
+    # and clean normal evidence never trips it
+    quiet = SequentialDecider(SequentialConfig(any_fault_test=True))
+    for i in range(2000):
+        assert quiet.update([0.96, 0.01, 0.01, 0.01, 0.01], 0.02 * (i + 1)).kind is FaultKind.NORMAL
