@@ -1,0 +1,63 @@
+"""Fixed-capacity sample history addressed by absolute sample index."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["History"]
+
+
+class History:
+    """The last ``capacity`` samples of a signal, readable and rewritable by absolute index.
+
+    Sample ``k`` (0-based count of pushes) lives at ``k % capacity``. Reading
+    before the first sample gives the fill value, as a buffer pre-filled at
+    start would.
+    """
+
+    def __init__(self, capacity: int, fill: float = 0.0) -> None:
+        if capacity < 1:
+            raise ValueError("capacity must be >= 1")
+        self.capacity = capacity
+        self.fill = fill
+        self._buf = np.full(capacity, fill)
+        self.count = 0  # samples pushed so far; the newest has index count - 1
+
+    def reset(self, fill: float | None = None) -> None:
+        if fill is not None:
+            self.fill = fill
+        self._buf[:] = self.fill
+        self.count = 0
+
+    def push(self, value: float) -> None:
+        self._buf[self.count % self.capacity] = value
+        self.count += 1
+
+    def _check(self, k0: int, k1: int) -> None:
+        if k1 > self.count or k0 > k1:
+            raise IndexError(f"range [{k0}, {k1}) outside the pushed samples [0, {self.count})")
+        if k1 - k0 > self.capacity or k0 < self.count - self.capacity:
+            raise IndexError(f"range [{k0}, {k1}) is older than the history's {self.capacity} samples")
+
+    def range(self, k0: int, k1: int) -> np.ndarray:
+        """Samples k0..k1-1 in time order (a copy); indices below 0 read as the fill value."""
+        lo = max(k0, 0)
+        self._check(lo, k1)
+        idx = np.arange(lo, k1) % self.capacity
+        vals = self._buf[idx]
+        if k0 < 0:
+            vals = np.concatenate([np.full(min(-k0, k1 - k0), self.fill), vals])
+        return vals
+
+    def last(self, n: int) -> np.ndarray:
+        """The newest ``n`` samples in time order (fill-padded at the start of the run)."""
+        return self.range(self.count - n, self.count)
+
+    def assign(self, k0: int, values: np.ndarray) -> None:
+        """Overwrite samples k0..k0+len-1 (all must still be held)."""
+        values = np.asarray(values, dtype=np.float64)
+        self._check(k0, k0 + values.size)
+        self._buf[np.arange(k0, k0 + values.size) % self.capacity] = values
+
+    def __getitem__(self, k: int) -> float:
+        return float(self.range(k, k + 1)[0]) if k >= 0 else self.fill

@@ -1,0 +1,168 @@
+"""Gyro-witness features: evidence of a sensor fault that outlasts the LESO (our addition).
+
+The paper's 72 wavelet-packet features (Eq. 16) describe the LESO residual
+e_l, which absorbs a constant measurement offset within tens of milliseconds:
+a bias or a small gain fault shows mostly through its onset transient, near
+the noise. The witness innovation nu = y - theta_gyro of
+:mod:`aftc_companion.tracker` keeps the offset for seconds, and the raw
+measurement y reveals a stuck sensor at once (its noise vanishes: consecutive
+samples repeat exactly, the signature PX4's DataValidator calls "stale").
+
+Each feature is computed from the last :data:`HISTORY_SAMPLES` samples of y
+and nu (1 s at 1 kHz), in time order, the newest last. All values are in
+radians (or pure ratios). The set is fixed and named in
+:data:`WITNESS_FEATURE_NAMES`; a model records the names it was trained on.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["HISTORY_SAMPLES", "WITNESS_FEATURE_NAMES", "witness_features", "witness_features_one"]
+
+HISTORY_SAMPLES = 1000  # 1 s baseline at 1 kHz
+_LONG = slice(0, HISTORY_SAMPLES - 200)  # baseline: older than the 0.2 s window
+_LEVEL_FLOOR_RAD = 0.05  # ~3 deg: below it a gain fault is not observable
+
+WITNESS_FEATURE_NAMES: tuple[str, ...] = (
+    "w_step20_long",  # mean nu, last 20 samples, minus the 0.8 s baseline
+    "w_step5_long",  # same over the last 5 samples
+    "w_step200_long",  # same over the last 200 samples
+    "w_step20_short",  # last 20 minus the 180 before them
+    "w_step1_long",  # the newest sample minus the baseline
+    "w_diff_std20",  # std of the last 20 first differences of y (stuck -> 0)
+    "w_repeat20",  # share of exactly repeated y samples among the last 20 differences
+    "w_repeat5",  # same among the last 5
+    "w_spike20",  # max |nu - median nu| over the last 20 samples
+    "w_spike200",  # same over the last 200
+    "w_level20",  # mean y over the last 20 samples (the pitch level)
+    "w_ratio20",  # w_step20_long / max(|level|, floor): (K - 1) / K for a gain fault
+    "w_ratio200",  # w_step200_long over the 200-sample level
+    "w_nu_std200",  # std of nu over the last 200 samples
+    "w_slope200",  # regression slope of nu on y over the last 200 samples
+    "w_move200",  # y level change across the 0.2 s window (maneuver)
+)
+
+
+def witness_features(y_hist: np.ndarray, nu_hist: np.ndarray) -> np.ndarray:
+    """Witness features of one history (1-D, length HISTORY_SAMPLES) or a batch (n, HISTORY_SAMPLES)."""
+    y = np.asarray(y_hist, dtype=np.float64)
+    nu = np.asarray(nu_hist, dtype=np.float64)
+    single = y.ndim == 1
+    if single:
+        y = y[None, :]
+        nu = nu[None, :]
+    if y.shape != nu.shape or y.ndim != 2 or y.shape[1] != HISTORY_SAMPLES:
+        raise ValueError(f"y and nu histories must both have shape (n, {HISTORY_SAMPLES}); got {y.shape} and {nu.shape}")
+    if not (np.all(np.isfinite(y)) and np.all(np.isfinite(nu))):
+        raise ValueError("witness history contains NaN or inf")
+    base = nu[:, _LONG].mean(axis=1)
+    m20 = nu[:, -20:].mean(axis=1)
+    m200 = nu[:, -200:].mean(axis=1)
+    step20 = m20 - base
+    step200 = m200 - base
+    d20 = np.diff(y[:, -21:], axis=1)
+    d5 = d20[:, -5:]
+    level20 = y[:, -20:].mean(axis=1)
+    level200 = y[:, -200:].mean(axis=1)
+    nu200 = nu[:, -200:]
+    y200 = y[:, -200:]
+    yc = y200 - level200[:, None]
+    nc = nu200 - m200[:, None]
+    var_y = np.mean(yc * yc, axis=1)
+    slope = np.divide(np.mean(yc * nc, axis=1), var_y, out=np.zeros_like(var_y), where=var_y > 1e-12)
+    out = np.stack(
+        [
+            step20,
+            nu[:, -5:].mean(axis=1) - base,
+            step200,
+            m20 - nu[:, -200:-20].mean(axis=1),
+            nu[:, -1] - base,
+            d20.std(axis=1),
+            np.mean(d20 == 0.0, axis=1),
+            np.mean(d5 == 0.0, axis=1),
+            np.max(np.abs(nu[:, -20:] - np.median(nu[:, -20:], axis=1, keepdims=True)), axis=1),
+            np.max(np.abs(nu200 - np.median(nu200, axis=1, keepdims=True)), axis=1),
+            level20,
+            step20 / np.maximum(np.abs(level20), _LEVEL_FLOOR_RAD),
+            step200 / np.maximum(np.abs(level200), _LEVEL_FLOOR_RAD),
+            nu200.std(axis=1),
+            slope,
+            level20 - y[:, -200:-180].mean(axis=1),
+        ],
+        axis=1,
+    )
+    return out[0] if single else out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _median(a):  # pragma: no cover - compiled
+    return np.median(a)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def witness_features_one(y, nu, out):  # pragma: no cover - compiled
+    """:func:`witness_features` of one history, compiled (the online path), into ``out``.
+
+    Same definitions, loop for loop; a test holds it equal to the NumPy batch path.
+    """
+    n = y.shape[0]
+    nb = n - 200
+    base = 0.0
+    for i in range(nb):
+        base += nu[i]
+    base /= nb
+    m20 = np.mean(nu[n - 20 :])
+    m200 = np.mean(nu[n - 200 :])
+    step20 = m20 - base
+    step200 = m200 - base
+    d20 = np.empty(20)
+    zeros20 = 0
+    zeros5 = 0
+    for i in range(20):
+        d20[i] = y[n - 20 + i] - y[n - 21 + i]
+        if d20[i] == 0.0:
+            zeros20 += 1
+            if i >= 15:
+                zeros5 += 1
+    level20 = np.mean(y[n - 20 :])
+    level200 = np.mean(y[n - 200 :])
+    var_y = 0.0
+    cov = 0.0
+    var_nu = 0.0
+    for i in range(n - 200, n):
+        dy = y[i] - level200
+        dn = nu[i] - m200
+        var_y += dy * dy
+        cov += dy * dn
+        var_nu += dn * dn
+    var_y /= 200.0
+    cov /= 200.0
+    var_nu /= 200.0
+    med20 = _median(nu[n - 20 :])
+    med200 = _median(nu[n - 200 :])
+    spike20 = 0.0
+    for i in range(n - 20, n):
+        spike20 = max(spike20, abs(nu[i] - med20))
+    spike200 = 0.0
+    for i in range(n - 200, n):
+        spike200 = max(spike200, abs(nu[i] - med200))
+    out[0] = step20
+    out[1] = np.mean(nu[n - 5 :]) - base
+    out[2] = step200
+    out[3] = m20 - np.mean(nu[n - 200 : n - 20])
+    out[4] = nu[n - 1] - base
+    out[5] = np.std(d20)
+    out[6] = zeros20 / 20.0
+    out[7] = zeros5 / 5.0
+    out[8] = spike20
+    out[9] = spike200
+    out[10] = level20
+    out[11] = step20 / max(abs(level20), _LEVEL_FLOOR_RAD)
+    out[12] = step200 / max(abs(level200), _LEVEL_FLOOR_RAD)
+    out[13] = math.sqrt(var_nu)
+    out[14] = cov / var_y if var_y > 1e-12 else 0.0
+    out[15] = level20 - np.mean(y[n - 200 : n - 180])
