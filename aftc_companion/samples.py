@@ -66,29 +66,22 @@ class ImuSample:
         return all(math.isfinite(getattr(self, f.name)) for f in fields(self))
 
 
-def _f32(x: float) -> float:
-    return float(np.float32(x))
-
-
 def quantize_sample(s: ImuSample) -> ImuSample:
     """The sample as MAVLink carries it: float32 values, time in whole microseconds.
 
-    The pitch moment goes through its normalised float32 field.
+    The reference goes through its ATTITUDE_TARGET quaternion, the pitch
+    moment through its normalised float32 field.
     """
     t_us = round(s.time_s * 1e6)
+    v = np.array(
+        (s.pitch_rad, s.roll_rad, s.yaw_rad, s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s, s.accel_x_m_s2, s.accel_y_m_s2, s.accel_z_m_s2, s.u_pitch_nm / PITCH_MOMENT_SCALE_NM),
+        dtype=np.float32,
+    ).tolist()
     return ImuSample(
-        time_s=t_us * 1e-6,
-        pitch_rad=_f32(s.pitch_rad),
-        roll_rad=_f32(s.roll_rad),
-        yaw_rad=_f32(s.yaw_rad),
-        gyro_x_rad_s=_f32(s.gyro_x_rad_s),
-        gyro_y_rad_s=_f32(s.gyro_y_rad_s),
-        gyro_z_rad_s=_f32(s.gyro_z_rad_s),
-        accel_x_m_s2=_f32(s.accel_x_m_s2),
-        accel_y_m_s2=_f32(s.accel_y_m_s2),
-        accel_z_m_s2=_f32(s.accel_z_m_s2),
-        reference_pitch_rad=quaternion_to_euler(pitch_to_quaternion(s.reference_pitch_rad))[1],
-        u_pitch_nm=_f32(s.u_pitch_nm / PITCH_MOMENT_SCALE_NM) * PITCH_MOMENT_SCALE_NM,
+        t_us * 1e-6,
+        *v[:9],
+        quaternion_to_euler(pitch_to_quaternion(s.reference_pitch_rad))[1],
+        v[9] * PITCH_MOMENT_SCALE_NM,
     )
 
 
@@ -103,7 +96,7 @@ def pitch_to_quaternion(pitch_rad: float, roll_rad: float = 0.0, yaw_rad: float 
         cr * sp * cy + sr * cp * sy,
         cr * cp * sy - sr * sp * cy,
     )
-    return tuple(_f32(v) for v in q)  # type: ignore[return-value]
+    return tuple(np.array(q, dtype=np.float32).tolist())  # type: ignore[return-value]
 
 
 def quaternion_to_euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:

@@ -41,6 +41,7 @@ __all__ = [
     "run_scenario",
     "run_batch",
     "DEFAULT_REFERENCE",
+    "scenario_metrics",
 ]
 
 MAX_DURATION_S = 3600.0

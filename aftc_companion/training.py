@@ -1,0 +1,305 @@
+"""Training data and forests (paper Sec. 3.2.1, Table 2), seeded and reproducible.
+
+An edge module: it needs the simulator. Data come from passive-controller
+runs of :mod:`sitl_shim` (the diagnoser must recognise a fault before any
+compensation acts), tracked sample by sample by the same
+:func:`~aftc_companion.tracker.track_arrays` arithmetic the online tracker
+uses, cut into windows ending on the online decision grid (window i ends at
+sample 199 + 20 i), and turned into features by
+:func:`~aftc_companion.feature_sets.compute_features`.
+
+Two recipes:
+
+``paper`` (the reproduction)
+    Table 2: faults injected at 1.5 s on the Sec. 4 reference, 500 windows
+    per class at 2 deg hard-over, 10 deg stuck, gain 0.94 and 40 deg outlier,
+    windows every 0.02 s from the onset for 0.2 s (normal windows from
+    fault-free runs at the same times); classifier 500 trees, max_features 8;
+    identifiers on 9 windows per size, 136 trees (m = 12) for the hard-over
+    bias and 92 trees (m = 12) for the gain.
+``witness`` (ours)
+    Coverage the paper lacks: fault times anywhere in the flight (also during
+    a reference change), random references and gusts, both bias signs, the
+    whole size ranges and beyond their bounds, stuck at theta(t_f) or at a
+    value, outliers of both signs; windows whose onset lies up to 0.3 s back.
+    Training seeds are drawn from a range (>= 10**6) disjoint from the
+    evaluation seeds (< 10**6).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sitl_shim.faults import FaultSpec
+from sitl_shim.kernel import T_GYRO_Y, T_GYRO_Z, T_PITCH_MEAS, T_REF, T_ROLL_MEAS, T_U_APPLIED
+from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, ScenarioConfig, run_batch
+from sitl_shim.vehicle import onset_step
+
+from .fault_kind import FaultKind
+from .feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features, feature_names
+from .tracker import TrackerConfig, TrackerOutput, track_arrays
+
+__all__ = [
+    "WINDOW",
+    "HOP",
+    "TRAIN_SEED_BASE",
+    "Dataset",
+    "track_trace",
+    "features_at",
+    "paper_datasets",
+    "witness_dataset",
+    "fit_classifier",
+    "fit_regressor",
+    "train_default_models",
+]
+
+WINDOW = 200  # 0.2 s at 1 kHz
+HOP = 20  # 0.02 s
+TRAIN_SEED_BASE = 10**6  # training seeds start here; evaluation uses seeds below
+DEG = math.pi / 180.0
+
+
+@dataclass
+class Dataset:
+    """Feature rows, labels (class or size) and where each row came from."""
+
+    X: np.ndarray
+    y: np.ndarray
+    feature_names: tuple[str, ...]
+    meta: dict
+
+    def __len__(self) -> int:
+        return self.X.shape[0]
+
+
+def track_trace(trace_data: np.ndarray, config: TrackerConfig | None = None) -> np.ndarray:
+    """Tracker outputs (n, N_OUT) over a whole trace (as the online tracker would see it)."""
+    d = trace_data
+    return track_arrays(config or TrackerConfig(), d[:, T_PITCH_MEAS], d[:, T_U_APPLIED], d[:, T_REF], d[:, T_ROLL_MEAS], d[:, T_GYRO_Y], d[:, T_GYRO_Z])
+
+
+def window_ends(n_steps: int) -> np.ndarray:
+    """Sample indices where online decisions happen (window i ends at 199 + 20 i)."""
+    return np.arange(WINDOW - 1, n_steps, HOP)
+
+
+def features_at(feature_set: FeatureSet, trace_data: np.ndarray, tracked: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Feature rows of the windows ending at sample indices ``ends``.
+
+    Histories before the first sample are padded as the online diagnoser pads
+    them: y with its first value, nu with zero.
+    """
+    ends = np.asarray(ends, dtype=np.int64)
+    if ends.size == 0:
+        return np.empty((0, len(feature_names(feature_set))))
+    el = tracked[:, TrackerOutput.EL]
+    el_w = np.lib.stride_tricks.sliding_window_view(el, WINDOW)[ends - (WINDOW - 1)]
+    if FeatureSet(feature_set) is FeatureSet.PAPER:
+        return compute_features(feature_set, el_w)
+    pad = HISTORY_SAMPLES - 1
+    y = trace_data[:, T_PITCH_MEAS]
+    yp = np.concatenate([np.full(pad, y[0]), y])
+    nup = np.concatenate([np.zeros(pad), tracked[:, TrackerOutput.NU]])
+    yh = np.lib.stride_tricks.sliding_window_view(yp, HISTORY_SAMPLES)[ends]
+    nh = np.lib.stride_tricks.sliding_window_view(nup, HISTORY_SAMPLES)[ends]
+    return compute_features(feature_set, el_w, yh, nh)
+
+
+def _run_tracked(configs: Sequence[ScenarioConfig]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(trace data, tracker outputs) per config, batched by run length."""
+    by_len: dict[int, list[int]] = {}
+    for i, c in enumerate(configs):
+        by_len.setdefault(c.n_steps, []).append(i)
+    out: list = [None] * len(configs)
+    for idx in by_len.values():
+        for i, res in zip(idx, run_batch([configs[i] for i in idx]), strict=True):
+            out[i] = (res.trace.data, track_trace(res.trace.data))
+    return out
+
+
+def _labelled_rows(feature_set, configs, *, onset_span: int, normal_ends_range: tuple[float, float] | None = None, normal_per_run: int | None = None, early_extra: int = 0, seed: int = 0):
+    """Rows and class labels: windows ending before the first onset are normal,
+    up to ``onset_span`` samples after it the fault's class, later ones dropped.
+    ``normal_per_run`` keeps that many normal windows of a fault-free run (seeded choice);
+    ``early_extra`` adds that many windows per fault run ending 1-40 samples after the
+    onset, off the grid, since the first decisions after an onset matter most."""
+    rng = np.random.default_rng(seed)
+    X, y = [], []
+    for cfg, (data, tracked) in zip(configs, _run_tracked(configs), strict=True):
+        ends = window_ends(data.shape[0])
+        if cfg.faults:
+            f = min(cfg.faults, key=lambda f: f.t_s)
+            k_f = onset_step(f.t_s, cfg.sim.firmware.dt_s)
+            fault_ends = ends[(ends >= k_f) & (ends < k_f + onset_span)]
+            if early_extra:
+                extra = k_f + rng.choice(np.arange(1, 41), size=early_extra, replace=False)
+                fault_ends = np.union1d(fault_ends, extra[extra < data.shape[0]])
+            X.append(features_at(feature_set, data, tracked, fault_ends))
+            y.append(np.full(fault_ends.size, int(f.kind)))
+        else:
+            sel = ends
+            if normal_ends_range is not None:
+                lo, hi = (round(t / cfg.sim.firmware.dt_s) for t in normal_ends_range)
+                sel = ends[(ends >= lo) & (ends < hi)]
+            if normal_per_run is not None and sel.size > normal_per_run:
+                sel = np.sort(rng.choice(sel, size=normal_per_run, replace=False))
+            X.append(features_at(feature_set, data, tracked, sel))
+            y.append(np.zeros(sel.size, dtype=int))
+    return np.concatenate(X), np.concatenate(y)
+
+
+# --- the paper's recipe (Table 2) ------------------------------------------------
+
+PAPER_CLASS_FAULTS = {
+    FaultKind.HARD_OVER: ("hard_over", 2.0),
+    FaultKind.STUCK: ("stuck", 10.0),
+    FaultKind.SLOW_VARYING: ("slow_varying", 0.94),
+    FaultKind.OUTLIER: ("outlier", 40.0),
+}
+PAPER_HARD_OVER_SIZES = (1.275, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0)
+PAPER_GAIN_SIZES = (0.90, 0.95, 1.05, 1.10)  # Table 2 prints {1.1, 1.0, 0.95, 0.9}; 1.0 is no fault
+PAPER_FAULT_T_S = 1.5
+PAPER_PER_CLASS = 500
+PAPER_PER_SIZE = 9
+
+
+def paper_datasets(seed: int = 0) -> dict[str, Dataset]:
+    """Training sets of Table 2: classifier, hard-over identifier, gain identifier."""
+    rng = np.random.default_rng(seed)
+    windows_per_run = WINDOW // HOP  # onset to onset + t_w
+    runs = -(-PAPER_PER_CLASS // windows_per_run)
+
+    def seeds(n):
+        return [int(s) for s in TRAIN_SEED_BASE + rng.choice(10**6, size=n, replace=False)]
+
+    configs = [ScenarioConfig(seed=s) for s in seeds(runs)]
+    for kind, (label, size) in PAPER_CLASS_FAULTS.items():
+        configs += [ScenarioConfig(seed=s, faults=(FaultSpec.from_display(label, size, PAPER_FAULT_T_S),)) for s in seeds(runs)]
+    t0 = PAPER_FAULT_T_S
+    X, y = _labelled_rows(FeatureSet.PAPER, configs, onset_span=WINDOW, normal_ends_range=(t0, t0 + WINDOW * 1e-3))
+    names = feature_names(FeatureSet.PAPER)
+    out = {"classifier": Dataset(X, y, names, {"per_class": PAPER_PER_CLASS, "fault_t_s": t0, "sizes": {k.label: v[1] for k, v in PAPER_CLASS_FAULTS.items()}})}
+    for name, label, sizes in (("hard_over", "hard_over", PAPER_HARD_OVER_SIZES), ("slow_varying", "slow_varying", PAPER_GAIN_SIZES)):
+        cfgs, targets = [], []
+        for size in sizes:
+            for s in seeds(3):
+                cfgs.append(ScenarioConfig(seed=s, faults=(FaultSpec.from_display(label, size, t0),)))
+                targets.append(size)
+        rows, ys = [], []
+        for cfg, size, (data, tracked) in zip(cfgs, targets, _run_tracked(cfgs), strict=True):
+            k_f = onset_step(t0, cfg.sim.firmware.dt_s)
+            ends = window_ends(data.shape[0])
+            ends = ends[ends >= k_f][:3]  # 3 windows per seed, 9 per size
+            rows.append(features_at(FeatureSet.PAPER, data, tracked, ends))
+            ys.append(np.full(ends.size, size))
+        out[name] = Dataset(np.concatenate(rows), np.concatenate(ys), names, {"sizes": list(sizes), "per_size": PAPER_PER_SIZE, "fault_t_s": t0})
+    return out
+
+
+# --- our recipe -------------------------------------------------------------------
+
+
+def _random_reference(rng: np.random.Generator, duration_s: float, min_abs_deg: float = 0.0) -> tuple[ReferenceStep, ...]:
+    if rng.random() < 0.5:
+        return DEFAULT_REFERENCE
+    while True:
+        r1, r2 = rng.uniform(-15, 15, size=2)
+        if min(abs(r1), abs(r2)) >= min_abs_deg:
+            break
+    t2 = rng.uniform(1.0, duration_s - 0.3)
+    return (ReferenceStep(t_s=0.0, pitch_rad=r1 * DEG), ReferenceStep(t_s=t2, pitch_rad=r2 * DEG))
+
+
+def _random_fault(rng: np.random.Generator, kind: FaultKind, t_s: float) -> FaultSpec:
+    sign = 1.0 if rng.random() < 0.5 else -1.0
+    if kind is FaultKind.HARD_OVER:
+        return FaultSpec.from_display(kind, sign * rng.uniform(1.2, 6.0), t_s)
+    if kind is FaultKind.SLOW_VARYING:
+        gain = rng.uniform(0.895, 0.975) if sign < 0 else rng.uniform(1.035, 1.105)
+        return FaultSpec.from_display(kind, gain, t_s)
+    if kind is FaultKind.STUCK:
+        return FaultSpec.from_display(kind, None if rng.random() < 0.7 else rng.uniform(-20, 20), t_s)
+    return FaultSpec.from_display(kind, sign * rng.uniform(8.0, 60.0), t_s)
+
+
+def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int = 0, onset_span: int = 300, duration_s: float = 3.0, normal_per_run: int = 40, early_extra: int = 3) -> Dataset:
+    """Our classifier's training set (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    used: set[int] = set()
+
+    def new_seed() -> int:
+        while True:
+            s = TRAIN_SEED_BASE + int(rng.integers(10**9))
+            if s not in used:
+                used.add(s)
+                return s
+
+    def gusts():
+        if rng.random() < 0.3:
+            return (GustStep(t_s=float(rng.uniform(0.3, duration_s)), moment_nm=float(rng.uniform(-0.02, 0.02))),)
+        return ()
+
+    configs = [ScenarioConfig(seed=new_seed(), duration_s=duration_s, reference=_random_reference(rng, duration_s), gusts=gusts()) for _ in range(normal_runs)]
+    for kind in (FaultKind.HARD_OVER, FaultKind.STUCK, FaultKind.SLOW_VARYING, FaultKind.OUTLIER):
+        for _ in range(runs_per_class):
+            t_f = float(rng.uniform(0.5, duration_s - 0.35))
+            ref = _random_reference(rng, duration_s, min_abs_deg=4.0 if kind is FaultKind.SLOW_VARYING else 0.0)
+            configs.append(ScenarioConfig(seed=new_seed(), duration_s=duration_s, reference=ref, gusts=gusts(), faults=(_random_fault(rng, kind, t_f),)))
+    X, y = _labelled_rows(FeatureSet.WITNESS, configs, onset_span=onset_span, normal_per_run=normal_per_run, early_extra=early_extra, seed=seed)
+    meta = {"runs_per_class": runs_per_class, "normal_runs": normal_runs, "normal_windows_per_run": normal_per_run, "early_extra_windows_per_run": early_extra, "onset_span_samples": onset_span, "seed": seed, "duration_s": duration_s}
+    return Dataset(X, y, feature_names(FeatureSet.WITNESS), meta)
+
+
+# --- fitting and export ------------------------------------------------------------
+
+
+def fit_classifier(ds: Dataset, n_estimators: int = 500, max_features: int = 8, seed: int = 0, n_jobs: int = 2):
+    from sklearn.ensemble import RandomForestClassifier
+
+    clf = RandomForestClassifier(n_estimators=n_estimators, max_features=max_features, oob_score=True, random_state=seed, n_jobs=n_jobs)
+    clf.fit(ds.X, ds.y)
+    return clf
+
+
+def fit_regressor(ds: Dataset, n_estimators: int, max_features: int, seed: int = 0, n_jobs: int = 2):
+    from sklearn.ensemble import RandomForestRegressor
+
+    reg = RandomForestRegressor(n_estimators=n_estimators, max_features=max_features, oob_score=True, random_state=seed, n_jobs=n_jobs)
+    reg.fit(ds.X, ds.y)
+    return reg
+
+
+def train_default_models(directory: str | Path, seed: int = 0, log=print) -> dict:
+    """Train and save every model the diagnoser ships with; returns a summary."""
+    from .forest import save_artifact
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    summary = {}
+    t = time.perf_counter()
+    paper = paper_datasets(seed)
+    log(f"paper datasets: {', '.join(f'{k} {len(v)} rows' for k, v in paper.items())} ({time.perf_counter() - t:.1f} s)")
+    specs = [
+        ("paper_classifier", paper["classifier"], "classifier", 500, 8),
+        ("paper_hard_over", paper["hard_over"], "regressor", 136, 12),
+        ("paper_slow_varying", paper["slow_varying"], "regressor", 92, 12),
+    ]
+    t = time.perf_counter()
+    wit = witness_dataset(seed=seed)
+    log(f"witness dataset: {len(wit)} rows, classes {np.bincount(wit.y).tolist()} ({time.perf_counter() - t:.1f} s)")
+    specs.append(("witness_classifier", wit, "classifier", 500, 8))
+    for name, ds, task, n, m in specs:
+        t = time.perf_counter()
+        model = fit_classifier(ds, n, m, seed) if task == "classifier" else fit_regressor(ds, n, m, seed)
+        oob = float(1.0 - model.oob_score_) if task == "classifier" else float(np.mean((model.oob_prediction_ - ds.y) ** 2))
+        training = {"seed": seed, "rows": len(ds), "n_estimators": n, "max_features": m, "oob_error" if task == "classifier" else "oob_mse": oob, **ds.meta}
+        save_artifact(directory, name, model, feature_names=list(ds.feature_names), classes=[int(c) for c in model.classes_] if task == "classifier" else None, training=training, compress=True)
+        summary[name] = training
+        log(f"{name}: {task}, {n} trees, m={m}, rows {len(ds)}, OOB {'error' if task == 'classifier' else 'MSE'} {oob:.4g} ({time.perf_counter() - t:.1f} s)")
+    return summary
