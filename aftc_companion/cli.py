@@ -105,6 +105,14 @@ def _bounded(lo: float, hi: float, what: str, kind=float):
     return parse
 
 
+def _parse_methods(text: str):
+    methods = tuple(m.strip() for m in text.split(",") if m.strip())
+    bad = [m for m in methods if m not in ("paper", "contrast", "ours")]
+    if bad or not methods:
+        raise ValueError(f"methods are paper, contrast, ours; got {text!r}")
+    return methods
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="aftc", description="Sensor-fault-tolerant attitude companion for quadrotors.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -119,8 +127,21 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=_bounded(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")
     sim.add_argument("--uncertainty", type=_bounded(0.0, 0.49, "uncertainty"), default=None, metavar="FRACTION", help="model parameter uncertainty (default 0.10, paper Sec. 4)")
     sim.add_argument("--noise-scale", type=_bounded(0.0, 100.0, "noise-scale"), default=1.0, metavar="X", help="scale every IMU noise figure (default 1; 0 = noise-free)")
+    sim.add_argument("--method", choices=("ours", "paper", "contrast"), default="ours", help="with --controller aftc: ours (default), the paper's method, or the paper's sliding-window contrast")
     sim.add_argument("--json", metavar="PATH", help="write the result document (- for stdout)")
     sim.add_argument("--trace", metavar="PATH", help="write the per-step trace (.csv, or .npz)")
+
+    ev = sub.add_parser("evaluate", help="reproduce the paper's tables, ours beside theirs", description="Reproduce the paper's Tables 3-8 and Fig. 10-13 (docs/evaluation.md).")
+    ev.add_argument("--suite", choices=("paper",), default="paper", help="which suite (paper)")
+    ev.add_argument("--runs", type=_bounded(1, 10000, "runs", int), default=100, metavar="N", help="noise seeds per fault size (default 100)")
+    ev.add_argument("--settle-runs", type=_bounded(1, 10000, "settle-runs", int), default=20, metavar="N", help="seeds per AFTC settling scenario (default 20)")
+    ev.add_argument("--workers", type=_bounded(1, 64, "workers", int), default=None, metavar="N", help="worker processes (default: all cores)")
+    ev.add_argument("--methods", type=_arg_type(_parse_methods, "methods"), default=("paper", "contrast", "ours"), metavar="M,M", help="subset of paper,contrast,ours")
+    ev.add_argument("--json", metavar="PATH", help="write rows and summary as JSON")
+
+    tr = sub.add_parser("train", help="train the shipped models", description="Train the default models (seeded) into a directory.")
+    tr.add_argument("--out", default=None, metavar="DIR", help="output directory (default: the repository's models/)")
+    tr.add_argument("--seed", type=_bounded(0, 2**31 - 1, "seed", int), default=0, metavar="N", help="training seed (default 0)")
 
     bench = sub.add_parser("bench", help="speed benchmarks (prints what it measured)", description="Benchmarks; each prints what it measured.")
     bench.add_argument("suite", choices=("sim",), nargs="?", default="sim", help="sim: scenario runner speed (default)")
@@ -150,9 +171,20 @@ def _simulate(args: argparse.Namespace) -> int:
         sim=SimulationParams(**sim_kwargs),
     )
     if config.controller == "aftc":
-        print("aftc simulate: error: argument --controller: 'aftc' needs the diagnoser, which is not built yet", file=sys.stderr)
-        return EXIT_USAGE
-    result = run_scenario(config)
+        from .closed_loop import run_aftc
+        from .diagnoser import load_models
+        from .evaluate import method_config
+        from .forest import ModelArtifactError
+
+        model_set, dcfg = method_config(args.method)
+        try:
+            models = load_models(model_set)
+        except ModelArtifactError as exc:
+            print(f"aftc simulate: error: models: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        result = run_aftc(config, models, dcfg)
+    else:
+        result = run_scenario(config)
     doc = result.to_json()
     if args.json == "-":
         json.dump(doc, sys.stdout, indent=2)
@@ -201,6 +233,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "simulate":
             return _simulate(args)
+        if args.command == "evaluate":
+            from .evaluate import main_evaluate
+
+            return main_evaluate(args)
+        if args.command == "train":
+            from .diagnoser import default_models_dir
+            from .training import train_default_models
+
+            train_default_models(args.out or default_models_dir(), seed=args.seed)
+            return 0
         if args.command == "bench":
             from .bench import run_bench
 

@@ -57,7 +57,7 @@ def test_reference_and_gust_options(capsys):
         (["--duration", "abc"], "--duration"),
         (["--seed", "-3"], "--seed"),
         (["--controller", "mpc"], "--controller"),
-        (["--controller", "aftc"], "--controller"),
+        (["--method", "svm"], "--method"),
         (["--bogus"], "--bogus"),
     ],
 )
