@@ -1,0 +1,111 @@
+"""The streaming diagnoser in the loop: detection, identification, compensation, robustness."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from aftc_companion.closed_loop import run_aftc
+from aftc_companion.diagnoser import Diagnoser, DiagnoserConfig, load_models
+from aftc_companion.fault_kind import FaultKind
+from aftc_companion.forest import ModelArtifactError
+from sitl_shim.faults import parse_fault
+from sitl_shim.scenario import ScenarioConfig, run_scenario
+from sitl_shim.vehicle import Vehicle
+
+from .conftest import DEG
+
+FAULT_T_S = 1.5
+
+
+@pytest.fixture(scope="module")
+def ours():
+    return load_models("witness")
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return load_models("paper")
+
+
+def _aftc(models, faults=(), seed=0, config=None, **kw):
+    cfg = ScenarioConfig(controller="aftc", seed=seed, faults=tuple(parse_fault(f) for f in faults), **kw)
+    return run_aftc(cfg, models, config)
+
+
+def test_hard_over_detected_identified_and_compensated(ours):
+    pftc = run_scenario(ScenarioConfig(seed=7, faults=(parse_fault("hard_over:2@1.5"),)))
+    res = _aftc(ours, ["hard_over:2@1.5"], seed=7)
+    (det,) = res.detections
+    assert det["kind"] == "hard_over"
+    assert FAULT_T_S <= det["t_s"] <= FAULT_T_S + 0.04
+    assert det["size_final"] == pytest.approx(2.0, rel=0.05)
+    assert pftc.metrics.steady_state_error_deg > 1.7
+    assert res.metrics.steady_state_error_deg < 0.3
+
+
+def test_no_false_alarm_in_fault_free_flight_with_maneuvers(ours):
+    for seed in range(3):
+        res = _aftc(ours, seed=100 + seed, reference=None or ScenarioConfig().reference)
+        assert res.detections == []
+
+
+def test_stuck_sensor_is_replaced_by_the_gyro_witness(ours):
+    res = _aftc(ours, ["stuck:hold@1.5"], seed=3)
+    assert res.detections[0]["kind"] == "stuck"
+    assert res.metrics.lost_control_t_s is None
+    assert res.metrics.steady_state_error_deg < 0.5  # PFTC loses the attitude
+
+
+def test_sequential_faults_both_compensated(ours):
+    res = _aftc(ours, ["slow_varying:0.94@1.5", "hard_over:2@2"], seed=5)
+    kinds = [d["kind"] for d in res.detections]
+    assert kinds == ["slow_varying", "hard_over"]
+    assert res.metrics.steady_state_error_deg < 0.3
+
+
+def test_outlier_reported_without_compensation(ours):
+    res = _aftc(ours, ["outlier:40@1.5"], seed=2)
+    (det,) = res.detections
+    assert det["kind"] == "outlier" and det["size_est"] == pytest.approx(40.0, abs=2.0)
+    assert res.diagnoser.status.kind is FaultKind.NORMAL
+
+
+def test_paper_method_runs_with_its_identifiers(paper):
+    res = _aftc(paper, ["hard_over:3@1.5"], seed=1, config=DiagnoserConfig.paper())
+    dets = [d for d in res.detections if d["t_s"] >= FAULT_T_S]
+    assert dets and dets[0]["kind"] in {k.label for k in FaultKind}
+
+
+def test_bad_samples_are_refused_not_fatal(ours):
+    veh = Vehicle(seed=0, reference=[(0.0, 10 * DEG)])
+    diag = Diagnoser(ours)
+    for _ in range(300):
+        veh.sense()
+        out = diag.update(veh.sample())
+        veh.actuate(out.theta_aftc_rad)
+    veh.sense()
+    good = veh.sample()
+    bad = replace(good, pitch_rad=math.nan)
+    assert diag.update(bad).theta_aftc_rad is None
+    assert diag.update(replace(good, time_s=0.0)).theta_aftc_rad is None  # time went backwards
+    assert diag.invalid_samples == 2
+    assert diag.update(good).theta_aftc_rad is not None
+
+
+def test_models_must_match_the_method(ours, paper):
+    with pytest.raises(ValueError, match="feature set"):
+        Diagnoser(ours, DiagnoserConfig.paper())
+    with pytest.raises(ModelArtifactError):
+        load_models("witness", "/nonexistent")
+
+
+def test_shipped_models_hold_no_pickle():
+    from aftc_companion.diagnoser import default_models_dir
+
+    for path in default_models_dir().iterdir():
+        head = path.read_bytes()[:2]
+        assert head != b"\x80\x04" and head[:1] != b"\x80", path
