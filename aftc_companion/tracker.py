@@ -32,6 +32,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
+from . import nominal as N
 from .control import ladrc_control, leso3_update, leso_gains, pd_gains, second_order_lag_update, td_update
 
 __all__ = ["TrackerConfig", "ResidualTracker", "TrackerOutput", "track_arrays"]
@@ -65,13 +66,13 @@ class TrackerConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    dt_s: float = Field(1e-3, gt=0, le=0.02, description="Sample period (s). Paper: 1 kHz IMU.")
-    omega_o_rad_s: float = Field(100.0, gt=0, le=600, description="LESO bandwidth of both observers (rad/s). Paper Sec. 4.")
-    omega_c_rad_s: float = Field(20.0, gt=0, le=500, description="Nominal controller bandwidth (rad/s). Paper Sec. 4.")
-    td_speed_rad_s: float = Field(12.0, gt=0, le=500, description="Nominal TD speed factor r' (rad/s); as the firmware (assumed).")
-    inertia_y_kgm2: float = Field(0.0097, gt=0, le=10, description="Nominal J_y (kg m^2); b0 = 1/J_y. Paper Table 1.")
-    rotor_natural_freq_rad_s: float = Field(98.0, gt=0, le=1000, description="Nominal rotor lag natural frequency (rad/s). Paper Sec. 4.")
-    rotor_damping: float = Field(0.9, gt=0, le=5, description="Nominal rotor lag damping. Paper Sec. 4.")
+    dt_s: float = Field(N.DT_S, gt=0, le=0.02, description="Sample period (s). Paper: 1 kHz IMU.")
+    omega_o_rad_s: float = Field(N.OMEGA_O_RAD_S, gt=0, le=600, description="LESO bandwidth of both observers (rad/s). Paper Sec. 4.")
+    omega_c_rad_s: float = Field(N.OMEGA_C_RAD_S, gt=0, le=500, description="Nominal controller bandwidth (rad/s). Paper Sec. 4.")
+    td_speed_rad_s: float = Field(N.TD_SPEED_RAD_S, gt=0, le=500, description="Nominal TD speed factor r' (rad/s); as the firmware (assumed).")
+    inertia_y_kgm2: float = Field(N.INERTIA_XY_KGM2, gt=0, le=10, description="Nominal J_y (kg m^2); b0 = 1/J_y. Paper Table 1.")
+    rotor_natural_freq_rad_s: float = Field(N.ROTOR_NATURAL_FREQ_RAD_S, gt=0, le=1000, description="Nominal rotor lag natural frequency (rad/s). Paper Sec. 4.")
+    rotor_damping: float = Field(N.ROTOR_DAMPING, gt=0, le=5, description="Nominal rotor lag damping. Paper Sec. 4.")
     actuator_model: bool = Field(True, description="Nominal firmware feeds its LESO through the rotor model, as the shim's firmware does.")
     cf_gain_rad_s: float = Field(0.5, ge=0, le=50, description="Witness complementary-filter crossover (rad/s): how fast it trusts the measurement.")
     cf_bias_gain: float = Field(0.05, ge=0, le=10, description="Witness integral gain learning the gyro bias (1/s^2).")

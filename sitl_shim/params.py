@@ -29,6 +29,8 @@ import math
 
 from pydantic import BaseModel, ConfigDict, Field, computed_field
 
+from aftc_companion import nominal as N
+
 __all__ = ["PlantParams", "ImuParams", "FirmwareParams", "SimulationParams"]
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
@@ -39,19 +41,19 @@ class PlantParams(BaseModel):
 
     model_config = _FROZEN
 
-    mass_kg: float = Field(1.44, gt=0, le=50, description="Total mass m (kg). Paper Table 1.")
-    inertia_x_kgm2: float = Field(0.0097, gt=0, le=10, description="J_x (kg m^2). Paper Table 1.")
-    inertia_y_kgm2: float = Field(0.0097, gt=0, le=10, description="J_y (kg m^2). Paper Table 1.")
+    mass_kg: float = Field(N.MASS_KG, gt=0, le=50, description="Total mass m (kg). Paper Table 1.")
+    inertia_x_kgm2: float = Field(N.INERTIA_XY_KGM2, gt=0, le=10, description="J_x (kg m^2). Paper Table 1.")
+    inertia_y_kgm2: float = Field(N.INERTIA_XY_KGM2, gt=0, le=10, description="J_y (kg m^2). Paper Table 1.")
     inertia_z_kgm2: float = Field(0.0175, gt=0, le=10, description="J_z (kg m^2). Assumed: ~1.8 J_x for a flat X frame.")
-    rotor_inertia_kgm2: float = Field(1.04e-4, ge=0, le=1, description="Propeller moment of inertia j_r (kg m^2). Paper Table 1.")
+    rotor_inertia_kgm2: float = Field(N.ROTOR_INERTIA_KGM2, ge=0, le=1, description="Propeller moment of inertia j_r (kg m^2). Paper Table 1.")
     arm_length_m: float = Field(0.225, gt=0, le=2, description="Rotor-to-centre distance l (m). Assumed: 450 mm frame, X configuration.")
     thrust_coeff_n_s2: float = Field(1.42e-5, gt=0, le=1e-2, description="Rotor thrust F = k_f w^2, k_f in N/(rad/s)^2. Assumed: 1045 propeller, C_T ~ 0.11.")
     torque_coeff_nm_s2: float = Field(1.8e-7, gt=0, le=1e-3, description="Rotor drag torque Q = k_m w^2, k_m in N m/(rad/s)^2. Assumed: C_Q ~ 0.0055.")
     drag_x_n_s2_m2: float = Field(0.05, ge=0, le=10, description="Translational drag D_x of Eq. 1 (N s^2/m^2). Assumed.")
     drag_y_n_s2_m2: float = Field(0.05, ge=0, le=10, description="Translational drag D_y of Eq. 1 (N s^2/m^2). Assumed.")
     drag_z_n_s2_m2: float = Field(0.10, ge=0, le=10, description="Translational drag D_z of Eq. 1 (N s^2/m^2). Assumed.")
-    rotor_damping: float = Field(0.9, gt=0, le=5, description="Rotor model damping ratio xi of Eq. 3. Paper Sec. 4.")
-    rotor_natural_freq_rad_s: float = Field(98.0, gt=0, le=1000, description="Rotor model natural frequency w_n of Eq. 3 (rad/s). Paper Sec. 4. Bounded so that the 1 kHz RK4 step stays accurate (w_n dt <= 1).")
+    rotor_damping: float = Field(N.ROTOR_DAMPING, gt=0, le=5, description="Rotor model damping ratio xi of Eq. 3. Paper Sec. 4.")
+    rotor_natural_freq_rad_s: float = Field(N.ROTOR_NATURAL_FREQ_RAD_S, gt=0, le=1000, description="Rotor model natural frequency w_n of Eq. 3 (rad/s). Paper Sec. 4. Bounded so that the 1 kHz RK4 step stays accurate (w_n dt <= 1).")
     rotor_speed_min_rad_s: float = Field(100.0, ge=0, le=5000, description="Lowest commanded rotor speed (rad/s). Assumed idle.")
     rotor_speed_max_rad_s: float = Field(1100.0, gt=0, le=10000, description="Highest commanded rotor speed (rad/s). Assumed, MN2214 on 4S under load.")
     gravity_m_s2: float = Field(9.81, gt=0, le=30, description="Gravitational acceleration g (m/s^2).")
@@ -68,8 +70,8 @@ class ImuParams(BaseModel):
 
     model_config = _FROZEN
 
-    pitch_noise_rad: float = Field(0.0045, ge=0, le=0.5, description="Pitch-angle measurement noise, standard deviation (rad). Paper Sec. 4.")
-    roll_yaw_noise_rad: float = Field(0.0045, ge=0, le=0.5, description="Roll- and yaw-angle measurement noise, standard deviation (rad). Assumed equal to pitch.")
+    pitch_noise_rad: float = Field(N.PITCH_NOISE_RAD, ge=0, le=0.5, description="Pitch-angle measurement noise, standard deviation (rad). Paper Sec. 4.")
+    roll_yaw_noise_rad: float = Field(N.PITCH_NOISE_RAD, ge=0, le=0.5, description="Roll- and yaw-angle measurement noise, standard deviation (rad). Assumed equal to pitch.")
     gyro_noise_rad_s: float = Field(0.003, ge=0, le=1, description="Gyro white noise per sample, standard deviation (rad/s). Assumed: MEMS IMU at 1 kHz.")
     gyro_bias_rad_s: float = Field(0.001, ge=0, le=1, description="Gyro turn-on bias, standard deviation per axis, drawn from the seed (rad/s). Assumed.")
     gyro_bias_walk_rad_s_sqrt_s: float = Field(1e-4, ge=0, le=1, description="Gyro bias random walk (rad/s/sqrt(s)). Assumed.")
@@ -82,11 +84,11 @@ class FirmwareParams(BaseModel):
 
     model_config = _FROZEN
 
-    dt_s: float = Field(1e-3, gt=0, le=0.02, description="Firmware and IMU period (s). Paper: 1 kHz IMU.")
-    pitch_omega_c_rad_s: float = Field(20.0, gt=0, le=500, description="Pitch controller bandwidth omega_c (rad/s). Paper Sec. 4.")
-    pitch_omega_o_rad_s: float = Field(100.0, gt=0, le=600, description="Pitch LESO bandwidth omega_o (rad/s). Paper Sec. 4.")
+    dt_s: float = Field(N.DT_S, gt=0, le=0.02, description="Firmware and IMU period (s). Paper: 1 kHz IMU.")
+    pitch_omega_c_rad_s: float = Field(N.OMEGA_C_RAD_S, gt=0, le=500, description="Pitch controller bandwidth omega_c (rad/s). Paper Sec. 4.")
+    pitch_omega_o_rad_s: float = Field(N.OMEGA_O_RAD_S, gt=0, le=600, description="Pitch LESO bandwidth omega_o (rad/s). Paper Sec. 4.")
     pitch_td_speed_rad_s: float = Field(
-        12.0,
+        N.TD_SPEED_RAD_S,
         gt=0,
         le=500,
         description=(
@@ -95,8 +97,8 @@ class FirmwareParams(BaseModel):
             "damped filter whose 2 % settling is 5.83 / r'."
         ),
     )
-    roll_omega_c_rad_s: float = Field(20.0, gt=0, le=500, description="Roll controller bandwidth (rad/s). Assumed equal to pitch.")
-    roll_omega_o_rad_s: float = Field(100.0, gt=0, le=600, description="Roll LESO bandwidth (rad/s). Assumed equal to pitch.")
+    roll_omega_c_rad_s: float = Field(N.OMEGA_C_RAD_S, gt=0, le=500, description="Roll controller bandwidth (rad/s). Assumed equal to pitch.")
+    roll_omega_o_rad_s: float = Field(N.OMEGA_O_RAD_S, gt=0, le=600, description="Roll LESO bandwidth (rad/s). Assumed equal to pitch.")
     yaw_omega_c_rad_s: float = Field(
         4.0,
         gt=0,
