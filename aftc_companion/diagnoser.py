@@ -86,6 +86,9 @@ class DiagnoserConfig(BaseModel):
     refine_s: float = Field(0.3, ge=0, le=5, description="Witness method: identification keeps refining the size this long after the onset (s).")
     onset_search_samples: int = Field(40, ge=1, le=400, description="Witness method: how far back from the decision the onset is looked for (samples).")
     baseline_samples: int = Field(800, ge=50, le=HISTORY_SAMPLES - 100, description="Witness method: pre-onset samples that set the normal innovation level.")
+    gain_low_range: tuple[float, float] = Field((0.89, 0.975), description="Witness method: gains below 1 that count as slow_varying (paper Sec. 4: 0.90-0.97, widened by the identification noise).")
+    gain_high_range: tuple[float, float] = Field((1.035, 1.11), description="Witness method: gains above 1 that count as slow_varying (paper Sec. 4: 1.04-1.10, widened).")
+    min_bias_deg: float = Field(1.2, ge=0, le=90, description="Witness method: smallest bias that counts as hard_over when the same step also reads as an in-range gain (paper: 1.275 deg).")
 
     @classmethod
     def paper(cls, decision: Literal["sequential", "sliding"] = "sequential") -> DiagnoserConfig:
@@ -128,7 +131,10 @@ class Detection:
 
     ``size_est`` is the size identified at the decision (the paper's
     Delta_est(t_d)); ``size_final`` the size once identification has finished
-    refining (ours; equal to ``size_est`` for the paper's method).
+    refining (ours; equal to ``size_est`` for the paper's method). ``kind`` is
+    the class once identification has finished: at a constant pitch a bias and
+    a gain are the same step, and ours re-examines the two with the refined
+    size (``kind_at_decision`` keeps the class confirmed at ``t_s``).
     """
 
     t_s: float
@@ -136,13 +142,23 @@ class Detection:
     size_est: float | None  # display units: deg (hard_over, stuck, outlier) or gain
     onset_t_s: float | None = None
     size_final: float | None = None
+    kind_at_decision: FaultKind | None = None
 
     def __post_init__(self) -> None:
         if self.size_final is None:
             self.size_final = self.size_est
+        if self.kind_at_decision is None:
+            self.kind_at_decision = self.kind
 
     def to_json(self) -> dict:
-        return {"t_s": self.t_s, "kind": self.kind.label, "size_est": self.size_est, "size_final": self.size_final, "onset_t_s": self.onset_t_s}
+        return {
+            "t_s": self.t_s,
+            "kind": self.kind.label,
+            "size_est": self.size_est,
+            "size_final": self.size_final,
+            "kind_at_decision": self.kind_at_decision.label,
+            "onset_t_s": self.onset_t_s,
+        }
 
 
 @dataclass(frozen=True)
@@ -388,6 +404,7 @@ class Diagnoser:
             self._nu.assign(onset, np.full(w.size, base))
             self._refine = None
             return Detection(t, kind, math.degrees(float(np.mean(y_before))), onset_t)
+        kind = self._consistent_kind(kind, y_before, w, base)
         corr = _Correction(kind, self._estimate(kind, y_before, w, base))
         det = Detection(t, kind, corr.display(), onset_t)
         self._chain.append(corr)
@@ -413,6 +430,22 @@ class Diagnoser:
         det = Detection(t, FaultKind.NORMAL, None, None)
         self.detections.append(det)
         return det
+
+    def _consistent_kind(self, kind: FaultKind, y_before: np.ndarray, witness: np.ndarray, base: float) -> FaultKind:
+        """At a constant pitch a bias and a gain are the same step: when the identified size fits
+        only one of the two classes' ranges (paper Sec. 4), that class it is."""
+        if kind not in (FaultKind.HARD_OVER, FaultKind.SLOW_VARYING):
+            return kind
+        cfg = self.config
+        bias_deg = abs(math.degrees(self._estimate(FaultKind.HARD_OVER, y_before, witness, base)))
+        gain = self._estimate(FaultKind.SLOW_VARYING, y_before, witness, base)
+        gain_ok = cfg.gain_low_range[0] <= gain <= cfg.gain_low_range[1] or cfg.gain_high_range[0] <= gain <= cfg.gain_high_range[1]
+        bias_ok = bias_deg >= cfg.min_bias_deg
+        if gain_ok and not bias_ok:
+            return FaultKind.SLOW_VARYING
+        if bias_ok and not gain_ok:
+            return FaultKind.HARD_OVER
+        return kind
 
     @staticmethod
     def _estimate(kind: FaultKind, y_before: np.ndarray, witness: np.ndarray, base: float) -> float:
@@ -448,5 +481,15 @@ class Diagnoser:
             self.tracker.shift_measured_observer(float(delta))
             r.detection.size_final = r.correction.display()
         if (k - r.onset) * self._dt >= self.config.refine_s:
+            yb, wt = np.asarray(r.y_before), np.asarray(r.witness)
+            kind = self._consistent_kind(r.correction.kind, yb, wt, r.base)
+            if kind is not r.correction.kind:
+                # same step, other reading: switch the correction without a jump now
+                value = self._estimate(kind, yb, wt, r.base)
+                before = r.correction.apply(y_b)
+                r.correction.kind, r.correction.value = kind, value
+                self.tracker.shift_measured_observer(float(r.correction.apply(y_b) - before))
+                r.detection.kind = kind
+                r.detection.size_final = r.correction.display()
             self.tracker.thaw()
             self._refine = None

@@ -164,7 +164,8 @@ class Outcome:
     method: str
     case: str
     seed: int
-    first_kind: str  # first confirmed diagnosis after the onset (or "normal")
+    first_kind: str  # first confirmed diagnosis after the onset (or "normal"), once identified
+    first_kind_at_decision: str  # the same, as confirmed at the decision
     early: bool  # something was confirmed before the onset
     delay_s: float | None
     size_est: float | None
@@ -210,6 +211,7 @@ def _run_case(args) -> Outcome:
         case=case,
         seed=seed,
         first_kind=(dets[0]["kind"] if early else (first["kind"] if first else "normal")),
+        first_kind_at_decision=(dets[0]["kind_at_decision"] if early else (first["kind_at_decision"] if first else "normal")),
         early=early,
         delay_s=(first["t_s"] - t_f) if first else None,
         size_est=first["size_est"] if first else None,
@@ -319,10 +321,11 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
             return None
         truth = _true_kind(case)
         acc = 100.0 * sum(o.first_kind == truth for o in os_) / len(os_)
+        acc_d = 100.0 * sum(o.first_kind_at_decision == truth for o in os_) / len(os_)
         delays = [o.delay_s for o in os_ if o.delay_s is not None]
         dist = Counter(o.first_kind for o in os_)
         early = 100.0 * sum(o.early for o in os_) / len(os_)
-        return acc, (statistics.median(delays) if delays else None), dist, early, len(os_)
+        return acc, (statistics.median(delays) if delays else None), dist, early, len(os_), acc_d
 
     summary: dict = {"hybrid_accuracy_pct": {}, "fpr_pct": {}, "precision_pct": {}, "recall_pct": {}, "fnr_pct": {}, "identification_error_pct": {}, "normal_false_alarm_pct": {}, "aftc_settling_s": {}, "median_delay_s": {}}
     for tname, kind, sizes in (("5", "hard_over", HARD_OVER_SIZES), ("6", "slow_varying", GAIN_SIZES)):
@@ -334,12 +337,13 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
                 st = stats(m, f"{kind}:{size:g}")
                 if st is None:
                     continue
-                acc, delay, dist, early, n = st
+                acc, delay, dist, early, n, acc_d = st
                 accs[size] = acc
                 pa, pd = paper_m[size]
                 others = ", ".join(f"{k} {100 * v / n:.0f}%" for k, v in dist.most_common() if k != kind)
-                p(f"  {m:9s} {size:6g}  acc {pa:6.1f} | {acc:6.1f}   delay {pd:5.2f} | {_sec(delay)}   {others}")
-                rows.append({"table": tname, "method": m, "fault": kind, "size": size, "accuracy_pct": acc, "time_delay_s": delay, "paper_accuracy_pct": pa, "paper_time_delay_s": pd})
+                at_d = f"  (at the decision {acc_d:5.1f})" if acc_d != acc else ""
+                p(f"  {m:9s} {size:6g}  acc {pa:6.1f} | {acc:6.1f}   delay {pd:5.2f} | {_sec(delay)}   {others}{at_d}")
+                rows.append({"table": tname, "method": m, "fault": kind, "size": size, "accuracy_pct": acc, "accuracy_at_decision_pct": acc_d, "time_delay_s": delay, "paper_accuracy_pct": pa, "paper_time_delay_s": pd})
             if accs:
                 h = hybrid_accuracy(accs, kind)
                 summary["hybrid_accuracy_pct"].setdefault(m, {})[kind] = h
@@ -353,7 +357,7 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
             st = stats(m, kind)
             if st is None:
                 continue
-            acc, delay, dist, early, n = st
+            acc, delay, dist, early, n, _ = st
             pa, pd, pe = paper_m[kind]
             p(f"  {m:9s} {kind:8s} acc {pa:6.1f} | {acc:6.1f}   delay {pd:5.2f} | {_sec(delay)}   early {pe:4.1f} | {early:5.1f}")
             rows.append({"table": "7", "method": m, "fault": kind, "size": 40.0 if kind == "outlier" else None, "accuracy_pct": acc, "time_delay_s": delay, "paper_accuracy_pct": pa, "paper_time_delay_s": pd})

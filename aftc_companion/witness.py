@@ -44,7 +44,10 @@ WITNESS_FEATURE_NAMES: tuple[str, ...] = (
     "w_nu_std200",  # std of nu over the last 200 samples
     "w_slope200",  # regression slope of nu on y over the last 200 samples
     "w_move200",  # y level change across the 0.2 s window (maneuver)
+    "w_z20",  # w_step20_long in units of its noise: baseline std / sqrt(20)
+    "w_glr40",  # largest mean-shift statistic |sum(nu - base)| / (std sqrt(n)) over onsets in the last 40 samples
 )
+_GLR_SPAN = 40
 
 
 def witness_features(y_hist: np.ndarray, nu_hist: np.ndarray) -> np.ndarray:
@@ -74,6 +77,9 @@ def witness_features(y_hist: np.ndarray, nu_hist: np.ndarray) -> np.ndarray:
     nc = nu200 - m200[:, None]
     var_y = np.mean(yc * yc, axis=1)
     slope = np.divide(np.mean(yc * nc, axis=1), var_y, out=np.zeros_like(var_y), where=var_y > 1e-12)
+    sd = np.maximum(nu[:, _LONG].std(axis=1), 1e-9)
+    tail = (nu[:, -_GLR_SPAN:] - base[:, None])[:, ::-1]
+    glr = np.max(np.abs(np.cumsum(tail, axis=1)) / np.sqrt(np.arange(1, _GLR_SPAN + 1)), axis=1) / sd
     out = np.stack(
         [
             step20,
@@ -92,6 +98,8 @@ def witness_features(y_hist: np.ndarray, nu_hist: np.ndarray) -> np.ndarray:
             nu200.std(axis=1),
             slope,
             level20 - y[:, -200:-180].mean(axis=1),
+            step20 / (sd / math.sqrt(20.0)),
+            glr,
         ],
         axis=1,
     )
@@ -115,6 +123,16 @@ def witness_features_one(y, nu, out):  # pragma: no cover - compiled
     for i in range(nb):
         base += nu[i]
     base /= nb
+    ss = 0.0
+    for i in range(nb):
+        ss += (nu[i] - base) * (nu[i] - base)
+    sd = max(math.sqrt(ss / nb), 1e-9)
+    glr = 0.0
+    acc = 0.0
+    for j in range(_GLR_SPAN):
+        acc += nu[n - 1 - j] - base
+        glr = max(glr, abs(acc) / math.sqrt(j + 1.0))
+    glr /= sd
     m20 = np.mean(nu[n - 20 :])
     m200 = np.mean(nu[n - 200 :])
     step20 = m20 - base
@@ -166,3 +184,5 @@ def witness_features_one(y, nu, out):  # pragma: no cover - compiled
     out[13] = math.sqrt(var_nu)
     out[14] = cov / var_y if var_y > 1e-12 else 0.0
     out[15] = level20 - np.mean(y[n - 200 : n - 180])
+    out[16] = step20 / (sd / math.sqrt(20.0))
+    out[17] = glr
