@@ -1,0 +1,515 @@
+"""MAVLink transports: a small :class:`Link` protocol, its implementations, and framing.
+
+A :class:`Link` moves opaque datagrams (``send``, ``recv``, ``close``); it knows
+nothing of MAVLink. Implementations:
+
+- :class:`UdpLink` (asyncio datagram endpoint), opened from a MAVLink URL:
+  ``udpin://HOST:PORT`` binds and replies to whoever spoke last,
+  ``udpout://HOST:PORT`` sends to that address from an ephemeral or given
+  local port, ``udp://HOST:PORT`` means ``udpin`` (as MAVSDK and mavutil read
+  it; an empty host binds every interface);
+- :class:`SerialLink` for ``serial:///dev/ttyX:BAUD``, through pyserial when it
+  is installed (it is not a dependency of pymavlink; without it opening a
+  serial URL raises :class:`LinkError` naming the package);
+- :func:`memory_pair`: two connected in-memory links for tests without sockets.
+
+:class:`MavlinkEndpoint` frames MAVLink 2 over any link with the dialect's own
+``MAVLink`` object: sequence numbers, several frames bundled per datagram, and
+parsing that never raises on malformed input (bad frames are counted).
+
+Exceptions::
+
+    ValueError          a malformed URL (the message names it)
+    LinkError           a link cannot be opened (missing package, bind failure)
+     +-- LinkClosed     recv() on a closed link
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import re
+from dataclasses import dataclass, field
+from typing import Literal, Protocol, runtime_checkable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+__all__ = [
+    "Link",
+    "LinkError",
+    "LinkClosed",
+    "LinkAddress",
+    "LinkStats",
+    "FrameStats",
+    "parse_url",
+    "open_link",
+    "UdpLink",
+    "SerialLink",
+    "MemoryLink",
+    "memory_pair",
+    "MavlinkEndpoint",
+    "MAX_DATAGRAM_BYTES",
+]
+
+log = logging.getLogger(__name__)
+
+#: Largest datagram the endpoint builds when bundling frames (below a 1500-byte MTU).
+MAX_DATAGRAM_BYTES = 1400
+#: Datagrams a link buffers for a slow reader before it drops new ones.
+DEFAULT_QUEUE_DATAGRAMS = 8192
+
+
+class LinkError(Exception):
+    """A link cannot be opened or used."""
+
+
+class LinkClosed(LinkError):
+    """The link was closed; no more datagrams will come."""
+
+
+@runtime_checkable
+class Link(Protocol):
+    """A datagram transport: what :class:`MavlinkEndpoint` needs of a link."""
+
+    async def send(self, data: bytes) -> None:
+        """Send one datagram (a chunk of bytes for a stream link); never blocks for long."""
+
+    async def recv(self) -> bytes:
+        """The next datagram received; raises :class:`LinkClosed` once closed."""
+
+    def close(self) -> None:
+        """Release the transport; idempotent."""
+
+
+@dataclass
+class LinkStats:
+    """Counters of one link (datagrams and bytes each way, and what was lost)."""
+
+    datagrams_in: int = 0
+    datagrams_out: int = 0
+    bytes_in: int = 0
+    bytes_out: int = 0
+    dropped_in: int = 0  # reader too slow: the receive queue was full
+    dropped_out: int = 0  # nowhere to send yet (udpin before anyone spoke) or peer gone
+    errors: int = 0  # socket errors reported by the OS (e.g. ICMP port unreachable)
+
+
+# --- URLs -----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LinkAddress:
+    """A parsed MAVLink URL."""
+
+    scheme: Literal["udpin", "udpout", "serial"]
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = 0
+
+    @property
+    def url(self) -> str:
+        """Canonical URL of this address."""
+        if self.scheme == "serial":
+            return f"serial://{self.device}:{self.baud}"
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"{self.scheme}://{host}:{self.port}"
+
+
+_UDP_RE = re.compile(r"^(udpin|udpout|udp)://(\[[0-9A-Fa-f:.]+\]|[^:/\[\]\s]*):(\d{1,5})$")
+_SERIAL_RE = re.compile(r"^serial://(/?[^\s:]+):(\d+)$")
+_URL_FORMS = "udpin://HOST:PORT, udpout://HOST:PORT, udp://HOST:PORT or serial:///dev/DEVICE:BAUD"
+
+
+def parse_url(url: str) -> LinkAddress:
+    """Parse a MAVLink connection URL; ValueError naming the URL when it is malformed."""
+    if not isinstance(url, str):
+        raise ValueError(f"MAVLink URL must be a string, got {url!r}")
+    text = url.strip()
+    m = _UDP_RE.match(text)
+    if m:
+        scheme, host, port_s = m.groups()
+        scheme = "udpin" if scheme == "udp" else scheme
+        host = host[1:-1] if host.startswith("[") else host
+        port = int(port_s)
+        if scheme == "udpin":
+            host = host or "0.0.0.0"
+            if port > 65535:
+                raise ValueError(f"MAVLink URL {url!r}: port must be within [0, 65535]")
+        else:
+            if not host:
+                raise ValueError(f"MAVLink URL {url!r}: udpout needs a host to send to")
+            if not 1 <= port <= 65535:
+                raise ValueError(f"MAVLink URL {url!r}: port must be within [1, 65535]")
+        return LinkAddress(scheme=scheme, host=host, port=port)
+    m = _SERIAL_RE.match(text)
+    if m:
+        device, baud_s = m.groups()
+        baud = int(baud_s)
+        if baud <= 0:
+            raise ValueError(f"MAVLink URL {url!r}: baud rate must be positive")
+        return LinkAddress(scheme="serial", device=device, baud=baud)
+    raise ValueError(f"MAVLink URL {url!r} is not one of {_URL_FORMS}")
+
+
+async def open_link(url: str | LinkAddress, *, local_host: str | None = None, local_port: int | None = None) -> Link:
+    """Open the link a URL describes.
+
+    ``local_host``/``local_port`` bind a ``udpout`` link's own end (default: the
+    destination's host and an ephemeral port); they are ignored otherwise.
+    """
+    addr = url if isinstance(url, LinkAddress) else parse_url(url)
+    if addr.scheme == "udpin":
+        return await UdpLink.open_udpin(addr.host, addr.port)
+    if addr.scheme == "udpout":
+        return await UdpLink.open_udpout(addr.host, addr.port, local_host=local_host, local_port=local_port)
+    return await SerialLink.open(addr.device, addr.baud)
+
+
+# --- a receive queue shared by the implementations ----------------------------
+
+class _Inbox:
+    """Bounded FIFO of datagrams with one awaiting reader; close wakes it."""
+
+    def __init__(self, stats: LinkStats, maxlen: int) -> None:
+        self._items: collections.deque[bytes] = collections.deque()
+        self._maxlen = maxlen
+        self._stats = stats
+        self._waiter: asyncio.Future | None = None
+        self.closed = False
+
+    def put(self, data: bytes) -> None:
+        if self.closed:
+            return
+        if len(self._items) >= self._maxlen:
+            self._stats.dropped_in += 1
+            return
+        self._items.append(data)
+        self._stats.datagrams_in += 1
+        self._stats.bytes_in += len(data)
+        self._wake()
+
+    def close(self) -> None:
+        self.closed = True
+        self._wake()
+
+    def _wake(self) -> None:
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
+
+    async def get(self) -> bytes:
+        while True:
+            if self._items:
+                return self._items.popleft()
+            if self.closed:
+                raise LinkClosed("link closed")
+            self._waiter = asyncio.get_running_loop().create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
+
+
+# --- UDP ----------------------------------------------------------------------------
+
+class _UdpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, link: UdpLink) -> None:
+        self._link = link
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self._link._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        self._link.stats.errors += 1
+        log.debug("udp %s: %s", self._link.local_address, exc)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._link._inbox.close()
+
+
+class UdpLink:
+    """A UDP MAVLink link (use :meth:`open_udpin` / :meth:`open_udpout`).
+
+    ``udpin`` replies to the address of the last datagram received and drops
+    what it is asked to send before anyone spoke (``stats.dropped_out``);
+    ``udpout`` always sends to its fixed destination and accepts datagrams
+    from anyone.
+    """
+
+    def __init__(self, *, peer: tuple[str, int] | None, follow_peer: bool, queue_datagrams: int = DEFAULT_QUEUE_DATAGRAMS) -> None:
+        self.stats = LinkStats()
+        self._inbox = _Inbox(self.stats, queue_datagrams)
+        self._peer = peer
+        self._follow_peer = follow_peer
+        self._transport: asyncio.DatagramTransport | None = None
+
+    @classmethod
+    async def open_udpin(cls, host: str, port: int) -> UdpLink:
+        """Bind ``host:port``; send to whoever spoke last."""
+        link = cls(peer=None, follow_peer=True)
+        await link._bind(host, port)
+        return link
+
+    @classmethod
+    async def open_udpout(cls, host: str, port: int, *, local_host: str | None = None, local_port: int | None = None) -> UdpLink:
+        """Send to ``host:port`` from ``local_host:local_port`` (default: same host, ephemeral port)."""
+        link = cls(peer=(host, port), follow_peer=False)
+        await link._bind(host if local_host is None else local_host, 0 if local_port is None else local_port)
+        return link
+
+    async def _bind(self, host: str, port: int) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            transport, _ = await loop.create_datagram_endpoint(lambda: _UdpProtocol(self), local_addr=(host, port))
+        except OSError as exc:
+            raise LinkError(f"cannot bind UDP {host}:{port}: {exc.strerror or exc}") from exc
+        self._transport = transport  # type: ignore[assignment]
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """(host, port) this link is bound to."""
+        if self._transport is None:
+            return None
+        return self._transport.get_extra_info("sockname")[:2]
+
+    @property
+    def peer(self) -> tuple[str, int] | None:
+        """Where :meth:`send` goes: the fixed destination, or the last speaker."""
+        return self._peer
+
+    def _on_datagram(self, data: bytes, addr) -> None:
+        if self._follow_peer:
+            self._peer = addr[:2]
+        self._inbox.put(data)
+
+    async def send(self, data: bytes) -> None:
+        if self._transport is None or self._transport.is_closing() or self._peer is None:
+            self.stats.dropped_out += 1
+            return
+        self._transport.sendto(data, self._peer)
+        self.stats.datagrams_out += 1
+        self.stats.bytes_out += len(data)
+
+    async def recv(self) -> bytes:
+        return await self._inbox.get()
+
+    def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+        self._inbox.close()
+
+
+# --- serial ---------------------------------------------------------------------------
+
+class SerialLink:
+    """A serial MAVLink link through pyserial (POSIX; chunks of a byte stream)."""
+
+    def __init__(self, port, loop: asyncio.AbstractEventLoop) -> None:
+        self.stats = LinkStats()
+        self._inbox = _Inbox(self.stats, DEFAULT_QUEUE_DATAGRAMS)
+        self._port = port
+        self._loop = loop
+        self._fd = port.fileno()
+        loop.add_reader(self._fd, self._on_readable)
+
+    @classmethod
+    async def open(cls, device: str, baud: int) -> SerialLink:
+        """Open ``device`` at ``baud``; LinkError when pyserial is missing or the device fails."""
+        try:
+            import serial  # pyserial
+        except ImportError:
+            raise LinkError(f"serial://{device}:{baud}: serial links need the 'pyserial' package (pip install pyserial), which is not installed") from None
+        try:
+            port = serial.Serial(device, baud, timeout=0, write_timeout=1.0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkError(f"cannot open serial {device} at {baud} baud: {exc}") from exc
+        return cls(port, asyncio.get_running_loop())
+
+    def _on_readable(self) -> None:
+        try:
+            data = self._port.read(self._port.in_waiting or 1)
+        except Exception as exc:  # device gone: stop reading, end the stream
+            log.warning("serial %s: %s", self._port.port, exc)
+            self.close()
+            return
+        if data:
+            self._inbox.put(bytes(data))
+
+    async def send(self, data: bytes) -> None:
+        if self._inbox.closed:
+            self.stats.dropped_out += 1
+            return
+        try:
+            self._port.write(data)
+        except Exception as exc:
+            self.stats.errors += 1
+            log.warning("serial %s: write failed: %s", self._port.port, exc)
+            return
+        self.stats.datagrams_out += 1
+        self.stats.bytes_out += len(data)
+
+    async def recv(self) -> bytes:
+        return await self._inbox.get()
+
+    def close(self) -> None:
+        if not self._inbox.closed:
+            self._loop.remove_reader(self._fd)
+            self._port.close()
+        self._inbox.close()
+
+
+# --- in memory ---------------------------------------------------------------------------
+
+class MemoryLink:
+    """One end of an in-memory datagram pipe (see :func:`memory_pair`)."""
+
+    def __init__(self, queue_datagrams: int = DEFAULT_QUEUE_DATAGRAMS) -> None:
+        self.stats = LinkStats()
+        self._inbox = _Inbox(self.stats, queue_datagrams)
+        self._peer: MemoryLink | None = None
+
+    async def send(self, data: bytes) -> None:
+        peer = self._peer
+        if self._inbox.closed or peer is None or peer._inbox.closed:
+            self.stats.dropped_out += 1
+            return
+        self.stats.datagrams_out += 1
+        self.stats.bytes_out += len(data)
+        peer._inbox.put(bytes(data))
+
+    async def recv(self) -> bytes:
+        return await self._inbox.get()
+
+    def close(self) -> None:
+        self._inbox.close()
+
+
+def memory_pair(queue_datagrams: int = DEFAULT_QUEUE_DATAGRAMS) -> tuple[MemoryLink, MemoryLink]:
+    """Two connected in-memory links: what one sends, the other receives."""
+    a, b = MemoryLink(queue_datagrams), MemoryLink(queue_datagrams)
+    a._peer, b._peer = b, a
+    return a, b
+
+
+# --- MAVLink framing -------------------------------------------------------------------
+
+@dataclass
+class FrameStats:
+    """MAVLink frame counters of one endpoint."""
+
+    frames_in: int = 0
+    frames_out: int = 0
+    bad_frames: int = 0  # bad CRC, bad length, bad prefix, truncated frame
+    unknown_frames: int = 0  # message ids not in common.xml (dropped, as PX4 does)
+    by_type: collections.Counter = field(default_factory=collections.Counter)
+
+
+class MavlinkEndpoint:
+    """MAVLink 2 framing over a :class:`Link` as one (system, component).
+
+    Outgoing frames are packed with this endpoint's sequence numbers and may
+    be queued (:meth:`queue`, :meth:`queue_raw`) and sent together by
+    :meth:`flush`, several to a datagram up to ``max_datagram`` bytes.
+    Incoming bytes go through the dialect's ``parse_buffer`` in robust mode:
+    bad frames and unknown ids are counted and skipped, never raised. With
+    ``datagrams=True`` (UDP, memory) a frame cut off at the end of a datagram
+    is discarded; with False (serial) the parser carries it over.
+    """
+
+    def __init__(self, link: Link, system_id: int, component_id: int, *, datagrams: bool = True, max_datagram: int = MAX_DATAGRAM_BYTES) -> None:
+        if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
+            raise ValueError(f"system id must be 1..255 and component id 0..255, got {system_id}/{component_id}")
+        self.link = link
+        self.system_id = system_id
+        self.component_id = component_id
+        self.datagrams = datagrams
+        self.max_datagram = max_datagram
+        self.stats = FrameStats()
+        self._tx = mavlink.MAVLink(None, system_id, component_id)
+        self._rx = self._new_parser()
+        self._out: list[bytes] = []
+
+    @staticmethod
+    def _new_parser() -> mavlink.MAVLink:
+        mav = mavlink.MAVLink(None, 0, 0)
+        mav.robust_parsing = True
+        return mav
+
+    def pack(self, msg: mavlink.MAVLink_message) -> bytes:
+        """Frame ``msg`` as this endpoint, taking the next sequence number."""
+        buf = msg.pack(self._tx)
+        self._tx.seq = (self._tx.seq + 1) % 256
+        self.stats.frames_out += 1
+        return buf
+
+    def queue(self, msg: mavlink.MAVLink_message) -> None:
+        """Pack ``msg`` and keep it for the next :meth:`flush`."""
+        self._out.append(self.pack(msg))
+
+    def queue_raw(self, frame: bytes) -> None:
+        """Keep an already framed message (forwarding) for the next :meth:`flush`."""
+        self._out.append(bytes(frame))
+
+    @property
+    def pending(self) -> bool:
+        """True when frames wait for :meth:`flush`."""
+        return bool(self._out)
+
+    async def flush(self) -> None:
+        """Send the queued frames, bundled into as few datagrams as fit."""
+        if not self._out:
+            return
+        frames, self._out = self._out, []
+        if not self.datagrams:
+            await self.link.send(b"".join(frames))
+            return
+        chunk: list[bytes] = []
+        size = 0
+        for f in frames:
+            if chunk and size + len(f) > self.max_datagram:
+                await self.link.send(b"".join(chunk))
+                chunk, size = [], 0
+            chunk.append(f)
+            size += len(f)
+        if chunk:
+            await self.link.send(b"".join(chunk))
+
+    async def send(self, *msgs: mavlink.MAVLink_message) -> None:
+        """Pack and send ``msgs`` now (with anything already queued)."""
+        for m in msgs:
+            self.queue(m)
+        await self.flush()
+
+    def parse(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        """Messages in ``data``; malformed bytes are counted in ``stats``, never raised."""
+        try:
+            msgs = self._rx.parse_buffer(data) or []
+        except Exception as exc:  # robust mode should not raise; never let it escape
+            log.debug("parser error: %s", exc)
+            self.stats.bad_frames += 1
+            self._rx = self._new_parser()
+            return []
+        out = []
+        for m in msgs:
+            if isinstance(m, mavlink.MAVLink_bad_data):
+                self.stats.bad_frames += 1
+            elif isinstance(m, mavlink.MAVLink_unknown):
+                self.stats.unknown_frames += 1
+            else:
+                out.append(m)
+        if self.datagrams and self._rx.buf_len() > 0:
+            self.stats.bad_frames += 1  # a frame cut off by the end of the datagram
+            self._rx = self._new_parser()
+        self.stats.frames_in += len(out)
+        for m in out:
+            self.stats.by_type[m.get_type()] += 1
+        return out
+
+    async def recv(self) -> list[mavlink.MAVLink_message]:
+        """Messages of the next datagram (possibly none); raises :class:`LinkClosed`."""
+        return self.parse(await self.link.recv())
+
+    def close(self) -> None:
+        """Close the underlying link."""
+        self.link.close()

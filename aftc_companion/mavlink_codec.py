@@ -1,0 +1,372 @@
+"""Mapping between MAVLink ``common.xml`` messages and the project's samples.
+
+Pure functions and one small assembler; no sockets, no clock, no ``mavutil``.
+The message classes come from pymavlink's generated MAVLink 2 dialect
+(``pymavlink.dialects.v20.common``, generated when pymavlink is built, never
+vendored here). See ``docs/mavlink.md`` for the whole protocol.
+
+Per firmware step k the vehicle publishes, all stamped with the sample time
+``t_k`` (``time_usec``, or ``time_boot_ms = time_usec // 1000``):
+
+==========================  ===================================================
+message                     content
+==========================  ===================================================
+ATTITUDE (#30)              roll/pitch/yaw = measured angles (the pitch may be
+                            faulty); rollspeed/pitchspeed/yawspeed = gyro
+HIGHRES_IMU (#105)          acc = specific force (m/s^2, FRD), gyro (rad/s, FRD);
+                            pressure altitude and ISA pressure from the altitude
+                            estimate; fixed magnetic field and temperature
+                            (their ``fields_updated`` bits stay clear)
+ATTITUDE_TARGET (#83)       q = the pitch reference r (roll and yaw setpoints 0)
+ACTUATOR_CONTROL_TARGET     group 0, controls[1] = u_pitch / PITCH_MOMENT_SCALE_NM,
+(#140)                      the pitch control the firmware's LESO takes as
+                            applied; the other channels NaN (not published)
+ACTUATOR_OUTPUT_STATUS      the four rotor speed commands in rad/s (actuator[0..3],
+(#375)                      X layout 1 front-right, 2 front-left, 3 rear-left,
+                            4 rear-right), stamped with the step that computed them
+==========================  ===================================================
+
+The companion's correction is one ODOMETRY (#331) per sample, from component
+191: ``time_usec`` = the sample's own ``time_usec`` (what it refers to, not when
+it was sent), ``q`` = ``pitch_to_quaternion(theta_aftc, roll, yaw)`` with the
+sample's measured roll and yaw, position and velocity NaN, covariances unknown
+(first element NaN), ``estimator_type`` = MAV_ESTIMATOR_TYPE_NAIVE (a corrected
+measurement, no covariance behind it), ``quality`` as MAVLink defines it:
+-1 failed (do not use), 0 unknown, 1 worst .. 100 best; the companion sends 100
+while it trusts its compensated pitch. The vehicle reads the pitch back with
+``quaternion_to_euler(q)[1]``.
+
+Exactness: every float travels as float32 and the time in whole microseconds,
+so ``SampleAssembler`` rebuilds exactly ``quantize_sample(vehicle.sample())``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from .samples import PITCH_MOMENT_SCALE_NM, ImuSample, pitch_to_quaternion, quaternion_to_euler
+
+__all__ = [
+    "mavlink",
+    "COMPANION_COMPONENT_ID",
+    "SAMPLE_MESSAGE_IDS",
+    "CORRECTION_QUALITY_TRUSTED",
+    "time_usec_of",
+    "attitude_message",
+    "highres_imu_message",
+    "attitude_target_message",
+    "actuator_control_target_message",
+    "actuator_output_status_message",
+    "sample_messages",
+    "Correction",
+    "correction_message",
+    "decode_correction",
+    "SampleAssembler",
+]
+
+#: MAV_COMP_ID_ONBOARD_COMPUTER: the component id the companion speaks as.
+COMPANION_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+
+#: The four messages that together make one :class:`ImuSample`.
+SAMPLE_MESSAGE_IDS = (
+    mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET,
+    mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
+)
+
+#: ODOMETRY.quality of a compensated pitch the companion trusts.
+CORRECTION_QUALITY_TRUSTED = 100
+
+_FLT_MAX = 3.4028234663852886e38
+_NAN = float("nan")
+_ACC_GYRO_BITS = (
+    mavlink.HIGHRES_IMU_UPDATED_XACC
+    | mavlink.HIGHRES_IMU_UPDATED_YACC
+    | mavlink.HIGHRES_IMU_UPDATED_ZACC
+    | mavlink.HIGHRES_IMU_UPDATED_XGYRO
+    | mavlink.HIGHRES_IMU_UPDATED_YGYRO
+    | mavlink.HIGHRES_IMU_UPDATED_ZGYRO
+)
+_BARO_BITS = mavlink.HIGHRES_IMU_UPDATED_ABS_PRESSURE | mavlink.HIGHRES_IMU_UPDATED_PRESSURE_ALT
+#: Fixed Earth field in body axes (gauss), about mid-latitude Europe, nose north.
+_MAG_GAUSS = (0.21, 0.0, 0.43)
+_TEMPERATURE_DEGC = 25.0
+_SEA_LEVEL_HPA = 1013.25
+#: ATTITUDE_TARGET: body rates and throttle not given, attitude given.
+_TARGET_TYPE_MASK = (
+    mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+    | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+    | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+    | mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+)
+_UNKNOWN_COVARIANCE = (_NAN,) + (0.0,) * 20
+
+
+def _wire(x: float) -> float:
+    """A float that packs as float32: finite values beyond float32 range become +-inf."""
+    x = float(x)
+    if math.isfinite(x) and abs(x) > _FLT_MAX:
+        return math.copysign(math.inf, x)
+    return x
+
+
+def time_usec_of(sample: ImuSample) -> int:
+    """The sample time in whole microseconds since boot, as every message carries it."""
+    return round(sample.time_s * 1e6)
+
+
+def attitude_message(sample: ImuSample) -> mavlink.MAVLink_attitude_message:
+    """ATTITUDE: measured angles (rad) and body rates (rad/s) of the sample."""
+    return mavlink.MAVLink_attitude_message(
+        time_usec_of(sample) // 1000,
+        _wire(sample.roll_rad),
+        _wire(sample.pitch_rad),
+        _wire(sample.yaw_rad),
+        _wire(sample.gyro_x_rad_s),
+        _wire(sample.gyro_y_rad_s),
+        _wire(sample.gyro_z_rad_s),
+    )
+
+
+def highres_imu_message(sample: ImuSample, altitude_m: float | None = None) -> mavlink.MAVLink_highres_imu_message:
+    """HIGHRES_IMU: accelerometer and gyro of the sample, baro from ``altitude_m``.
+
+    With ``altitude_m`` the pressure altitude is that value and the absolute
+    pressure follows the ISA troposphere (hPa); without it both are sea-level
+    constants and their ``fields_updated`` bits stay clear. Magnetic field and
+    temperature are fixed values with clear bits.
+    """
+    bits = _ACC_GYRO_BITS
+    if altitude_m is None or not math.isfinite(altitude_m):
+        alt, pressure = 0.0, _SEA_LEVEL_HPA
+    else:
+        alt = float(altitude_m)
+        pressure = _SEA_LEVEL_HPA * max(0.0, 1.0 - 2.25577e-5 * alt) ** 5.25588  # ISA, h < 11 km
+        bits |= _BARO_BITS
+    return mavlink.MAVLink_highres_imu_message(
+        time_usec_of(sample),
+        _wire(sample.accel_x_m_s2),
+        _wire(sample.accel_y_m_s2),
+        _wire(sample.accel_z_m_s2),
+        _wire(sample.gyro_x_rad_s),
+        _wire(sample.gyro_y_rad_s),
+        _wire(sample.gyro_z_rad_s),
+        *_MAG_GAUSS,
+        _wire(pressure),
+        0.0,
+        _wire(alt),
+        _TEMPERATURE_DEGC,
+        bits,
+        0,
+    )
+
+
+def attitude_target_message(sample: ImuSample) -> mavlink.MAVLink_attitude_target_message:
+    """ATTITUDE_TARGET: the raw pitch reference r as a quaternion (roll, yaw 0)."""
+    return mavlink.MAVLink_attitude_target_message(
+        time_usec_of(sample) // 1000,
+        _TARGET_TYPE_MASK,
+        pitch_to_quaternion(sample.reference_pitch_rad),
+        _NAN,
+        _NAN,
+        _NAN,
+        _NAN,
+    )
+
+
+def actuator_control_target_message(sample: ImuSample) -> mavlink.MAVLink_actuator_control_target_message:
+    """ACTUATOR_CONTROL_TARGET group 0: controls[1] = u_pitch / PITCH_MOMENT_SCALE_NM."""
+    controls = [_NAN] * 8
+    controls[1] = _wire(sample.u_pitch_nm / PITCH_MOMENT_SCALE_NM)
+    return mavlink.MAVLink_actuator_control_target_message(time_usec_of(sample), 0, controls)
+
+
+def actuator_output_status_message(time_usec: int, rotor_cmd_rad_s) -> mavlink.MAVLink_actuator_output_status_message:
+    """ACTUATOR_OUTPUT_STATUS: rotor speed commands (rad/s) in actuator[0..3]."""
+    cmds = [_wire(v) for v in rotor_cmd_rad_s]
+    if not 1 <= len(cmds) <= 32:
+        raise ValueError(f"between 1 and 32 actuator outputs, got {len(cmds)}")
+    return mavlink.MAVLink_actuator_output_status_message(int(time_usec), (1 << len(cmds)) - 1, cmds + [0.0] * (32 - len(cmds)))
+
+
+def sample_messages(sample: ImuSample, altitude_m: float | None = None) -> list[mavlink.MAVLink_message]:
+    """The four messages of one step, in the order the vehicle sends them."""
+    return [
+        highres_imu_message(sample, altitude_m),
+        attitude_message(sample),
+        attitude_target_message(sample),
+        actuator_control_target_message(sample),
+    ]
+
+
+@dataclass(frozen=True, slots=True)
+class Correction:
+    """The companion's compensated pitch for one sample, as the vehicle decodes it.
+
+    Attributes
+    ----------
+    time_usec : time of the sample it refers to (us since boot).
+    pitch_rad : compensated pitch theta_AFTC, ``quaternion_to_euler(q)[1]``.
+    quality : ODOMETRY.quality, -1 failed, 0 unknown, 1..100 worst..best.
+    """
+
+    time_usec: int
+    pitch_rad: float
+    quality: int
+
+    @property
+    def stamp_s(self) -> float:
+        """Sample time in seconds, exactly as :func:`quantize_sample` gives it."""
+        return self.time_usec * 1e-6
+
+    @property
+    def usable(self) -> bool:
+        """False when the companion marked the estimate as failed (quality -1)."""
+        return self.quality >= 0
+
+
+def correction_message(
+    time_usec: int,
+    pitch_rad: float,
+    roll_rad: float = 0.0,
+    yaw_rad: float = 0.0,
+    quality: int = CORRECTION_QUALITY_TRUSTED,
+) -> mavlink.MAVLink_odometry_message:
+    """ODOMETRY carrying the compensated pitch for the sample at ``time_usec``.
+
+    ``roll_rad`` and ``yaw_rad`` should be the sample's measured roll and yaw,
+    so that the quaternion is the full corrected attitude.
+    """
+    if not (isinstance(time_usec, int) and 0 <= time_usec < 2**64):
+        raise ValueError(f"time_usec must be a whole number of microseconds >= 0, got {time_usec!r}")
+    if not -1 <= int(quality) <= 100:
+        raise ValueError(f"quality must be within [-1, 100], got {quality}")
+    if not all(math.isfinite(v) for v in (pitch_rad, roll_rad, yaw_rad)):
+        raise ValueError("correction angles must be finite")
+    return mavlink.MAVLink_odometry_message(
+        time_usec,
+        mavlink.MAV_FRAME_LOCAL_NED,
+        mavlink.MAV_FRAME_BODY_FRD,
+        _NAN,
+        _NAN,
+        _NAN,
+        pitch_to_quaternion(pitch_rad, roll_rad, yaw_rad),
+        _NAN,
+        _NAN,
+        _NAN,
+        _NAN,
+        _NAN,
+        _NAN,
+        _UNKNOWN_COVARIANCE,
+        _UNKNOWN_COVARIANCE,
+        0,
+        mavlink.MAV_ESTIMATOR_TYPE_NAIVE,
+        int(quality),
+    )
+
+
+def decode_correction(msg: mavlink.MAVLink_odometry_message) -> Correction:
+    """The vehicle's reading of an ODOMETRY correction; ValueError if it is unusable."""
+    if msg.get_msgId() != mavlink.MAVLINK_MSG_ID_ODOMETRY:
+        raise ValueError(f"expected ODOMETRY, got {msg.get_type()}")
+    q = tuple(msg.q)
+    if len(q) != 4 or not all(math.isfinite(v) for v in q):
+        raise ValueError("ODOMETRY.q must be four finite numbers")
+    pitch = quaternion_to_euler(q)[1]  # raises ValueError for a zero quaternion
+    return Correction(time_usec=int(msg.time_usec), pitch_rad=pitch, quality=int(msg.quality))
+
+
+class SampleAssembler:
+    """Companion side: one :class:`ImuSample` per step from the four sample messages.
+
+    Feed every received message to :meth:`add`; it returns the sample once
+    HIGHRES_IMU, ATTITUDE, ATTITUDE_TARGET and ACTUATOR_CONTROL_TARGET of one
+    step have all arrived, in any order. Messages are matched on the step
+    time: ``time_usec`` for the first and the last, ``time_boot_ms`` for the
+    other two, so steps must be at least 1 ms apart (the vehicle checks).
+    A newer complete step discards older incomplete ones (counted in
+    ``incomplete``); parts older than the last sample are counted in ``late``.
+
+    Parameters
+    ----------
+    system_id, component_id : accept only messages from this source (None: any).
+    max_pending : incomplete steps kept at most.
+    """
+
+    def __init__(self, system_id: int | None = None, component_id: int | None = None, max_pending: int = 64) -> None:
+        if max_pending < 1:
+            raise ValueError(f"max_pending must be >= 1, got {max_pending}")
+        self.system_id = system_id
+        self.component_id = component_id
+        self.max_pending = max_pending
+        self._pending: dict[int, dict[int, mavlink.MAVLink_message]] = {}
+        self._last_ms = -1
+        self.samples = 0
+        self.incomplete = 0
+        self.late = 0
+
+    def add(self, msg: mavlink.MAVLink_message) -> ImuSample | None:
+        """Take one message; returns a completed sample or None."""
+        mid = msg.get_msgId()
+        if mid not in SAMPLE_MESSAGE_IDS:
+            return None
+        if self.system_id is not None and msg.get_srcSystem() != self.system_id:
+            return None
+        if self.component_id is not None and msg.get_srcComponent() != self.component_id:
+            return None
+        if mid in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET):
+            key = int(msg.time_boot_ms)
+        else:
+            key = int(msg.time_usec) // 1000
+        if key <= self._last_ms:
+            self.late += 1
+            return None
+        parts = self._pending.get(key)
+        if parts is None:
+            if len(self._pending) >= self.max_pending:
+                del self._pending[min(self._pending)]
+                self.incomplete += 1
+            parts = self._pending[key] = {}
+        parts[mid] = msg
+        if len(parts) < len(SAMPLE_MESSAGE_IDS):
+            return None
+        imu = parts[mavlink.MAVLINK_MSG_ID_HIGHRES_IMU]
+        act = parts[mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET]
+        if imu.time_usec != act.time_usec:  # two steps in one millisecond: wait for a matching pair
+            return None
+        for old in [k for k in self._pending if k <= key]:
+            if old != key:
+                self.incomplete += 1
+            del self._pending[old]
+        self._last_ms = key
+        self.samples += 1
+        return _sample_from_parts(parts)
+
+
+def _sample_from_parts(parts: dict[int, mavlink.MAVLink_message]) -> ImuSample:
+    imu = parts[mavlink.MAVLINK_MSG_ID_HIGHRES_IMU]
+    att = parts[mavlink.MAVLINK_MSG_ID_ATTITUDE]
+    tgt = parts[mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET]
+    act = parts[mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET]
+    try:
+        reference = quaternion_to_euler(tuple(tgt.q))[1]
+    except ValueError:
+        reference = math.nan
+    return ImuSample(
+        time_s=int(imu.time_usec) * 1e-6,
+        pitch_rad=float(att.pitch),
+        roll_rad=float(att.roll),
+        yaw_rad=float(att.yaw),
+        gyro_x_rad_s=float(imu.xgyro),
+        gyro_y_rad_s=float(imu.ygyro),
+        gyro_z_rad_s=float(imu.zgyro),
+        accel_x_m_s2=float(imu.xacc),
+        accel_y_m_s2=float(imu.yacc),
+        accel_z_m_s2=float(imu.zacc),
+        reference_pitch_rad=reference,
+        u_pitch_nm=float(act.controls[1]) * PITCH_MOMENT_SCALE_NM,
+    )

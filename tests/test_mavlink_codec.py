@@ -1,0 +1,164 @@
+"""MAVLink mapping of samples and corrections: exact at wire precision."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import numpy as np
+import pytest
+
+from aftc_companion import mavlink_codec as codec
+from aftc_companion.mavlink_codec import mavlink
+from aftc_companion.samples import PITCH_MOMENT_SCALE_NM, ImuSample, correction_roundtrip, quantize_sample
+from sitl_shim import kernel as K
+from sitl_shim.faults import parse_fault
+from sitl_shim.vehicle import Vehicle
+
+SEED = 11
+STEPS = 1500  # 1.5 s at 1 kHz, through two faults
+
+
+def _wire(msgs, system_id=1, component_id=1):
+    """Pack and parse back, as a receiver sees the messages."""
+    tx = mavlink.MAVLink(None, system_id, component_id)
+    rx = mavlink.MAVLink(None, 0, 0)
+    out = []
+    for m in msgs:
+        out.extend(rx.parse_buffer(m.pack(tx)) or [])
+        tx.seq = (tx.seq + 1) % 256
+    return out
+
+
+def _vehicle_steps(n=STEPS):
+    """(sample, altitude) of a noisy vehicle with a hard-over and an outlier."""
+    veh = Vehicle(seed=SEED, reference=[(0.0, math.radians(10))], faults=[parse_fault("hard_over:2@0.5"), parse_fault("outlier:40@1.0")])
+    for _ in range(n):
+        row = veh.sense()
+        yield veh.sample(), float(row[K.T_ALT_MEAS])
+        veh.actuate()
+
+
+def test_assembled_sample_equals_quantized_vehicle_sample():
+    asm = codec.SampleAssembler(system_id=1, component_id=1)
+    count = 0
+    for sample, alt in _vehicle_steps():
+        got = [asm.add(m) for m in _wire(codec.sample_messages(sample, alt))]
+        assert got[:3] == [None, None, None]
+        assert got[3] == quantize_sample(sample)
+        count += 1
+    assert (asm.samples, asm.incomplete, asm.late) == (count, 0, 0)
+
+
+def test_assembler_takes_messages_in_any_order_and_drops_incomplete_steps():
+    rng = random.Random(SEED)
+    asm = codec.SampleAssembler()
+    steps = list(_vehicle_steps(60))
+    wires = [_wire(codec.sample_messages(s, a)) for s, a in steps]
+    wires[10] = wires[10][:3]  # step 10 loses one message
+    out = []
+    for w in wires:
+        rng.shuffle(w)
+        out.extend(s for m in w if (s := asm.add(m)) is not None)
+    expected = [quantize_sample(s) for i, (s, _) in enumerate(steps) if i != 10]
+    assert out == expected
+    assert asm.incomplete == 1
+    # a part of a step older than the last sample is late, not a new step
+    assert asm.add(wires[10][0]) is None and asm.late == 1
+
+
+def test_assembler_filters_by_source():
+    sample, alt = next(_vehicle_steps(1))
+    asm = codec.SampleAssembler(system_id=1, component_id=1)
+    assert all(asm.add(m) is None for m in _wire(codec.sample_messages(sample, alt), component_id=191))
+    assert asm.samples == 0
+
+
+def test_all_messages_of_a_step_carry_the_sample_time():
+    sample = ImuSample(1.234, 0.1, 0.01, -0.02, 0.1, 0.2, 0.3, 0.0, 0.0, -9.81, 0.17, 0.05)
+    imu, att, tgt, act = _wire(codec.sample_messages(sample, 1.5))
+    assert imu.time_usec == act.time_usec == 1_234_000
+    assert att.time_boot_ms == tgt.time_boot_ms == 1234
+    aos = _wire([codec.actuator_output_status_message(1_234_000, [500.0, 501.0, 502.0, 503.0])])[0]
+    assert aos.time_usec == 1_234_000 and aos.active == 0b1111 and list(aos.actuator[:5]) == [500.0, 501.0, 502.0, 503.0, 0.0]
+
+
+def test_message_contents_follow_the_documented_mapping():
+    sample = ImuSample(0.5, 0.1, 0.01, -0.02, 0.1, 0.2, 0.3, 0.4, 0.5, -9.81, math.radians(10), 0.05)
+    imu, att, tgt, act = _wire(codec.sample_messages(sample, 10.0))
+    assert (att.rollspeed, att.pitchspeed, att.yawspeed) == pytest.approx((0.1, 0.2, 0.3), abs=1e-7)
+    assert (imu.xgyro, imu.ygyro, imu.zgyro) == (att.rollspeed, att.pitchspeed, att.yawspeed)
+    assert imu.fields_updated == 0x3F | mavlink.HIGHRES_IMU_UPDATED_ABS_PRESSURE | mavlink.HIGHRES_IMU_UPDATED_PRESSURE_ALT
+    assert imu.pressure_alt == pytest.approx(10.0) and imu.abs_pressure == pytest.approx(1012.05, abs=0.05)  # ISA, 10 m
+    assert tgt.type_mask & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE == 0
+    assert act.group_mlx == 0 and act.controls[1] == pytest.approx(0.05 / PITCH_MOMENT_SCALE_NM)
+    assert all(math.isnan(c) for i, c in enumerate(act.controls) if i != 1)
+    no_baro = _wire([codec.highres_imu_message(sample)])[0]
+    assert no_baro.fields_updated == 0x3F
+
+
+def test_out_of_range_values_pack_as_infinity_not_an_error():
+    sample = ImuSample(0.0, 1e39, 0.0, 0.0, -1e300, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    _, att, _, _ = _wire(codec.sample_messages(sample))
+    assert att.pitch == math.inf and att.rollspeed == -math.inf
+
+
+@pytest.mark.parametrize("pitch_deg, roll_deg, yaw_deg", [(10.0, 0.0, 0.0), (-8.0, 1.5, 30.0), (2.0, -3.0, -170.0)])
+def test_correction_roundtrip_is_what_the_firmware_decodes(pitch_deg, roll_deg, yaw_deg):
+    p, r, y = (math.radians(v) for v in (pitch_deg, roll_deg, yaw_deg))
+    msg = _wire([codec.correction_message(1_500_000, p, r, y, quality=87)], component_id=codec.COMPANION_COMPONENT_ID)[0]
+    corr = codec.decode_correction(msg)
+    assert corr == codec.Correction(time_usec=1_500_000, pitch_rad=correction_roundtrip(p, r, y), quality=87)
+    assert corr.stamp_s == 1.5 and corr.usable
+    assert msg.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_NAIVE
+    assert (msg.frame_id, msg.child_frame_id) == (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD)
+    assert all(math.isnan(v) for v in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
+    assert math.isnan(msg.pose_covariance[0]) and math.isnan(msg.velocity_covariance[0])
+
+
+def test_correction_stamp_equals_the_quantized_sample_time():
+    for sample, _ in _vehicle_steps(50):
+        q = quantize_sample(sample)
+        corr = codec.decode_correction(_wire([codec.correction_message(codec.time_usec_of(sample), q.pitch_rad)])[0])
+        assert corr.stamp_s == q.time_s
+
+
+def test_failed_quality_is_not_usable():
+    corr = codec.decode_correction(codec.correction_message(0, 0.1, quality=-1))
+    assert not corr.usable
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"time_usec": -1}, "time_usec"),
+        ({"time_usec": 1.5}, "time_usec"),
+        ({"quality": 101}, "quality"),
+        ({"pitch_rad": math.nan}, "finite"),
+    ],
+)
+def test_correction_message_validates(kwargs, match):
+    args = {"time_usec": 0, "pitch_rad": 0.1} | kwargs
+    with pytest.raises(ValueError, match=match):
+        codec.correction_message(**args)
+
+
+@pytest.mark.parametrize("q", [(0.0, 0.0, 0.0, 0.0), (math.nan, 0.0, 0.0, 1.0)])
+def test_decode_rejects_unusable_quaternions(q):
+    msg = codec.correction_message(0, 0.1)
+    msg.q = list(q)
+    with pytest.raises(ValueError):
+        codec.decode_correction(msg)
+
+
+def test_decode_rejects_other_messages():
+    with pytest.raises(ValueError, match="ODOMETRY"):
+        codec.decode_correction(codec.attitude_message(ImuSample(*([0.0] * 12))))
+
+
+def test_u_pitch_travels_through_the_normalised_control():
+    u = np.linspace(-0.9, 0.9, 7)
+    for v in u:
+        s = ImuSample(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(v))
+        act = _wire([codec.actuator_control_target_message(s)])[0]
+        assert act.controls[1] * PITCH_MOMENT_SCALE_NM == quantize_sample(s).u_pitch_nm
