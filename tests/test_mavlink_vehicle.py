@@ -1,0 +1,568 @@
+"""The simulated vehicle over MAVLink: in process on memory links, then as a process over UDP."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import re
+import select
+import time
+
+import numpy as np
+import pytest
+
+from aftc_companion import mavlink_codec as codec
+from aftc_companion.link import MavlinkEndpoint, memory_pair
+from aftc_companion.mavlink_codec import mavlink
+from aftc_companion.samples import correction_roundtrip, quantize_sample
+from sitl_shim import kernel as K
+from sitl_shim.faults import FaultSpec, parse_fault
+from sitl_shim.mavlink_vehicle import (
+    DEFAULT_FAULT_SIZES,
+    ClearFaults,
+    LinkRole,
+    MavlinkVehicle,
+    MavlinkVehicleConfig,
+    build_parser,
+    fault_from_failure,
+    main,
+    run_sitl,
+)
+from sitl_shim.scenario import DEFAULT_REFERENCE
+from sitl_shim.vehicle import Vehicle
+
+from .conftest import DEG, DT_S
+from .mavlink_peers import LOCALHOST, SitlProcess, UdpPeer, command_long
+
+SEED = 7
+RUN_TIMEOUT_S = 20.0  # bound on any one in-process run
+REFERENCE = tuple((r.t_s, r.pitch_rad) for r in DEFAULT_REFERENCE)
+NAN = math.nan
+ACCEL = mavlink.FAILURE_UNIT_SENSOR_ACCEL
+CORRECTION_OFFSET_RAD = 1e-3  # the test companion's "compensation": measured pitch + 1 mrad
+LONG_TIMEOUT_MS = 5000  # lockstep wait where a timeout would be a test failure, not the behaviour under test
+
+
+def _run(coro):
+    return asyncio.run(asyncio.wait_for(coro, RUN_TIMEOUT_S))
+
+
+def _heartbeat(mav_type=mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
+    return mavlink.MAVLink_heartbeat_message(mav_type, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3)
+
+
+def _inject(ftype, size=0.0, unit=ACCEL, as_int=False, target=(1, 1)):
+    if as_int:
+        return mavlink.MAVLink_command_int_message(target[0], target[1], 0, mavlink.MAV_CMD_INJECT_FAILURE, 0, 0, unit, ftype, 0, size, 0, 0, 0.0)
+    return command_long(mavlink.MAV_CMD_INJECT_FAILURE, unit, ftype, 0, size, target=target)
+
+
+def _twin(n_steps, faults, answers, before_sense=None):
+    """The in-process twin: the same Vehicle stepped as the MAVLink vehicle steps it.
+
+    ``answers(k, qs)`` gives the correction pitch the companion sent for step k
+    (computed from the quantized sample ``qs``, exactly what it received), or
+    None when the step went without one; the twin then hands the firmware
+    ``correction_roundtrip(pitch, roll, yaw)`` stamped with ``qs.time_s``,
+    which is what the vehicle decodes from the ODOMETRY quaternion.
+    ``before_sense(k, vehicle)`` may change the vehicle before step k's sense.
+    """
+    veh = Vehicle(seed=SEED, reference=REFERENCE, faults=faults)
+    rows = []
+    for k in range(n_steps):
+        if before_sense is not None:
+            before_sense(k, veh)
+        veh.sense()
+        qs = quantize_sample(veh.sample())
+        pitch = answers(k, qs)
+        if pitch is None:
+            rows.append(veh.actuate().copy())
+        else:
+            rows.append(veh.actuate(correction_roundtrip(pitch, qs.roll_rad, qs.yaw_rad), qs.time_s).copy())
+    return np.array(rows)
+
+
+class Harness:
+    """A MavlinkVehicle on two memory links, with a companion end and a GCS end."""
+
+    def __init__(self, vehicle: Vehicle, config: MavlinkVehicleConfig) -> None:
+        onboard_v, onboard = memory_pair()
+        gcs_v, gcs = memory_pair()
+        self.mv = MavlinkVehicle(vehicle, {LinkRole.ONBOARD: onboard_v, LinkRole.GCS: gcs_v}, config)
+        self.companion = MavlinkEndpoint(onboard, 1, codec.COMPANION_COMPONENT_ID)
+        self.gcs = MavlinkEndpoint(gcs, 255, 190)
+        self.gcs_log: list = []
+        self._unread: dict[int, list] = {}
+
+    async def until(self, ep: MavlinkEndpoint, pred):
+        """The next message on ``ep`` matching ``pred`` (messages of one datagram are not lost)."""
+        unread = self._unread.setdefault(id(ep), [])
+        while True:
+            if not unread:
+                unread.extend(await ep.recv())
+                if ep is self.gcs:
+                    self.gcs_log.extend(unread)
+            m = unread.pop(0)
+            if pred(m):
+                return m
+
+    async def gcs_until(self, pred):
+        return await self.until(self.gcs, pred)
+
+    async def drain_gcs(self):
+        while True:
+            self.gcs_log.extend(await self.gcs.recv())
+
+
+async def _echo_companion(h: Harness, plan=lambda k, s: ("echo",)):
+    """Answer every assembled sample; ``plan(k, sample)`` returns a list of actions."""
+    asm = codec.SampleAssembler(system_id=1, component_id=1)
+    await h.companion.send(_heartbeat())
+    while True:
+        for m in await h.companion.recv():
+            s = asm.add(m)
+            if s is None:
+                continue
+            k = round(s.time_s / DT_S)
+            for action in plan(k, s):
+                if action == "echo":
+                    h.companion.queue(codec.correction_message(codec.time_usec_of(s), s.pitch_rad + CORRECTION_OFFSET_RAD, s.roll_rad, s.yaw_rad))
+                elif action == "failed":
+                    h.companion.queue(codec.correction_message(codec.time_usec_of(s), s.pitch_rad, quality=-1))
+                else:
+                    h.companion.queue(action)
+        await h.companion.flush()
+
+
+# --- in process ------------------------------------------------------------------
+
+def test_lockstep_in_process_matches_the_twin_bit_for_bit():
+    n = 300
+    scripted = [parse_fault("stuck:hold@0.1")]
+    veh = Vehicle(seed=SEED, reference=REFERENCE, faults=scripted)
+    # a generous timeout: a timed-out step would (rightly) break the twin; timeouts have their own test
+    h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=n * DT_S, record_trace=True, lockstep_timeout_ms=LONG_TIMEOUT_MS))
+
+    def plan(k, s):
+        if k == 100:
+            return [_inject(mavlink.FAILURE_TYPE_WRONG, 3.0, as_int=True), "echo"]  # applies from step 101
+        if k == 150:
+            return ["failed"]  # quality -1: the firmware flies on its own measurement
+        if k == 200:
+            return [_inject(mavlink.FAILURE_TYPE_OK), "echo"]  # clears both faults from step 201
+        return ["echo"]
+
+    async def scenario():
+        comp = asyncio.ensure_future(_echo_companion(h, plan))
+        gcs = asyncio.ensure_future(h.drain_gcs())
+        async with h.mv:
+            stats = await h.mv.run()
+        comp.cancel()
+        gcs.cancel()
+        return stats
+
+    stats = _run(scenario())
+    assert (stats.steps, stats.corrections_used, stats.corrections_rejected, stats.lockstep_timeouts, stats.faults_injected) == (n, n - 1, 1, 0, 1)
+
+    def runtime_commands(k, twin_vehicle):
+        if k == 101:
+            twin_vehicle.inject_fault(FaultSpec.from_display("hard_over", 3.0, twin_vehicle.time_s))
+        if k == 201:
+            twin_vehicle.clear_faults()
+
+    twin = _twin(n, scripted, lambda k, qs: None if k == 150 else qs.pitch_rad + CORRECTION_OFFSET_RAD, runtime_commands)
+    np.testing.assert_array_equal(h.mv.trace().data, twin)
+    texts = [(m.severity, m.text) for m in h.gcs_log if m.get_type() == "STATUSTEXT"]
+    assert texts == [
+        (mavlink.MAV_SEVERITY_WARNING, "Pitch fault: stuck hold @ 0.100 s"),
+        (mavlink.MAV_SEVERITY_WARNING, "Pitch fault: hard_over 3 deg @ 0.101 s"),
+        (mavlink.MAV_SEVERITY_NOTICE, "Pitch faults cleared @ 0.201 s"),
+    ]
+    acks = [m for m in h.gcs_log if m.get_type() == "COMMAND_ACK"]
+    assert acks == []  # the companion's command was answered on the onboard link only
+
+
+def test_stream_intervals_are_per_link_and_counted_in_simulated_time():
+    n = 1000  # one simulated second
+    veh = Vehicle(seed=SEED, reference=REFERENCE)
+    h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=n * DT_S))
+    set_iv = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    requests = [
+        (command_long(set_iv, mavlink.MAVLINK_MSG_ID_ATTITUDE, 10_000), mavlink.MAV_RESULT_ACCEPTED),  # 100 Hz
+        (command_long(set_iv, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, -1), mavlink.MAV_RESULT_ACCEPTED),  # off
+        (command_long(set_iv, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, 1), mavlink.MAV_RESULT_ACCEPTED),  # faster than the steps: every step
+        (command_long(set_iv, mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, 0), mavlink.MAV_RESULT_ACCEPTED),  # default, 10 Hz
+        (command_long(set_iv, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 100_000), mavlink.MAV_RESULT_DENIED),
+        (command_long(set_iv, NAN, 100_000), mavlink.MAV_RESULT_DENIED),
+        (command_long(set_iv, mavlink.MAVLINK_MSG_ID_ATTITUDE, -2), mavlink.MAV_RESULT_DENIED),
+    ]
+
+    async def scenario():
+        async with h.mv:
+            run = asyncio.ensure_future(h.mv.run())
+            for cmd, expected in requests:
+                await h.gcs.send(cmd)
+                ack = await h.gcs_until(lambda m: m.get_type() == "COMMAND_ACK")
+                assert ack.result == expected, (cmd, ack)
+            await h.gcs.send(command_long(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE))
+            interval = await h.gcs_until(lambda m: m.get_type() == "MESSAGE_INTERVAL")
+            assert (interval.message_id, interval.interval_us) == (mavlink.MAVLINK_MSG_ID_ATTITUDE, 10_000)
+            comp = asyncio.ensure_future(_echo_companion(h))
+            gcs = asyncio.ensure_future(h.drain_gcs())
+            stats = await run
+            comp.cancel()
+            gcs.cancel()
+            return stats
+
+    stats = _run(scenario())
+    assert stats.steps == n
+    counts = {t: sum(1 for m in h.gcs_log if m.get_type() == t) for t in ("ATTITUDE", "HIGHRES_IMU", "ATTITUDE_TARGET", "ACTUATOR_CONTROL_TARGET", "ACTUATOR_OUTPUT_STATUS")}
+    assert counts == {"ATTITUDE": 100, "HIGHRES_IMU": 0, "ATTITUDE_TARGET": 1000, "ACTUATOR_CONTROL_TARGET": 50, "ACTUATOR_OUTPUT_STATUS": 10}
+    onboard = h.companion.stats.by_type
+    assert [onboard[t] for t in ("ATTITUDE", "HIGHRES_IMU", "ATTITUDE_TARGET", "ACTUATOR_CONTROL_TARGET", "ACTUATOR_OUTPUT_STATUS")] == [1000, 1000, 1000, 1000, 50]
+
+
+def test_lockstep_without_answers_times_out_and_flies_on_its_own_measurement():
+    n = 4
+    veh = Vehicle(seed=SEED, reference=REFERENCE)
+    h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=n * DT_S, lockstep_timeout_ms=2, record_trace=True))
+
+    async def scenario():
+        async with h.mv:
+            await h.companion.send(_heartbeat())
+            return await h.mv.run()
+
+    stats = _run(scenario())
+    assert (stats.steps, stats.lockstep_timeouts, stats.corrections_used) == (n, n, 0)
+    np.testing.assert_array_equal(h.mv.trace().data, _twin(n, [], lambda k, qs: None))
+
+
+def test_real_time_mode_flies_on_fresh_corrections():
+    veh = Vehicle(seed=SEED, reference=REFERENCE)
+    h = Harness(veh, MavlinkVehicleConfig(duration_s=0.2))
+
+    async def scenario():
+        comp = asyncio.ensure_future(_echo_companion(h))
+        async with h.mv:
+            stats = await h.mv.run()
+        comp.cancel()
+        return stats
+
+    stats = _run(scenario())
+    assert stats.steps == 200
+    assert stats.corrections_used > 0 and stats.steps_on_correction > 0
+    assert stats.real_time_factor == pytest.approx(1.0, rel=0.5)
+
+
+def test_stop_event_ends_an_open_ended_run():
+    h = Harness(Vehicle(seed=SEED), MavlinkVehicleConfig())
+    stop = asyncio.Event()
+
+    async def scenario():
+        async with h.mv:
+            run = asyncio.ensure_future(h.mv.run(stop))
+            await h.gcs_until(lambda m: m.get_type() == "ATTITUDE")
+            stop.set()
+            return await run
+
+    stats = _run(scenario())
+    assert stats.steps > 0 and stats.overruns == 0
+
+
+def test_commands_params_ping_and_timesync_in_process():
+    h = Harness(Vehicle(seed=SEED), MavlinkVehicleConfig(lockstep=True))  # never starts: no companion
+
+    async def ask(msg, pred):
+        await h.gcs.send(msg)
+        return await h.gcs_until(pred)
+
+    async def scenario():
+        async with h.mv:
+            run = asyncio.ensure_future(h.mv.run())
+            hb = await h.gcs_until(lambda m: m.get_type() == "HEARTBEAT")
+            assert hb.system_status == mavlink.MAV_STATE_STANDBY  # waiting for the companion
+            ack = await ask(command_long(mavlink.MAV_CMD_NAV_TAKEOFF), lambda m: m.get_type() == "COMMAND_ACK")
+            assert (ack.command, ack.result, ack.target_system, ack.target_component) == (mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_RESULT_UNSUPPORTED, 255, 190)
+            ack = await ask(command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_ATTITUDE), lambda m: m.get_type() == "COMMAND_ACK")
+            assert ack.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # no sample yet
+            ver = await ask(command_long(mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1), lambda m: m.get_type() == "AUTOPILOT_VERSION")
+            assert ver.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            pong = await ask(mavlink.MAVLink_ping_message(123, 7, 0, 0), lambda m: m.get_type() == "PING")
+            assert (pong.time_usec, pong.seq, pong.target_system, pong.target_component) == (123, 7, 255, 190)
+            ts = await ask(mavlink.MAVLink_timesync_message(0, 555), lambda m: m.get_type() == "TIMESYNC")
+            assert ts.ts1 == 555 and ts.tc1 > 0
+            await h.gcs.send(mavlink.MAVLink_param_request_list_message(1, 1))
+            params = [await h.gcs_until(lambda m: m.get_type() == "PARAM_VALUE") for _ in range(2)]
+            assert {p.param_id: (p.param_count, p.param_type) for p in params} == {"MAV_SYS_ID": (2, mavlink.MAV_PARAM_TYPE_INT32), "SYS_FAILURE_EN": (2, mavlink.MAV_PARAM_TYPE_INT32)}
+            one = await ask(mavlink.MAVLink_param_request_read_message(1, 1, b"SYS_FAILURE_EN", -1), lambda m: m.get_type() == "PARAM_VALUE")
+            assert one.param_index == 1
+            # a command for another component is not ours to answer, but is forwarded
+            await h.gcs.send(command_long(mavlink.MAV_CMD_NAV_TAKEOFF, target=(1, 191)), command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_SYS_STATUS))
+            status = await h.gcs_until(lambda m: m.get_type() == "SYS_STATUS")
+            assert status.onboard_control_sensors_health == status.onboard_control_sensors_present
+            forwarded = await h.until(h.companion, lambda m: m.get_type() == "COMMAND_LONG")
+            run.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await run
+            return forwarded, h.gcs_log
+
+    forwarded, log = _run(scenario())
+    assert (forwarded.command, forwarded.target_component, forwarded.get_srcComponent()) == (mavlink.MAV_CMD_NAV_TAKEOFF, 191, 190)
+    # acknowledged once: the command for component 191 is the companion's to answer
+    assert sum(1 for m in log if m.get_type() == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_NAV_TAKEOFF) == 1
+
+
+@pytest.mark.parametrize(
+    "unit, ftype, instance, size, result, kind, value",
+    [
+        (ACCEL, mavlink.FAILURE_TYPE_WRONG, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "hard_over", 2.0),
+        (ACCEL, mavlink.FAILURE_TYPE_WRONG, 1, -1.5, mavlink.MAV_RESULT_ACCEPTED, "hard_over", -1.5),
+        (ACCEL, mavlink.FAILURE_TYPE_STUCK, 0, NAN, mavlink.MAV_RESULT_ACCEPTED, "stuck", None),
+        (ACCEL, mavlink.FAILURE_TYPE_STUCK, 0, 5.0, mavlink.MAV_RESULT_ACCEPTED, "stuck", 5.0),
+        (ACCEL, mavlink.FAILURE_TYPE_SLOW, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "slow_varying", 0.94),
+        (ACCEL, mavlink.FAILURE_TYPE_GARBAGE, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "outlier", 40.0),
+        (ACCEL, mavlink.FAILURE_TYPE_OK, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "clear", None),
+        (ACCEL, mavlink.FAILURE_TYPE_OFF, 0, 0.0, mavlink.MAV_RESULT_UNSUPPORTED, None, None),
+        (ACCEL, mavlink.FAILURE_TYPE_INTERMITTENT, 0, 0.0, mavlink.MAV_RESULT_UNSUPPORTED, None, None),
+        (mavlink.FAILURE_UNIT_SENSOR_GPS, mavlink.FAILURE_TYPE_WRONG, 0, 0.0, mavlink.MAV_RESULT_UNSUPPORTED, None, None),
+        (ACCEL, mavlink.FAILURE_TYPE_WRONG, 2, 0.0, mavlink.MAV_RESULT_DENIED, None, None),
+        (ACCEL, mavlink.FAILURE_TYPE_SLOW, 0, 11.0, mavlink.MAV_RESULT_DENIED, None, None),
+        (NAN, mavlink.FAILURE_TYPE_WRONG, 0, 0.0, mavlink.MAV_RESULT_DENIED, None, None),
+    ],
+)
+def test_failure_injection_mapping(unit, ftype, instance, size, result, kind, value):
+    got, action = fault_from_failure(unit, ftype, instance, size)
+    assert got == result
+    if kind is None:
+        assert action is None
+    elif kind == "clear":
+        assert isinstance(action, ClearFaults)
+    else:
+        assert action.kind.label == kind and action.display_size() == pytest.approx(value) if value is not None else action.value is None
+
+
+def test_default_sizes_are_documented_values():
+    assert {k.label: v for k, v in DEFAULT_FAULT_SIZES.items()} == {"hard_over": 2.0, "stuck": None, "slow_varying": 0.94, "outlier": 40.0}
+
+
+def test_vehicle_refuses_steps_below_a_millisecond():
+    from sitl_shim.params import FirmwareParams, SimulationParams
+
+    veh = Vehicle(sim=SimulationParams(firmware=FirmwareParams(dt_s=5e-4)))
+    with pytest.raises(ValueError, match="1 ms"):
+        MavlinkVehicle(veh, {})
+
+
+# --- command line --------------------------------------------------------------------
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--speed", "0"], "argument --speed"),
+        (["--fault", "bogus:1@2"], "argument --fault"),
+        (["--reference", "90@0"], "argument --reference"),
+        (["--gcs-port", "0"], "argument --gcs-port"),
+        (["--lockstep-timeout-ms", "x"], "argument --lockstep-timeout-ms"),
+        (["--lockstep", "--speed", "2"], "argument --speed"),
+    ],
+)
+def test_bad_arguments_give_one_line_and_exit_2(argv, needle, capsys):
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        code = exc.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert needle in err and err.count("\n") == 1
+
+
+def test_port_in_use_is_a_one_line_error(capsys):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((LOCALHOST, 0))
+        port = s.getsockname()[1]
+        args = build_parser().parse_args(["--gcs-local-port", str(port), "--onboard-local-port", "0", "--duration", "0.01"])
+        code = run_sitl(args)
+    err = capsys.readouterr().err
+    assert code == 1 and f"cannot bind UDP 127.0.0.1:{port}" in err
+
+
+# --- as a process, over UDP ---------------------------------------------------------
+
+LOCKSTEP_STEPS = 1000
+INJECT_AT_STEP = 300
+SCRIPTED = "stuck:hold@0.7"
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    """One lockstep flight of the vehicle process with this test as companion and GCS.
+
+    Before the companion's first HEARTBEAT the GCS changes two intervals on
+    its link; during the flight it injects a hard-over through
+    MAV_CMD_INJECT_FAILURE, the companion sends a NAMED_VALUE_FLOAT, and both
+    links get garbage. Every sample is answered with ODOMETRY = measured
+    pitch + 1 mrad.
+    """
+    tmp = tmp_path_factory.mktemp("lockstep")
+    gcs, onboard = UdpPeer(255, 190), UdpPeer(1, codec.COMPANION_COMPONENT_ID)
+    trace = tmp / "trace.npz"
+    proc = SitlProcess(
+        tmp, "--lockstep", "--lockstep-timeout-ms", LONG_TIMEOUT_MS, "--duration", LOCKSTEP_STEPS * DT_S, "--seed", SEED, "--fault", SCRIPTED, "--trace", trace,
+        "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", onboard.port, "--onboard-local-port", 0, "--log-level", "warning",
+    )
+    try:
+        gcs.wait_type("HEARTBEAT", 10.0)
+        onboard.wait_type("HEARTBEAT", 5.0)
+        gcs.send(_heartbeat(mavlink.MAV_TYPE_GCS))
+        set_iv = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+        gcs.send(command_long(set_iv, mavlink.MAVLINK_MSG_ID_ATTITUDE, 10_000), command_long(set_iv, mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, -1))
+        acks = [gcs.wait_type("COMMAND_ACK", 5.0) for _ in range(2)]
+        onboard.send(_heartbeat())
+        asm = codec.SampleAssembler(system_id=1, component_id=1)
+        samples, inject_ack = [], None
+        named = mavlink.MAVLink_named_value_float_message(0, b"aftc_p", 0.5)
+        named_bytes = b""
+        deadline = time.monotonic() + 30.0
+        while proc.proc.poll() is None or select.select([gcs, onboard], [], [], 0)[0]:
+            left = deadline - time.monotonic()
+            assert left > 0, "lockstep flight did not finish in time"
+            ready, _, _ = select.select([gcs, onboard], [], [], min(left, 0.5))
+            for peer in ready:
+                for m in peer.read_ready():
+                    if peer is gcs:
+                        if m.get_type() == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_INJECT_FAILURE:
+                            inject_ack = m
+                        continue
+                    s = asm.add(m)
+                    if s is None:
+                        continue
+                    samples.append(s)
+                    k = len(samples) - 1
+                    if k == INJECT_AT_STEP:
+                        gcs.send(_inject(mavlink.FAILURE_TYPE_WRONG))
+                        gcs.send_raw(b"\xfd\x09garbage" + bytes(range(40)))
+                        onboard.send_raw(b"\x00\xfe\x05junk")
+                        named_bytes = onboard.send(named)
+                    onboard.send(codec.correction_message(codec.time_usec_of(s), s.pitch_rad + CORRECTION_OFFSET_RAD, s.roll_rad, s.yaw_rad))
+        code = proc.wait()
+        yield {
+            "code": code, "stdout": proc.stdout, "stderr": proc.stderr, "gcs": gcs.log, "onboard": onboard.log, "samples": samples,
+            "acks": acks, "inject_ack": inject_ack, "trace": np.load(trace), "named_bytes": named_bytes,
+        }
+    finally:
+        proc.close()
+        gcs.close()
+        onboard.close()
+
+
+def _count(log, type_name):
+    return sum(1 for m in log if m.get_type() == type_name)
+
+
+def test_process_exits_cleanly_with_a_summary(lockstep_run):
+    assert lockstep_run["code"] == 0, lockstep_run["stderr"]
+    out = lockstep_run["stdout"]
+    assert f"sitl: {LOCKSTEP_STEPS} steps" in out
+    assert "lockstep timeouts 0" in out and f"corrections used {LOCKSTEP_STEPS} " in out and "faults injected 1" in out
+
+
+def test_heartbeat_identity(lockstep_run):
+    hb = next(m for m in lockstep_run["gcs"] if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1)
+    assert (hb.get_srcSystem(), hb.get_srcComponent(), hb.type, hb.autopilot) == (1, 1, mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4)
+    assert hb.custom_mode == 7 << 16 and hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+
+def test_streams_per_simulated_second(lockstep_run):
+    gcs, onboard = lockstep_run["gcs"], lockstep_run["onboard"]
+    assert [a.result for a in lockstep_run["acks"]] == [mavlink.MAV_RESULT_ACCEPTED] * 2
+    assert [_count(onboard, t) for t in ("HIGHRES_IMU", "ATTITUDE", "ATTITUDE_TARGET", "ACTUATOR_CONTROL_TARGET", "ACTUATOR_OUTPUT_STATUS")] == [1000, 1000, 1000, 1000, 50]
+    assert [_count(gcs, t) for t in ("HIGHRES_IMU", "ATTITUDE", "ATTITUDE_TARGET", "ACTUATOR_CONTROL_TARGET", "ACTUATOR_OUTPUT_STATUS")] == [50, 100, 50, 50, 0]
+    assert len(lockstep_run["samples"]) == LOCKSTEP_STEPS
+
+
+def test_trace_equals_the_in_process_twin_bit_for_bit(lockstep_run):
+    injected_at = _injection_time(lockstep_run)
+    trace = lockstep_run["trace"]
+    data = np.column_stack([trace[name] for name in K.TRACE_NAMES])
+    faults = [parse_fault(SCRIPTED), FaultSpec.from_display("hard_over", 2.0, injected_at)]
+    np.testing.assert_array_equal(data, _twin(LOCKSTEP_STEPS, faults, lambda k, qs: qs.pitch_rad + CORRECTION_OFFSET_RAD))
+    # and what the companion received is exactly the quantized twin sample
+    assert lockstep_run["samples"][0].time_s == 0.0 and lockstep_run["samples"][-1].time_s == (LOCKSTEP_STEPS - 1) * 1e-3
+
+
+def _injection_time(run) -> float:
+    texts = [m.text for m in run["gcs"] if m.get_type() == "STATUSTEXT" and m.severity == mavlink.MAV_SEVERITY_WARNING]
+    hits = [re.fullmatch(r"Pitch fault: hard_over 2 deg @ ([0-9.]+) s", t) for t in texts]
+    (t_s,) = [float(h.group(1)) for h in hits if h]
+    return round(t_s / DT_S) * DT_S
+
+
+def test_inject_failure_moves_attitude_pitch_by_two_degrees_against_the_gyro(lockstep_run):
+    assert lockstep_run["inject_ack"].result == mavlink.MAV_RESULT_ACCEPTED
+    k0 = round(_injection_time(lockstep_run) / DT_S)
+    assert INJECT_AT_STEP < k0 <= INJECT_AT_STEP + 3  # applied at the next step or so
+    att = [m for m in lockstep_run["onboard"] if m.get_type() == "ATTITUDE"]
+    pitch = np.array([m.pitch for m in att])
+    gyro_angle = np.cumsum([m.pitchspeed * DT_S for m in att])  # roll ~ 0: pitch rate = gyro y
+    offset = pitch - gyro_angle
+    window = 30
+    jump = offset[k0 : k0 + window].mean() - offset[k0 - window : k0].mean()
+    assert jump == pytest.approx(2 * DEG, abs=0.3 * DEG)
+
+
+def test_statustext_announces_injected_and_scripted_faults(lockstep_run):
+    texts = [m.text for m in lockstep_run["gcs"] if m.get_type() == "STATUSTEXT"]
+    assert any(t.startswith("Pitch fault: hard_over 2 deg @ 0.3") for t in texts)
+    assert "Pitch fault: stuck hold @ 0.700 s" in texts
+
+
+def test_forwarding_between_links(lockstep_run):
+    gcs = lockstep_run["gcs"]
+    named = [m for m in gcs if m.get_type() == "NAMED_VALUE_FLOAT"]
+    assert len(named) == 1 and (named[0].get_srcSystem(), named[0].get_srcComponent()) == (1, 191)
+    assert bytes(named[0].get_msgbuf()) == lockstep_run["named_bytes"]  # unchanged, byte for byte
+    assert _count(gcs, "ODOMETRY") == LOCKSTEP_STEPS  # the corrections too, as PX4 forwards
+    assert any(m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191 for m in gcs)
+    assert any(m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 190 for m in lockstep_run["onboard"])
+    # the GCS's own command was consumed by the autopilot, not forwarded to the companion
+    assert not any(m.get_type() == "COMMAND_LONG" for m in lockstep_run["onboard"])
+
+
+def test_malformed_bytes_are_counted_not_fatal(lockstep_run):
+    m = re.search(r"bad frames (\d+)", lockstep_run["stdout"])
+    assert m and int(m.group(1)) >= 2
+
+
+@pytest.fixture
+def realtime_vehicle(tmp_path):
+    gcs, onboard = UdpPeer(255, 190), UdpPeer(1, 191)
+    proc = SitlProcess(tmp_path, "--speed", 2, "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", onboard.port, "--onboard-local-port", 0, "--log-level", "warning")
+    try:
+        gcs.wait_type("HEARTBEAT", 10.0)
+        yield proc, gcs, onboard
+    finally:
+        proc.close()
+        gcs.close()
+        onboard.close()
+
+
+def test_real_time_process_answers_commands_and_stops_on_sigterm(realtime_vehicle):
+    proc, gcs, onboard = realtime_vehicle
+    gcs.send(command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+    ack = gcs.wait_type("COMMAND_ACK", command=mavlink.MAV_CMD_REQUEST_MESSAGE)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    ver = gcs.wait_type("AUTOPILOT_VERSION")
+    assert ver.get_srcComponent() == 1 and ver.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    gcs.send(command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    assert gcs.wait_type("COMMAND_ACK", command=mavlink.MAV_CMD_COMPONENT_ARM_DISARM).result == mavlink.MAV_RESULT_UNSUPPORTED
+    # the GCS stream: 50 ATTITUDE per simulated second, whatever the pacing
+    first = gcs.wait_type("ATTITUDE")
+    t0 = (first.time_boot_ms // 1000 + 1) * 1000
+    stamps = []
+    gcs.wait_for(lambda m: m.get_type() == "ATTITUDE" and (stamps.append(m.time_boot_ms) or m.time_boot_ms >= t0 + 1000), 10.0)
+    assert sum(1 for t in stamps if t0 <= t < t0 + 1000) == 50
+    assert proc.stop() == 0
+    assert re.search(r"sitl: \d+ steps .* real-time factor", proc.stdout)
