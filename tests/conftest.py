@@ -19,3 +19,11 @@ NOISE_FREE_IMU = ImuParams(**{name: 0.0 for name in ImuParams.model_fields})
 def noise_free_sim() -> SimulationParams:
     """Paper's 10 % model uncertainty, no sensor noise."""
     return SimulationParams(imu=NOISE_FREE_IMU)
+
+
+@pytest.fixture(scope="session")
+def witness_models():
+    """Our method's shipped forests, loaded once per session (a few seconds)."""
+    from aftc_companion.diagnoser import load_models
+
+    return load_models("witness")

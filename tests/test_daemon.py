@@ -1,0 +1,337 @@
+"""The companion daemon: settings, and the Companion on memory links (fake autopilot and MavlinkVehicle)."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import re
+
+import pytest
+from pydantic import ValidationError
+
+from aftc_companion import cli
+from aftc_companion import mavlink_codec as codec
+from aftc_companion.daemon import (
+    CORRECTION_QUALITY_FAILED,
+    STATUSTEXT_SEVERITY,
+    Companion,
+    CompanionSettings,
+    detection_text,
+    load_settings,
+    statustext_messages,
+)
+from aftc_companion.diagnoser import Detection, Diagnoser
+from aftc_companion.evaluate import method_config
+from aftc_companion.fault_kind import FaultKind
+from aftc_companion.link import MavlinkEndpoint, memory_pair
+from aftc_companion.mavlink_codec import mavlink
+from aftc_companion.samples import quantize_sample
+from sitl_shim.faults import parse_fault
+from sitl_shim.mavlink_vehicle import LinkRole, MavlinkVehicle, MavlinkVehicleConfig
+from sitl_shim.scenario import DEFAULT_REFERENCE
+from sitl_shim.vehicle import Vehicle
+
+from .conftest import DT_S
+
+SEED = 5
+RUN_TIMEOUT_S = 30.0  # bound on any one in-process run
+WAIT_S = 5.0  # bound on waiting for one answer
+REFERENCE = tuple((r.t_s, r.pitch_rad) for r in DEFAULT_REFERENCE)
+FLIGHT_S = 1.8  # the fault at 1.5 s is confirmed about 20 ms later
+FAULT = "hard_over:2@1.5"
+NAMED_VALUE_RATE_HZ = 10.0
+SPOOF_STEPS = 40
+
+
+def _run(coro):
+    return asyncio.run(asyncio.wait_for(coro, RUN_TIMEOUT_S))
+
+
+# --- settings ---------------------------------------------------------------------
+
+def test_settings_precedence_file_then_environment_then_command_line(tmp_path, monkeypatch):
+    toml = tmp_path / "companion.toml"
+    toml.write_text('stream_rate_hz = 500\nmethod = "paper"\nnamed_value_rate_hz = 5\ntlog = "x.tlog"\n', encoding="utf-8")
+    monkeypatch.setenv("AFTC_METHOD", "contrast")
+    monkeypatch.setenv("AFTC_NAMED_VALUE_RATE_HZ", "20")
+    args = cli.build_parser().parse_args(["run", "--config", str(toml), "--named-value-rate-hz", "2", "--no-send-correction"])
+    cli_values = {k: getattr(args, k) for k in CompanionSettings.model_fields if hasattr(args, k)}
+    assert cli_values == {"named_value_rate_hz": "2", "send_correction": False}  # unset options stay unset
+    s = load_settings(args.config, cli_values)
+    assert (s.stream_rate_hz, s.method, s.named_value_rate_hz, s.send_correction, str(s.tlog)) == (500.0, "contrast", 2.0, False, "x.tlog")
+    assert (s.connection, s.system_id, s.component_id, s.autopilot_component_id) == ("udpin://127.0.0.1:14540", 1, 191, 1)
+    with pytest.raises(ValidationError):
+        s.system_id = 2  # frozen
+
+
+@pytest.mark.parametrize(
+    ("argv", "env", "toml", "needle"),
+    [
+        (["--stream-rate-hz", "0"], {}, None, "stream_rate_hz: Input should be greater than 0 (got '0') [from --stream-rate-hz]"),
+        (["--connection", "tcp://127.0.0.1:1"], {}, None, "connection:"),
+        (["--method", "magic"], {}, None, "method:"),
+        ([], {"AFTC_SYSTEM_ID": "0"}, None, "[from AFTC_SYSTEM_ID]"),
+        ([], {}, "bogus = 1\n", "bogus: unknown setting"),
+        ([], {}, "named_value_rate_hz = -1\n", "named_value_rate_hz: "),
+        ([], {}, "this is not toml", "config "),
+        (["--config", "/nonexistent/companion.toml"], {}, None, "config /nonexistent/companion.toml"),
+    ],
+)
+def test_bad_settings_are_refused_in_one_line_naming_the_field(argv, env, toml, needle, tmp_path, monkeypatch, capsys):
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    if toml is not None:
+        path = tmp_path / "c.toml"
+        path.write_text(toml, encoding="utf-8")
+        argv = [*argv, "--config", str(path)]
+    assert cli.main(["run", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("aftc run: error: ") and err.count("\n") == 1 and needle in err, err
+
+
+# --- reports (pure) -----------------------------------------------------------------
+
+@pytest.mark.parametrize(
+    ("kind", "size", "text", "severity"),
+    [
+        (FaultKind.HARD_OVER, 2.0412, "AFTC: hard_over 2.04 deg @1.519s", mavlink.MAV_SEVERITY_WARNING),
+        (FaultKind.SLOW_VARYING, 0.9391, "AFTC: slow_varying x0.939 @1.519s", mavlink.MAV_SEVERITY_WARNING),
+        (FaultKind.STUCK, 10.03, "AFTC: stuck 10.03 deg @1.519s", mavlink.MAV_SEVERITY_CRITICAL),
+        (FaultKind.OUTLIER, None, "AFTC: outlier @1.519s", mavlink.MAV_SEVERITY_NOTICE),
+        (FaultKind.NORMAL, None, "AFTC: back to normal @1.519s", mavlink.MAV_SEVERITY_INFO),
+    ],
+)
+def test_detection_text_and_severity(kind, size, text, severity):
+    assert detection_text(Detection(1.519, kind, size)) == text
+    assert STATUSTEXT_SEVERITY[kind] == severity
+    (msg,) = statustext_messages(severity, text, 7)
+    assert (msg.severity, msg.id, msg.chunk_seq) == (severity, 0, 0)
+
+
+def test_long_statustext_is_chunked_as_mavlink_2_defines():
+    text = "x" * 100
+    chunks = statustext_messages(mavlink.MAV_SEVERITY_INFO, text, 9)
+    assert [(len(c.text), c.id, c.chunk_seq) for c in chunks] == [(50, 9, 0), (50, 9, 1), (0, 9, 2)]
+    chunks = statustext_messages(mavlink.MAV_SEVERITY_INFO, "y" * 60, 3)
+    assert [(len(c.text), c.chunk_seq) for c in chunks] == [(50, 0), (10, 1)]
+
+
+# --- a fake autopilot on a memory link --------------------------------------------------
+
+class FakeAutopilot:
+    """The other end of the companion's link: genuine samples from 1/1, and anyone else."""
+
+    def __init__(self) -> None:
+        self.companion_link, link = memory_pair()
+        self.autopilot = MavlinkEndpoint(link, 1, 1)
+        self.intruders = [MavlinkEndpoint(link, 2, 1), MavlinkEndpoint(link, 1, 42)]
+        self._unread: list = []
+
+    async def answer(self, pred=lambda m: m.get_type() == "ODOMETRY"):
+        while True:
+            while self._unread:
+                m = self._unread.pop(0)
+                if pred(m):
+                    return m
+            self._unread.extend(await asyncio.wait_for(self.autopilot.recv(), WAIT_S))
+
+
+def _settings(**kw) -> CompanionSettings:
+    return load_settings(None, kw, environ={})
+
+
+def _samples(n: int, faults=()):
+    veh = Vehicle(seed=SEED, reference=REFERENCE, faults=faults)
+    out = []
+    for _ in range(n):
+        veh.sense()
+        out.append(quantize_sample(veh.sample()))
+        veh.actuate()
+    return out
+
+
+def test_samples_from_anyone_but_the_autopilot_are_counted_and_ignored(witness_models):
+    samples = _samples(SPOOF_STEPS)
+    reference = Diagnoser(witness_models, method_config("ours")[1])
+    expected = [reference.update(s).theta_aftc_rad for s in samples]
+
+    async def scenario():
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        async with Companion(_settings(), fa.companion_link, models=witness_models) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            got = []
+            for s in samples:
+                forged = dataclasses.replace(s, pitch_rad=s.pitch_rad + 0.3)
+                for ep in fa.intruders:  # a forged step first, with the genuine step's time stamps
+                    await ep.send(*codec.sample_messages(forged))
+                await fa.autopilot.send(*codec.sample_messages(s))
+                got.append(await fa.answer())
+            stop.set()
+            return await task, got
+
+    stats, answers = _run(scenario())
+    assert stats.spoofed == 2 * 4 * SPOOF_STEPS
+    assert stats.samples == SPOOF_STEPS and stats.corrections_sent == SPOOF_STEPS
+    for s, m, theta in zip(samples, answers, expected):
+        c = codec.decode_correction(m)
+        assert c.time_usec == codec.time_usec_of(s) and c.quality == 100
+        assert (m.get_srcSystem(), m.get_srcComponent()) == (1, 191)
+        assert c.pitch_rad == codec.decode_correction(codec.correction_message(c.time_usec, theta, s.roll_rad, s.yaw_rad)).pitch_rad
+
+
+def test_a_nan_sample_is_answered_with_quality_minus_one_and_garbage_is_counted(witness_models):
+    samples = _samples(5)
+    samples[2] = dataclasses.replace(samples[2], pitch_rad=math.nan)
+
+    async def scenario():
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        async with Companion(_settings(), fa.companion_link, models=witness_models) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            got = []
+            for k, s in enumerate(samples):
+                if k == 3:
+                    await fa.autopilot.link.send(b"\xfd\x09garbage" + bytes(range(30)))
+                await fa.autopilot.send(*codec.sample_messages(s))
+                got.append(codec.decode_correction(await fa.answer()))
+            stop.set()
+            return await task, got
+
+    stats, got = _run(scenario())
+    assert [c.quality for c in got] == [100, 100, CORRECTION_QUALITY_FAILED, 100, 100]
+    assert [c.time_usec for c in got] == [codec.time_usec_of(s) for s in samples]
+    assert stats.invalid_samples == 1 and stats.corrections_failed == 1 and stats.bad_frames >= 1 and stats.handler_errors == 0
+
+
+# --- a flight against MavlinkVehicle in lockstep ------------------------------------------
+
+class RecordingLink:
+    """A link that keeps every datagram its owner sends."""
+
+    def __init__(self, link) -> None:
+        self.link = link
+        self.stats = link.stats
+        self.sent: list[bytes] = []
+
+    async def send(self, data: bytes) -> None:
+        self.sent.append(bytes(data))
+        await self.link.send(data)
+
+    async def recv(self) -> bytes:
+        return await self.link.recv()
+
+    def close(self) -> None:
+        self.link.close()
+
+
+def _parse_all(datagrams):
+    rx = mavlink.MAVLink(None, 0, 0)
+    rx.robust_parsing = True
+    out = []
+    for d in datagrams:
+        out.extend(rx.parse_buffer(d) or [])
+    return out
+
+
+@pytest.fixture(scope="module")
+def flight(witness_models, tmp_path_factory):
+    """A lockstep flight of MavlinkVehicle (hard-over at 1.5 s) with the Companion; land on a fault."""
+    tlog = tmp_path_factory.mktemp("daemon") / "companion.tlog"
+    n = round(FLIGHT_S / DT_S)
+
+    async def scenario():
+        veh_onboard, comp_end = memory_pair()
+        veh_gcs, gcs_end = memory_pair()
+        veh = Vehicle(seed=SEED, reference=REFERENCE, faults=[parse_fault(FAULT)])
+        mv = MavlinkVehicle(veh, {LinkRole.ONBOARD: veh_onboard, LinkRole.GCS: veh_gcs}, MavlinkVehicleConfig(lockstep=True, duration_s=FLIGHT_S, lockstep_timeout_ms=5000))
+        link = RecordingLink(comp_end)
+        gcs = MavlinkEndpoint(gcs_end, 255, 190)
+        gcs_log: list = []
+
+        async def drain():
+            while True:
+                gcs_log.extend(await gcs.recv())
+
+        settings = _settings(on_fault_command="land", named_value_rate_hz=NAMED_VALUE_RATE_HZ, tlog=str(tlog))
+        stop = asyncio.Event()
+        async with Companion(settings, link, models=witness_models) as comp, mv:
+            drainer = asyncio.ensure_future(drain())
+            task = asyncio.ensure_future(comp.run(stop))
+            vstats = await mv.run()
+            stop.set()
+            stats = await task
+            drainer.cancel()
+        return {"stats": stats, "vehicle": vstats, "sent": _parse_all(link.sent), "gcs": gcs_log, "detections": comp.detections, "tlog": tlog, "n": n}
+
+    return _run(scenario())
+
+
+def test_every_step_is_answered_and_flown(flight):
+    n, stats, vstats = flight["n"], flight["stats"], flight["vehicle"]
+    assert stats.samples == n and stats.corrections_sent == n and stats.spoofed == 0
+    assert (vstats.steps, vstats.corrections_used, vstats.lockstep_timeouts) == (n, n, 0)
+    assert stats.sample_messages == {"HIGHRES_IMU": n, "ATTITUDE": n, "ATTITUDE_TARGET": n, "ACTUATOR_CONTROL_TARGET": n}
+
+
+def test_heartbeat_identity(flight):
+    hb = next(m for m in flight["sent"] if m.get_type() == "HEARTBEAT")
+    assert (hb.get_srcSystem(), hb.get_srcComponent(), hb.type, hb.autopilot) == (1, 191, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID)
+
+
+def test_streams_are_requested_from_the_autopilot(flight):
+    reqs = [m for m in flight["sent"] if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert sorted(int(m.param1) for m in reqs[:4]) == sorted(codec.SAMPLE_MESSAGE_IDS)
+    assert all((m.target_system, m.target_component, m.param2) == (1, 1, 1000.0) for m in reqs)
+
+
+def test_statustext_on_the_confirmed_fault(flight):
+    (det,) = flight["detections"]
+    assert det.kind is FaultKind.HARD_OVER and 1.5 <= det.t_s < 1.6
+    texts = [m for m in flight["sent"] if m.get_type() == "STATUSTEXT"]
+    assert [(m.severity, m.text) for m in texts] == [(mavlink.MAV_SEVERITY_WARNING, detection_text(det))]
+    assert re.fullmatch(r"AFTC: hard_over \d\.\d\d deg @1\.5\d\ds", texts[0].text) and len(texts[0].text) <= 50
+    # forwarded by the vehicle to its ground station, as the companion's own frame
+    fwd = [m for m in flight["gcs"] if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191]
+    assert [m.text for m in fwd] == [texts[0].text]
+
+
+def test_named_values_at_their_rate_in_sample_time(flight):
+    sent = flight["sent"]
+    for type_name, name in (("NAMED_VALUE_INT", "aftc_kind"), ("NAMED_VALUE_FLOAT", "aftc_size"), ("NAMED_VALUE_FLOAT", "aftc_conf")):
+        ms = [m for m in sent if m.get_type() == type_name and m.name == name]
+        assert len(ms) == round(FLIGHT_S * NAMED_VALUE_RATE_HZ), name
+        assert [m.time_boot_ms for m in ms] == [round(1000 * k / NAMED_VALUE_RATE_HZ) for k in range(len(ms))]
+    kinds = [m for m in sent if m.get_type() == "NAMED_VALUE_INT"]
+    assert kinds[0].value == FaultKind.NORMAL and kinds[-1].value == FaultKind.HARD_OVER
+
+
+def test_the_fault_command_is_sent_once(flight):
+    cmds = [m for m in flight["sent"] if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_NAV_LAND]
+    assert len(cmds) == 1 and (cmds[0].target_system, cmds[0].target_component) == (1, 1)
+    stats = flight["stats"]
+    assert stats.commands_sent == 1
+    assert stats.command_acks.get(f"{mavlink.MAV_CMD_NAV_LAND}:{mavlink.MAV_RESULT_UNSUPPORTED}") == 1  # the simulated vehicle cannot land
+
+
+def test_tlog_is_readable_by_pymavlink(flight, monkeypatch):
+    monkeypatch.setenv("MAVLINK20", "1")  # mavutil picks its dialect from the environment
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(str(flight["tlog"]), dialect="common")
+    counts: dict = {}
+    stamps = []
+    try:
+        while (m := conn.recv_msg()) is not None:
+            key = (m.get_type(), m.get_srcComponent())
+            counts[key] = counts.get(key, 0) + 1
+            stamps.append(m._timestamp)
+            if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191:
+                assert m.text.startswith("AFTC: hard_over")
+    finally:
+        conn.close()
+    n = flight["n"]
+    assert counts[("ODOMETRY", 191)] == n and counts[("ATTITUDE", 1)] == n and counts[("STATUSTEXT", 191)] == 1
+    assert counts[("HEARTBEAT", 191)] >= 1 and counts[("COMMAND_LONG", 191)] >= 5
+    assert stamps == sorted(stamps) and stamps[0] > 1.6e9  # wall-clock seconds since the epoch
