@@ -1,5 +1,15 @@
 """Benchmarks behind ``aftc bench``: each prints what it measured, nothing is asserted.
 
+``daemon``: the simulated vehicle in real time (1 kHz HIGHRES_IMU, ATTITUDE,
+ATTITUDE_TARGET, ACTUATOR_CONTROL_TARGET on the onboard link) and the
+companion daemon as separate processes over UDP loopback, for ``--duration``
+seconds: sample messages sent by the vehicle (4 per step, exact by the
+vehicle's contract of rates in simulated time) against those the daemon
+received, samples processed, decisions made against the schedule, corrections
+sent and used by the vehicle's firmware, latency, and the CPU of each process
+(``os.wait4`` resource usage over the process's life, and each one's own
+figure over the flight).
+
 ``sim``: the scenario runner. The goals it reports against (issue 2): one 3 s
 scenario at least 30 x faster than real time; a batch of 256 at least 2000 x
 faster than real time in aggregate. Wall time includes everything a caller
@@ -14,7 +24,7 @@ import os
 import statistics
 import time
 
-__all__ = ["run_bench", "bench_sim"]
+__all__ = ["run_bench", "bench_sim", "bench_daemon"]
 
 SINGLE_GOAL_X = 30.0
 BATCH_GOAL_X = 2000.0
@@ -58,7 +68,73 @@ def bench_sim(batch: int = 256, repeat: int = 20) -> dict:
     return {"single_median_s": single_med, "single_x": single_x, "batch_s": batch_s, "batch_x": batch_x, "warmup_s": warm_s}
 
 
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def bench_daemon(duration_s: float = 60.0) -> dict:
+    """Vehicle and daemon processes over UDP in real time; returns the numbers it printed."""
+    import json
+    import re
+    import signal
+    import tempfile
+    from pathlib import Path
+
+    from .demo import start_pair
+
+    load_before = os.getloadavg()
+    with tempfile.TemporaryDirectory(prefix="aftc-bench-") as tmp:
+        pair = start_pair(
+            Path(tmp), vehicle_args=["--duration", f"{duration_s:g}", "--log-level", "warning"], daemon_args=["--log-level", "info"],  # "companion ready" is an info line
+            onboard_port=_free_udp_port(), onboard_local_port=0, gcs_port=_free_udp_port(), gcs_local_port=0, trace=False,
+        )
+        try:
+            t0 = time.monotonic()
+            pair.vehicle.wait(duration_s * 2 + 30.0)
+            vehicle_life_s = time.monotonic() - t0
+            pair.daemon.stop(signal.SIGTERM)
+            summary = json.loads(pair.summary_path.read_text(encoding="utf-8"))
+        finally:
+            pair.close()
+    load_after = os.getloadavg()
+    vline = next((line for line in pair.vehicle.stdout_lines if line.startswith("sitl:")), "")
+    num = lambda pattern: int(re.search(pattern, vline).group(1)) if re.search(pattern, vline) else -1  # noqa: E731
+    steps, used, flown, overruns = num(r"sitl: (\d+) steps"), num(r"corrections used (\d+)"), num(r"flown (\d+)"), num(r"overruns (\d+)")
+    vcpu = re.search(r"cpu (\d+) %", vline)
+    st = summary["stats"]
+    received = st["sample_messages"]
+    sent_each = steps
+    print(f"machine: {os.cpu_count()} cores, load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
+    print(f"vehicle: {vline}")
+    print(f"sample messages: sent {4 * sent_each} (4 x {steps} steps), received by the daemon {sum(received.values())} "
+          + ", ".join(f"{k} {v}" for k, v in sorted(received.items()))
+          + f"; datagrams {st['datagrams']}, dropped in the daemon's queue {st['link_dropped_in']}, bad frames {st['bad_frames']}")
+    print(f"samples processed: {st['samples']} (incomplete steps {st['incomplete_steps']}, invalid {st['invalid_samples']})")
+    print(f"decisions: {st['decisions']} made, {st['decisions_expected']} on the schedule ({100 * st['decisions'] / max(1, st['decisions_expected']):.1f} %; "
+          f"the difference is the hold-off after a detection)")
+    print(f"corrections: sent {st['corrections_sent']} (quality -1: {st['corrections_failed']}); used by the vehicle {used}, "
+          f"steps flown on a fresh correction {flown} of {steps} ({100 * flown / max(1, steps):.1f} %); vehicle overruns {overruns}")
+    print(f"daemon latency per sample (datagram in -> correction queued): max {st['max_latency_ms']:.2f} ms, mean {st['mean_latency_ms']:.3f} ms, "
+          f"over 1 ms {st['samples_over_1ms']} ({100 * st['samples_over_1ms'] / max(1, st['samples']):.1f} %)")
+    d_life = pair.daemon.cpu_s
+    print(f"cpu: vehicle {pair.vehicle.cpu_s:.1f} s over its life ({100 * pair.vehicle.cpu_s / vehicle_life_s:.0f} % of a core; "
+          f"{vcpu.group(1) if vcpu else '?'} % while flying); daemon {d_life:.1f} s over its life "
+          f"({100 * st['cpu_time_s'] / max(1e-9, st['wall_time_s']):.0f} % of a core while serving, {st['cpu_time_s']:.1f} s in {st['wall_time_s']:.1f} s)")
+    return {
+        "steps": steps, "messages_sent": 4 * steps, "messages_received": sum(received.values()), "samples": st["samples"],
+        "decisions": st["decisions"], "decisions_expected": st["decisions_expected"], "corrections_sent": st["corrections_sent"],
+        "corrections_used": used, "steps_flown": flown, "vehicle_cpu_s": pair.vehicle.cpu_s, "daemon_cpu_s": d_life,
+        "daemon_cpu_fraction": st["cpu_time_s"] / max(1e-9, st["wall_time_s"]), "max_latency_ms": st["max_latency_ms"],
+    }
+
+
 def run_bench(args: argparse.Namespace) -> int:
     if args.suite == "sim":
         bench_sim(batch=args.batch, repeat=args.repeat)
+    elif args.suite == "daemon":
+        bench_daemon(duration_s=getattr(args, "duration", 60.0))
     return 0

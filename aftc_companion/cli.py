@@ -4,6 +4,9 @@ Sub-commands::
 
     aftc simulate   one seeded scenario in process (the contract in docs/simulate.md)
     aftc bench      speed benchmarks (prints what it measured)
+    aftc run        the companion daemon over MAVLink (docs/daemon.md)
+    aftc sitl       the simulated vehicle as a PX4-like MAVLink vehicle (docs/mavlink.md)
+    aftc demo       vehicle and daemon as processes over UDP, with a fault (docs/daemon.md)
 
 Bad arguments get a one-line error naming the argument and exit code 2.
 """
@@ -144,9 +147,22 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=_bounded(0, 2**31 - 1, "seed", int), default=0, metavar="N", help="training seed (default 0)")
 
     bench = sub.add_parser("bench", help="speed benchmarks (prints what it measured)", description="Benchmarks; each prints what it measured.")
-    bench.add_argument("suite", choices=("sim",), nargs="?", default="sim", help="sim: scenario runner speed (default)")
+    bench.add_argument("suite", choices=("sim", "daemon"), nargs="?", default="sim", help="sim: scenario runner speed (default); daemon: vehicle and daemon processes over UDP in real time")
     bench.add_argument("--batch", type=_bounded(1, 4096, "batch", int), default=256, metavar="N", help="batch size for the aggregate run (default 256)")
     bench.add_argument("--repeat", type=_bounded(1, 1000, "repeat", int), default=20, metavar="N", help="repetitions of the single-scenario run (default 20)")
+    bench.add_argument("--duration", type=_bounded(1.0, 3600.0, "duration"), default=60.0, metavar="S", help="daemon: seconds of real-time flight (default 60)")
+
+    from sitl_shim.mavlink_vehicle import add_sitl_arguments
+
+    from .daemon import add_run_arguments
+    from .demo import add_demo_arguments
+
+    run = sub.add_parser("run", help="the companion daemon over MAVLink", description="The AFTC companion daemon: diagnose pitch-sensor faults over MAVLink (docs/daemon.md).")
+    add_run_arguments(run)
+    sitl = sub.add_parser("sitl", help="the simulated vehicle over MAVLink", description="The simulated quadrotor as a PX4-like MAVLink vehicle (docs/mavlink.md).")
+    add_sitl_arguments(sitl)
+    demo = sub.add_parser("demo", help="vehicle and daemon over UDP with a fault", description="Start the simulated vehicle and the daemon as processes over UDP on PX4's ports, inject a fault, report (docs/daemon.md).")
+    add_demo_arguments(demo)
     return parser
 
 
@@ -247,6 +263,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             from .bench import run_bench
 
             return run_bench(args)
+        if args.command == "run":
+            from .daemon import run_daemon
+
+            args.prog = "aftc run"
+            return run_daemon(args)
+        if args.command == "sitl":
+            from sitl_shim.mavlink_vehicle import run_sitl
+
+            args.prog = "aftc sitl"
+            return run_sitl(args)
+        if args.command == "demo":
+            from .demo import run_demo
+
+            args.prog = "aftc demo"
+            return run_demo(args)
     except BrokenPipeError:  # e.g. piped into head
         return 0
     parser.error(f"unknown command {args.command!r}")
