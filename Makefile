@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench evaluate clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -11,16 +11,28 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $@
 
-# The main job on embedded defaults: a 2 deg hard-over at 1.5 s on the paper's
-# scenario (10 deg, then 8 deg at 2 s), passive LADRC controller.
-demo: $(BIN)/.installed
-	$(BIN)/aftc simulate --fault hard_over:2@1.5 --gust 0.01@1.5
+# MAVProxy for the interoperability tests, without the GUI stack it pulls in
+# (opencv, vtk, matplotlib: ~700 MB) that a non-interactive run never imports.
+$(BIN)/.mavproxy: $(BIN)/.installed
+	$(BIN)/python -m pip install --quiet --no-deps 'mavproxy==1.8.75'
+	$(BIN)/python -m pip install --quiet pyserial defusedxml pynmeagps lxml
+	touch $@
 
-test: $(BIN)/.installed
+# The main job on embedded defaults: the SITL shim and the companion daemon as two
+# processes over MAVLink/UDP, a hard-over fault injected, detected, identified and
+# compensated; a ground station on UDP 14550 can watch it live.
+demo: $(BIN)/.installed
+	$(BIN)/aftc demo
+
+test: $(BIN)/.mavproxy
 	$(BIN)/python -m pytest -q
 
 bench: $(BIN)/.installed
 	$(BIN)/aftc bench sim
+	$(BIN)/aftc bench daemon
+
+evaluate: $(BIN)/.installed
+	$(BIN)/aftc evaluate --suite paper
 
 clean:
 	rm -rf $(VENV) build *.egg-info
