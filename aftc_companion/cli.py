@@ -15,33 +15,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Sequence
 
+from sitl_shim.argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
+
 __all__ = ["main", "build_parser"]
 
-EXIT_USAGE = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    """ArgumentParser whose errors are one line: ``aftc simulate: error: argument --x: ...``."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
-def _arg_type(fn, what: str):
-    """Wrap a parser so its ValueError becomes argparse's one-line message."""
-
-    def parse(text: str):
-        try:
-            return fn(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-
-    parse.__name__ = what
-    return parse
+_Parser = OneLineParser
+_arg_type = arg_type
+_bounded = bounded
 
 
 def _parse_fault(text: str):
@@ -50,62 +33,14 @@ def _parse_fault(text: str):
     return parse_fault(text)
 
 
-def _finite(text: str, what: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise ValueError(f"{what} must be a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{what} must be finite, got {text!r}")
-    return v
-
-
 def _parse_reference(text: str):
-    """``DEG@T,DEG@T...`` -> ((t_s, pitch_rad), ...)."""
-    steps = []
-    for part in text.split(","):
-        if "@" not in part:
-            raise ValueError(f"expected DEG@T[,DEG@T...], got {part.strip()!r}")
-        deg_s, t_s = part.split("@", 1)
-        deg = _finite(deg_s.strip(), "DEG")
-        t = _finite(t_s.strip(), "T")
-        if not -60.0 <= deg <= 60.0:
-            raise ValueError(f"DEG must be within +-60, got {deg:g}")
-        if not 0.0 <= t <= 3600.0:
-            raise ValueError(f"T must be within [0, 3600] s, got {t:g}")
-        steps.append((t, math.radians(deg)))
-    times = [t for t, _ in steps]
-    if len(set(times)) != len(times):
-        raise ValueError("two reference steps at the same time")
-    return tuple(sorted(steps))
+    """``DEG@T,DEG@T...`` within the scenario runner's 3600 s."""
+    return parse_reference(text, max_t_s=3600.0)
 
 
 def _parse_gust(text: str):
-    """``NM@T`` -> (t_s, moment_nm)."""
-    if "@" not in text:
-        raise ValueError(f"expected NM@T, got {text!r}")
-    nm_s, t_s = text.split("@", 1)
-    nm = _finite(nm_s.strip(), "NM")
-    t = _finite(t_s.strip(), "T")
-    if not -5.0 <= nm <= 5.0:
-        raise ValueError(f"NM must be within +-5 N m, got {nm:g}")
-    if not 0.0 <= t <= 3600.0:
-        raise ValueError(f"T must be within [0, 3600] s, got {t:g}")
-    return (t, nm)
-
-
-def _bounded(lo: float, hi: float, what: str, kind=float):
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} must be a {'whole ' if kind is int else ''}number, got {text!r}") from None
-        if not (lo <= v <= hi) or (kind is float and not math.isfinite(v)):
-            raise argparse.ArgumentTypeError(f"{what} must be within [{lo:g}, {hi:g}], got {text}")
-        return v
-
-    parse.__name__ = what
-    return parse
+    """``NM@T`` within the scenario runner's 3600 s."""
+    return parse_gust(text, max_t_s=3600.0)
 
 
 def _parse_methods(text: str):

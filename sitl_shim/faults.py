@@ -15,6 +15,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from aftc_companion.fault_kind import FaultKind
 
+from .argparsing import finite
+
 __all__ = ["FaultSpec", "parse_fault", "SIZE_UNITS"]
 
 #: Display unit of the size of each fault kind (the CLI and JSON contract).
@@ -97,22 +99,12 @@ def parse_fault(text: str) -> FaultSpec:
             raise ValueError(f"'hold' is a size only for stuck, not {kind.label}")
         size: float | None = None
     else:
-        size = _finite_float(size_s, "SIZE")
-    t_s = _finite_float(t_text, "T")
+        size = finite(size_s, "SIZE")
+    t_s = finite(t_text, "T")
     try:
         return FaultSpec.from_display(kind, size, t_s)
     except ValueError as exc:  # pydantic's ValidationError is a ValueError
         raise ValueError(f"{text!r}: {_first_error(exc)}") from None
-
-
-def _finite_float(text: str, what: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise ValueError(f"{what} must be a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{what} must be finite, got {text!r}")
-    return v
 
 
 def _first_error(exc: ValueError) -> str:

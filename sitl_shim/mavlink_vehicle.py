@@ -67,6 +67,7 @@ from aftc_companion.mavlink_codec import (
 from aftc_companion.samples import ImuSample
 
 from . import kernel as K
+from .argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
 from .faults import FaultSpec, parse_fault
 from .params import ImuParams, SimulationParams
 from .scenario import DEFAULT_REFERENCE, Trace
@@ -90,7 +91,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-EXIT_USAGE = 2
 EXIT_FAILURE = 1
 
 
@@ -759,77 +759,9 @@ class MavlinkVehicle:
 
 # --- command line ---------------------------------------------------------------------
 
-class _Parser(argparse.ArgumentParser):
-    """ArgumentParser whose errors are one line and exit with code 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
-def _finite(text: str, what: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise ValueError(f"{what} must be a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{what} must be finite, got {text!r}")
-    return v
-
-
-def parse_reference(text: str) -> tuple[tuple[float, float], ...]:
-    """``DEG@T,DEG@T...`` -> ((t_s, pitch_rad), ...), sorted; degrees within +-60."""
-    steps = []
-    for part in text.split(","):
-        if "@" not in part:
-            raise ValueError(f"expected DEG@T[,DEG@T...], got {part.strip()!r}")
-        deg_s, t_s = part.split("@", 1)
-        deg, t = _finite(deg_s.strip(), "DEG"), _finite(t_s.strip(), "T")
-        if not -60.0 <= deg <= 60.0:
-            raise ValueError(f"DEG must be within +-60, got {deg:g}")
-        if not 0.0 <= t <= 1e6:
-            raise ValueError(f"T must be within [0, 1e6] s, got {t:g}")
-        steps.append((t, math.radians(deg)))
-    if len({t for t, _ in steps}) != len(steps):
-        raise ValueError("two reference steps at the same time")
-    return tuple(sorted(steps))
-
-
-def parse_gust(text: str) -> tuple[float, float]:
-    """``NM@T`` -> (t_s, moment_nm), within +-5 N m."""
-    if "@" not in text:
-        raise ValueError(f"expected NM@T, got {text!r}")
-    nm_s, t_s = text.split("@", 1)
-    nm, t = _finite(nm_s.strip(), "NM"), _finite(t_s.strip(), "T")
-    if not -5.0 <= nm <= 5.0:
-        raise ValueError(f"NM must be within +-5 N m, got {nm:g}")
-    if not 0.0 <= t <= 1e6:
-        raise ValueError(f"T must be within [0, 1e6] s, got {t:g}")
-    return (t, nm)
-
-
-def _typed(fn, what: str):
-    def parse(text: str):
-        try:
-            return fn(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-
-    parse.__name__ = what
-    return parse
-
-
-def _number(lo: float, hi: float, what: str, kind=float):
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} must be a {'whole ' if kind is int else ''}number, got {text!r}") from None
-        if not (lo <= v <= hi) or (kind is float and not math.isfinite(v)):
-            raise argparse.ArgumentTypeError(f"{what} must be within [{lo:g}, {hi:g}], got {text}")
-        return v
-
-    parse.__name__ = what
-    return parse
+_Parser = OneLineParser
+_typed = arg_type
+_number = bounded
 
 
 def add_sitl_arguments(parser: argparse.ArgumentParser) -> None:
