@@ -304,6 +304,20 @@ def _fault_arg(f) -> str:
     return f"{f.kind.label}:{'hold' if size is None else format(size, 'g')}@{f.t_s:g}"
 
 
+def _effect(data, reference, t_f: float, dt: float, args) -> float | None:
+    """Fault-effect settling against the same seed flown without the fault (in process, passive)."""
+    from sitl_shim import kernel as K
+    from sitl_shim.scenario import ReferenceStep, ScenarioConfig, run_scenario
+
+    from .evaluate import fault_effect_settling
+
+    cfg = ScenarioConfig(seed=args.seed, duration_s=len(data) * dt, reference=tuple(ReferenceStep(t_s=t, pitch_rad=r) for t, r in reference))
+    twin = run_scenario(cfg).trace.data
+    n = min(len(twin), len(data))
+    max_ref = max(abs(r) for _, r in reference)
+    return fault_effect_settling(data[:n, K.T_PITCH_TRUE], twin[:n, K.T_PITCH_TRUE], data[:n, K.T_REF], t_f, dt, max_ref)
+
+
 def _report(pair: ProcessPair, faults, args) -> int:
     import numpy as np
 
@@ -350,8 +364,11 @@ def _report(pair: ProcessPair, faults, args) -> int:
     early = [d for d in summary["detections"] if d["t_s"] < ordered[0].t_s - 1e-9]
     for d in early:
         print(f"  early (false) detection: {d['kind']} at {d['t_s']:.3f} s")
-    print(f"metrics:   fault settling {_fmt(m.fault_settling_time_s, ' s')}, max error {m.max_abs_error_deg:.3f} deg, "
-          f"steady-state error {m.steady_state_error_deg:.3f} deg, lost control {'no' if m.lost_control_t_s is None else f'at {m.lost_control_t_s:.3f} s'}")
+    effect = _effect(data, reference, ordered[0].t_s, dt, args)
+    print(f"metrics:   fault effect settled {_fmt(effect, ' s')} after the onset (true pitch against the same flight without the fault, 2 % band); "
+          f"strict fault settling {_fmt(m.fault_settling_time_s, ' s')} (set by the 0.08 deg noise jitter, docs/simulate.md)")
+    print(f"           max error {m.max_abs_error_deg:.3f} deg, steady-state error {m.steady_state_error_deg:.3f} deg, "
+          f"lost control {'no' if m.lost_control_t_s is None else f'at {m.lost_control_t_s:.3f} s'}")
     if args.workdir:
         print(f"files:     {pair.trace_path}, {pair.summary_path}, {pair.workdir / 'companion.tlog'}")
     print("result:    " + ("every fault detected and classified" if ok else "FAULT NOT DETECTED (exit 1)"))

@@ -60,7 +60,7 @@ from sitl_shim.vehicle import onset_step
 from .diagnoser import DiagnoserConfig, load_models
 from .fault_kind import FaultKind
 
-__all__ = ["PAPER", "run_paper_suite", "hybrid_accuracy", "METHODS"]
+__all__ = ["PAPER", "run_paper_suite", "hybrid_accuracy", "METHODS", "fault_effect_settling"]
 
 FAULT_T_S = 1.5
 DEG = math.pi / 180.0
@@ -176,7 +176,8 @@ class Outcome:
     detections: list = field(default_factory=list)
 
 
-def _effect_settling(theta: np.ndarray, twin: np.ndarray, reference: np.ndarray, t_f: float, dt: float, max_ref: float) -> float | None:
+def fault_effect_settling(theta: np.ndarray, twin: np.ndarray, reference: np.ndarray, t_f: float, dt: float, max_ref: float) -> float | None:
+    """Time after ``t_f`` until |theta - twin| (the fault's effect) stays within the 2 % band; None if never."""
     k_f = onset_step(t_f, dt)
     dev = np.abs(theta[k_f:] - twin[k_f:])
     band = BAND_FRACTION * np.where(np.abs(reference[k_f:]) > 0, np.abs(reference[k_f:]), max_ref)
@@ -205,7 +206,7 @@ def _run_case(args) -> Outcome:
     if faults:
         (twin,) = run_batch([cfg.model_copy(update={"controller": "pftc", "faults": ()})])
         tr = res.trace
-        effect = _effect_settling(tr.data[:, T_PITCH_TRUE], twin.trace.data[:, T_PITCH_TRUE], tr["reference_rad"], t_f, cfg.sim.firmware.dt_s, max(abs(r.pitch_rad) for r in cfg.reference))
+        effect = fault_effect_settling(tr.data[:, T_PITCH_TRUE], twin.trace.data[:, T_PITCH_TRUE], tr["reference_rad"], t_f, cfg.sim.firmware.dt_s, max(abs(r.pitch_rad) for r in cfg.reference))
     return Outcome(
         method=method,
         case=case,

@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import enum
 import logging
 import math
@@ -159,6 +160,18 @@ class MavlinkVehicleConfig(BaseModel):
     lockstep_timeout_ms: float = Field(200.0, gt=0, le=60_000, description="Lockstep: longest wait for one step's correction before actuating on the own measurement (ms of wall time).")
     speed: float = Field(1.0, gt=0, le=1000, description="Real-time mode: simulated seconds per wall second.")
     max_lag_ms: float = Field(50.0, gt=0, le=10_000, description="Real-time mode: a backlog longer than this (ms of wall time, e.g. after the process was descheduled) is skipped, not caught up at full speed (counted as an overrun).")
+    correction_max_age_ms: float = Field(
+        200.0,
+        ge=0,
+        le=1000,
+        description=(
+            "Real-time mode: a correction for an older sample still counts while it is at most this "
+            "old (ms of simulated time); the firmware then applies its offset (corrected minus "
+            "measured pitch of that sample) to its newest measurement. Lockstep corrections are "
+            "always for the step itself. A bias or gain offset is constant, so holding it through a "
+            "companion stall beats falling back to the faulty measurement."
+        ),
+    )
     duration_s: float | None = Field(None, gt=0, le=1e6, description="Simulated seconds to run; None runs until stopped.")
     record_trace: bool = Field(False, description="Keep every step's trace row (about 264 bytes per step) for :meth:`MavlinkVehicle.trace`.")
     forwarding: bool = Field(True, description="Re-send every message received on one link on the others, as PX4 does with forwarding on.")
@@ -321,6 +334,7 @@ class MavlinkVehicle:
         self._expect_usec: int | None = None
         self._answer: asyncio.Future | None = None
         self._latest: Correction | None = None
+        self._measured: dict[int, float] = {}  # real time: measured pitch by sample time (us)
         self._passed_usec = -1
         self._last_sample: tuple[ImuSample, float] | None = None
         self._flying = False
@@ -466,17 +480,31 @@ class MavlinkVehicle:
             for _ in range(behind + 1):
                 if self._done():
                     break
-                _, t_us = self._sense_and_publish()
-                self._actuate(t_us, self._take_latest(t_us))
+                sample, t_us = self._sense_and_publish()
+                self._measured[t_us] = float(np.float32(sample.pitch_rad))  # as the companion saw it
+                self._actuate(t_us, self._offset_correction(t_us, sample.pitch_rad))
             await self._flush()
             next_wall = anchor_wall + (self.vehicle.step_index - anchor_k) * dt / cfg.speed
             await asyncio.sleep(max(0.0, next_wall - self._clock()))
 
-    def _take_latest(self, t_us: int) -> Correction | None:
+    def _offset_correction(self, t_us: int, pitch_now_rad: float) -> Correction | None:
+        """Real time: the newest usable correction, carried over to this step as an offset.
+
+        A correction refers to a sample the companion has seen, usually a step or
+        two ago. Within ``correction_max_age_ms`` its offset (corrected minus
+        measured pitch of that sample) is applied to the newest measurement.
+        """
         c = self._latest
-        if c is None or c.time_usec <= self._passed_usec or c.time_usec > t_us:
+        if c is None or c.time_usec > t_us or (t_us - c.time_usec) * 1e-3 > self.config.correction_max_age_ms:
             return None
-        return c
+        while self._measured and next(iter(self._measured)) < t_us - 1000 * (self.config.correction_max_age_ms + 1):
+            self._measured.pop(next(iter(self._measured)))
+        if c.time_usec == t_us or not c.usable:
+            return c
+        then = self._measured.get(c.time_usec)
+        if then is None:
+            return None
+        return dataclasses.replace(c, time_usec=t_us, pitch_rad=pitch_now_rad + (c.pitch_rad - then))
 
     def _sense_and_publish(self) -> tuple[ImuSample, int]:
         veh = self.vehicle
