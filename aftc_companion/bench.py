@@ -52,18 +52,19 @@ def bench_sim(batch: int = 256, repeat: int = 20) -> dict:
 
     configs = [base.model_copy(update={"seed": 1000 + i}) for i in range(batch)]
     runs = []
-    for _ in range(3):
+    for _ in range(5):
         t = time.perf_counter()
         run_batch(configs)
         runs.append(time.perf_counter() - t)
     batch_s = min(runs)
     batch_x = batch * base.duration_s / batch_s
+    batch_med_x = batch * base.duration_s / statistics.median(runs)
 
     print(f"machine: {os.cpu_count()} cores; JIT compile + first runs: {warm_s:.2f} s (cached after the first call per install)")
     print(f"single 3 s scenario: median {single_med * 1e3:.2f} ms over {repeat} runs -> {single_x:,.0f} x real time (goal >= {SINGLE_GOAL_X:g} x): {'PASS' if single_x >= SINGLE_GOAL_X else 'FAIL'}")
     print(
-        f"batch of {batch} x 3 s: best of 3 {batch_s * 1e3:.1f} ms -> {batch_x:,.0f} x real time in aggregate "
-        f"(goal >= {BATCH_GOAL_X:g} x): {'PASS' if batch_x >= BATCH_GOAL_X else 'FAIL'}"
+        f"batch of {batch} x 3 s: best of 5 {batch_s * 1e3:.1f} ms -> {batch_x:,.0f} x real time in aggregate "
+        f"(median of 5: {batch_med_x:,.0f} x; goal >= {BATCH_GOAL_X:g} x): {'PASS' if batch_x >= BATCH_GOAL_X else 'FAIL'}"
     )
     return {"single_median_s": single_med, "single_x": single_x, "batch_s": batch_s, "batch_x": batch_x, "warmup_s": warm_s}
 
