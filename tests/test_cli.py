@@ -68,3 +68,13 @@ def test_bad_arguments_one_line_exit_2(args, names):
     assert len(lines) == 1, proc.stderr
     assert names in lines[0]
     assert proc.stdout == ""
+
+
+def test_simulate_aftc_fills_detections(capsys):
+    assert main(["simulate", "--controller", "aftc", "--fault", "hard_over:2@1.5", "--seed", "4", "--json", "-"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["controller"] == "aftc"
+    (det,) = doc["detections"]
+    assert {"t_s", "kind", "size_est"} <= set(det)
+    assert det["kind"] == "hard_over" and det["t_s"] >= 1.5
+    assert doc["metrics"]["steady_state_error_deg"] < 0.3
