@@ -43,6 +43,16 @@ class _Lines:
         self._thread.join(PROCESS_EXIT_TIMEOUT_S)
 
 
+
+def _stop(proc: subprocess.Popen) -> None:
+    """Terminate, then kill if it does not exit in time; always reaped."""
+    proc.terminate()
+    try:
+        proc.wait(PROCESS_EXIT_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
 def test_mavproxy_routes_and_prints_the_fault_announcement(tmp_path):
     gcs_port = free_udp_port()
     peer = UdpPeer(255, 190)  # a second ground station behind MAVProxy's --out
@@ -68,12 +78,7 @@ def test_mavproxy_routes_and_prints_the_fault_announcement(tmp_path):
         assert "ACCEPTED" in lines.wait_for("Got COMMAND_ACK: INJECT_FAILURE")
         assert lines.wait_for("Pitch fault: slow_varying x0.9 @").startswith("AP: ")
     finally:
-        mavproxy.terminate()
-        try:
-            mavproxy.wait(PROCESS_EXIT_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            mavproxy.kill()
-            mavproxy.wait()
+        _stop(mavproxy)
         lines.join()
         vehicle.close()
         peer.close()
@@ -110,12 +115,7 @@ def test_mavproxy_prints_the_daemon_fault_statustext(tmp_path):
         assert text.text.startswith("AFTC: hard_over") and text.severity == mavlink.MAV_SEVERITY_WARNING
         assert "AFTC: hard_over" in lines.wait_for("AFTC: hard_over")
     finally:
-        mavproxy.terminate()
-        try:
-            mavproxy.wait(PROCESS_EXIT_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            mavproxy.kill()
-            mavproxy.wait()
+        _stop(mavproxy)
         lines.join()
         vehicle.close()
         daemon.close()
