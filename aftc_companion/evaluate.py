@@ -351,7 +351,7 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
                 p(f"  {m:9s} hybrid  {paper_m['hybrid']:6.2f} | {h:6.2f}")
                 rows.append({"table": tname, "method": m, "fault": kind, "size": "hybrid", "accuracy_pct": h, "time_delay_s": None, "paper_accuracy_pct": paper_m["hybrid"], "paper_time_delay_s": None})
 
-    p(f"\nTable 7  stuck and outlier: accuracy %, delay s, early diagnosis % (paper | measured)")
+    p("\nTable 7  stuck and outlier: accuracy %, delay s, early diagnosis % (paper | measured)")
     for m in methods:
         paper_m = PAPER["table7"]["paper" if m == "ours" else m]
         for kind in ("stuck", "outlier"):
