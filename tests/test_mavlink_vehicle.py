@@ -252,7 +252,28 @@ def test_real_time_mode_flies_on_fresh_corrections():
     stats = _run(scenario())
     assert stats.steps == 200
     assert stats.corrections_used > 0 and stats.steps_on_correction > 0
-    assert stats.real_time_factor == pytest.approx(1.0, rel=0.5)
+    # (pacing itself is measured by `aftc bench daemon`, not asserted in a timed unit test)
+
+
+def test_real_time_carries_the_newest_correction_over_as_an_offset():
+    """Corrections arrive for samples a step or more old; the firmware applies their offset
+    (corrected minus measured pitch of that sample) to its newest measurement."""
+    veh = Vehicle(seed=SEED, reference=REFERENCE)
+    h = Harness(veh, MavlinkVehicleConfig(duration_s=0.2, record_trace=True))
+
+    async def scenario():
+        comp = asyncio.ensure_future(_echo_companion(h))
+        async with h.mv:
+            stats = await h.mv.run()
+        comp.cancel()
+        return stats
+
+    stats = _run(scenario())
+    rows = h.mv.trace().data
+    used = rows[:, K.T_EXT_USED] == 1.0
+    assert used.sum() >= 0.5 * stats.steps  # most steps fly on a correction, fresh or carried over
+    offset = rows[used, K.T_PITCH_FEEDBACK] - rows[used, K.T_PITCH_MEAS]
+    np.testing.assert_allclose(offset, CORRECTION_OFFSET_RAD, atol=1e-6)  # float32 wire precision
 
 
 def test_stop_event_ends_an_open_ended_run():
