@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from sitl_shim import kernel as K
-from sitl_shim.scenario import ScenarioConfig, ScenarioResult, Trace, scenario_metrics
+from sitl_shim.scenario import ScenarioConfig, ScenarioResult, Trace
 from sitl_shim.vehicle import Vehicle
 
 from .diagnoser import Diagnoser, DiagnoserConfig, DiagnoserModels
@@ -37,6 +37,6 @@ def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: 
             rows[k] = veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)
     cfg = config if config.controller == "aftc" else config.model_copy(update={"controller": "aftc"})
     trace = Trace(rows)
-    result = ScenarioResult(config=cfg, trace=trace, metrics=scenario_metrics(cfg, trace), detections=[d.to_json() for d in diag.detections], factors=veh.factors)
+    result = ScenarioResult(config=cfg, trace=trace, detections=[d.to_json() for d in diag.detections], factors=veh.factors)
     result.diagnoser = diag  # type: ignore[attr-defined]
     return result

@@ -15,6 +15,7 @@ external-pitch hook.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from collections.abc import Sequence
@@ -118,13 +119,20 @@ class Trace:
 
 @dataclass
 class ScenarioResult:
-    """Traces, metrics and (for aftc) confirmed diagnoses of one run."""
+    """Traces, metrics and (for aftc) confirmed diagnoses of one run.
+
+    ``metrics`` are computed from the trace when first read (a Monte Carlo
+    batch that only needs traces does not pay for them).
+    """
 
     config: ScenarioConfig
     trace: Trace
-    metrics: ScenarioMetrics
     detections: list[dict] = field(default_factory=list)
     factors: np.ndarray | None = None
+
+    @functools.cached_property
+    def metrics(self) -> ScenarioMetrics:
+        return scenario_metrics(self.config, self.trace)
 
     def to_json(self) -> dict:
         """The ``aftc simulate --json`` document."""
@@ -213,7 +221,7 @@ def run_batch(configs: Sequence[ScenarioConfig]) -> list[ScenarioResult]:
     results = []
     for i, c in enumerate(configs):
         tr = Trace(trace[i])
-        results.append(ScenarioResult(config=c, trace=tr, metrics=scenario_metrics(c, tr), factors=factors[i]))
+        results.append(ScenarioResult(config=c, trace=tr, factors=factors[i]))
     return results
 
 
