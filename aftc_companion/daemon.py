@@ -434,6 +434,8 @@ class Companion:
         self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id)
         self._autopilot = (settings.system_id, settings.autopilot_component_id)
         self._assembler = SampleAssembler(*self._autopilot)
+        self._restarts_seen = 0
+        self._invalid_before_restarts = 0
         self.stats = CompanionStats()
         self.detections: list[Detection] = []
         self._tlog: TlogWriter | None = None
@@ -503,7 +505,7 @@ class Companion:
         es = self.endpoint.stats
         s.frames_in, s.frames_out = es.frames_in, es.frames_out
         s.bad_frames, s.unknown_frames = es.bad_frames, es.unknown_frames
-        s.invalid_samples = self.diagnoser.invalid_samples
+        s.invalid_samples = self._invalid_before_restarts + self.diagnoser.invalid_samples
         s.incomplete_steps = self._assembler.incomplete
         link_stats = getattr(self.endpoint.link, "stats", None)
         s.link_dropped_in = getattr(link_stats, "dropped_in", 0)
@@ -641,6 +643,8 @@ class Companion:
     def _on_sample(self, s: ImuSample, t_rx: float) -> None:
         st = self.stats
         st.samples += 1
+        if self._assembler.restarts != self._restarts_seen:
+            self._restart_diagnosis(s)
         out = self.diagnoser.update(s)
         if out.status.probabilities is not None:
             st.decisions += 1
@@ -666,6 +670,16 @@ class Companion:
             self._named_values(t_us, out.status)
             nxt = self._next_named_us + self._named_interval_us
             self._next_named_us = nxt if nxt > t_us else t_us + self._named_interval_us
+
+    def _restart_diagnosis(self, s: ImuSample) -> None:
+        """The autopilot restarted (its clock jumped back): start the diagnosis afresh."""
+        self._restarts_seen = self._assembler.restarts
+        self._invalid_before_restarts += self.diagnoser.invalid_samples
+        self.diagnoser.reset()
+        self._reported = None
+        self._next_named_us = 0
+        log.warning("autopilot restarted (sample time went back to %.3f s): diagnosis reset", s.time_s, extra={"aftc": {"event": "autopilot_restart", "t_s": s.time_s}})
+        self._statustext(mavlink.MAV_SEVERITY_INFO, "AFTC: autopilot restarted, diagnosis reset")
 
     def _named_values(self, t_us: int, status: FaultStatus) -> None:
         t_ms = t_us // 1000

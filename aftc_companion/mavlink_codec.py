@@ -290,16 +290,24 @@ class SampleAssembler:
     other two, so steps must be at least 1 ms apart (the vehicle checks).
     A newer complete step discards older incomplete ones (counted in
     ``incomplete``); parts older than the last sample are counted in ``late``.
+    A step more than ``restart_jump_ms`` older than the last sample means the
+    autopilot restarted (its boot clock began again): the assembler starts
+    afresh and counts it in ``restarts``.
 
     Parameters
     ----------
     system_id, component_id : accept only messages from this source (None: any).
     max_pending : incomplete steps kept at most.
+    restart_jump_ms : how far back a time stamp must jump to count as an autopilot restart.
     """
 
-    def __init__(self, system_id: int | None = None, component_id: int | None = None, max_pending: int = 64) -> None:
+    def __init__(self, system_id: int | None = None, component_id: int | None = None, max_pending: int = 64, restart_jump_ms: int = 1000) -> None:
         if max_pending < 1:
             raise ValueError(f"max_pending must be >= 1, got {max_pending}")
+        if restart_jump_ms < 1:
+            raise ValueError(f"restart_jump_ms must be >= 1, got {restart_jump_ms}")
+        self.restart_jump_ms = restart_jump_ms
+        self.restarts = 0
         self.system_id = system_id
         self.component_id = component_id
         self.max_pending = max_pending
@@ -322,6 +330,10 @@ class SampleAssembler:
             key = int(msg.time_boot_ms)
         else:
             key = int(msg.time_usec) // 1000
+        if key <= self._last_ms - self.restart_jump_ms:
+            self._pending.clear()  # the autopilot's boot clock began again
+            self._last_ms = -1
+            self.restarts += 1
         if key <= self._last_ms:
             self.late += 1
             return None

@@ -335,3 +335,35 @@ def test_tlog_is_readable_by_pymavlink(flight, monkeypatch):
     assert counts[("ODOMETRY", 191)] == n and counts[("ATTITUDE", 1)] == n and counts[("STATUSTEXT", 191)] == 1
     assert counts[("HEARTBEAT", 191)] >= 1 and counts[("COMMAND_LONG", 191)] >= 5
     assert stamps == sorted(stamps) and stamps[0] > 1.6e9  # wall-clock seconds since the epoch
+
+
+def test_an_autopilot_restart_resets_the_diagnosis(witness_models):
+    """The boot clock starts again: without a reset every later sample would be refused."""
+    first = _samples(1500)[-3:]  # samples near 1.5 s
+    again = _samples(3)  # the restarted autopilot, from 0 s
+
+    async def scenario():
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        async with Companion(_settings(), fa.companion_link, models=witness_models) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            got, texts = [], []
+
+            def odometry(m):  # keep the status texts that pass by on the way
+                if m.get_type() == "STATUSTEXT":
+                    texts.append(m)
+                return m.get_type() == "ODOMETRY"
+
+            for s in first + again:
+                await fa.autopilot.send(*codec.sample_messages(s))
+                got.append(codec.decode_correction(await fa.answer(odometry)))
+            stop.set()
+            return await task, got, texts
+
+    stats, got, texts = _run(scenario())
+    assert [c.quality for c in got] == [100] * 6
+    assert [c.time_usec for c in got[3:]] == [codec.time_usec_of(s) for s in again]
+    assert stats.invalid_samples == 0
+    (text,) = [m for m in texts if "restarted" in m.text]
+    assert text.severity == mavlink.MAV_SEVERITY_INFO
+

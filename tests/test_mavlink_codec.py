@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import random
 
@@ -162,3 +164,16 @@ def test_u_pitch_travels_through_the_normalised_control():
         s = ImuSample(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(v))
         act = _wire([codec.actuator_control_target_message(s)])[0]
         assert act.controls[1] * PITCH_MOMENT_SCALE_NM == quantize_sample(s).u_pitch_nm
+
+
+def test_assembler_starts_afresh_when_the_autopilot_restarts():
+    steps = list(_vehicle_steps(3))
+    asm = codec.SampleAssembler(system_id=1, component_id=1)
+    late = dataclasses.replace(steps[0][0], time_s=5.0)  # a step at 5 s, then the clock begins again
+    assert [asm.add(m) for m in _wire(codec.sample_messages(late, 0.0))][-1] is not None
+    got = [asm.add(m) for m in _wire(codec.sample_messages(*steps[0]))]
+    assert got[-1] == quantize_sample(steps[0][0])
+    assert (asm.restarts, asm.late) == (1, 0)
+    # a small step back is a late message, not a restart
+    assert all(asm.add(m) is None for m in _wire(codec.sample_messages(*steps[0])))
+    assert (asm.restarts, asm.late) == (1, 4)
