@@ -238,25 +238,8 @@ def test_lockstep_without_answers_times_out_and_flies_on_its_own_measurement():
     np.testing.assert_array_equal(h.mv.trace().data, _twin(n, [], lambda k, qs: None))
 
 
-def test_real_time_mode_flies_on_fresh_corrections():
-    veh = Vehicle(seed=SEED, reference=REFERENCE)
-    h = Harness(veh, MavlinkVehicleConfig(duration_s=0.2))
-
-    async def scenario():
-        comp = asyncio.ensure_future(_echo_companion(h))
-        async with h.mv:
-            stats = await h.mv.run()
-        comp.cancel()
-        return stats
-
-    stats = _run(scenario())
-    assert stats.steps == 200
-    assert stats.corrections_used > 0 and stats.steps_on_correction > 0
-    # (pacing itself is measured by `aftc bench daemon`, not asserted in a timed unit test)
-
-
-def test_real_time_carries_the_newest_correction_over_as_an_offset():
-    """Corrections arrive for samples a step or more old; the firmware applies their offset
+def test_real_time_flies_on_corrections_carried_over_as_offsets():
+    """Real-time mode flies on the companion's corrections. They arrive for samples a step or more old; the firmware applies their offset
     (corrected minus measured pitch of that sample) to its newest measurement."""
     veh = Vehicle(seed=SEED, reference=REFERENCE)
     h = Harness(veh, MavlinkVehicleConfig(duration_s=0.2, record_trace=True))
@@ -269,6 +252,9 @@ def test_real_time_carries_the_newest_correction_over_as_an_offset():
         return stats
 
     stats = _run(scenario())
+    assert stats.steps == 200
+    assert stats.corrections_used > 0 and stats.steps_on_correction > 0
+    # (pacing itself is measured by `aftc bench daemon`, not asserted in a timed unit test)
     rows = h.mv.trace().data
     used = rows[:, K.T_EXT_USED] == 1.0
     assert used.sum() >= 0.5 * stats.steps  # most steps fly on a correction, fresh or carried over
