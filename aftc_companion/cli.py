@@ -18,13 +18,9 @@ import json
 import sys
 from collections.abc import Sequence
 
-from sitl_shim.argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
+from .argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
 
 __all__ = ["main", "build_parser"]
-
-_Parser = OneLineParser
-_arg_type = arg_type
-_bounded = bounded
 
 
 def _parse_fault(text: str):
@@ -52,40 +48,40 @@ def _parse_methods(text: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="aftc", description="Sensor-fault-tolerant attitude companion for quadrotors.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    parser = OneLineParser(prog="aftc", description="Sensor-fault-tolerant attitude companion for quadrotors.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
 
     sim = sub.add_parser("simulate", help="run one seeded fault scenario in process", description="Run one seeded scenario of the simulated quadrotor (paper Sec. 4 defaults).")
     sim.add_argument("--controller", choices=("pftc", "aftc"), default="pftc", help="pftc: LADRC alone (default); aftc: with diagnosis and compensation")
-    sim.add_argument("--fault", action="append", default=[], type=_arg_type(_parse_fault, "fault"), metavar="KIND:SIZE@T", help="hard_over:DEG@T, stuck:DEG@T or stuck:hold@T, slow_varying:GAIN@T, outlier:DEG@T; repeatable")
-    sim.add_argument("--reference", type=_arg_type(_parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default 10@0,8@2)")
-    sim.add_argument("--gust", action="append", default=[], type=_arg_type(_parse_gust, "gust"), metavar="NM@T", help="pitch moment step from T on (Fig. 5b: 0.01@1.5); repeatable")
-    sim.add_argument("--duration", type=_bounded(0.05, 3600.0, "duration"), default=3.0, metavar="S", help="run length in seconds (default 3)")
-    sim.add_argument("--seed", type=_bounded(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")
-    sim.add_argument("--uncertainty", type=_bounded(0.0, 0.49, "uncertainty"), default=None, metavar="FRACTION", help="model parameter uncertainty (default 0.10, paper Sec. 4)")
-    sim.add_argument("--noise-scale", type=_bounded(0.0, 100.0, "noise-scale"), default=1.0, metavar="X", help="scale every IMU noise figure (default 1; 0 = noise-free)")
+    sim.add_argument("--fault", action="append", default=[], type=arg_type(_parse_fault, "fault"), metavar="KIND:SIZE@T", help="hard_over:DEG@T, stuck:DEG@T or stuck:hold@T, slow_varying:GAIN@T, outlier:DEG@T; repeatable")
+    sim.add_argument("--reference", type=arg_type(_parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default 10@0,8@2)")
+    sim.add_argument("--gust", action="append", default=[], type=arg_type(_parse_gust, "gust"), metavar="NM@T", help="pitch moment step from T on (Fig. 5b: 0.01@1.5); repeatable")
+    sim.add_argument("--duration", type=bounded(0.05, 3600.0, "duration"), default=3.0, metavar="S", help="run length in seconds (default 3)")
+    sim.add_argument("--seed", type=bounded(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")
+    sim.add_argument("--uncertainty", type=bounded(0.0, 0.49, "uncertainty"), default=None, metavar="FRACTION", help="model parameter uncertainty (default 0.10, paper Sec. 4)")
+    sim.add_argument("--noise-scale", type=bounded(0.0, 100.0, "noise-scale"), default=1.0, metavar="X", help="scale every IMU noise figure (default 1; 0 = noise-free)")
     sim.add_argument("--method", choices=("ours", "paper", "contrast"), default="ours", help="with --controller aftc: ours (default), the paper's method, or the paper's sliding-window contrast")
     sim.add_argument("--json", metavar="PATH", help="write the result document (- for stdout)")
     sim.add_argument("--trace", metavar="PATH", help="write the per-step trace (.csv, or .npz)")
 
     ev = sub.add_parser("evaluate", help="reproduce the paper's tables, ours beside theirs", description="Reproduce the paper's Tables 3-8 and Fig. 10-13 (docs/evaluation.md).")
     ev.add_argument("--suite", choices=("paper",), default="paper", help="which suite (paper)")
-    ev.add_argument("--runs", type=_bounded(1, 10000, "runs", int), default=100, metavar="N", help="noise seeds per fault size (default 100)")
-    ev.add_argument("--settle-runs", type=_bounded(1, 10000, "settle-runs", int), default=20, metavar="N", help="seeds per AFTC settling scenario (default 20)")
-    ev.add_argument("--workers", type=_bounded(1, 64, "workers", int), default=None, metavar="N", help="worker processes (default: all cores)")
-    ev.add_argument("--methods", type=_arg_type(_parse_methods, "methods"), default=("paper", "contrast", "ours"), metavar="M,M", help="subset of paper,contrast,ours")
+    ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=100, metavar="N", help="noise seeds per fault size (default 100)")
+    ev.add_argument("--settle-runs", type=bounded(1, 10000, "settle-runs", int), default=20, metavar="N", help="seeds per AFTC settling scenario (default 20)")
+    ev.add_argument("--workers", type=bounded(1, 64, "workers", int), default=None, metavar="N", help="worker processes (default: all cores)")
+    ev.add_argument("--methods", type=arg_type(_parse_methods, "methods"), default=("paper", "contrast", "ours"), metavar="M,M", help="subset of paper,contrast,ours")
     ev.add_argument("--json", metavar="PATH", help="write rows and summary as JSON")
 
     tr = sub.add_parser("train", help="train the shipped models", description="Train the default models (seeded) into a directory.")
     tr.add_argument("--out", default=None, metavar="DIR", help="output directory (default: the repository's models/)")
-    tr.add_argument("--seed", type=_bounded(0, 2**31 - 1, "seed", int), default=0, metavar="N", help="training seed (default 0)")
+    tr.add_argument("--seed", type=bounded(0, 2**31 - 1, "seed", int), default=0, metavar="N", help="training seed (default 0)")
 
     bench = sub.add_parser("bench", help="speed benchmarks (prints what it measured)", description="Benchmarks; each prints what it measured.")
     bench.add_argument("suite", choices=("sim", "daemon"), nargs="?", default="sim", help="sim: scenario runner speed (default); daemon: vehicle and daemon processes over UDP in real time")
-    bench.add_argument("--batch", type=_bounded(1, 4096, "batch", int), default=256, metavar="N", help="batch size for the aggregate run (default 256)")
-    bench.add_argument("--repeat", type=_bounded(1, 1000, "repeat", int), default=20, metavar="N", help="repetitions of the single-scenario run (default 20)")
-    bench.add_argument("--duration", type=_bounded(1.0, 3600.0, "duration"), default=60.0, metavar="S", help="daemon: seconds of real-time flight (default 60)")
+    bench.add_argument("--batch", type=bounded(1, 4096, "batch", int), default=256, metavar="N", help="batch size for the aggregate run (default 256)")
+    bench.add_argument("--repeat", type=bounded(1, 1000, "repeat", int), default=20, metavar="N", help="repetitions of the single-scenario run (default 20)")
+    bench.add_argument("--duration", type=bounded(1.0, 3600.0, "duration"), default=60.0, metavar="S", help="daemon: seconds of real-time flight (default 60)")
 
     from sitl_shim.mavlink_vehicle import add_sitl_arguments
 

@@ -49,6 +49,7 @@ from typing import Any, BinaryIO, ClassVar, Literal
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from .argparsing import OneLineParser
 from .diagnoser import WINDOW, Detection, Diagnoser, DiagnoserModels, FaultStatus, load_models
 from .fault_kind import FaultKind
 from .link import Link, LinkClosed, LinkError, MavlinkEndpoint, open_link, parse_url
@@ -796,15 +797,8 @@ async def _serve(settings: CompanionSettings, models: DiagnoserModels, prog: str
     return EXIT_OK
 
 
-class _Parser(argparse.ArgumentParser):
-    """ArgumentParser whose errors are one line and exit with code 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
 def build_parser(prog: str = "python -m aftc_companion.daemon") -> argparse.ArgumentParser:
-    parser = _Parser(prog=prog, description="The AFTC companion daemon (see docs/daemon.md).")
+    parser = OneLineParser(prog=prog, description="The AFTC companion daemon (see docs/daemon.md).")
     add_run_arguments(parser)
     return parser
 

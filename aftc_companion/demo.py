@@ -206,20 +206,20 @@ def start_pair(
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``aftc demo`` options to ``parser``."""
-    from sitl_shim.mavlink_vehicle import _number, _typed, parse_reference
+    from .argparsing import arg_type, bounded, parse_reference
 
     from sitl_shim.faults import parse_fault
 
-    parser.add_argument("--fault", action="append", default=[], type=_typed(parse_fault, "fault"), metavar="KIND:SIZE@T", help=f"fault to inject, as aftc simulate; repeatable (default {DEFAULT_FAULT}: the paper's 2 deg hard-over)")
-    parser.add_argument("--reference", type=_typed(parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default the paper's 10@0,8@2)")
-    parser.add_argument("--duration", type=_number(0.5, 3600, "duration"), default=DEFAULT_DURATION_S, metavar="S", help=f"simulated seconds to fly (default {DEFAULT_DURATION_S:g})")
+    parser.add_argument("--fault", action="append", default=[], type=arg_type(parse_fault, "fault"), metavar="KIND:SIZE@T", help=f"fault to inject, as aftc simulate; repeatable (default {DEFAULT_FAULT}: the paper's 2 deg hard-over)")
+    parser.add_argument("--reference", type=arg_type(parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default the paper's 10@0,8@2)")
+    parser.add_argument("--duration", type=bounded(0.5, 3600, "duration"), default=DEFAULT_DURATION_S, metavar="S", help=f"simulated seconds to fly (default {DEFAULT_DURATION_S:g})")
     parser.add_argument("--fast", action="store_true", help="lockstep, as fast as the machine allows (default: real time)")
-    parser.add_argument("--seed", type=_number(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")
+    parser.add_argument("--seed", type=bounded(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")
     parser.add_argument("--method", choices=("ours", "paper", "contrast"), default="ours", help="diagnosis method of the daemon (default ours)")
-    parser.add_argument("--gcs-port", type=_number(1, 65535, "gcs-port", int), default=14550, metavar="PORT", help="where the vehicle's GCS link sends (default 14550: QGroundControl, MAVProxy)")
-    parser.add_argument("--gcs-local-port", type=_number(0, 65535, "gcs-local-port", int), default=18570, metavar="PORT", help="the vehicle's GCS link local port (default 18570)")
-    parser.add_argument("--onboard-port", type=_number(1, 65535, "onboard-port", int), default=14540, metavar="PORT", help="the daemon's port (default 14540)")
-    parser.add_argument("--onboard-local-port", type=_number(0, 65535, "onboard-local-port", int), default=14580, metavar="PORT", help="the vehicle's onboard link local port (default 14580)")
+    parser.add_argument("--gcs-port", type=bounded(1, 65535, "gcs-port", int), default=14550, metavar="PORT", help="where the vehicle's GCS link sends (default 14550: QGroundControl, MAVProxy)")
+    parser.add_argument("--gcs-local-port", type=bounded(0, 65535, "gcs-local-port", int), default=18570, metavar="PORT", help="the vehicle's GCS link local port (default 18570)")
+    parser.add_argument("--onboard-port", type=bounded(1, 65535, "onboard-port", int), default=14540, metavar="PORT", help="the daemon's port (default 14540)")
+    parser.add_argument("--onboard-local-port", type=bounded(0, 65535, "onboard-local-port", int), default=14580, metavar="PORT", help="the vehicle's onboard link local port (default 14580)")
     parser.add_argument("--workdir", metavar="DIR", default=None, help="keep the trace, summary and tlog here (default: a temporary directory, removed)")
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's log lines")
 

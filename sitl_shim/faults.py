@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from aftc_companion.fault_kind import FaultKind
 
-from .argparsing import finite
+from aftc_companion.argparsing import finite
 
 __all__ = ["FaultSpec", "parse_fault", "SIZE_UNITS"]
 

@@ -68,7 +68,7 @@ from aftc_companion.mavlink_codec import (
 from aftc_companion.samples import ImuSample
 
 from . import kernel as K
-from .argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
+from aftc_companion.argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
 from .faults import FaultSpec, parse_fault
 from .params import ImuParams, SimulationParams
 from .scenario import DEFAULT_REFERENCE, Trace
@@ -787,32 +787,28 @@ class MavlinkVehicle:
 
 # --- command line ---------------------------------------------------------------------
 
-_Parser = OneLineParser
-_typed = arg_type
-_number = bounded
-
 
 def add_sitl_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``aftc sitl`` options to ``parser``."""
     links = parser.add_argument_group("links (PX4 SITL ports by default)")
     links.add_argument("--host", default="127.0.0.1", help="address both links bind to and send to (default 127.0.0.1)")
-    links.add_argument("--gcs-port", type=_number(1, 65535, "gcs-port", int), default=14550, metavar="PORT", help="GCS link destination port (default 14550)")
-    links.add_argument("--gcs-local-port", type=_number(0, 65535, "gcs-local-port", int), default=18570, metavar="PORT", help="GCS link local port, 0 = ephemeral (default 18570)")
-    links.add_argument("--onboard-port", type=_number(1, 65535, "onboard-port", int), default=14540, metavar="PORT", help="onboard (companion) link destination port (default 14540)")
-    links.add_argument("--onboard-local-port", type=_number(0, 65535, "onboard-local-port", int), default=14580, metavar="PORT", help="onboard link local port, 0 = ephemeral (default 14580)")
-    links.add_argument("--onboard-rate", type=_number(0.001, 1e6, "onboard-rate"), default=1000.0, metavar="HZ", help="IMU/attitude streams on the onboard link, Hz of simulated time (default 1000 = every step)")
-    links.add_argument("--gcs-rate", type=_number(0.001, 1e6, "gcs-rate"), default=50.0, metavar="HZ", help="IMU/attitude streams on the GCS link (default 50)")
+    links.add_argument("--gcs-port", type=bounded(1, 65535, "gcs-port", int), default=14550, metavar="PORT", help="GCS link destination port (default 14550)")
+    links.add_argument("--gcs-local-port", type=bounded(0, 65535, "gcs-local-port", int), default=18570, metavar="PORT", help="GCS link local port, 0 = ephemeral (default 18570)")
+    links.add_argument("--onboard-port", type=bounded(1, 65535, "onboard-port", int), default=14540, metavar="PORT", help="onboard (companion) link destination port (default 14540)")
+    links.add_argument("--onboard-local-port", type=bounded(0, 65535, "onboard-local-port", int), default=14580, metavar="PORT", help="onboard link local port, 0 = ephemeral (default 14580)")
+    links.add_argument("--onboard-rate", type=bounded(0.001, 1e6, "onboard-rate"), default=1000.0, metavar="HZ", help="IMU/attitude streams on the onboard link, Hz of simulated time (default 1000 = every step)")
+    links.add_argument("--gcs-rate", type=bounded(0.001, 1e6, "gcs-rate"), default=50.0, metavar="HZ", help="IMU/attitude streams on the GCS link (default 50)")
     run = parser.add_argument_group("clock")
     run.add_argument("--lockstep", action="store_true", help="wait for the companion's ODOMETRY of every step (starts on its first HEARTBEAT)")
-    run.add_argument("--lockstep-timeout-ms", type=_number(1, 60000, "lockstep-timeout-ms"), default=200.0, metavar="MS", help="lockstep: longest wait per step before flying on the own measurement (default 200)")
-    run.add_argument("--speed", type=_number(0.001, 1000, "speed"), default=None, metavar="X", help="real time: simulated seconds per wall second (default 1)")
-    run.add_argument("--duration", type=_number(0.001, 1e6, "duration"), default=None, metavar="S", help="simulated seconds to run (default: until SIGINT/SIGTERM)")
+    run.add_argument("--lockstep-timeout-ms", type=bounded(1, 60000, "lockstep-timeout-ms"), default=200.0, metavar="MS", help="lockstep: longest wait per step before flying on the own measurement (default 200)")
+    run.add_argument("--speed", type=bounded(0.001, 1000, "speed"), default=None, metavar="X", help="real time: simulated seconds per wall second (default 1)")
+    run.add_argument("--duration", type=bounded(0.001, 1e6, "duration"), default=None, metavar="S", help="simulated seconds to run (default: until SIGINT/SIGTERM)")
     sc = parser.add_argument_group("scenario")
-    sc.add_argument("--seed", type=_number(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")
-    sc.add_argument("--reference", type=_typed(parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default 10@0,8@2)")
-    sc.add_argument("--fault", action="append", default=[], type=_typed(parse_fault, "fault"), metavar="KIND:SIZE@T", help="scripted fault, as aftc simulate; repeatable")
-    sc.add_argument("--gust", action="append", default=[], type=_typed(parse_gust, "gust"), metavar="NM@T", help="pitch moment step from T on; repeatable")
-    sc.add_argument("--noise-scale", type=_number(0.0, 100.0, "noise-scale"), default=1.0, metavar="X", help="scale every IMU noise figure (default 1; 0 = noise-free)")
+    sc.add_argument("--seed", type=bounded(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")
+    sc.add_argument("--reference", type=arg_type(parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default 10@0,8@2)")
+    sc.add_argument("--fault", action="append", default=[], type=arg_type(parse_fault, "fault"), metavar="KIND:SIZE@T", help="scripted fault, as aftc simulate; repeatable")
+    sc.add_argument("--gust", action="append", default=[], type=arg_type(parse_gust, "gust"), metavar="NM@T", help="pitch moment step from T on; repeatable")
+    sc.add_argument("--noise-scale", type=bounded(0.0, 100.0, "noise-scale"), default=1.0, metavar="X", help="scale every IMU noise figure (default 1; 0 = noise-free)")
     sc.add_argument("--trace", metavar="PATH", help="write the per-step trace at the end (.csv, or .npz for exact values)")
     parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info", help="logging level on stderr (default info)")
 
@@ -898,7 +894,7 @@ async def _serve(args: argparse.Namespace, vehicle: Vehicle, config: MavlinkVehi
 
 def build_parser(prog: str = "python -m sitl_shim.mavlink_vehicle") -> argparse.ArgumentParser:
     """The stand-alone command line (``aftc sitl`` adds the same options)."""
-    parser = _Parser(prog=prog, description="The simulated quadrotor as a PX4-like MAVLink vehicle (see docs/mavlink.md).")
+    parser = OneLineParser(prog=prog, description="The simulated quadrotor as a PX4-like MAVLink vehicle (see docs/mavlink.md).")
     add_sitl_arguments(parser)
     return parser
 

@@ -1,4 +1,4 @@
-"""Command-line parsing shared by ``aftc simulate``, ``aftc sitl`` and ``aftc demo``.
+"""Command-line parsing shared by ``aftc simulate``, ``aftc sitl``, ``aftc run`` and ``aftc demo``.
 
 One-line errors naming the argument, exit code 2; the ``DEG@T,...`` reference
 and ``NM@T`` gust syntaxes.
