@@ -50,6 +50,7 @@ from .history import History
 from .samples import ImuSample
 from .sequential import Decider, SequentialConfig, SequentialDecider, SlidingWindowConfig, SlidingWindowDecider
 from .tracker import ResidualTracker, TrackerConfig, TrackerOutput
+from .witness import witness_glr
 
 __all__ = [
     "DiagnoserConfig",
@@ -81,7 +82,10 @@ class DiagnoserConfig(BaseModel):
     decision: Literal["sequential", "sliding"] = Field("sequential", description="sequential: auto sequential RF (Eq. 23-24); sliding: the contrast method of Tables 4-7.")
     hop_samples: int = Field(10, ge=1, le=200, description="Decision period in samples. Paper: 20 (0.02 s at 1 kHz); ours decides every 10 ms.")
     tracker: TrackerConfig = Field(default_factory=lambda: TrackerConfig(innovation_gate_rad=0.025), description="Residual tracker and witness; ours gates innovations beyond 0.025 rad (~6 sigma).")
-    sequential: SequentialConfig = Field(default_factory=lambda: SequentialConfig(any_fault_test=True), description="Auto sequential RF decider; ours adds the any-fault test.")
+    sequential: SequentialConfig = Field(
+        default_factory=lambda: SequentialConfig(any_fault_test=True, change_threshold=5.0),
+        description="Auto sequential RF decider; ours adds the any-fault test and the witness GLR confirmation (z >= 5).",
+    )
     sliding: SlidingWindowConfig = Field(default_factory=SlidingWindowConfig, description="Sliding-window contrast decider.")
     refine_s: float = Field(0.3, ge=0, le=5, description="Witness method: identification keeps refining the size this long after the onset (s).")
     onset_search_samples: int = Field(40, ge=1, le=400, description="Witness method: how far back from the decision the onset is looked for (samples).")
@@ -226,6 +230,7 @@ class Diagnoser:
         if self.config.method == "paper" and (models.hard_over is None or models.slow_varying is None):
             raise ValueError("the paper method needs the hard_over and slow_varying identifiers")
         self.models = models
+        self._change_test = self.config.method == "witness" and self.config.decision == "sequential" and self.config.sequential.change_threshold is not None
         self.reset()
 
     def reset(self) -> None:
@@ -238,6 +243,7 @@ class Diagnoser:
         self._cf = History(4096)
         self._rate = History(4096)
         self._k = 0
+        self._z_prev = -math.inf
         self._dt = cfg.tracker.dt_s
         self._chain: list[_Correction] = []
         self._stuck = False
@@ -278,13 +284,16 @@ class Diagnoser:
         if self.config.method == "witness" and self._refine is not None:
             self._refine_step(sample.pitch_rad, float(out[TrackerOutput.CF]))
         probs = None
-        decide = k >= WINDOW - 1 and (k - (WINDOW - 1)) % self.config.hop_samples == 0 and k >= self._holdoff_until
+        change, rising = self._change_step()
+        on_grid = k >= WINDOW - 1 and (k - (WINDOW - 1)) % self.config.hop_samples == 0
+        # the hop grid, plus the sample where the witness change statistic crosses its threshold
+        decide = (on_grid or rising) and k >= self._holdoff_until
         if decide and self._stuck and self.config.method == "witness":
             # a dead sensor tells nothing new; watch only for it coming back
             detection = self._check_recovery(k, sample.time_s)
         elif decide:
             probs = self._classify()
-            st = self.decider.update(probs, sample.time_s)
+            st = self.decider.update(probs, sample.time_s, change_statistic=change)
             if st.changed and st.kind is not FaultKind.NORMAL:
                 detection = self._confirm(st.kind, k, sample.time_s)
         theta = float(out[TrackerOutput.USED]) if self.config.method == "witness" else y_in
@@ -309,6 +318,19 @@ class Diagnoser:
         full = np.zeros(len(FaultKind))
         full[self.models.classifier.classes] = p
         return full
+
+    def _change_step(self) -> tuple[float | None, bool]:
+        """The witness GLR z-score of the newest sample (once the 1 s baseline holds real
+        samples), and whether it has just reached the change threshold. Cheap (~2 us):
+        it runs every sample, the forest only on the grid and on these crossings."""
+        threshold = self.config.sequential.change_threshold
+        if not self._change_test or self._stuck or self._k < HISTORY_SAMPLES:
+            self._z_prev = -math.inf
+            return None, False
+        z = float(witness_glr(self._nu.view_last(HISTORY_SAMPLES)))
+        rising = z >= threshold > self._z_prev
+        self._z_prev = z
+        return z, rising
 
     def _snapshot(self, t: float, probs, gated: bool) -> FaultStatus:
         active = [c for c in self._chain if c.kind in (FaultKind.HARD_OVER, FaultKind.SLOW_VARYING)]

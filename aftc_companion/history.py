@@ -10,9 +10,10 @@ __all__ = ["History"]
 class History:
     """The last ``capacity`` samples of a signal, readable and rewritable by absolute index.
 
-    Sample ``k`` (0-based count of pushes) lives at ``k % capacity``. Reading
-    before the first sample gives the fill value, as a buffer pre-filled at
-    start would.
+    Sample ``k`` (0-based count of pushes) lives at ``k % capacity`` and again
+    ``capacity`` further on, so the newest ``n`` samples are always one
+    contiguous slice (:meth:`view_last`, no copy). Reading before the first
+    sample gives the fill value, as a buffer pre-filled at start would.
     """
 
     def __init__(self, capacity: int, fill: float = 0.0) -> None:
@@ -20,7 +21,7 @@ class History:
             raise ValueError("capacity must be >= 1")
         self.capacity = capacity
         self.fill = fill
-        self._buf = np.full(capacity, fill)
+        self._buf = np.full(2 * capacity, fill)
         self.count = 0  # samples pushed so far; the newest has index count - 1
 
     def reset(self, fill: float | None = None) -> None:
@@ -30,7 +31,9 @@ class History:
         self.count = 0
 
     def push(self, value: float) -> None:
-        self._buf[self.count % self.capacity] = value
+        i = self.count % self.capacity
+        self._buf[i] = value
+        self._buf[i + self.capacity] = value
         self.count += 1
 
     def _check(self, k0: int, k1: int) -> None:
@@ -44,20 +47,31 @@ class History:
         lo = max(k0, 0)
         self._check(lo, k1)
         idx = np.arange(lo, k1) % self.capacity
-        vals = self._buf[idx]
+        vals = self._buf[idx]  # first copy: a fancy index copies
         if k0 < 0:
             vals = np.concatenate([np.full(min(-k0, k1 - k0), self.fill), vals])
         return vals
 
     def last(self, n: int) -> np.ndarray:
         """The newest ``n`` samples in time order (fill-padded at the start of the run)."""
-        return self.range(self.count - n, self.count)
+        return self.view_last(n).copy()
+
+    def view_last(self, n: int) -> np.ndarray:
+        """The newest ``n`` samples as a read-only view into the buffer (valid until the next write)."""
+        if not 0 <= n <= self.capacity:
+            raise IndexError(f"cannot view {n} samples of a {self.capacity}-sample history")
+        end = (self.count - 1) % self.capacity + self.capacity + 1 if self.count else self.capacity
+        v = self._buf[end - n : end]
+        v.flags.writeable = False
+        return v
 
     def assign(self, k0: int, values: np.ndarray) -> None:
         """Overwrite samples k0..k0+len-1 (all must still be held)."""
         values = np.asarray(values, dtype=np.float64)
         self._check(k0, k0 + values.size)
-        self._buf[np.arange(k0, k0 + values.size) % self.capacity] = values
+        idx = np.arange(k0, k0 + values.size) % self.capacity
+        self._buf[idx] = values
+        self._buf[idx + self.capacity] = values
 
     def __getitem__(self, k: int) -> float:
         return float(self.range(k, k + 1)[0]) if k >= 0 else self.fill

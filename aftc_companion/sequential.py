@@ -97,6 +97,20 @@ Outliers are transient: after an outlier is confirmed its evidence vanishes,
 ``ln(P_outlier / P_0)`` becomes strongly negative and the state returns to
 normal by the rules above, with no special case.
 
+Change-statistic confirmation (ours, ``SequentialConfig.change_threshold``)
+--------------------------------------------------------------------------
+Summing ``ln(P_k / P_0)`` over decisions whose windows overlap by 95 %
+counts the same samples many times, so Wald's thresholds do not give the
+error rates they promise, and a forest sharp enough to confirm a fault of
+about one noise sigma per sample in two hops is also sharp enough to raise
+false alarms. A change statistic with a known null distribution can do the
+detection instead: ours passes the witness GLR z-score (the largest
+``|sum(nu - base)| / (sigma sqrt(n))`` over onsets in the last 40 samples).
+In the normal state, when it reaches ``change_threshold``, no SPRT has
+crossed and the forest's majority is a fault (``P_0 < 1/2``), the fault with
+the largest probability is confirmed. The statistic detects, the forest
+isolates, and both must agree.
+
 Contrast method -- our reading
 ------------------------------
 The paper only says "sliding window" and reports a constant 0.1 s delay for
@@ -116,6 +130,7 @@ from __future__ import annotations
 
 import enum
 import math
+import numbers
 import operator
 from collections import deque
 from dataclasses import dataclass
@@ -243,6 +258,19 @@ class SequentialConfig(BaseModel):
         ),
     )
 
+    change_threshold: float | None = Field(
+        default=None,
+        gt=0.0,
+        description=(
+            "Not in the paper. Threshold on a change statistic computed outside the forest "
+            "and passed to update() (ours: the witness GLR z-score w_glr40, a mean shift of the "
+            "gyro-witness innovation in units of its noise). In the normal state, when it is "
+            "reached, no test has crossed yet and the forest's majority is a fault "
+            "(P_0 < 1/2), the fault with the largest probability is confirmed: the statistic "
+            "detects, the forest isolates. None: not used."
+        ),
+    )
+
     @property
     def upper_threshold(self) -> float:
         """Wald upper threshold A = ln((1 - P_FNR) / P_FPR); ln(99) by default."""
@@ -352,7 +380,11 @@ class Decider(Protocol):
     def reset(self) -> None: ...
 
     def update(
-        self, probabilities: ArrayLike, t_s: float, n_trees: int | None = None
+        self,
+        probabilities: ArrayLike,
+        t_s: float,
+        n_trees: int | None = None,
+        change_statistic: float | None = None,
     ) -> DecisionStatus: ...
 
 
@@ -428,6 +460,16 @@ def _validate_n_trees(n_trees: int | None, default: int) -> int:
     return n
 
 
+def _validate_statistic(value: float | None) -> float | None:
+    """A change statistic as a float; None, NaN and inf mean no evidence."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"change_statistic must be a real number or None, got {value!r}")
+    v = float(value)
+    return v if math.isfinite(v) else None
+
+
 def _frozen(arr: NDArray[np.float64]) -> NDArray[np.float64]:
     out = np.array(arr, dtype=np.float64, copy=True)
     out.setflags(write=False)
@@ -464,17 +506,24 @@ class SequentialDecider:
         return self._llr.copy()
 
     def update(
-        self, probabilities: ArrayLike, t_s: float, n_trees: int | None = None
+        self,
+        probabilities: ArrayLike,
+        t_s: float,
+        n_trees: int | None = None,
+        change_statistic: float | None = None,
     ) -> DecisionStatus:
         """Process one hop's class probabilities ``h`` (Eq. 22) at time ``t_s``.
 
-        ``n_trees`` defaults to ``config.n_trees``. Invalid input raises
+        ``n_trees`` defaults to ``config.n_trees``. ``change_statistic`` is
+        tested against ``config.change_threshold`` (ignored when either is
+        None; a non-finite value counts as no evidence). Invalid input raises
         :class:`ValueError` and leaves the state unchanged.
         """
         cfg = self.config
         t = _validate_time(t_s, self._last_t_s)
         h = validate_probabilities(probabilities, sum_tolerance=cfg.sum_tolerance)
         n = _validate_n_trees(n_trees, cfg.n_trees)
+        change = _validate_statistic(change_statistic)
         p = smooth_probabilities(h, n, cfg.smoothing_alpha)  # Eq. 22, smoothed
         log_p = np.log(p)
 
@@ -488,6 +537,15 @@ class SequentialDecider:
                 if kind is FaultKind.NORMAL and llr_any >= cfg.upper_threshold:
                     order = sorted(FAULT_KINDS, key=lambda k: (-tested[int(k) - 1], int(k)))
                     kind, candidates = order[0], tuple(order)
+            if (
+                kind is FaultKind.NORMAL
+                and cfg.change_threshold is not None
+                and change is not None
+                and change >= cfg.change_threshold
+                and p[0] < 0.5
+            ):
+                order = sorted(FAULT_KINDS, key=lambda k: (-p[int(k)], int(k)))
+                kind, candidates = order[0], (order[0],)
         else:
             kind, tested, candidates = self._step_fault(previous, log_p)
 
@@ -614,17 +672,23 @@ class SlidingWindowDecider:
         return self._kind
 
     def update(
-        self, probabilities: ArrayLike, t_s: float, n_trees: int | None = None
+        self,
+        probabilities: ArrayLike,
+        t_s: float,
+        n_trees: int | None = None,
+        change_statistic: float | None = None,
     ) -> DecisionStatus:
         """Process one hop's class probabilities at time ``t_s``.
 
-        ``n_trees`` is validated and otherwise unused. Invalid input raises
+        ``n_trees`` is validated and otherwise unused; so is ``change_statistic``
+        (the contrast method has no change test). Invalid input raises
         :class:`ValueError` and leaves the state unchanged.
         """
         cfg = self.config
         t = _validate_time(t_s, self._last_t_s)
         h = validate_probabilities(probabilities, sum_tolerance=cfg.sum_tolerance)
         _validate_n_trees(n_trees, 1)
+        _validate_statistic(change_statistic)
 
         window = [*self._window, h][-cfg.window_hops :]
         stacked = np.stack(window)

@@ -21,11 +21,15 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["HISTORY_SAMPLES", "WITNESS_FEATURE_NAMES", "witness_features", "witness_features_one"]
+__all__ = ["HISTORY_SAMPLES", "NOISE_FLOOR_RAD", "WITNESS_FEATURE_NAMES", "witness_features", "witness_features_one", "witness_glr"]
 
 HISTORY_SAMPLES = 1000  # 1 s baseline at 1 kHz
 _LONG = slice(0, HISTORY_SAMPLES - 200)  # baseline: older than the 0.2 s window
 _LEVEL_FLOOR_RAD = 0.05  # ~3 deg: below it a gain fault is not observable
+# Smallest innovation noise the z-scores trust (rad, ~0.006 deg): a noise-free
+# simulation or an over-smoothed attitude would otherwise turn numerical dust into
+# many-sigma steps. Real attitude noise is 10-50 times larger.
+NOISE_FLOOR_RAD = 1e-4
 
 WITNESS_FEATURE_NAMES: tuple[str, ...] = (
     "w_step20_long",  # mean nu, last 20 samples, minus the 0.8 s baseline
@@ -34,8 +38,8 @@ WITNESS_FEATURE_NAMES: tuple[str, ...] = (
     "w_step20_short",  # last 20 minus the 180 before them
     "w_step1_long",  # the newest sample minus the baseline
     "w_diff_std20",  # std of the last 20 first differences of y (stuck -> 0)
-    "w_repeat20",  # share of exactly repeated y samples among the last 20 differences
-    "w_repeat5",  # same among the last 5
+    "w_run20",  # share of the last 20 differences of y that are exact repeats in a run of >= 2
+    "w_run5",  # same among the last 5 (one lone repeat is a float32 coincidence, ~1e-6 per sample)
     "w_spike20",  # max |nu - median nu| over the last 20 samples
     "w_spike200",  # same over the last 200
     "w_level20",  # mean y over the last 20 samples (the pitch level)
@@ -67,8 +71,11 @@ def witness_features(y_hist: np.ndarray, nu_hist: np.ndarray) -> np.ndarray:
     m200 = nu[:, -200:].mean(axis=1)
     step20 = m20 - base
     step200 = m200 - base
-    d20 = np.diff(y[:, -21:], axis=1)
-    d5 = d20[:, -5:]
+    d21 = np.diff(y[:, -22:], axis=1)
+    d20 = d21[:, 1:]
+    zero = d21 == 0.0
+    nxt = np.concatenate([zero[:, 2:], np.zeros((zero.shape[0], 1), dtype=bool)], axis=1)
+    run = zero[:, 1:] & (zero[:, :-1] | nxt)  # a repeat next to another repeat
     level20 = y[:, -20:].mean(axis=1)
     level200 = y[:, -200:].mean(axis=1)
     nu200 = nu[:, -200:]
@@ -77,7 +84,7 @@ def witness_features(y_hist: np.ndarray, nu_hist: np.ndarray) -> np.ndarray:
     nc = nu200 - m200[:, None]
     var_y = np.mean(yc * yc, axis=1)
     slope = np.divide(np.mean(yc * nc, axis=1), var_y, out=np.zeros_like(var_y), where=var_y > 1e-12)
-    sd = np.maximum(nu[:, _LONG].std(axis=1), 1e-9)
+    sd = np.maximum(nu[:, _LONG].std(axis=1), NOISE_FLOOR_RAD)
     tail = (nu[:, -_GLR_SPAN:] - base[:, None])[:, ::-1]
     glr = np.max(np.abs(np.cumsum(tail, axis=1)) / np.sqrt(np.arange(1, _GLR_SPAN + 1)), axis=1) / sd
     out = np.stack(
@@ -88,8 +95,8 @@ def witness_features(y_hist: np.ndarray, nu_hist: np.ndarray) -> np.ndarray:
             m20 - nu[:, -200:-20].mean(axis=1),
             nu[:, -1] - base,
             d20.std(axis=1),
-            np.mean(d20 == 0.0, axis=1),
-            np.mean(d5 == 0.0, axis=1),
+            np.mean(run, axis=1),
+            np.mean(run[:, -5:], axis=1),
             np.max(np.abs(nu[:, -20:] - np.median(nu[:, -20:], axis=1, keepdims=True)), axis=1),
             np.max(np.abs(nu200 - np.median(nu200, axis=1, keepdims=True)), axis=1),
             level20,
@@ -112,13 +119,9 @@ def _median(a):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def witness_features_one(y, nu, out):  # pragma: no cover - compiled
-    """:func:`witness_features` of one history, compiled (the online path), into ``out``.
-
-    Same definitions, loop for loop; a test holds it equal to the NumPy batch path.
-    """
-    n = y.shape[0]
-    nb = n - 200
+def _baseline(nu):  # pragma: no cover - compiled
+    """Mean and floored std of nu over the baseline (all but the newest 200 samples)."""
+    nb = nu.shape[0] - 200
     base = 0.0
     for i in range(nb):
         base += nu[i]
@@ -126,26 +129,58 @@ def witness_features_one(y, nu, out):  # pragma: no cover - compiled
     ss = 0.0
     for i in range(nb):
         ss += (nu[i] - base) * (nu[i] - base)
-    sd = max(math.sqrt(ss / nb), 1e-9)
+    return base, max(math.sqrt(ss / nb), NOISE_FLOOR_RAD)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _glr(nu, base, sd):  # pragma: no cover - compiled
+    n = nu.shape[0]
     glr = 0.0
     acc = 0.0
     for j in range(_GLR_SPAN):
         acc += nu[n - 1 - j] - base
         glr = max(glr, abs(acc) / math.sqrt(j + 1.0))
-    glr /= sd
+    return glr / sd
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def witness_glr(nu):  # pragma: no cover - compiled
+    """The ``w_glr40`` feature alone, from a nu history of HISTORY_SAMPLES samples (the per-sample path).
+
+    The largest |sum(nu - base)| / (sd sqrt(n)) over onsets n = 1..40 samples back:
+    the generalised likelihood ratio of a mean shift of unknown size and onset, as a
+    z-score (its log-likelihood ratio is z**2 / 2).
+    """
+    base, sd = _baseline(nu)
+    return _glr(nu, base, sd)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def witness_features_one(y, nu, out):  # pragma: no cover - compiled
+    """:func:`witness_features` of one history, compiled (the online path), into ``out``.
+
+    Same definitions, loop for loop; a test holds it equal to the NumPy batch path.
+    """
+    n = y.shape[0]
+    base, sd = _baseline(nu)
+    glr = _glr(nu, base, sd)
     m20 = np.mean(nu[n - 20 :])
     m200 = np.mean(nu[n - 200 :])
     step20 = m20 - base
     step200 = m200 - base
     d20 = np.empty(20)
+    for i in range(20):
+        d20[i] = y[n - 20 + i] - y[n - 21 + i]
     zeros20 = 0
     zeros5 = 0
     for i in range(20):
-        d20[i] = y[n - 20 + i] - y[n - 21 + i]
         if d20[i] == 0.0:
-            zeros20 += 1
-            if i >= 15:
-                zeros5 += 1
+            older = d20[i - 1] == 0.0 if i > 0 else y[n - 21] == y[n - 22]
+            newer = i < 19 and d20[i + 1] == 0.0
+            if older or newer:
+                zeros20 += 1
+                if i >= 15:
+                    zeros5 += 1
     level20 = np.mean(y[n - 20 :])
     level200 = np.mean(y[n - 200 :])
     var_y = 0.0

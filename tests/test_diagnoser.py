@@ -11,6 +11,7 @@ from aftc_companion.closed_loop import run_aftc
 from aftc_companion.diagnoser import Diagnoser, DiagnoserConfig, load_models
 from aftc_companion.fault_kind import FaultKind
 from aftc_companion.forest import ModelArtifactError
+from aftc_companion.samples import correction_roundtrip, quantize_sample
 from sitl_shim.faults import parse_fault
 from sitl_shim.scenario import ScenarioConfig, run_scenario
 from sitl_shim.vehicle import Vehicle
@@ -108,3 +109,37 @@ def test_shipped_models_hold_no_pickle():
     for path in default_models_dir().iterdir():
         head = path.read_bytes()[:2]
         assert head != b"\x80\x04" and head[:1] != b"\x80", path
+
+
+def test_a_lone_float32_repeat_is_not_a_stuck_sensor(ours):
+    """Two consecutive float32 pitch samples can be equal by chance (about once per
+    10**6 samples); the stuck signature is a run of repeats, so nothing is confirmed."""
+    veh = Vehicle(seed=11, reference=[(0.0, 10 * DEG)])
+    diag = Diagnoser(ours)
+    previous = None
+    for k in range(2000):
+        veh.sense()
+        s = quantize_sample(veh.sample())
+        if k == 1400:
+            s = replace(s, pitch_rad=previous.pitch_rad)
+        out = diag.update(s)
+        veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)
+        previous = s
+    assert diag.detections == []
+
+
+def test_the_witness_change_test_decides_between_hops_and_earlier(ours):
+    """A gain of 0.97 at 10 deg is 1.2 noise sigma per sample: the change statistic crosses
+    its threshold between two hops and the decision is taken there."""
+    plain = DiagnoserConfig(sequential=DiagnoserConfig().sequential.model_copy(update={"change_threshold": None}))
+    with_test, without = [], []
+    for seed in range(6):
+        for config, delays in ((None, with_test), (plain, without)):
+            (det, *_) = _aftc(ours, ["slow_varying:0.97@1.5"], seed=seed, config=config).detections
+            assert det["kind"] == "slow_varying"
+            delays.append(det["t_s"] - FAULT_T_S)
+    grid = 0.01
+    off_grid = [d for d in with_test if abs((d - 0.009) / grid - round((d - 0.009) / grid)) > 1e-6]
+    assert off_grid, with_test
+    assert all(abs((d - 0.009) / grid - round((d - 0.009) / grid)) < 1e-6 for d in without)
+    assert sorted(with_test)[3] <= sorted(without)[3] and sum(with_test) < sum(without)

@@ -634,3 +634,28 @@ def test_any_fault_test_confirms_split_evidence_in_one_hop():
     quiet = SequentialDecider(SequentialConfig(any_fault_test=True))
     for i in range(2000):
         assert quiet.update([0.96, 0.01, 0.01, 0.01, 0.01], 0.02 * (i + 1)).kind is FaultKind.NORMAL
+
+
+def test_change_statistic_detects_and_the_forest_isolates():
+    """Ours: a change statistic at its threshold confirms the forest's top fault, and only
+    when the forest's majority is a fault."""
+    cfg = SequentialConfig(any_fault_test=True, change_threshold=5.4)
+    leaning = [0.3, 0.15, 0.05, 0.45, 0.05]  # no SPRT crosses on this alone
+    assert SequentialDecider(cfg).update(leaning, 0.01, change_statistic=5.3).kind is FaultKind.NORMAL
+    st = SequentialDecider(cfg).update(leaning, 0.01, change_statistic=5.4)
+    assert st.changed and st.kind is FaultKind.SLOW_VARYING and st.candidates == (FaultKind.SLOW_VARYING,)
+    unsure = [0.55, 0.2, 0.05, 0.15, 0.05]
+    assert SequentialDecider(cfg).update(unsure, 0.01, change_statistic=50.0).kind is FaultKind.NORMAL
+    for no_evidence in (None, math.nan, math.inf):
+        assert SequentialDecider(cfg).update(leaning, 0.01, change_statistic=no_evidence).kind is FaultKind.NORMAL
+    off = SequentialDecider(SequentialConfig(any_fault_test=True))
+    assert off.update(leaning, 0.01, change_statistic=50.0).kind is FaultKind.NORMAL
+
+
+@pytest.mark.parametrize("bad", [True, "5", object()])
+def test_change_statistic_must_be_a_number(bad):
+    dec = SequentialDecider(SequentialConfig(change_threshold=5.0))
+    with pytest.raises(ValueError, match="change_statistic"):
+        dec.update([0.3, 0.15, 0.05, 0.45, 0.05], 0.01, change_statistic=bad)
+    assert dec.kind is FaultKind.NORMAL
+    assert dec.update([0.3, 0.15, 0.05, 0.45, 0.05], 0.01, change_statistic=6.0).kind is FaultKind.SLOW_VARYING

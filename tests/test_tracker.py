@@ -8,7 +8,7 @@ import pytest
 from aftc_companion.history import History
 from aftc_companion.tracker import ResidualTracker, TrackerConfig, TrackerOutput, track_arrays
 from aftc_companion.training import track_trace
-from aftc_companion.witness import HISTORY_SAMPLES, witness_features, witness_features_one
+from aftc_companion.witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_one, witness_glr
 from sitl_shim import kernel as K
 from sitl_shim.faults import parse_fault
 from sitl_shim.scenario import ScenarioConfig, run_scenario
@@ -93,6 +93,37 @@ def test_compiled_witness_features_equal_the_batch_path():
         witness_features(np.full(HISTORY_SAMPLES, np.nan), nu[0])
 
 
+@pytest.mark.parametrize("where", [-1, -2, -7, -19])
+def test_one_lone_repeat_is_not_a_stuck_signature(where):
+    """Two float32 samples of a noisy pitch can be equal by chance (~1e-6 per sample, once in
+    a flight of a few minutes at 1 kHz); only a run of repeats counts."""
+    rng = np.random.default_rng(1)
+    y = 0.15 + 0.0045 * rng.standard_normal(HISTORY_SAMPLES)
+    nu = 0.0045 * rng.standard_normal(HISTORY_SAMPLES)
+    y[where] = y[where - 1]
+    names = list(WITNESS_FEATURE_NAMES)
+    lone = witness_features(y, nu)
+    assert lone[names.index("w_run20")] == 0.0 and lone[names.index("w_run5")] == 0.0
+    y[where - 2] = y[where - 1]  # a second repeat next to it: a run
+    run = witness_features(y, nu)
+    assert run[names.index("w_run20")] == pytest.approx(2 / 20)
+    one = np.empty(run.size)
+    witness_features_one(y, nu, one)
+    np.testing.assert_allclose(one, run, rtol=1e-9, atol=1e-15)
+
+
+def test_per_sample_glr_equals_the_feature():
+    rng = np.random.default_rng(2)
+    nu = 0.0045 * rng.standard_normal(HISTORY_SAMPLES)
+    nu[-17:] += 0.004  # a small step 17 samples ago
+    y = 0.17 + nu
+    feats = witness_features(y, nu)
+    z = witness_glr(nu)
+    assert z == pytest.approx(feats[list(WITNESS_FEATURE_NAMES).index("w_glr40")], rel=1e-12)
+    assert z > 3.0
+    assert witness_glr(np.zeros(HISTORY_SAMPLES)) == 0.0  # the noise floor keeps it finite
+
+
 def test_history_reads_and_rewrites_by_absolute_index():
     h = History(8, fill=-1.0)
     for v in range(12):
@@ -105,3 +136,17 @@ def test_history_reads_and_rewrites_by_absolute_index():
     fresh = History(4, fill=7.0)
     fresh.push(1.0)
     np.testing.assert_array_equal(fresh.last(3), [7.0, 7.0, 1.0])
+    np.testing.assert_array_equal(History(4, fill=2.0).view_last(2), [2.0, 2.0])
+
+
+def test_history_view_is_contiguous_and_follows_every_write():
+    h = History(5, fill=0.0)
+    for v in range(13):  # wraps twice
+        h.push(float(v))
+        np.testing.assert_array_equal(h.view_last(5), h.range(h.count - 5, h.count))
+    h.assign(10, [-1.0, -2.0])
+    view = h.view_last(5)
+    np.testing.assert_array_equal(view, [8, 9, -1, -2, 12])
+    assert view.flags.c_contiguous and not view.flags.writeable
+    with pytest.raises(IndexError):
+        h.view_last(6)
