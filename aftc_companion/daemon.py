@@ -241,6 +241,8 @@ def detection_text(det: Detection) -> str:
     """The STATUSTEXT of a confirmed detection, e.g. ``AFTC: hard_over 2.04 deg @1.519s``."""
     kind = det.kind
     if kind is FaultKind.NORMAL:
+        if det.withdrawn is not None:
+            return f"AFTC: {det.withdrawn.label} withdrawn, was noise @{det.t_s:.3f}s"
         return f"AFTC: back to normal @{det.t_s:.3f}s"
     size = det.size_est
     if size is None or not math.isfinite(size):

@@ -50,7 +50,7 @@ from .history import History
 from .samples import ImuSample
 from .sequential import Decider, SequentialConfig, SequentialDecider, SlidingWindowConfig, SlidingWindowDecider
 from .tracker import ResidualTracker, TrackerConfig, TrackerOutput
-from .witness import witness_glr
+from .witness import NOISE_FLOOR_RAD, witness_glr
 
 __all__ = [
     "DiagnoserConfig",
@@ -93,6 +93,26 @@ class DiagnoserConfig(BaseModel):
     gain_low_range: tuple[float, float] = Field((0.89, 0.975), description="Witness method: gains below 1 that count as slow_varying (paper Sec. 4: 0.90-0.97, widened by the identification noise).")
     gain_high_range: tuple[float, float] = Field((1.035, 1.11), description="Witness method: gains above 1 that count as slow_varying (paper Sec. 4: 1.04-1.10, widened).")
     min_bias_deg: float = Field(1.2, ge=0, le=90, description="Witness method: smallest bias that counts as hard_over when the same step also reads as an in-range gain (paper: 1.275 deg).")
+    identify_min_samples: int = Field(
+        10,
+        ge=1,
+        le=200,
+        description=(
+            "Witness method: a bias or gain confirmed fewer samples than this after its onset is not yet applied; "
+            "the firmware gets the gyro witness until the identification holds this many samples (a one-sample "
+            "estimate errs by the 0.26 deg noise)."
+        ),
+    )
+    withdraw_below_z: float = Field(
+        4.0,
+        ge=0,
+        le=20,
+        description=(
+            "Witness method: when identification ends (refine_s after the onset), a bias or gain whose step over the "
+            "whole refinement is below this many standard errors (sigma / sqrt(n)) is withdrawn: it was a noise "
+            "excursion, not a fault. The smallest fault of interest (a 0.97 gain at 4 deg) is about 8. 0: never."
+        ),
+    )
 
     @classmethod
     def paper(cls, decision: Literal["sequential", "sliding"] = "sequential") -> DiagnoserConfig:
@@ -147,6 +167,7 @@ class Detection:
     onset_t_s: float | None = None
     size_final: float | None = None
     kind_at_decision: FaultKind | None = None
+    withdrawn: FaultKind | None = None  # kind NORMAL: the confirmed class identification found to be noise
 
     def __post_init__(self) -> None:
         if self.size_final is None:
@@ -162,6 +183,7 @@ class Detection:
             "size_final": self.size_final,
             "kind_at_decision": self.kind_at_decision.label,
             "onset_t_s": self.onset_t_s,
+            "withdrawn": None if self.withdrawn is None else self.withdrawn.label,
         }
 
 
@@ -209,6 +231,7 @@ class _Refinement:
     detection: Detection
     onset: int
     base: float
+    noise: float  # std of nu before the onset (rad)
     y_before: list  # chain output without this correction, from the onset on
     witness: list  # gyro-only witness pitch, from the onset on
 
@@ -282,7 +305,7 @@ class Diagnoser:
         self._k += 1
         detection = None
         if self.config.method == "witness" and self._refine is not None:
-            self._refine_step(sample.pitch_rad, float(out[TrackerOutput.CF]))
+            detection = self._refine_step(sample.pitch_rad, float(out[TrackerOutput.CF]), sample.time_s)
         probs = None
         change, rising = self._change_step()
         on_grid = k >= WINDOW - 1 and (k - (WINDOW - 1)) % self.config.hop_samples == 0
@@ -297,6 +320,11 @@ class Diagnoser:
             if st.changed and st.kind is not FaultKind.NORMAL:
                 detection = self._confirm(st.kind, k, sample.time_s)
         theta = float(out[TrackerOutput.USED]) if self.config.method == "witness" else y_in
+        if self._refine is not None and k - self._refine.onset < self.config.identify_min_samples:
+            # confirmed within a few samples of the onset (the change test can fire on the first
+            # one): the size is known to a sample's noise only, so fly on the gyro witness, as
+            # the innovation gate would, until the identification holds enough samples
+            theta = float(out[TrackerOutput.CF])
         self._status = self._snapshot(sample.time_s, probs, bool(out[TrackerOutput.GATED]))
         return DiagnoserOutput(theta, self._status, detection)
 
@@ -430,7 +458,8 @@ class Diagnoser:
         corr = _Correction(kind, self._estimate(kind, y_before, w, base))
         det = Detection(t, kind, corr.display(), onset_t)
         self._chain.append(corr)
-        self._refine = _Refinement(corr, det, onset, base, list(y_before), list(w))
+        noise = max(float(np.std(self._nu.range(onset - cfg.baseline_samples, onset))), NOISE_FLOOR_RAD)
+        self._refine = _Refinement(corr, det, onset, base, noise, list(y_before), list(w))
         self._rebase(onset, y_before, corr)
         return det
 
@@ -487,7 +516,23 @@ class Diagnoser:
         self._nu.assign(onset, self._nu.range(onset, onset + shift.size) + shift)
         self.tracker.shift_measured_observer(float(shift[-1]))
 
-    def _refine_step(self, y_raw: float, witness_now: float) -> None:
+    def _withdraw(self, r: _Refinement, t: float) -> Detection:
+        """Undo a correction that identification found to be noise: histories, observer, chain."""
+        k = self._k - 1
+        y_before = np.asarray(r.y_before)
+        shift = y_before - self._y.range(r.onset, k + 1)
+        self._y.assign(r.onset, y_before)
+        self._nu.assign(r.onset, self._nu.range(r.onset, k + 1) + shift)
+        self.tracker.shift_measured_observer(float(shift[-1]))
+        self._chain.remove(r.correction)
+        self.tracker.thaw()
+        self.decider.reset()
+        self._refine = None
+        det = Detection(t, FaultKind.NORMAL, None, None, withdrawn=r.detection.kind)
+        self.detections.append(det)
+        return det
+
+    def _refine_step(self, y_raw: float, witness_now: float, t: float) -> Detection | None:
         r = self._refine
         chain_before = self._chain[: self._chain.index(r.correction)]
         y_b = y_raw
@@ -504,6 +549,9 @@ class Diagnoser:
             r.detection.size_final = r.correction.display()
         if (k - r.onset) * self._dt >= self.config.refine_s:
             yb, wt = np.asarray(r.y_before), np.asarray(r.witness)
+            step = float(np.mean(yb - wt)) - r.base
+            if abs(step) < self.config.withdraw_below_z * r.noise / math.sqrt(yb.size):
+                return self._withdraw(r, t)
             kind = self._consistent_kind(r.correction.kind, yb, wt, r.base)
             if kind is not r.correction.kind:
                 # same step, other reading: switch the correction without a jump now

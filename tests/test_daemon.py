@@ -109,6 +109,12 @@ def test_detection_text_and_severity(kind, size, text, severity):
     assert (msg.severity, msg.id, msg.chunk_seq) == (severity, 0, 0)
 
 
+def test_withdrawal_text_names_the_withdrawn_class():
+    text = detection_text(Detection(1.819, FaultKind.NORMAL, None, withdrawn=FaultKind.SLOW_VARYING))
+    assert text == "AFTC: slow_varying withdrawn, was noise @1.819s"
+    assert len(statustext_messages(mavlink.MAV_SEVERITY_INFO, text, 1)) == 1  # one 50-character chunk
+
+
 def test_long_statustext_is_chunked_as_mavlink_2_defines():
     text = "x" * 100
     chunks = statustext_messages(mavlink.MAV_SEVERITY_INFO, text, 9)

@@ -143,3 +143,26 @@ def test_the_witness_change_test_decides_between_hops_and_earlier(ours):
     assert off_grid, with_test
     assert all(abs((d - 0.009) / grid - round((d - 0.009) / grid)) < 1e-6 for d in without)
     assert sorted(with_test)[3] <= sorted(without)[3] and sum(with_test) < sum(without)
+
+
+def test_a_noise_excursion_is_withdrawn_once_identified(ours):
+    """A 20-sample bump of 1.6 sigma (a false crossing, made certain) is confirmed, then
+    identification over 0.3 s finds no step and the correction is withdrawn."""
+    veh = Vehicle(seed=5, reference=[(0.0, 10 * DEG)])
+    diag = Diagnoser(ours)
+    bump = range(1500, 1520)
+    outputs = []
+    for k in range(2300):
+        veh.sense()
+        s = quantize_sample(veh.sample())
+        if k in bump:
+            s = replace(s, pitch_rad=s.pitch_rad + 1.6 * 0.0045)
+        out = diag.update(s)
+        outputs.append(out)
+        veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)
+    fault, withdrawal = diag.detections
+    assert fault.kind.is_fault and 1.5 <= fault.t_s <= 1.53
+    assert withdrawal.kind is FaultKind.NORMAL and withdrawal.withdrawn is fault.kind
+    assert withdrawal.to_json()["withdrawn"] == fault.kind.label
+    assert 0.25 <= withdrawal.t_s - fault.onset_t_s <= 0.35
+    assert not outputs[-1].status.compensating and outputs[-1].status.kind is FaultKind.NORMAL
