@@ -83,8 +83,8 @@ class DiagnoserConfig(BaseModel):
     hop_samples: int = Field(10, ge=1, le=200, description="Decision period in samples. Paper: 20 (0.02 s at 1 kHz); ours decides every 10 ms.")
     tracker: TrackerConfig = Field(default_factory=lambda: TrackerConfig(innovation_gate_rad=0.025), description="Residual tracker and witness; ours gates innovations beyond 0.025 rad (~6 sigma).")
     sequential: SequentialConfig = Field(
-        default_factory=lambda: SequentialConfig(any_fault_test=True, change_threshold=5.0),
-        description="Auto sequential RF decider; ours adds the any-fault test and the witness GLR confirmation (z >= 5).",
+        default_factory=lambda: SequentialConfig(any_fault_test=True, change_threshold=5.4),
+        description="Auto sequential RF decider; ours adds the any-fault test and the witness GLR change test (z >= 5.4).",
     )
     sliding: SlidingWindowConfig = Field(default_factory=SlidingWindowConfig, description="Sliding-window contrast decider.")
     refine_s: float = Field(0.3, ge=0, le=5, description="Witness method: identification keeps refining the size this long after the onset (s).")
