@@ -66,11 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--trace", metavar="PATH", help="write the per-step trace (.csv, or .npz)")
 
     ev = sub.add_parser("evaluate", help="reproduce the paper's tables, ours beside theirs", description="Reproduce the paper's Tables 3-8 and Fig. 10-13 (docs/evaluation.md).")
-    ev.add_argument("--suite", choices=("paper",), default="paper", help="which suite (paper)")
-    ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=100, metavar="N", help="noise seeds per fault size (default 100)")
+    ev.add_argument("--suite", choices=("paper", "holdout"), default="paper", help="paper: the paper's setup; holdout: our own random held-out scenarios")
+    ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=100, metavar="N", help="noise seeds per fault size (paper) or runs per class (holdout); default 100")
     ev.add_argument("--settle-runs", type=bounded(1, 10000, "settle-runs", int), default=20, metavar="N", help="seeds per AFTC settling scenario (default 20)")
     ev.add_argument("--workers", type=bounded(1, 64, "workers", int), default=None, metavar="N", help="worker processes (default: all cores)")
-    ev.add_argument("--methods", type=arg_type(_parse_methods, "methods"), default=("paper", "contrast", "ours"), metavar="M,M", help="subset of paper,contrast,ours")
+    ev.add_argument("--methods", type=arg_type(_parse_methods, "methods"), default=None, metavar="M,M", help="subset of paper,contrast,ours (default: all three for paper, ours for holdout)")
     ev.add_argument("--json", metavar="PATH", help="write rows and summary as JSON")
 
     tr = sub.add_parser("train", help="train the shipped models", description="Train the default models (seeded) into a directory.")

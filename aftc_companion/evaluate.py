@@ -432,7 +432,12 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
 
 
 def main_evaluate(args) -> int:
-    doc = run_paper_suite(runs=args.runs, settle_runs=args.settle_runs, workers=args.workers, methods=args.methods)
+    if getattr(args, "suite", "paper") == "holdout":
+        from .holdout import run_holdout_suite
+
+        doc = run_holdout_suite(runs=args.runs, workers=args.workers, methods=args.methods or ("ours",))
+    else:
+        doc = run_paper_suite(runs=args.runs, settle_runs=args.settle_runs, workers=args.workers, methods=args.methods or METHODS)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(doc, fh, indent=2, default=str)

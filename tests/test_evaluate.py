@@ -1,4 +1,4 @@
-"""`aftc evaluate --suite paper`: the JSON contract on a one-seed run, and Eq. 28."""
+"""`aftc evaluate --suite paper|holdout`: the JSON contract on one-seed runs, Eq. 28, the held-out scenarios."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import io
 import pytest
 
 from aftc_companion.evaluate import PAPER, hybrid_accuracy, run_paper_suite
+from aftc_companion.holdout import HOLDOUT_SEED_BASE, holdout_config, run_holdout_suite
 
 ROW_KEYS = {"table", "method", "fault", "size", "accuracy_pct", "time_delay_s", "paper_accuracy_pct", "paper_time_delay_s"}
 SUMMARY_KEYS = {"hybrid_accuracy_pct", "fpr_pct", "precision_pct", "recall_pct", "fnr_pct", "identification_error_pct", "normal_false_alarm_pct", "aftc_settling_s"}
@@ -29,3 +30,22 @@ def test_one_seed_suite_has_the_contract_fields():
     assert set(doc["summary"]["aftc_settling_s"]["ours"]) >= {"fig10a", "S1", "S7"}
     text = out.getvalue()
     assert "Table 4" in text and f"{PAPER['table5']['paper'][2.0][0]:6.1f} |" in text
+
+
+def test_holdout_scenarios_are_seeded_off_grid_and_disjoint():
+    a, b = holdout_config("slow_varying", 3), holdout_config("slow_varying", 3)
+    assert a == b
+    onsets = [holdout_config("hard_over", i).faults[0].t_s for i in range(20)]
+    assert len(set(onsets)) == 20 and all(1.2 <= t <= 3.0 for t in onsets)
+    seeds = {holdout_config(k, i).seed for k in ("normal", "hard_over", "stuck") for i in range(50)}
+    assert len(seeds) == 150 and min(seeds) >= HOLDOUT_SEED_BASE and max(seeds) < 10**6  # training seeds are >= 10**6
+    assert holdout_config("normal", 0).faults == ()
+
+
+def test_one_run_holdout_suite_reports_every_class():
+    out = io.StringIO()
+    doc = run_holdout_suite(runs=1, workers=1, out=out)
+    assert doc["suite"] == "holdout" and [r["fault"] for r in doc["rows"]] == ["normal", "hard_over", "slow_varying", "stuck", "outlier"]
+    assert {"false_alarm_pct", "withdrawn"} <= set(doc["rows"][0])
+    assert all({"accuracy_pct", "early_pct", "time_delay_s", "time_delay_p90_s", "identification_error_pct"} <= set(r) for r in doc["rows"][1:])
+    assert "Held-out scenarios" in out.getvalue()

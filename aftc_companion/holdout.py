@@ -1,0 +1,152 @@
+"""``aftc evaluate --suite holdout``: our own held-out scenarios, away from the paper's setup.
+
+An edge module (it needs the simulator). The paper suite flies one
+reference (10 deg, then 8 deg at 2 s) with every fault at exactly 1.5 s, on
+the decision grid. Here every run draws, from its own seeded generator:
+
+- a 4 s flight: reference r1 from 0 s and r2 from t2, |r1|, |r2| in
+  5..15 deg with random signs (a gain needs a level), t2 in 1.0..3.5 s, so
+  the reference often changes while a fault is being identified;
+- a pitch-moment gust step in half the runs (0.5..4 s, up to 0.02 N m);
+- the fault onset anywhere in 1.2..3.0 s (off the 1 ms grid);
+- sizes over the classes' ranges: bias +-1.3..5 deg, gain 0.90..0.97 or
+  1.04..1.10, stuck at the current value, outlier +-10..50 deg;
+- noise seeds 900000 + 10000 * class + i: disjoint from the paper suite
+  (< 10000) and from training (>= 10**6).
+
+Per class it reports the share of runs whose first confirmed diagnosis after
+the onset is the true class (the class once identification has finished),
+the share with an early diagnosis, the median and 90th percentile of the
+delay, the median identification error, and for fault-free runs the share
+with any detection and how many of those were withdrawn.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from sitl_shim.faults import FaultSpec
+from sitl_shim.scenario import GustStep, ReferenceStep, ScenarioConfig
+
+
+__all__ = ["HOLDOUT_SEED_BASE", "holdout_config", "run_holdout_suite"]
+
+HOLDOUT_SEED_BASE = 900_000
+DURATION_S = 4.0
+KINDS = ("normal", "hard_over", "slow_varying", "stuck", "outlier")
+DEG = math.pi / 180.0
+
+_MODELS: dict = {}
+
+
+def holdout_config(kind: str, i: int) -> ScenarioConfig:
+    """The ``i``-th held-out run of a class (see the module docstring); deterministic."""
+    k = KINDS.index(kind)
+    rng = np.random.default_rng([HOLDOUT_SEED_BASE, k, i])
+
+    def signed(lo, hi):
+        return float(rng.choice((-1.0, 1.0)) * rng.uniform(lo, hi))
+
+    ref = (ReferenceStep(t_s=0.0, pitch_rad=signed(5, 15) * DEG), ReferenceStep(t_s=float(rng.uniform(1.0, 3.5)), pitch_rad=signed(5, 15) * DEG))
+    gusts = (GustStep(t_s=float(rng.uniform(0.5, DURATION_S)), moment_nm=float(rng.uniform(-0.02, 0.02))),) if rng.random() < 0.5 else ()
+    t_f = float(rng.uniform(1.2, 3.0))
+    if kind == "hard_over":
+        fault = FaultSpec.from_display(kind, signed(1.3, 5.0), t_f)
+    elif kind == "slow_varying":
+        gain = rng.uniform(0.90, 0.97) if rng.random() < 0.5 else rng.uniform(1.04, 1.10)
+        fault = FaultSpec.from_display(kind, float(gain), t_f)
+    elif kind == "stuck":
+        fault = FaultSpec.from_display(kind, None, t_f)
+    elif kind == "outlier":
+        fault = FaultSpec.from_display(kind, signed(10.0, 50.0), t_f)
+    else:
+        fault = None
+    return ScenarioConfig(controller="aftc", seed=HOLDOUT_SEED_BASE + 10_000 * k + i, duration_s=DURATION_S, reference=ref, gusts=gusts, faults=() if fault is None else (fault,))
+
+
+def _init(models_dir) -> None:
+    from .diagnoser import load_models
+
+    _MODELS.clear()
+    _MODELS.update({m: load_models(m, models_dir) for m in ("witness", "paper")})
+
+
+def _run(args) -> dict:
+    from .closed_loop import run_aftc
+    from .evaluate import method_config
+
+    method, kind, i = args
+    cfg = holdout_config(kind, i)
+    model_set, dcfg = method_config(method)
+    res = run_aftc(cfg, _MODELS[model_set], dcfg)
+    fault = cfg.faults[0] if cfg.faults else None
+    return {"method": method, "kind": kind, "i": i, "t_f": fault.t_s if fault else None, "size": fault.display_size() if fault else None, "detections": res.detections}
+
+
+def _summarise(method: str, kind: str, runs: list[dict]) -> dict:
+    row: dict = {"suite": "holdout", "method": method, "fault": kind, "runs": len(runs)}
+    if kind == "normal":
+        alarmed = [r for r in runs if r["detections"]]
+        row["false_alarm_pct"] = 100.0 * len(alarmed) / len(runs)
+        row["withdrawn"] = sum(1 for r in alarmed if any(d.get("withdrawn") for d in r["detections"]))
+        return row
+    correct, early, delays, errors = 0, 0, [], []
+    for r in runs:
+        dets = r["detections"]
+        if dets and dets[0]["t_s"] < r["t_f"]:
+            early += 1
+            continue
+        if not dets or dets[0]["kind"] != kind:
+            continue
+        correct += 1
+        delays.append(dets[0]["t_s"] - r["t_f"])
+        if kind in ("hard_over", "slow_varying") and dets[0].get("size_final") is not None:
+            errors.append(abs(dets[0]["size_final"] - r["size"]) / abs(r["size"]))
+    row.update(
+        accuracy_pct=100.0 * correct / len(runs),
+        early_pct=100.0 * early / len(runs),
+        time_delay_s=statistics.median(delays) if delays else None,
+        time_delay_p90_s=float(np.percentile(delays, 90)) if delays else None,
+        identification_error_pct=100.0 * statistics.median(errors) if errors else None,
+    )
+    return row
+
+
+def run_holdout_suite(runs: int = 100, workers: int | None = None, models_dir=None, methods: Sequence[str] = ("ours",), out=sys.stdout) -> dict:
+    """Run the held-out suite; print one line per method and class; return the JSON document."""
+    t0 = time.perf_counter()
+    workers = workers or os.cpu_count() or 1
+    jobs = [(m, k, i) for m in methods for k in KINDS for i in range(runs)]
+    if workers <= 1:
+        _init(models_dir)
+        results = [_run(j) for j in jobs]
+    else:
+        with mp.get_context("fork").Pool(workers, initializer=_init, initargs=(models_dir,)) as pool:
+            results = pool.map(_run, jobs, chunksize=4)
+    rows = [_summarise(m, k, [r for r in results if r["method"] == m and r["kind"] == k]) for m in methods for k in KINDS]
+    elapsed = time.perf_counter() - t0
+
+    def f(x, fmt):
+        return "   -  " if x is None else format(x, fmt)
+
+    print(f"Held-out scenarios: random references, gusts, onsets and sizes, {DURATION_S:g} s flights   [{runs} runs per class]", file=out)
+    for row in rows:
+        if row["fault"] == "normal":
+            print(f"  {row['method']:8s}  normal        false alarms {row['false_alarm_pct']:6.2f} %   (withdrawn {row['withdrawn']})", file=out)
+        else:
+            print(
+                f"  {row['method']:8s}  {row['fault']:12s}  acc {row['accuracy_pct']:6.2f} %  early {row['early_pct']:5.2f} %  "
+                f"delay median {f(row['time_delay_s'], '6.3f')} s  p90 {f(row['time_delay_p90_s'], '6.3f')} s  "
+                f"identification {f(row['identification_error_pct'], '5.2f')} %",
+                file=out,
+            )
+    print(f"\nsuite: {len(jobs)} closed-loop runs on {workers} workers in {elapsed:.0f} s", file=out)
+    return {"suite": "holdout", "runs": runs, "methods": list(methods), "elapsed_s": elapsed, "rows": rows, "seed_base": HOLDOUT_SEED_BASE}
