@@ -38,6 +38,7 @@ import numpy as np
 
 from sitl_shim.faults import FaultSpec
 from sitl_shim.kernel import T_GYRO_Y, T_GYRO_Z, T_PITCH_MEAS, T_REF, T_ROLL_MEAS, T_U_APPLIED
+from sitl_shim.params import ImuParams, SimulationParams
 from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, ScenarioConfig, run_batch
 from sitl_shim.vehicle import onset_step
 
@@ -228,10 +229,22 @@ def _random_fault(rng: np.random.Generator, kind: FaultKind, t_s: float) -> Faul
     return FaultSpec.from_display(kind, sign * rng.uniform(8.0, 60.0), t_s)
 
 
-def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int = 0, onset_span: int = 300, duration_s: float = 3.0, normal_per_run: int = 40, early_extra: int = 3) -> Dataset:
-    """Our classifier's training set (see the module docstring)."""
+def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int = 0, onset_span: int = 300, duration_s: float = 3.0, normal_per_run: int = 40, early_extra: int = 3, noise_scales: tuple[float, float] = (0.4, 3.0), nominal_noise_share: float = 0.5) -> Dataset:
+    """Our classifier's training set (see the module docstring).
+
+    A share ``1 - nominal_noise_share`` of the runs scale every IMU noise figure by a
+    log-uniform factor in ``noise_scales``: a real sensor is not the paper's 0.0045 rad,
+    and a forest that saw one noise level reads any other as a fault.
+    """
     rng = np.random.default_rng(seed)
     used: set[int] = set()
+    base_imu = SimulationParams().imu
+
+    def sim() -> SimulationParams:
+        if rng.random() < nominal_noise_share:
+            return SimulationParams()
+        scale = float(np.exp(rng.uniform(math.log(noise_scales[0]), math.log(noise_scales[1]))))
+        return SimulationParams(imu=ImuParams(**{k: v * scale for k, v in base_imu.model_dump().items()}))
 
     def new_seed() -> int:
         while True:
@@ -245,14 +258,14 @@ def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int
             return (GustStep(t_s=float(rng.uniform(0.3, duration_s)), moment_nm=float(rng.uniform(-0.02, 0.02))),)
         return ()
 
-    configs = [ScenarioConfig(seed=new_seed(), duration_s=duration_s, reference=_random_reference(rng, duration_s), gusts=gusts()) for _ in range(normal_runs)]
+    configs = [ScenarioConfig(seed=new_seed(), duration_s=duration_s, reference=_random_reference(rng, duration_s), gusts=gusts(), sim=sim()) for _ in range(normal_runs)]
     for kind in (FaultKind.HARD_OVER, FaultKind.STUCK, FaultKind.SLOW_VARYING, FaultKind.OUTLIER):
         for _ in range(runs_per_class):
             t_f = float(rng.uniform(0.5, duration_s - 0.35))
             ref = _random_reference(rng, duration_s, min_abs_deg=4.0 if kind is FaultKind.SLOW_VARYING else 0.0)
-            configs.append(ScenarioConfig(seed=new_seed(), duration_s=duration_s, reference=ref, gusts=gusts(), faults=(_random_fault(rng, kind, t_f),)))
+            configs.append(ScenarioConfig(seed=new_seed(), duration_s=duration_s, reference=ref, gusts=gusts(), faults=(_random_fault(rng, kind, t_f),), sim=sim()))
     X, y = _labelled_rows(FeatureSet.WITNESS, configs, onset_span=onset_span, normal_per_run=normal_per_run, early_extra=early_extra, seed=seed)
-    meta = {"runs_per_class": runs_per_class, "normal_runs": normal_runs, "normal_windows_per_run": normal_per_run, "early_extra_windows_per_run": early_extra, "onset_span_samples": onset_span, "seed": seed, "duration_s": duration_s}
+    meta = {"noise_scales": list(noise_scales), "nominal_noise_share": nominal_noise_share, "runs_per_class": runs_per_class, "normal_runs": normal_runs, "normal_windows_per_run": normal_per_run, "early_extra_windows_per_run": early_extra, "onset_span_samples": onset_span, "seed": seed, "duration_s": duration_s}
     return Dataset(X, y, feature_names(FeatureSet.WITNESS), meta)
 
 
