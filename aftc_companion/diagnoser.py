@@ -83,7 +83,7 @@ class DiagnoserConfig(BaseModel):
     hop_samples: int = Field(10, ge=1, le=200, description="Decision period in samples. Paper: 20 (0.02 s at 1 kHz); ours decides every 10 ms.")
     tracker: TrackerConfig = Field(default_factory=lambda: TrackerConfig(innovation_gate_rad=0.025), description="Residual tracker and witness; ours gates innovations beyond 0.025 rad (~6 sigma).")
     sequential: SequentialConfig = Field(
-        default_factory=lambda: SequentialConfig(any_fault_test=True, change_threshold=5.4),
+        default_factory=lambda: SequentialConfig(any_fault_test=True, change_threshold=5.4, change_kinds=(FaultKind.HARD_OVER, FaultKind.SLOW_VARYING, FaultKind.OUTLIER)),
         description="Auto sequential RF decider; ours adds the any-fault test and the witness GLR change test (z >= 5.4).",
     )
     sliding: SlidingWindowConfig = Field(default_factory=SlidingWindowConfig, description="Sliding-window contrast decider.")
@@ -316,7 +316,7 @@ class Diagnoser:
             detection = self._check_recovery(k, sample.time_s)
         elif decide:
             probs = self._classify()
-            st = self.decider.update(probs, sample.time_s, change_statistic=change)
+            st = self.decider.update(probs, sample.time_s, change_statistic=change, sprt=on_grid)
             if st.changed and st.kind is not FaultKind.NORMAL:
                 detection = self._confirm(st.kind, k, sample.time_s)
         theta = float(out[TrackerOutput.USED]) if self.config.method == "witness" else y_in

@@ -271,6 +271,16 @@ class SequentialConfig(BaseModel):
         ),
     )
 
+    change_kinds: tuple[FaultKind, ...] = Field(
+        default=FAULT_KINDS,
+        description=(
+            "Faults the change statistic may confirm: when the forest's most probable fault is "
+            "not among them, the change test waits for the SPRT. Ours leaves out stuck: one "
+            "sample of a sensor stuck at a value is a jump, the same as an outlier's first sample; "
+            "only the repeats that follow tell them apart."
+        ),
+    )
+
     @property
     def upper_threshold(self) -> float:
         """Wald upper threshold A = ln((1 - P_FNR) / P_FPR); ln(99) by default."""
@@ -385,6 +395,7 @@ class Decider(Protocol):
         t_s: float,
         n_trees: int | None = None,
         change_statistic: float | None = None,
+        sprt: bool = True,
     ) -> DecisionStatus: ...
 
 
@@ -511,13 +522,16 @@ class SequentialDecider:
         t_s: float,
         n_trees: int | None = None,
         change_statistic: float | None = None,
+        sprt: bool = True,
     ) -> DecisionStatus:
         """Process one hop's class probabilities ``h`` (Eq. 22) at time ``t_s``.
 
         ``n_trees`` defaults to ``config.n_trees``. ``change_statistic`` is
         tested against ``config.change_threshold`` (ignored when either is
-        None; a non-finite value counts as no evidence). Invalid input raises
-        :class:`ValueError` and leaves the state unchanged.
+        None; a non-finite value counts as no evidence). ``sprt=False`` is a
+        look between hops: only the change test runs, the SPRT statistics
+        (Eq. 23-24, which assume one update per hop) are left as they are.
+        Invalid input raises :class:`ValueError` and leaves the state unchanged.
         """
         cfg = self.config
         t = _validate_time(t_s, self._last_t_s)
@@ -529,7 +543,13 @@ class SequentialDecider:
 
         previous = self._kind
         llr_any = self._llr_any
-        if previous is FaultKind.NORMAL:
+        if not sprt:
+            # an extra look between hops: the change test only, the SPRT statistics untouched
+            kind, tested, candidates = previous, self._llr.copy(), ()
+            if previous is FaultKind.NORMAL and self._change_fires(p, change):
+                kind = min(FAULT_KINDS, key=lambda k: (-p[int(k)], int(k)))
+                candidates = (kind,)
+        elif previous is FaultKind.NORMAL:
             kind, tested, candidates = self._step_normal(log_p)
             if cfg.any_fault_test:
                 # ln((1 - P_0) / P_0) with the Eq. 24 normal-state reset
@@ -537,15 +557,9 @@ class SequentialDecider:
                 if kind is FaultKind.NORMAL and llr_any >= cfg.upper_threshold:
                     order = sorted(FAULT_KINDS, key=lambda k: (-tested[int(k) - 1], int(k)))
                     kind, candidates = order[0], tuple(order)
-            if (
-                kind is FaultKind.NORMAL
-                and cfg.change_threshold is not None
-                and change is not None
-                and change >= cfg.change_threshold
-                and p[0] < 0.5
-            ):
-                order = sorted(FAULT_KINDS, key=lambda k: (-p[int(k)], int(k)))
-                kind, candidates = order[0], (order[0],)
+            if kind is FaultKind.NORMAL and self._change_fires(p, change):
+                kind = min(FAULT_KINDS, key=lambda k: (-p[int(k)], int(k)))
+                candidates = (kind,)
         else:
             kind, tested, candidates = self._step_fault(previous, log_p)
 
@@ -568,6 +582,14 @@ class SequentialDecider:
         )
 
     # -- internals ---------------------------------------------------------
+
+    def _change_fires(self, p: NDArray[np.float64], change: float | None) -> bool:
+        """The change test: statistic at its threshold, the forest's majority a fault, and the
+        forest's most probable fault one the test may confirm."""
+        cfg = self.config
+        if cfg.change_threshold is None or change is None or change < cfg.change_threshold or p[0] >= 0.5:
+            return False
+        return min(FAULT_KINDS, key=lambda k: (-p[int(k)], int(k))) in cfg.change_kinds
 
     def _restart(self, kind: FaultKind) -> NDArray[np.float64]:
         """Statistics after a change of state.
@@ -677,11 +699,12 @@ class SlidingWindowDecider:
         t_s: float,
         n_trees: int | None = None,
         change_statistic: float | None = None,
+        sprt: bool = True,
     ) -> DecisionStatus:
         """Process one hop's class probabilities at time ``t_s``.
 
-        ``n_trees`` is validated and otherwise unused; so is ``change_statistic``
-        (the contrast method has no change test). Invalid input raises
+        ``n_trees`` is validated and otherwise unused; so are ``change_statistic``
+        and ``sprt`` (the contrast method has no change test). Invalid input raises
         :class:`ValueError` and leaves the state unchanged.
         """
         cfg = self.config

@@ -166,3 +166,16 @@ def test_a_noise_excursion_is_withdrawn_once_identified(ours):
     assert withdrawal.to_json()["withdrawn"] == fault.kind.label
     assert 0.25 <= withdrawal.t_s - fault.onset_t_s <= 0.35
     assert not outputs[-1].status.compensating and outputs[-1].status.kind is FaultKind.NORMAL
+
+
+@pytest.mark.parametrize("scale", [0.5, 2.0])
+def test_other_noise_levels_raise_no_false_alarm_and_still_detect(ours, scale):
+    """A real sensor is not the paper's 0.0045 rad: the forest is trained at 0.4-3 x noise."""
+    from sitl_shim.params import ImuParams, SimulationParams
+
+    imu = ImuParams(**{k: v * scale for k, v in ImuParams().model_dump().items()})
+    sim = SimulationParams(imu=imu)
+    for seed in range(2):
+        assert _aftc(ours, seed=seed, sim=sim).detections == []
+    (det, *_) = _aftc(ours, ["hard_over:2@1.5"], seed=3, sim=sim).detections
+    assert det["kind"] == "hard_over" and FAULT_T_S <= det["t_s"] <= FAULT_T_S + 0.03
