@@ -108,8 +108,11 @@ detection instead: ours passes the witness GLR z-score (the largest
 ``|sum(nu - base)| / (sigma sqrt(n))`` over onsets in the last 40 samples).
 In the normal state, when it reaches ``change_threshold``, no SPRT has
 crossed and the forest's majority is a fault (``P_0 < 1/2``), the fault with
-the largest probability is confirmed. The statistic detects, the forest
-isolates, and both must agree.
+the largest probability is confirmed, if it is one of ``change_kinds``. The
+statistic detects, the forest isolates, and both must agree. ``update(...,
+sprt=False)`` is a look between hops (the diagnoser takes one on the sample
+where the statistic crosses): the change test runs, the SPRT statistics are
+left alone, so Eq. 23-24 still see one update per hop.
 
 Contrast method -- our reading
 ------------------------------

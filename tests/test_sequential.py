@@ -659,3 +659,17 @@ def test_change_statistic_must_be_a_number(bad):
         dec.update([0.3, 0.15, 0.05, 0.45, 0.05], 0.01, change_statistic=bad)
     assert dec.kind is FaultKind.NORMAL
     assert dec.update([0.3, 0.15, 0.05, 0.45, 0.05], 0.01, change_statistic=6.0).kind is FaultKind.SLOW_VARYING
+
+
+def test_a_look_between_hops_runs_the_change_test_only():
+    cfg = SequentialConfig(any_fault_test=True, change_threshold=5.4, change_kinds=(FaultKind.HARD_OVER, FaultKind.SLOW_VARYING, FaultKind.OUTLIER))
+    dec = SequentialDecider(cfg)
+    dec.update([0.6, 0.3, 0.02, 0.06, 0.02], 0.01)
+    before = dec.llr
+    st = dec.update([0.0, 0.0, 0.99, 0.0, 0.01], 0.011, change_statistic=2.0, sprt=False)
+    assert st.kind is FaultKind.NORMAL  # a unanimous stuck vote would confirm through the SPRT
+    np.testing.assert_array_equal(dec.llr, before)
+    stuck_top = [0.0, 0.01, 0.506, 0.0, 0.484]  # the first sample of a 12 deg outlier
+    assert dec.update(stuck_top, 0.012, change_statistic=48.0, sprt=False).kind is FaultKind.NORMAL
+    st = dec.update([0.1, 0.5, 0.0, 0.3, 0.1], 0.013, change_statistic=6.0, sprt=False)
+    assert st.changed and st.kind is FaultKind.HARD_OVER
