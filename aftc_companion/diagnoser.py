@@ -435,7 +435,8 @@ class Diagnoser:
             self._nu.assign(onset, [base])
             self._holdoff_until = onset + WINDOW
             return Detection(t, kind, size, onset_t)
-        base = float(np.mean(self._nu.range(onset - cfg.baseline_samples, onset)))
+        before_onset = self._nu.range(onset - cfg.baseline_samples, onset)
+        base = float(np.mean(before_onset))
         # roll the witness back to the onset and integrate the gyro alone since
         rates = self._rate.range(onset - 1, k + 1)
         bias = self.tracker.gyro_bias_rad_s
@@ -458,9 +459,9 @@ class Diagnoser:
         corr = _Correction(kind, self._estimate(kind, y_before, w, base))
         det = Detection(t, kind, corr.display(), onset_t)
         self._chain.append(corr)
-        noise = max(float(np.std(self._nu.range(onset - cfg.baseline_samples, onset))), NOISE_FLOOR_RAD)
+        noise = max(float(np.std(before_onset)), NOISE_FLOOR_RAD)
         self._refine = _Refinement(corr, det, onset, base, noise, list(y_before), list(w))
-        self._rebase(onset, y_before, corr)
+        self._rewrite_since(onset, corr.apply(np.asarray(y_before)))
         return det
 
     def _check_recovery(self, k: int, t: float) -> Detection | None:
@@ -508,22 +509,18 @@ class Diagnoser:
             return 1.0
         return float(np.mean(y_before) / den)
 
-    def _rebase(self, onset: int, y_before: np.ndarray, corr: _Correction) -> None:
-        """Rewrite the histories since the onset as if compensated, and move the observer with them."""
-        y_after = corr.apply(np.asarray(y_before))
-        shift = y_after - np.asarray(y_before)
-        self._y.assign(onset, y_after)
-        self._nu.assign(onset, self._nu.range(onset, onset + shift.size) + shift)
+    def _rewrite_since(self, onset: int, y_new: np.ndarray) -> None:
+        """Rewrite the measurement history since ``onset`` (to compensated values, or back), and
+        move nu and the observer with it."""
+        k = self._k - 1
+        shift = np.asarray(y_new) - self._y.range(onset, k + 1)
+        self._y.assign(onset, y_new)
+        self._nu.assign(onset, self._nu.range(onset, k + 1) + shift)
         self.tracker.shift_measured_observer(float(shift[-1]))
 
     def _withdraw(self, r: _Refinement, t: float) -> Detection:
         """Undo a correction that identification found to be noise: histories, observer, chain."""
-        k = self._k - 1
-        y_before = np.asarray(r.y_before)
-        shift = y_before - self._y.range(r.onset, k + 1)
-        self._y.assign(r.onset, y_before)
-        self._nu.assign(r.onset, self._nu.range(r.onset, k + 1) + shift)
-        self.tracker.shift_measured_observer(float(shift[-1]))
+        self._rewrite_since(r.onset, np.asarray(r.y_before))
         self._chain.remove(r.correction)
         self.tracker.thaw()
         self.decider.reset()
@@ -549,7 +546,7 @@ class Diagnoser:
             r.detection.size_final = r.correction.display()
         if (k - r.onset) * self._dt >= self.config.refine_s:
             yb, wt = np.asarray(r.y_before), np.asarray(r.witness)
-            step = float(np.mean(yb - wt)) - r.base
+            step = self._estimate(FaultKind.HARD_OVER, yb, wt, r.base)  # the step, whatever its class
             if abs(step) < self.config.withdraw_below_z * r.noise / math.sqrt(yb.size):
                 return self._withdraw(r, t)
             kind = self._consistent_kind(r.correction.kind, yb, wt, r.base)

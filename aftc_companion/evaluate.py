@@ -224,13 +224,24 @@ def _run_case(args) -> Outcome:
     )
 
 
-def _run_all(jobs, workers: int, models_dir) -> list[Outcome]:
+def run_jobs(fn, jobs, workers: int, models_dir) -> list:
+    """``[fn(job) for job in jobs]`` on ``workers`` forked processes, each with the models
+    loaded once (``worker_models()``); in process when ``workers`` is 1."""
     if workers <= 1:
         _worker_init(models_dir)
-        return [_run_case(j) for j in jobs]
+        return [fn(j) for j in jobs]
     ctx = mp.get_context("fork")
     with ctx.Pool(workers, initializer=_worker_init, initargs=(models_dir,)) as pool:
-        return pool.map(_run_case, jobs, chunksize=4)
+        return pool.map(fn, jobs, chunksize=4)
+
+
+def worker_models() -> dict:
+    """The models of this worker, by model set ('paper', 'witness')."""
+    return _WORKER["models"]
+
+
+def _run_all(jobs, workers: int, models_dir) -> list[Outcome]:
+    return run_jobs(_run_case, jobs, workers, models_dir)
 
 
 # --- offline classification (Table 3) ---------------------------------------------

@@ -47,7 +47,7 @@ class History:
         lo = max(k0, 0)
         self._check(lo, k1)
         idx = np.arange(lo, k1) % self.capacity
-        vals = self._buf[idx]  # first copy: a fancy index copies
+        vals = self._buf[idx]
         if k0 < 0:
             vals = np.concatenate([np.full(min(-k0, k1 - k0), self.fill), vals])
         return vals

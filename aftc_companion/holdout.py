@@ -24,7 +24,6 @@ with any detection and how many of those were withdrawn.
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
 import os
 import statistics
 import sys
@@ -36,6 +35,8 @@ import numpy as np
 from sitl_shim.faults import FaultSpec
 from sitl_shim.scenario import GustStep, ReferenceStep, ScenarioConfig
 
+from .evaluate import method_config, run_jobs, worker_models
+
 
 __all__ = ["HOLDOUT_SEED_BASE", "holdout_config", "run_holdout_suite"]
 
@@ -43,9 +44,6 @@ HOLDOUT_SEED_BASE = 900_000
 DURATION_S = 4.0
 KINDS = ("normal", "hard_over", "slow_varying", "stuck", "outlier")
 DEG = math.pi / 180.0
-
-_MODELS: dict = {}
-
 
 def holdout_config(kind: str, i: int) -> ScenarioConfig:
     """The ``i``-th held-out run of a class (see the module docstring); deterministic."""
@@ -72,21 +70,13 @@ def holdout_config(kind: str, i: int) -> ScenarioConfig:
     return ScenarioConfig(controller="aftc", seed=HOLDOUT_SEED_BASE + 10_000 * k + i, duration_s=DURATION_S, reference=ref, gusts=gusts, faults=() if fault is None else (fault,))
 
 
-def _init(models_dir) -> None:
-    from .diagnoser import load_models
-
-    _MODELS.clear()
-    _MODELS.update({m: load_models(m, models_dir) for m in ("witness", "paper")})
-
-
 def _run(args) -> dict:
     from .closed_loop import run_aftc
-    from .evaluate import method_config
 
     method, kind, i = args
     cfg = holdout_config(kind, i)
     model_set, dcfg = method_config(method)
-    res = run_aftc(cfg, _MODELS[model_set], dcfg)
+    res = run_aftc(cfg, worker_models()[model_set], dcfg)
     fault = cfg.faults[0] if cfg.faults else None
     return {"method": method, "kind": kind, "i": i, "t_f": fault.t_s if fault else None, "size": fault.display_size() if fault else None, "detections": res.detections}
 
@@ -125,12 +115,7 @@ def run_holdout_suite(runs: int = 100, workers: int | None = None, models_dir=No
     t0 = time.perf_counter()
     workers = workers or os.cpu_count() or 1
     jobs = [(m, k, i) for m in methods for k in KINDS for i in range(runs)]
-    if workers <= 1:
-        _init(models_dir)
-        results = [_run(j) for j in jobs]
-    else:
-        with mp.get_context("fork").Pool(workers, initializer=_init, initargs=(models_dir,)) as pool:
-            results = pool.map(_run, jobs, chunksize=4)
+    results = run_jobs(_run, jobs, workers, models_dir)
     rows = [_summarise(m, k, [r for r in results if r["method"] == m and r["kind"] == k]) for m in methods for k in KINDS]
     elapsed = time.perf_counter() - t0
 

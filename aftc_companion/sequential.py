@@ -549,9 +549,9 @@ class SequentialDecider:
         if not sprt:
             # an extra look between hops: the change test only, the SPRT statistics untouched
             kind, tested, candidates = previous, self._llr.copy(), ()
-            if previous is FaultKind.NORMAL and self._change_fires(p, change):
-                kind = min(FAULT_KINDS, key=lambda k: (-p[int(k)], int(k)))
-                candidates = (kind,)
+            fired = self._change_kind(p, change) if previous is FaultKind.NORMAL else None
+            if fired is not None:
+                kind, candidates = fired, (fired,)
         elif previous is FaultKind.NORMAL:
             kind, tested, candidates = self._step_normal(log_p)
             if cfg.any_fault_test:
@@ -560,9 +560,9 @@ class SequentialDecider:
                 if kind is FaultKind.NORMAL and llr_any >= cfg.upper_threshold:
                     order = sorted(FAULT_KINDS, key=lambda k: (-tested[int(k) - 1], int(k)))
                     kind, candidates = order[0], tuple(order)
-            if kind is FaultKind.NORMAL and self._change_fires(p, change):
-                kind = min(FAULT_KINDS, key=lambda k: (-p[int(k)], int(k)))
-                candidates = (kind,)
+            fired = self._change_kind(p, change) if kind is FaultKind.NORMAL else None
+            if fired is not None:
+                kind, candidates = fired, (fired,)
         else:
             kind, tested, candidates = self._step_fault(previous, log_p)
 
@@ -586,13 +586,15 @@ class SequentialDecider:
 
     # -- internals ---------------------------------------------------------
 
-    def _change_fires(self, p: NDArray[np.float64], change: float | None) -> bool:
-        """The change test: statistic at its threshold, the forest's majority a fault, and the
-        forest's most probable fault one the test may confirm."""
+    def _change_kind(self, p: NDArray[np.float64], change: float | None) -> FaultKind | None:
+        """The change test: the fault it confirms, or None. It fires when the statistic is at
+        its threshold and the forest's majority is a fault, and confirms the forest's most
+        probable fault if the test may confirm that one."""
         cfg = self.config
         if cfg.change_threshold is None or change is None or change < cfg.change_threshold or p[0] >= 0.5:
-            return False
-        return min(FAULT_KINDS, key=lambda k: (-p[int(k)], int(k))) in cfg.change_kinds
+            return None
+        top = min(FAULT_KINDS, key=lambda k: (-p[int(k)], int(k)))
+        return top if top in cfg.change_kinds else None
 
     def _restart(self, kind: FaultKind) -> NDArray[np.float64]:
         """Statistics after a change of state.
