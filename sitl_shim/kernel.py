@@ -42,7 +42,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from aftc_companion.control import ladrc_control, leso3_update, second_order_lag_update, td_update
+from aftc_companion.core.control import ladrc_control, leso3_update, second_order_lag_update, td_update
 
 # --- parameter vector ---------------------------------------------------------
 P_MASS, P_JX, P_JY, P_JZ, P_JR, P_KF, P_KM, P_ARM, P_DX, P_DY, P_DZ = range(11)

@@ -29,7 +29,7 @@ import math
 
 from pydantic import BaseModel, ConfigDict, Field, computed_field
 
-from aftc_companion import nominal as N
+from aftc_companion.core import nominal as N
 
 __all__ = ["PlantParams", "ImuParams", "FirmwareParams", "SimulationParams"]
 

@@ -27,11 +27,11 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from . import kernel as K
-from .faults import FaultSpec
-from .metrics import ScenarioMetrics, compute_metrics
-from .params import SimulationParams
-from .vehicle import build_vehicle_arrays, draw_noise, fault_table, schedule_table
+from sitl_shim import kernel as K
+from aftc_companion.core.faults import FaultSpec
+from sitl_shim.metrics import ScenarioMetrics, compute_metrics
+from sitl_shim.params import SimulationParams
+from sitl_shim.vehicle import build_vehicle_arrays, draw_noise, fault_table, schedule_table
 
 __all__ = [
     "ReferenceStep",

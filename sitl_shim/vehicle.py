@@ -24,11 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aftc_companion.control import leso_gains, pd_gains
-from aftc_companion.samples import ImuSample
-from . import kernel as K
-from .faults import FaultSpec
-from .params import SimulationParams
+from aftc_companion.core.control import leso_gains, pd_gains
+from aftc_companion.core.samples import ImuSample
+from sitl_shim import kernel as K
+from aftc_companion.core.faults import FaultSpec
+from sitl_shim.params import SimulationParams
 
 __all__ = [
     "NOISE_BLOCK_STEPS",

@@ -24,6 +24,14 @@ def noise_free_sim() -> SimulationParams:
 @pytest.fixture(scope="session")
 def witness_models():
     """Our method's shipped forests, loaded once per session (a few seconds)."""
-    from aftc_companion.diagnoser import load_models
+    from aftc_companion.core.diagnoser import load_models
 
     return load_models("witness")
+
+
+@pytest.fixture(scope="session")
+def golden_models():
+    """Both model sets, by model-set name, for the golden closed-loop cases."""
+    from .closed_loop_golden import load_golden_models
+
+    return load_golden_models()

@@ -103,9 +103,9 @@ def command_long(command: int, *params: float, target=(1, 1)) -> mavlink.MAVLink
 
 
 class SitlProcess:
-    """``python -m sitl_shim.mavlink_vehicle ARGS`` as a child; always reaped by :meth:`stop`."""
+    """``python -m sitl_shim.mavlink.vehicle ARGS`` as a child; always reaped by :meth:`stop`."""
 
-    module = "sitl_shim.mavlink_vehicle"
+    module = "sitl_shim.mavlink.vehicle"
     name = "sitl"
 
     def __init__(self, workdir: Path, *args: object) -> None:
@@ -162,7 +162,7 @@ class SitlProcess:
 
 
 class DaemonProcess(SitlProcess):
-    """``python -m aftc_companion.daemon ARGS`` as a child (reaped the same way)."""
+    """``python -m aftc_companion.apps.daemon ARGS`` as a child (reaped the same way)."""
 
-    module = "aftc_companion.daemon"
+    module = "aftc_companion.apps.daemon"
     name = "daemon"

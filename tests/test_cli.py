@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from aftc_companion.cli import main
+from aftc_companion.apps.cli import main
 
 REQUIRED_METRICS = {"settling_time_s", "fault_settling_time_s", "overshoot_pct", "steady_state_error_deg", "max_abs_error_deg", "iae_deg_s"}
 
@@ -62,7 +62,7 @@ def test_reference_and_gust_options(capsys):
     ],
 )
 def test_bad_arguments_one_line_exit_2(args, names):
-    proc = subprocess.run([sys.executable, "-m", "aftc_companion.cli", "simulate", *args], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-m", "aftc_companion.apps.cli", "simulate", *args], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr

@@ -9,12 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sitl_shim.faults import parse_fault
+from aftc_companion.core.faults import parse_fault
 from sitl_shim.metrics import compute_metrics
 from sitl_shim.params import SimulationParams
 from sitl_shim.scenario import GustStep, ScenarioConfig, run_batch
 
-from .conftest import DEG, NOISE_FREE_IMU
+from tests.conftest import DEG, NOISE_FREE_IMU
 
 SEEDS = range(8)
 GUST = (GustStep(t_s=1.5, moment_nm=0.01),)  # Fig. 5b

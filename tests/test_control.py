@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from aftc_companion.control import Leso3, ladrc_control, leso3_update, leso_gains, pd_gains, td_update
+from aftc_companion.core.control import Leso3, ladrc_control, leso3_update, leso_gains, pd_gains, td_update
 
 DT_S = 1e-3
 OMEGA_O = 100.0

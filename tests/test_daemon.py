@@ -10,9 +10,9 @@ import re
 import pytest
 from pydantic import ValidationError
 
-from aftc_companion import cli
-from aftc_companion import mavlink_codec as codec
-from aftc_companion.daemon import (
+from aftc_companion.apps import cli
+from aftc_companion.io import mavlink_codec as codec
+from aftc_companion.apps.daemon import (
     CORRECTION_QUALITY_FAILED,
     STATUSTEXT_SEVERITY,
     Companion,
@@ -21,18 +21,18 @@ from aftc_companion.daemon import (
     load_settings,
     statustext_messages,
 )
-from aftc_companion.diagnoser import Detection, Diagnoser
-from aftc_companion.evaluate import method_config
-from aftc_companion.fault_kind import FaultKind
-from aftc_companion.link import MavlinkEndpoint, memory_pair
-from aftc_companion.mavlink_codec import mavlink
-from aftc_companion.samples import quantize_sample
-from sitl_shim.faults import parse_fault
-from sitl_shim.mavlink_vehicle import LinkRole, MavlinkVehicle, MavlinkVehicleConfig
+from aftc_companion.core.diagnoser import Detection, Diagnoser
+from aftc_companion.research.evaluate import method_config
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.io.link import MavlinkEndpoint, memory_pair
+from aftc_companion.io.mavlink_codec import mavlink
+from aftc_companion.core.samples import quantize_sample
+from aftc_companion.core.faults import parse_fault
+from sitl_shim.mavlink.vehicle import LinkRole, MavlinkVehicle, MavlinkVehicleConfig
 from sitl_shim.scenario import DEFAULT_REFERENCE
 from sitl_shim.vehicle import Vehicle
 
-from .conftest import DT_S
+from tests.conftest import DT_S
 
 SEED = 5
 RUN_TIMEOUT_S = 30.0  # bound on any one in-process run

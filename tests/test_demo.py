@@ -6,9 +6,9 @@ import re
 
 import pytest
 
-from aftc_companion import cli
+from aftc_companion.apps import cli
 
-from .mavlink_peers import free_udp_port
+from tests.mavlink_peers import free_udp_port
 
 DEMO_DURATION_S = 2.5
 

@@ -7,16 +7,16 @@ from dataclasses import replace
 
 import pytest
 
-from aftc_companion.closed_loop import run_aftc
-from aftc_companion.diagnoser import Diagnoser, DiagnoserConfig, load_models
-from aftc_companion.fault_kind import FaultKind
-from aftc_companion.forest import ModelArtifactError
-from aftc_companion.samples import correction_roundtrip, quantize_sample
-from sitl_shim.faults import parse_fault
+from aftc_companion.research.closed_loop import run_aftc
+from aftc_companion.core.diagnoser import Diagnoser, DiagnoserConfig, load_models
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.forest import ModelArtifactError
+from aftc_companion.core.samples import correction_roundtrip, quantize_sample
+from aftc_companion.core.faults import parse_fault
 from sitl_shim.scenario import ScenarioConfig, run_scenario
 from sitl_shim.vehicle import Vehicle
 
-from .conftest import DEG
+from tests.conftest import DEG
 
 FAULT_T_S = 1.5
 
@@ -104,7 +104,7 @@ def test_models_must_match_the_method(ours, paper):
 
 
 def test_shipped_models_hold_no_pickle():
-    from aftc_companion.diagnoser import default_models_dir
+    from aftc_companion.core.diagnoser import default_models_dir
 
     for path in default_models_dir().iterdir():
         head = path.read_bytes()[:2]

@@ -1,7 +1,7 @@
 """The contract of lockstep equality: vehicle and daemon as processes over UDP = ``run_aftc`` in process.
 
-The vehicle (``python -m sitl_shim.mavlink_vehicle --lockstep``) and the
-daemon (``python -m aftc_companion.daemon``) run as separate processes over
+The vehicle (``python -m sitl_shim.mavlink.vehicle --lockstep``) and the
+daemon (``python -m aftc_companion.apps.daemon``) run as separate processes over
 UDP loopback, with a ground-station peer on the vehicle's GCS link. The
 vehicle's trace must equal ``run_aftc``'s for the same seed, fault, reference
 and duration bit for bit, and the daemon's detections (its summary JSON) must
@@ -20,14 +20,14 @@ import time
 import numpy as np
 import pytest
 
-from aftc_companion.closed_loop import run_aftc
-from aftc_companion.evaluate import method_config
-from aftc_companion.mavlink_codec import mavlink
+from aftc_companion.research.closed_loop import run_aftc
+from aftc_companion.research.evaluate import method_config
+from aftc_companion.io.mavlink_codec import mavlink
 from sitl_shim import kernel as K
-from sitl_shim.faults import parse_fault
+from aftc_companion.core.faults import parse_fault
 from sitl_shim.scenario import ScenarioConfig
 
-from .mavlink_peers import LOCALHOST, DaemonProcess, SitlProcess, UdpPeer, free_udp_port
+from tests.mavlink_peers import LOCALHOST, DaemonProcess, SitlProcess, UdpPeer, free_udp_port
 
 SEED = 11
 FAULT = "hard_over:2@1.5"

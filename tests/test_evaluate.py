@@ -6,8 +6,8 @@ import io
 
 import pytest
 
-from aftc_companion.evaluate import PAPER, hybrid_accuracy, run_paper_suite
-from aftc_companion.holdout import HOLDOUT_SEED_BASE, holdout_config, run_holdout_suite
+from aftc_companion.research.evaluate import PAPER, hybrid_accuracy, run_paper_suite
+from aftc_companion.research.holdout import HOLDOUT_SEED_BASE, holdout_config, run_holdout_suite
 
 ROW_KEYS = {"table", "method", "fault", "size", "accuracy_pct", "time_delay_s", "paper_accuracy_pct", "paper_time_delay_s"}
 SUMMARY_KEYS = {"hybrid_accuracy_pct", "fpr_pct", "precision_pct", "recall_pct", "fnr_pct", "identification_error_pct", "normal_false_alarm_pct", "aftc_settling_s"}

@@ -1,4 +1,4 @@
-"""Tests for aftc_companion.features (paper Sec. 3.2, Eq. 16)."""
+"""Tests for aftc_companion.core.features (paper Sec. 3.2, Eq. 16)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 import pywt
 from pydantic import ValidationError
 
-from aftc_companion.features import (
+from aftc_companion.core.features import (
     DEFAULT_CONFIG,
     FEATURE_NAMES,
     NODE_PATHS,
@@ -23,7 +23,7 @@ from aftc_companion.features import (
     sliding_windows,
     wavelet_packet_features,
 )
-from aftc_companion.features import _node_signals  # white-box check of reconstruction
+from aftc_companion.core.features import _node_signals  # white-box check of reconstruction
 
 SEED = 20240613
 RTOL = 1e-9

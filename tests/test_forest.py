@@ -1,4 +1,4 @@
-"""Tests for aftc_companion.forest: exact sklearn->ONNX forests, runtime, artifacts."""
+"""Tests for aftc_companion.core.forest: exact sklearn->ONNX forests, runtime, artifacts."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from onnx import TensorProto, numpy_helper
 from sklearn.ensemble import RandomForestClassifier, RandomForestRegressor
 
-from aftc_companion.forest import (
+from aftc_companion.core.forest import (
     FORMAT_VERSION,
     ForestRegressorRuntime,
     ForestRuntime,

@@ -8,9 +8,9 @@ import threading
 
 import pytest
 
-from aftc_companion.mavlink_codec import mavlink
+from aftc_companion.io.mavlink_codec import mavlink
 
-from .mavlink_peers import LOCALHOST, PROCESS_EXIT_TIMEOUT_S, SitlProcess, UdpPeer, command_long, free_udp_port
+from tests.mavlink_peers import LOCALHOST, PROCESS_EXIT_TIMEOUT_S, SitlProcess, UdpPeer, command_long, free_udp_port
 
 pytest.importorskip("MAVProxy")
 
@@ -91,7 +91,7 @@ def test_mavproxy_prints_the_daemon_fault_statustext(tmp_path):
     texts; ``--target-system 1 --target-component 0`` (or ``set target_component 0``)
     makes it process every component of system 1, the companion's included.
     """
-    from .mavlink_peers import DaemonProcess
+    from tests.mavlink_peers import DaemonProcess
 
     gcs_port, onboard_port = free_udp_port(), free_udp_port()
     peer = UdpPeer(255, 190)

@@ -7,10 +7,10 @@ import re
 
 import pytest
 
-from aftc_companion.fault_kind import FaultKind
-from sitl_shim.mavlink_vehicle import DEFAULT_FAULT_SIZES
+from aftc_companion.core.fault_kind import FaultKind
+from sitl_shim.mavlink.vehicle import DEFAULT_FAULT_SIZES
 
-from .mavlink_peers import LOCALHOST, SitlProcess, free_udp_port
+from tests.mavlink_peers import LOCALHOST, SitlProcess, free_udp_port
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk  # noqa: E402
@@ -126,7 +126,7 @@ async def _watch_daemon_report(port: int) -> dict:
 
 
 def test_mavsdk_sees_the_daemon_fault_statustext(tmp_path):
-    from .mavlink_peers import DaemonProcess
+    from tests.mavlink_peers import DaemonProcess
 
     gcs_port, onboard_port = free_udp_port(), free_udp_port()
     vehicle = SitlProcess(

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from aftc_companion.link import (
+from aftc_companion.io.link import (
     LinkAddress,
     LinkClosed,
     LinkError,
@@ -20,9 +20,9 @@ from aftc_companion.link import (
     open_link,
     parse_url,
 )
-from aftc_companion.mavlink_codec import mavlink
+from aftc_companion.io.mavlink_codec import mavlink
 
-from .mavlink_peers import LOCALHOST
+from tests.mavlink_peers import LOCALHOST
 
 SEED = 5
 TIMEOUT_S = 2.0

@@ -10,11 +10,11 @@ import random
 import numpy as np
 import pytest
 
-from aftc_companion import mavlink_codec as codec
-from aftc_companion.mavlink_codec import mavlink
-from aftc_companion.samples import PITCH_MOMENT_SCALE_NM, ImuSample, correction_roundtrip, quantize_sample
+from aftc_companion.io import mavlink_codec as codec
+from aftc_companion.io.mavlink_codec import mavlink
+from aftc_companion.core.samples import PITCH_MOMENT_SCALE_NM, ImuSample, correction_roundtrip, quantize_sample
 from sitl_shim import kernel as K
-from sitl_shim.faults import parse_fault
+from aftc_companion.core.faults import parse_fault
 from sitl_shim.vehicle import Vehicle
 
 SEED = 11

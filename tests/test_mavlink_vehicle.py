@@ -12,13 +12,13 @@ import time
 import numpy as np
 import pytest
 
-from aftc_companion import mavlink_codec as codec
-from aftc_companion.link import MavlinkEndpoint, memory_pair
-from aftc_companion.mavlink_codec import mavlink
-from aftc_companion.samples import correction_roundtrip, quantize_sample
+from aftc_companion.io import mavlink_codec as codec
+from aftc_companion.io.link import MavlinkEndpoint, memory_pair
+from aftc_companion.io.mavlink_codec import mavlink
+from aftc_companion.core.samples import correction_roundtrip, quantize_sample
 from sitl_shim import kernel as K
-from sitl_shim.faults import FaultSpec, parse_fault
-from sitl_shim.mavlink_vehicle import (
+from aftc_companion.core.faults import FaultSpec, parse_fault
+from sitl_shim.mavlink.vehicle import (
     DEFAULT_FAULT_SIZES,
     ClearFaults,
     LinkRole,
@@ -32,8 +32,8 @@ from sitl_shim.mavlink_vehicle import (
 from sitl_shim.scenario import DEFAULT_REFERENCE
 from sitl_shim.vehicle import Vehicle
 
-from .conftest import DEG, DT_S
-from .mavlink_peers import LOCALHOST, SitlProcess, UdpPeer, command_long
+from tests.conftest import DEG, DT_S
+from tests.mavlink_peers import LOCALHOST, SitlProcess, UdpPeer, command_long
 
 SEED = 7
 RUN_TIMEOUT_S = 20.0  # bound on any one in-process run

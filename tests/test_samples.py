@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from aftc_companion.samples import ImuSample, correction_roundtrip, pitch_to_quaternion, quantize_sample, quaternion_to_euler
+from aftc_companion.core.samples import ImuSample, correction_roundtrip, pitch_to_quaternion, quantize_sample, quaternion_to_euler
 from sitl_shim import kernel as K
 from sitl_shim.vehicle import Vehicle
 

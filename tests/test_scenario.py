@@ -7,13 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from aftc_companion.fault_kind import FaultKind
+from aftc_companion.core.fault_kind import FaultKind
 from sitl_shim import kernel as K
-from sitl_shim.faults import FaultSpec, parse_fault
+from aftc_companion.core.faults import FaultSpec, parse_fault
 from sitl_shim.scenario import GustStep, ScenarioConfig, run_batch, run_scenario
 from sitl_shim.vehicle import NOISE_BLOCK_STEPS, Vehicle
 
-from .conftest import DEG, NOISE_FREE_IMU
+from tests.conftest import DEG, NOISE_FREE_IMU
 
 FAULT_T_S = 1.5
 FAULT_STEP = 1500

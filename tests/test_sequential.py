@@ -10,8 +10,8 @@ import numpy as np
 import pydantic
 import pytest
 
-from aftc_companion.fault_kind import FAULT_KINDS, FaultKind
-from aftc_companion.sequential import (
+from aftc_companion.core.fault_kind import FAULT_KINDS, FaultKind
+from aftc_companion.core.decision import (
     N_CLASSES,
     N_FAULTS,
     Decider,

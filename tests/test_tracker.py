@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aftc_companion.history import History
-from aftc_companion.tracker import ResidualTracker, TrackerConfig, TrackerOutput, track_arrays
-from aftc_companion.training import track_trace
-from aftc_companion.witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_one, witness_glr
+from aftc_companion.core.history import History
+from aftc_companion.core.tracker import ResidualTracker, TrackerConfig, TrackerOutput, track_arrays
+from aftc_companion.research.training import track_trace
+from aftc_companion.core.witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_one, witness_glr
 from sitl_shim import kernel as K
-from sitl_shim.faults import parse_fault
+from aftc_companion.core.faults import parse_fault
 from sitl_shim.scenario import ScenarioConfig, run_scenario
 
-from .conftest import DEG, NOISE_FREE_IMU
+from tests.conftest import DEG, NOISE_FREE_IMU
 
 FAULT_STEP = 1500
 

@@ -32,10 +32,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from sitl_shim.faults import FaultSpec
+from aftc_companion.core.faults import FaultSpec
 from sitl_shim.scenario import GustStep, ReferenceStep, ScenarioConfig
 
-from .evaluate import method_config, run_jobs, worker_models
+from aftc_companion.research.evaluate import method_config, run_jobs, worker_models
 
 
 __all__ = ["HOLDOUT_SEED_BASE", "holdout_config", "run_holdout_suite"]
@@ -71,7 +71,7 @@ def holdout_config(kind: str, i: int) -> ScenarioConfig:
 
 
 def _run(args) -> dict:
-    from .closed_loop import run_aftc
+    from aftc_companion.research.closed_loop import run_aftc
 
     method, kind, i = args
     cfg = holdout_config(kind, i)

@@ -1,7 +1,7 @@
-"""The simulated vehicle as a PX4-like MAVLink vehicle: ``python -m sitl_shim.mavlink_vehicle``.
+"""The simulated vehicle as a PX4-like MAVLink vehicle: ``python -m sitl_shim.mavlink.vehicle``.
 
 :class:`MavlinkVehicle` wraps a :class:`sitl_shim.vehicle.Vehicle` and serves
-it over MAVLink links injected as :class:`aftc_companion.link.Link` objects
+it over MAVLink links injected as :class:`aftc_companion.io.link.Link` objects
 (UDP in :func:`run_sitl`, in memory in tests). It speaks as system 1,
 component 1 (MAV_COMP_ID_AUTOPILOT1), HEARTBEAT type QUADROTOR, autopilot PX4,
 and follows PX4 SITL's ports: a GCS link from 127.0.0.1:18570 to :14550 and an
@@ -10,7 +10,7 @@ onboard link from :14580 to :14540. ``docs/mavlink.md`` is the full reference
 forwarding); in short:
 
 - every firmware step publishes HIGHRES_IMU, ATTITUDE, ATTITUDE_TARGET and
-  ACTUATOR_CONTROL_TARGET (see :mod:`aftc_companion.mavlink_codec`), at 1 kHz
+  ACTUATOR_CONTROL_TARGET (see :mod:`aftc_companion.io.mavlink_codec`), at 1 kHz
   of simulated time on the onboard link and 50 Hz on the GCS link by default,
   ACTUATOR_OUTPUT_STATUS at 50 Hz / 10 Hz; SET_MESSAGE_INTERVAL changes these
   per link. HEARTBEAT and SYS_STATUS go at 1 Hz of *wall* time, so peers keep
@@ -50,9 +50,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from aftc_companion import __version__
-from aftc_companion.fault_kind import FaultKind
-from aftc_companion.link import Link, LinkClosed, LinkError, MavlinkEndpoint, UdpLink
-from aftc_companion.mavlink_codec import (
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.io.link import Link, LinkClosed, LinkError, MavlinkEndpoint, UdpLink
+from aftc_companion.io.mavlink_codec import (
     COMPANION_COMPONENT_ID,
     SAMPLE_MESSAGE_IDS,
     Correction,
@@ -65,14 +65,14 @@ from aftc_companion.mavlink_codec import (
     mavlink,
     time_usec_of,
 )
-from aftc_companion.samples import ImuSample
+from aftc_companion.core.samples import ImuSample
 
-from . import kernel as K
-from aftc_companion.argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
-from .faults import FaultSpec, parse_fault
-from .params import ImuParams, SimulationParams
-from .scenario import DEFAULT_REFERENCE, Trace
-from .vehicle import Vehicle, onset_step
+from sitl_shim import kernel as K
+from aftc_companion.io.argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
+from aftc_companion.core.faults import FaultSpec, parse_fault
+from sitl_shim.params import ImuParams, SimulationParams
+from sitl_shim.scenario import DEFAULT_REFERENCE, Trace
+from sitl_shim.vehicle import Vehicle, onset_step
 
 __all__ = [
     "LinkRole",
@@ -892,7 +892,7 @@ async def _serve(args: argparse.Namespace, vehicle: Vehicle, config: MavlinkVehi
     return 0
 
 
-def build_parser(prog: str = "python -m sitl_shim.mavlink_vehicle") -> argparse.ArgumentParser:
+def build_parser(prog: str = "python -m sitl_shim.mavlink.vehicle") -> argparse.ArgumentParser:
     """The stand-alone command line (``aftc sitl`` adds the same options)."""
     parser = OneLineParser(prog=prog, description="The simulated quadrotor as a PX4-like MAVLink vehicle (see docs/mavlink.md).")
     add_sitl_arguments(parser)

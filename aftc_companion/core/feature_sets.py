@@ -5,7 +5,7 @@
     0.2 s window.
 ``witness``
     The same 72, followed by the gyro-witness features of
-    :mod:`aftc_companion.witness` (innovation steps against a 0.8 s
+    :mod:`aftc_companion.core.witness` (innovation steps against a 0.8 s
     baseline, repeated-sample and spike statistics, gain ratios), which keep
     a bias, a gain or a stuck sensor visible after the LESO has absorbed it.
 
@@ -19,8 +19,8 @@ import enum
 
 import numpy as np
 
-from .features import DEFAULT_CONFIG, FEATURE_NAMES, FeatureConfig, wavelet_packet_features
-from .witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_one
+from aftc_companion.core.features import DEFAULT_CONFIG, FEATURE_NAMES, FeatureConfig, wavelet_packet_features
+from aftc_companion.core.witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_one
 
 __all__ = ["FeatureSet", "feature_names", "compute_features", "compute_features_one", "HISTORY_SAMPLES"]
 

@@ -3,10 +3,10 @@
 An edge module: it needs the simulator. Data come from passive-controller
 runs of :mod:`sitl_shim` (the diagnoser must recognise a fault before any
 compensation acts), tracked sample by sample by the same
-:func:`~aftc_companion.tracker.track_arrays` arithmetic the online tracker
+:func:`~aftc_companion.core.tracker.track_arrays` arithmetic the online tracker
 uses, cut into windows ending on the online decision grid (window i ends at
 sample 199 + 20 i), and turned into features by
-:func:`~aftc_companion.feature_sets.compute_features`.
+:func:`~aftc_companion.core.feature_sets.compute_features`.
 
 Two recipes:
 
@@ -36,15 +36,15 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl_shim.faults import FaultSpec
+from aftc_companion.core.faults import FaultSpec
 from sitl_shim.kernel import T_GYRO_Y, T_GYRO_Z, T_PITCH_MEAS, T_REF, T_ROLL_MEAS, T_U_APPLIED
 from sitl_shim.params import ImuParams, SimulationParams
 from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, ScenarioConfig, run_batch
 from sitl_shim.vehicle import onset_step
 
-from .fault_kind import FaultKind
-from .feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features, feature_names
-from .tracker import TrackerConfig, TrackerOutput, track_arrays
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features, feature_names
+from aftc_companion.core.tracker import TrackerConfig, TrackerOutput, track_arrays
 
 __all__ = [
     "WINDOW",
@@ -290,7 +290,7 @@ def fit_regressor(ds: Dataset, n_estimators: int, max_features: int, seed: int =
 
 def train_default_models(directory: str | Path, seed: int = 0, log=print) -> dict:
     """Train and save every model the diagnoser ships with; returns a summary."""
-    from .forest import save_artifact
+    from aftc_companion.core.forest import save_artifact
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)

@@ -18,13 +18,13 @@ import json
 import sys
 from collections.abc import Sequence
 
-from .argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
+from aftc_companion.io.argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
 
 __all__ = ["main", "build_parser"]
 
 
 def _parse_fault(text: str):
-    from sitl_shim.faults import parse_fault
+    from aftc_companion.core.faults import parse_fault
 
     return parse_fault(text)
 
@@ -83,10 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--repeat", type=bounded(1, 1000, "repeat", int), default=20, metavar="N", help="repetitions of the single-scenario run (default 20)")
     bench.add_argument("--duration", type=bounded(1.0, 3600.0, "duration"), default=60.0, metavar="S", help="daemon: seconds of real-time flight (default 60)")
 
-    from sitl_shim.mavlink_vehicle import add_sitl_arguments
+    from sitl_shim.mavlink.vehicle import add_sitl_arguments
 
-    from .daemon import add_run_arguments
-    from .demo import add_demo_arguments
+    from aftc_companion.apps.daemon import add_run_arguments
+    from aftc_companion.apps.demo import add_demo_arguments
 
     run = sub.add_parser("run", help="the companion daemon over MAVLink", description="The AFTC companion daemon: diagnose pitch-sensor faults over MAVLink (docs/daemon.md).")
     add_run_arguments(run)
@@ -118,10 +118,10 @@ def _simulate(args: argparse.Namespace) -> int:
         sim=SimulationParams(**sim_kwargs),
     )
     if config.controller == "aftc":
-        from .closed_loop import run_aftc
-        from .diagnoser import load_models
-        from .evaluate import method_config
-        from .forest import ModelArtifactError
+        from aftc_companion.research.closed_loop import run_aftc
+        from aftc_companion.core.diagnoser import load_models
+        from aftc_companion.research.evaluate import method_config
+        from aftc_companion.core.forest import ModelArtifactError
 
         model_set, dcfg = method_config(args.method)
         try:
@@ -181,31 +181,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "simulate":
             return _simulate(args)
         if args.command == "evaluate":
-            from .evaluate import main_evaluate
+            from aftc_companion.research.evaluate import main_evaluate
 
             return main_evaluate(args)
         if args.command == "train":
-            from .diagnoser import default_models_dir
-            from .training import train_default_models
+            from aftc_companion.core.diagnoser import default_models_dir
+            from aftc_companion.research.training import train_default_models
 
             train_default_models(args.out or default_models_dir(), seed=args.seed)
             return 0
         if args.command == "bench":
-            from .bench import run_bench
+            from aftc_companion.research.bench import run_bench
 
             return run_bench(args)
         if args.command == "run":
-            from .daemon import run_daemon
+            from aftc_companion.apps.daemon import run_daemon
 
             args.prog = "aftc run"
             return run_daemon(args)
         if args.command == "sitl":
-            from sitl_shim.mavlink_vehicle import run_sitl
+            from sitl_shim.mavlink.vehicle import run_sitl
 
             args.prog = "aftc sitl"
             return run_sitl(args)
         if args.command == "demo":
-            from .demo import run_demo
+            from aftc_companion.apps.demo import run_demo
 
             args.prog = "aftc demo"
             return run_demo(args)

@@ -33,7 +33,7 @@ BATCH_GOAL_X = 2000.0
 
 def bench_sim(batch: int = 256, repeat: int = 20) -> dict:
     """Measure scenario-runner speed; returns the numbers it printed."""
-    from sitl_shim.faults import parse_fault
+    from aftc_companion.core.faults import parse_fault
     from sitl_shim.scenario import GustStep, ScenarioConfig, run_batch, run_scenario
 
     base = ScenarioConfig(faults=(parse_fault("hard_over:2@1.5"),), gusts=(GustStep(t_s=1.5, moment_nm=0.01),))
@@ -92,7 +92,7 @@ def bench_daemon(duration_s: float = 60.0) -> dict:
     import tempfile
     from pathlib import Path
 
-    from .demo import start_pair
+    from aftc_companion.apps.demo import start_pair
 
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="aftc-bench-") as tmp:

@@ -66,7 +66,7 @@ Regressor} schema requires: ``|dy| <= 2**-24 * |y|`` plus double rounding, about
 3e-8 for probabilities and about 6e-8 relative for regressions. This matches the
 measurements: max error 3.0e-8 on held-out and on-threshold rows.
 
-Measured latency (``python -m aftc_companion.forest``)
+Measured latency (``python -m aftc_companion.core.forest``)
 ------------------------------------------------------
 2-core Xeon dev machine, 500 trees, max_features=8, 72 features, 5 classes, trained on
 4000 rows (about 1000 nodes per tree, depth about 23), one 1-D row per call, medians:
@@ -143,7 +143,7 @@ TARGET_OPSET: Mapping[str, int] = MappingProxyType({"ai.onnx": 18, "ai.onnx.ml":
 
 _ML_DOMAIN = "ai.onnx.ml"
 _INPUT_NAME = "X"
-_METADATA_KEY = "aftc_companion.forest"
+_METADATA_KEY = "aftc_companion.forest"  # a key of the stored ONNX files: keep it
 _TREE_OPS = {"classifier": "TreeEnsembleClassifier", "regressor": "TreeEnsembleRegressor"}
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 _SHA256_RE = r"^[0-9a-f]{64}$"
@@ -1002,7 +1002,7 @@ def load_artifact(
 
 
 # --------------------------------------------------------------------------------------
-# Benchmark: python -m aftc_companion.forest
+# Benchmark: python -m aftc_companion.core.forest
 # --------------------------------------------------------------------------------------
 
 

@@ -51,14 +51,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl_shim.faults import FaultSpec, parse_fault
+from aftc_companion.core.faults import FaultSpec, parse_fault
 from sitl_shim.kernel import T_PITCH_TRUE
 from sitl_shim.metrics import BAND_FRACTION
 from sitl_shim.scenario import ScenarioConfig, run_batch
 from sitl_shim.vehicle import onset_step
 
-from .diagnoser import DiagnoserConfig, load_models
-from .fault_kind import FaultKind
+from aftc_companion.core.diagnoser import DiagnoserConfig, load_models
+from aftc_companion.core.fault_kind import FaultKind
 
 __all__ = ["PAPER", "run_paper_suite", "hybrid_accuracy", "METHODS", "fault_effect_settling"]
 
@@ -190,7 +190,7 @@ def fault_effect_settling(theta: np.ndarray, twin: np.ndarray, reference: np.nda
 
 
 def _run_case(args) -> Outcome:
-    from .closed_loop import run_aftc
+    from aftc_companion.research.closed_loop import run_aftc
 
     method, case, seed, fault_texts = args
     model_set, dcfg = method_config(method)
@@ -248,8 +248,8 @@ def _run_all(jobs, workers: int, models_dir) -> list[Outcome]:
 
 
 def _offline_accuracy(model_set: str, models, runs: int) -> dict:
-    from .feature_sets import FeatureSet
-    from .training import WINDOW, features_at, track_trace, window_ends
+    from aftc_companion.core.feature_sets import FeatureSet
+    from aftc_companion.research.training import WINDOW, features_at, track_trace, window_ends
 
     fs = FeatureSet.PAPER if model_set == "paper" else FeatureSet.WITNESS
     out = {}
@@ -444,7 +444,7 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
 
 def main_evaluate(args) -> int:
     if getattr(args, "suite", "paper") == "holdout":
-        from .holdout import run_holdout_suite
+        from aftc_companion.research.holdout import run_holdout_suite
 
         doc = run_holdout_suite(runs=args.runs, workers=args.workers, methods=args.methods or ("ours",))
     else:

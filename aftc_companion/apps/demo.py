@@ -1,7 +1,7 @@
 """``aftc demo``: the simulated vehicle and the companion daemon as processes over UDP.
 
-An edge module. It starts ``python -m aftc_companion.daemon`` (the companion,
-``udpin://127.0.0.1:14540``) and ``python -m sitl_shim.mavlink_vehicle`` (the
+An edge module. It starts ``python -m aftc_companion.apps.daemon`` (the companion,
+``udpin://127.0.0.1:14540``) and ``python -m sitl_shim.mavlink.vehicle`` (the
 vehicle: onboard link 14580 -> 14540, GCS link -> 14550, PX4 SITL's ports, so
 QGroundControl or MAVProxy on 14550 can watch), with a scripted fault, then
 prints what happened: the decision (time, class, size), the fault settling from
@@ -179,7 +179,7 @@ def start_pair(
     trace_path = workdir / "trace.npz" if trace else None
     daemon = ChildProcess(
         "companion",
-        ["-m", "aftc_companion.daemon", "--connection", f"udpin://{LOCALHOST}:{onboard_port}", "--summary-json", str(summary), *daemon_args],
+        ["-m", "aftc_companion.apps.daemon", "--connection", f"udpin://{LOCALHOST}:{onboard_port}", "--summary-json", str(summary), *daemon_args],
         echo=echo,
     )
     pair = ProcessPair(daemon, None, workdir, summary, trace_path)
@@ -187,7 +187,7 @@ def start_pair(
         if wait_ready and daemon.wait_for_line("companion ready", READY_TIMEOUT_S) is None:
             raise RuntimeError(f"the daemon did not get ready: {' / '.join(daemon.lines[-5:]) or 'no output'}")
         argv = [
-            "-m", "sitl_shim.mavlink_vehicle",
+            "-m", "sitl_shim.mavlink.vehicle",
             "--host", LOCALHOST,
             "--onboard-port", str(onboard_port), "--onboard-local-port", str(onboard_local_port),
             "--gcs-port", str(gcs_port), "--gcs-local-port", str(gcs_local_port),
@@ -206,9 +206,9 @@ def start_pair(
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``aftc demo`` options to ``parser``."""
-    from .argparsing import arg_type, bounded, parse_reference
+    from aftc_companion.io.argparsing import arg_type, bounded, parse_reference
 
-    from sitl_shim.faults import parse_fault
+    from aftc_companion.core.faults import parse_fault
 
     parser.add_argument("--fault", action="append", default=[], type=arg_type(parse_fault, "fault"), metavar="KIND:SIZE@T", help=f"fault to inject, as aftc simulate; repeatable (default {DEFAULT_FAULT}: the paper's 2 deg hard-over)")
     parser.add_argument("--reference", type=arg_type(parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default the paper's 10@0,8@2)")
@@ -293,7 +293,7 @@ def _sigterm_as_interrupt():
 
 
 def _default_fault():
-    from sitl_shim.faults import parse_fault
+    from aftc_companion.core.faults import parse_fault
 
     return parse_fault(DEFAULT_FAULT)
 
@@ -308,7 +308,7 @@ def _effect(data, reference, t_f: float, dt: float, args) -> float | None:
     from sitl_shim import kernel as K
     from sitl_shim.scenario import ReferenceStep, ScenarioConfig, run_scenario
 
-    from .evaluate import fault_effect_settling
+    from aftc_companion.research.evaluate import fault_effect_settling
 
     cfg = ScenarioConfig(seed=args.seed, duration_s=len(data) * dt, reference=tuple(ReferenceStep(t_s=t, pitch_rad=r) for t, r in reference))
     twin = run_scenario(cfg).trace.data

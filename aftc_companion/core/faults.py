@@ -13,9 +13,9 @@ import re
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from aftc_companion.fault_kind import FaultKind
+from aftc_companion.core.fault_kind import FaultKind
 
-from aftc_companion.argparsing import finite
+from aftc_companion.io.argparsing import finite
 
 __all__ = ["FaultSpec", "parse_fault", "SIZE_UNITS"]
 

@@ -10,7 +10,7 @@ classifier's per-hop class-probability vector into a confirmed sensor state:
 
 Input at every decision step (one hop, ``t_s`` = 0.02 s in the paper): the
 vector ``h`` of Eq. 22, ``h[k]`` = share of the ``n`` trees voting for class
-``k``, indexed by :class:`~aftc_companion.fault_kind.FaultKind` (length
+``k``, indexed by :class:`~aftc_companion.core.fault_kind.FaultKind` (length
 K + 1 = 5), and optionally ``n``. One step in, one :class:`DecisionStatus`
 out. Time is an argument (``t_s``, seconds, strictly increasing); nothing in
 this module reads a clock.
@@ -143,7 +143,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from aftc_companion.fault_kind import FAULT_KINDS, FaultKind
+from aftc_companion.core.fault_kind import FAULT_KINDS, FaultKind
 
 __all__ = [
     "N_CLASSES",

@@ -1,7 +1,7 @@
 """The paper's nominal values, in one place (paper Sec. 4, Table 1).
 
 Both the simulated vehicle (:mod:`sitl_shim.params`) and the companion's
-nominal model (:mod:`aftc_companion.tracker`) take their defaults from here, so
+nominal model (:mod:`aftc_companion.core.tracker`) take their defaults from here, so
 the firmware and the companion's picture of it cannot drift apart.
 """
 

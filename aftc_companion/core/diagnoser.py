@@ -6,7 +6,7 @@ theta_AFTC out. Inside, in this order:
 1. the current compensation chain maps the measured pitch to y_in
    (bias subtracted, gain divided; a stuck sensor is replaced by the gyro
    witness, Eq. 26);
-2. the :class:`~aftc_companion.tracker.ResidualTracker` updates the residual
+2. the :class:`~aftc_companion.core.tracker.ResidualTracker` updates the residual
    e_l (Eq. 15) and the witness innovation nu;
 3. every hop (20 ms) on the online window grid, the feature vector of the
    last window goes through the compiled random forest (Eq. 22) and the
@@ -43,14 +43,14 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .fault_kind import FaultKind
-from .feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features_one, feature_names
-from .forest import ForestRegressorRuntime, ForestRuntime, load_artifact
-from .history import History
-from .samples import ImuSample
-from .sequential import Decider, SequentialConfig, SequentialDecider, SlidingWindowConfig, SlidingWindowDecider
-from .tracker import ResidualTracker, TrackerConfig, TrackerOutput
-from .witness import NOISE_FLOOR_RAD, witness_glr
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features_one, feature_names
+from aftc_companion.core.forest import ForestRegressorRuntime, ForestRuntime, load_artifact
+from aftc_companion.core.history import History
+from aftc_companion.core.samples import ImuSample
+from aftc_companion.core.decision import Decider, SequentialConfig, SequentialDecider, SlidingWindowConfig, SlidingWindowDecider
+from aftc_companion.core.tracker import ResidualTracker, TrackerConfig, TrackerOutput
+from aftc_companion.core.witness import NOISE_FLOOR_RAD, witness_glr
 
 __all__ = [
     "DiagnoserConfig",
@@ -70,7 +70,7 @@ _DEG = math.pi / 180.0
 def default_models_dir() -> Path:
     """``$AFTC_MODELS_DIR`` or the repository's ``models/``."""
     env = os.environ.get("AFTC_MODELS_DIR")
-    return Path(env) if env else Path(__file__).resolve().parent.parent / "models"
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "models"
 
 
 class DiagnoserConfig(BaseModel):

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .samples import PITCH_MOMENT_SCALE_NM, ImuSample, pitch_to_quaternion, quaternion_to_euler
+from aftc_companion.core.samples import PITCH_MOMENT_SCALE_NM, ImuSample, pitch_to_quaternion, quaternion_to_euler
 
 __all__ = [
     "mavlink",

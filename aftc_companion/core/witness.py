@@ -4,7 +4,7 @@ The paper's 72 wavelet-packet features (Eq. 16) describe the LESO residual
 e_l, which absorbs a constant measurement offset within tens of milliseconds:
 a bias or a small gain fault shows mostly through its onset transient, near
 the noise. The witness innovation nu = y - theta_gyro of
-:mod:`aftc_companion.tracker` keeps the offset for seconds, and the raw
+:mod:`aftc_companion.core.tracker` keeps the offset for seconds, and the raw
 measurement y reveals a stuck sensor at once (its noise vanishes: consecutive
 samples repeat exactly, the signature PX4's DataValidator calls "stale").
 

@@ -32,8 +32,8 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
-from . import nominal as N
-from .control import ladrc_control, leso3_update, leso_gains, pd_gains, second_order_lag_update, td_update
+from aftc_companion.core import nominal as N
+from aftc_companion.core.control import ladrc_control, leso3_update, leso_gains, pd_gains, second_order_lag_update, td_update
 
 __all__ = ["TrackerConfig", "ResidualTracker", "TrackerOutput", "track_arrays"]
 

@@ -1,8 +1,8 @@
 """The companion daemon ``aftc run``: diagnose pitch-sensor faults over MAVLink.
 
-An edge module: it wires the numerical core (:class:`~aftc_companion.diagnoser.Diagnoser`,
-reused as is) to a MAVLink link (:mod:`aftc_companion.link`) through the codec
-(:mod:`aftc_companion.mavlink_codec`). ``docs/daemon.md`` is the reference; in short:
+An edge module: it wires the numerical core (:class:`~aftc_companion.core.diagnoser.Diagnoser`,
+reused as is) to a MAVLink link (:mod:`aftc_companion.io.link`) through the codec
+(:mod:`aftc_companion.io.mavlink_codec`). ``docs/daemon.md`` is the reference; in short:
 
 - :class:`CompanionSettings`: one frozen pydantic-settings model, read from a
   TOML file (``--config``), the environment (``AFTC_*``) and the command line;
@@ -49,11 +49,11 @@ from typing import Any, BinaryIO, ClassVar, Literal
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from .argparsing import OneLineParser
-from .diagnoser import WINDOW, Detection, Diagnoser, DiagnoserModels, FaultStatus, load_models
-from .fault_kind import FaultKind
-from .link import Link, LinkClosed, LinkError, MavlinkEndpoint, open_link, parse_url
-from .mavlink_codec import (
+from aftc_companion.io.argparsing import OneLineParser
+from aftc_companion.core.diagnoser import WINDOW, Detection, Diagnoser, DiagnoserModels, FaultStatus, load_models
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.io.link import Link, LinkClosed, LinkError, MavlinkEndpoint, open_link, parse_url
+from aftc_companion.io.mavlink_codec import (
     COMPANION_COMPONENT_ID,
     CORRECTION_QUALITY_TRUSTED,
     SAMPLE_MESSAGE_IDS,
@@ -62,7 +62,7 @@ from .mavlink_codec import (
     mavlink,
     time_usec_of,
 )
-from .samples import ImuSample
+from aftc_companion.core.samples import ImuSample
 
 __all__ = [
     "CompanionSettings",
@@ -84,7 +84,7 @@ __all__ = [
     "main",
 ]
 
-log = logging.getLogger("aftc_companion.daemon")  # also when run as __main__
+log = logging.getLogger("aftc_companion.apps.daemon")  # also when run as __main__
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -426,7 +426,7 @@ class Companion:
         models: DiagnoserModels | None = None,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
-        from .evaluate import method_config  # the one mapping of method names to configurations
+        from aftc_companion.research.evaluate import method_config  # the one mapping of method names to configurations
 
         self.settings = settings
         self._clock = clock
@@ -763,9 +763,9 @@ def run_daemon(args: argparse.Namespace) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     _configure_logging(settings)
-    from .forest import ModelArtifactError
+    from aftc_companion.core.forest import ModelArtifactError
 
-    from .evaluate import method_config
+    from aftc_companion.research.evaluate import method_config
 
     try:
         models = load_models(method_config(settings.method)[0], settings.models_dir)
@@ -799,7 +799,7 @@ async def _serve(settings: CompanionSettings, models: DiagnoserModels, prog: str
     return EXIT_OK
 
 
-def build_parser(prog: str = "python -m aftc_companion.daemon") -> argparse.ArgumentParser:
+def build_parser(prog: str = "python -m aftc_companion.apps.daemon") -> argparse.ArgumentParser:
     parser = OneLineParser(prog=prog, description="The AFTC companion daemon (see docs/daemon.md).")
     add_run_arguments(parser)
     return parser
