@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from aftc_companion.core.diagnoser import load_models
+from aftc_companion.core.diagnosis import DiagnoserConfig, Method
 from aftc_companion.core.faults import parse_fault
 from aftc_companion.research.closed_loop import run_aftc
-from aftc_companion.research.evaluate import method_config
 from aftc_companion.research.holdout import holdout_config
+from aftc_companion.io.models import load_models
 from sitl_shim.params import ImuParams, SimulationParams
 from sitl_shim.scenario import ScenarioConfig
 
@@ -21,7 +21,7 @@ GOLDEN_PATH = Path(__file__).parent / "data" / "closed_loop_golden.json"
 
 
 def load_golden_models() -> dict:
-    return {m: load_models(m) for m in ("witness", "paper")}
+    return {m: load_models(m) for m in Method}
 
 
 def case_config(case: dict) -> ScenarioConfig:
@@ -35,8 +35,7 @@ def case_config(case: dict) -> ScenarioConfig:
 
 def run_case(case: dict, models: dict) -> tuple[str, list]:
     """(SHA-256 of the trace, detections JSON) of one case."""
-    model_set, config = method_config(case["method"])
-    res = run_aftc(case_config(case), models[model_set], config)
+    res = run_aftc(case_config(case), models[Method(case["method"])], DiagnoserConfig.for_method(case["method"]))
     digest = hashlib.sha256(np.ascontiguousarray(res.trace.data, dtype=np.float64).tobytes()).hexdigest()
     return digest, json.loads(json.dumps(res.detections))
 

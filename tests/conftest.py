@@ -24,9 +24,9 @@ def noise_free_sim() -> SimulationParams:
 @pytest.fixture(scope="session")
 def witness_models():
     """Our method's shipped forests, loaded once per session (a few seconds)."""
-    from aftc_companion.core.diagnoser import load_models
+    from aftc_companion.io.models import load_models
 
-    return load_models("witness")
+    return load_models("ours")
 
 
 @pytest.fixture(scope="session")

@@ -21,8 +21,7 @@ from aftc_companion.apps.daemon import (
     load_settings,
     statustext_messages,
 )
-from aftc_companion.core.diagnoser import Detection, Diagnoser
-from aftc_companion.research.evaluate import method_config
+from aftc_companion.core.diagnosis import Detection, Diagnoser, DiagnoserConfig
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.io.link import MavlinkEndpoint, memory_pair
 from aftc_companion.io.mavlink_codec import mavlink
@@ -159,7 +158,7 @@ def _samples(n: int, faults=()):
 
 def test_samples_from_anyone_but_the_autopilot_are_counted_and_ignored(witness_models):
     samples = _samples(SPOOF_STEPS)
-    reference = Diagnoser(witness_models, method_config("ours")[1])
+    reference = Diagnoser(witness_models, DiagnoserConfig.for_method("ours"))
     expected = [reference.update(s).theta_aftc_rad for s in samples]
 
     async def scenario():

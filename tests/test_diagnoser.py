@@ -8,7 +8,8 @@ from dataclasses import replace
 import pytest
 
 from aftc_companion.research.closed_loop import run_aftc
-from aftc_companion.core.diagnoser import Diagnoser, DiagnoserConfig, load_models
+from aftc_companion.core.diagnosis import Diagnoser, DiagnoserConfig
+from aftc_companion.io.models import load_models
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.forest import ModelArtifactError
 from aftc_companion.core.samples import correction_roundtrip, quantize_sample
@@ -23,7 +24,7 @@ FAULT_T_S = 1.5
 
 @pytest.fixture(scope="module")
 def ours():
-    return load_models("witness")
+    return load_models("ours")
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +76,7 @@ def test_outlier_reported_without_compensation(ours):
 
 
 def test_paper_method_runs_with_its_identifiers(paper):
-    res = _aftc(paper, ["hard_over:3@1.5"], seed=1, config=DiagnoserConfig.paper())
+    res = _aftc(paper, ["hard_over:3@1.5"], seed=1, config=DiagnoserConfig.for_method("paper"))
     dets = [d for d in res.detections if d["t_s"] >= FAULT_T_S]
     assert dets and dets[0]["kind"] in {k.label for k in FaultKind}
 
@@ -98,13 +99,13 @@ def test_bad_samples_are_refused_not_fatal(ours):
 
 def test_models_must_match_the_method(ours, paper):
     with pytest.raises(ValueError, match="feature set"):
-        Diagnoser(ours, DiagnoserConfig.paper())
+        Diagnoser(ours, DiagnoserConfig.for_method("paper"))
     with pytest.raises(ModelArtifactError):
-        load_models("witness", "/nonexistent")
+        load_models("ours", "/nonexistent")
 
 
 def test_shipped_models_hold_no_pickle():
-    from aftc_companion.core.diagnoser import default_models_dir
+    from aftc_companion.io.models import default_models_dir
 
     for path in default_models_dir().iterdir():
         head = path.read_bytes()[:2]

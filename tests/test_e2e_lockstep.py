@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from aftc_companion.research.closed_loop import run_aftc
-from aftc_companion.research.evaluate import method_config
+from aftc_companion.core.diagnosis import DiagnoserConfig
 from aftc_companion.io.mavlink_codec import mavlink
 from sitl_shim import kernel as K
 from aftc_companion.core.faults import parse_fault
@@ -70,8 +70,7 @@ def e2e(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def in_process(witness_models):
-    model_set, dcfg = method_config("ours")
-    assert model_set == "witness"
+    dcfg = DiagnoserConfig.for_method("ours")
     config = ScenarioConfig(controller="aftc", seed=SEED, duration_s=DURATION_S, faults=(parse_fault(FAULT),))
     return run_aftc(config, witness_models, dcfg)
 

@@ -1,4 +1,5 @@
-"""Tests for aftc_companion.core.forest: exact sklearn->ONNX forests, runtime, artifacts."""
+"""The forests: exact sklearn->ONNX compilation (research.forest_compiler), the runtime
+(core.forest) and the artifacts on disk (io.artifacts)."""
 
 from __future__ import annotations
 
@@ -12,18 +13,9 @@ import pytest
 from onnx import TensorProto, numpy_helper
 from sklearn.ensemble import RandomForestClassifier, RandomForestRegressor
 
-from aftc_companion.core.forest import (
-    FORMAT_VERSION,
-    ForestRegressorRuntime,
-    ForestRuntime,
-    ModelArtifactError,
-    ModelManifest,
-    compile_forest,
-    feature_schema_hash,
-    load_artifact,
-    runtime_from_onnx,
-    save_artifact,
-)
+from aftc_companion.core.forest import ForestRegressorRuntime, ForestRuntime, ModelArtifactError, runtime_from_onnx
+from aftc_companion.io.artifacts import FORMAT_VERSION, ModelManifest, feature_schema_hash, load_artifact, save_artifact
+from aftc_companion.research.forest_compiler import compile_forest, save_forest
 
 N_FEATURES = 72
 N_CLASSES = 5
@@ -432,7 +424,7 @@ def test_artifact_round_trip_identical_outputs(artifact, clf, clf_rt, data):
 
 
 def test_artifact_from_estimator_equals_artifact_from_bytes(tmp_path, clf, clf_onnx):
-    save_artifact(tmp_path / "a", "m", clf, feature_names=FEATURE_NAMES, training={})
+    save_forest(tmp_path / "a", "m", clf, feature_names=FEATURE_NAMES, training={})
     save_artifact(tmp_path / "b", "m", clf_onnx, feature_names=FEATURE_NAMES, training={})
     assert (tmp_path / "a" / "m.onnx").read_bytes() == (tmp_path / "b" / "m.onnx").read_bytes()
     _, manifest = load_artifact(tmp_path / "a", "m")
@@ -651,7 +643,7 @@ def test_gzip_artifact_round_trip_and_corruption(tmp_path):
 
     clf = RandomForestClassifier(n_estimators=20, random_state=0).fit(X, y)
     names = [f"f{i}" for i in range(6)]
-    save_artifact(tmp_path, "gz", clf, feature_names=names, training={"t": 1}, compress=True)
+    save_forest(tmp_path, "gz", clf, feature_names=names, training={"t": 1}, compress=True)
     assert (tmp_path / "gz.onnx.gz").exists() and not (tmp_path / "gz.onnx").exists()
     rt, man = load_artifact(tmp_path, "gz")
     assert man.compression == "gzip"

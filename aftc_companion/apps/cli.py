@@ -119,13 +119,13 @@ def _simulate(args: argparse.Namespace) -> int:
     )
     if config.controller == "aftc":
         from aftc_companion.research.closed_loop import run_aftc
-        from aftc_companion.core.diagnoser import load_models
-        from aftc_companion.research.evaluate import method_config
+        from aftc_companion.core.diagnosis import DiagnoserConfig
         from aftc_companion.core.forest import ModelArtifactError
+        from aftc_companion.io.models import load_models
 
-        model_set, dcfg = method_config(args.method)
+        dcfg = DiagnoserConfig.for_method(args.method)
         try:
-            models = load_models(model_set)
+            models = load_models(args.method)
         except ModelArtifactError as exc:
             print(f"aftc simulate: error: models: {exc}", file=sys.stderr)
             return EXIT_USAGE
@@ -144,6 +144,23 @@ def _simulate(args: argparse.Namespace) -> int:
                 fh.write("\n")
     if args.trace:
         result.trace.save(args.trace)
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    if args.suite == "holdout":
+        from aftc_companion.research.holdout import run_holdout_suite
+
+        doc = run_holdout_suite(runs=args.runs, workers=args.workers, methods=args.methods or ("ours",))
+    else:
+        from aftc_companion.core.diagnosis import METHODS
+        from aftc_companion.research.evaluate import run_paper_suite
+
+        doc = run_paper_suite(runs=args.runs, settle_runs=args.settle_runs, workers=args.workers, methods=args.methods or METHODS)
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, indent=2, default=str)
+            fh.write("\n")
     return 0
 
 
@@ -181,11 +198,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "simulate":
             return _simulate(args)
         if args.command == "evaluate":
-            from aftc_companion.research.evaluate import main_evaluate
-
-            return main_evaluate(args)
+            return _evaluate(args)
         if args.command == "train":
-            from aftc_companion.core.diagnoser import default_models_dir
+            from aftc_companion.io.models import default_models_dir
             from aftc_companion.research.training import train_default_models
 
             train_default_models(args.out or default_models_dir(), seed=args.seed)

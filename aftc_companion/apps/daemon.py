@@ -1,6 +1,6 @@
 """The companion daemon ``aftc run``: diagnose pitch-sensor faults over MAVLink.
 
-An edge module: it wires the numerical core (:class:`~aftc_companion.core.diagnoser.Diagnoser`,
+An edge module: it wires the numerical core (:class:`~aftc_companion.core.diagnosis.Diagnoser`,
 reused as is) to a MAVLink link (:mod:`aftc_companion.io.link`) through the codec
 (:mod:`aftc_companion.io.mavlink_codec`). ``docs/daemon.md`` is the reference; in short:
 
@@ -50,7 +50,8 @@ from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from aftc_companion.io.argparsing import OneLineParser
-from aftc_companion.core.diagnoser import WINDOW, Detection, Diagnoser, DiagnoserModels, FaultStatus, load_models
+from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, DiagnoserConfig, DiagnoserModels, FaultStatus, Method
+from aftc_companion.io.models import load_models
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.io.link import Link, LinkClosed, LinkError, MavlinkEndpoint, open_link, parse_url
 from aftc_companion.io.mavlink_codec import (
@@ -426,12 +427,10 @@ class Companion:
         models: DiagnoserModels | None = None,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
-        from aftc_companion.research.evaluate import method_config  # the one mapping of method names to configurations
-
         self.settings = settings
         self._clock = clock
-        model_set, dcfg = method_config(settings.method)
-        self.models = load_models(model_set, settings.models_dir) if models is None else models
+        dcfg = DiagnoserConfig.for_method(settings.method)
+        self.models = load_models(settings.method, settings.models_dir) if models is None else models
         self.diagnoser = Diagnoser(self.models, dcfg)
         _warm_up(self.models, dcfg)
         self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id)
@@ -765,10 +764,8 @@ def run_daemon(args: argparse.Namespace) -> int:
     _configure_logging(settings)
     from aftc_companion.core.forest import ModelArtifactError
 
-    from aftc_companion.research.evaluate import method_config
-
     try:
-        models = load_models(method_config(settings.method)[0], settings.models_dir)
+        models = load_models(settings.method, settings.models_dir)
     except (ModelArtifactError, OSError) as exc:
         print(f"{prog}: error: models_dir: {exc}", file=sys.stderr)
         return EXIT_USAGE

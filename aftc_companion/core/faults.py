@@ -15,9 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from aftc_companion.core.fault_kind import FaultKind
 
-from aftc_companion.io.argparsing import finite
-
-__all__ = ["FaultSpec", "parse_fault", "SIZE_UNITS"]
+__all__ = ["FaultSpec", "parse_fault", "finite", "SIZE_UNITS"]
 
 #: Display unit of the size of each fault kind (the CLI and JSON contract).
 SIZE_UNITS: dict[FaultKind, str] = {
@@ -80,6 +78,17 @@ class FaultSpec(BaseModel):
     def to_json(self) -> dict:
         """The ``{kind, size, t_s}`` record of the ``aftc simulate`` JSON."""
         return {"kind": self.kind.label, "size": self.display_size(), "t_s": self.t_s}
+
+
+def finite(text: str, what: str) -> float:
+    """``text`` as a finite float, or ValueError naming ``what``."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise ValueError(f"{what} must be a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{what} must be finite, got {text!r}")
+    return v
 
 
 _FAULT_RE = re.compile(r"^\s*([a-z_]+)\s*:\s*([^@\s]+)\s*@\s*([^\s]+)\s*$")

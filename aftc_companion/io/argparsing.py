@@ -10,6 +10,8 @@ import argparse
 import math
 from collections.abc import Callable
 
+from aftc_companion.core.faults import finite
+
 __all__ = ["EXIT_USAGE", "OneLineParser", "finite", "parse_reference", "parse_gust", "arg_type", "bounded"]
 
 EXIT_USAGE = 2
@@ -20,17 +22,6 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
-def finite(text: str, what: str) -> float:
-    """``text`` as a finite float, or ValueError naming ``what``."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise ValueError(f"{what} must be a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{what} must be finite, got {text!r}")
-    return v
 
 
 def parse_reference(text: str, max_t_s: float = 1e6) -> tuple[tuple[float, float], ...]:

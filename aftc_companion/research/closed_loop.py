@@ -15,7 +15,7 @@ from sitl_shim import kernel as K
 from sitl_shim.scenario import ScenarioConfig, ScenarioResult, Trace
 from sitl_shim.vehicle import Vehicle
 
-from aftc_companion.core.diagnoser import Diagnoser, DiagnoserConfig, DiagnoserModels
+from aftc_companion.core.diagnosis import Diagnoser, DiagnoserConfig, DiagnoserModels
 from aftc_companion.core.samples import correction_roundtrip, quantize_sample
 
 __all__ = ["run_aftc"]

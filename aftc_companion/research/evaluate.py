@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
 import os
 import statistics
 import sys
@@ -57,8 +56,10 @@ from sitl_shim.metrics import BAND_FRACTION
 from sitl_shim.scenario import ScenarioConfig, run_batch
 from sitl_shim.vehicle import onset_step
 
-from aftc_companion.core.diagnoser import DiagnoserConfig, load_models
+from aftc_companion.core.diagnosis import METHODS, DiagnoserConfig, Method
 from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.io.models import load_models
+from aftc_companion.research.jobs import run_jobs, worker_models
 
 __all__ = ["PAPER", "run_paper_suite", "hybrid_accuracy", "METHODS", "fault_effect_settling"]
 
@@ -127,20 +128,6 @@ AFTC_SCENARIOS = {
 }
 
 
-def method_config(name: str) -> tuple[str, DiagnoserConfig]:
-    """(model set, diagnoser configuration) of an evaluation method."""
-    if name == "paper":
-        return "paper", DiagnoserConfig.paper("sequential")
-    if name == "contrast":
-        return "paper", DiagnoserConfig.paper("sliding")
-    if name == "ours":
-        return "witness", DiagnoserConfig()
-    raise ValueError(f"unknown method {name!r}")
-
-
-METHODS = ("paper", "contrast", "ours")
-
-
 def hybrid_accuracy(acc_by_size: dict[float, float], kind: str) -> float:
     """Eq. 28 with sigma = min(s_max - mu, mu - s_min) / 3 (paper-notes reading)."""
     mu, lo, hi = HYBRID[kind]
@@ -151,12 +138,6 @@ def hybrid_accuracy(acc_by_size: dict[float, float], kind: str) -> float:
 
 
 # --- running cases in worker processes -------------------------------------------
-
-_WORKER: dict = {}
-
-
-def _worker_init(models_dir) -> None:
-    _WORKER["models"] = {m: load_models(m, models_dir) for m in ("paper", "witness")}
 
 
 @dataclass
@@ -193,10 +174,9 @@ def _run_case(args) -> Outcome:
     from aftc_companion.research.closed_loop import run_aftc
 
     method, case, seed, fault_texts = args
-    model_set, dcfg = method_config(method)
     faults = tuple(parse_fault(f) for f in fault_texts)
     cfg = ScenarioConfig(controller="aftc", seed=seed, faults=faults)
-    res = run_aftc(cfg, _WORKER["models"][model_set], dcfg)
+    res = run_aftc(cfg, worker_models()[Method(method)], DiagnoserConfig.for_method(method))
     t_f = min((f.t_s for f in faults), default=math.inf)
     dets = res.detections
     early = any(d["t_s"] < t_f for d in dets)
@@ -224,22 +204,6 @@ def _run_case(args) -> Outcome:
     )
 
 
-def run_jobs(fn, jobs, workers: int, models_dir) -> list:
-    """``[fn(job) for job in jobs]`` on ``workers`` forked processes, each with the models
-    loaded once (``worker_models()``); in process when ``workers`` is 1."""
-    if workers <= 1:
-        _worker_init(models_dir)
-        return [fn(j) for j in jobs]
-    ctx = mp.get_context("fork")
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(models_dir,)) as pool:
-        return pool.map(fn, jobs, chunksize=4)
-
-
-def worker_models() -> dict:
-    """The models of this worker, by model set ('paper', 'witness')."""
-    return _WORKER["models"]
-
-
 def _run_all(jobs, workers: int, models_dir) -> list[Outcome]:
     return run_jobs(_run_case, jobs, workers, models_dir)
 
@@ -247,11 +211,9 @@ def _run_all(jobs, workers: int, models_dir) -> list[Outcome]:
 # --- offline classification (Table 3) ---------------------------------------------
 
 
-def _offline_accuracy(model_set: str, models, runs: int) -> dict:
-    from aftc_companion.core.feature_sets import FeatureSet
+def _offline_accuracy(fs, models, runs: int) -> dict:
     from aftc_companion.research.training import WINDOW, features_at, track_trace, window_ends
 
-    fs = FeatureSet.PAPER if model_set == "paper" else FeatureSet.WITNESS
     out = {}
     for kind, sizes in (("hard_over", HARD_OVER_SIZES), ("slow_varying", GAIN_SIZES)):
         out[kind] = {}
@@ -318,8 +280,8 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
     # Table 3
     p("Table 3  offline classification accuracy (%), windows from the onset for 0.2 s")
     p(f"  {'fault':14s}{'size':>7s} {'paper':>8s} | " + " ".join(f"{m:>9s}" for m in ("paper-RF", "ours-RF")))
-    models = {m: load_models(m, models_dir) for m in ("paper", "witness")}
-    off = {"paper": _offline_accuracy("paper", models["paper"], min(runs, 20)), "ours": _offline_accuracy("witness", models["witness"], min(runs, 20))}
+    models = {m: load_models(m, models_dir) for m in (Method.PAPER, Method.OURS)}
+    off = {m.value: _offline_accuracy(m.feature_set, models[m], min(runs, 20)) for m in models}
     for kind, sizes in (("hard_over", HARD_OVER_SIZES), ("slow_varying", GAIN_SIZES)):
         for size in (*sizes, "hybrid"):
             pv = PAPER["table3"][kind][size]
@@ -440,17 +402,3 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
     elapsed = time.perf_counter() - t_start
     p(f"\nsuite: {len(jobs)} closed-loop runs on {workers} workers in {elapsed:.0f} s")
     return {"runs": runs, "settle_runs": settle_runs, "methods": list(methods), "elapsed_s": elapsed, "rows": rows, "summary": summary}
-
-
-def main_evaluate(args) -> int:
-    if getattr(args, "suite", "paper") == "holdout":
-        from aftc_companion.research.holdout import run_holdout_suite
-
-        doc = run_holdout_suite(runs=args.runs, workers=args.workers, methods=args.methods or ("ours",))
-    else:
-        doc = run_paper_suite(runs=args.runs, settle_runs=args.settle_runs, workers=args.workers, methods=args.methods or METHODS)
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(doc, fh, indent=2, default=str)
-            fh.write("\n")
-    return 0

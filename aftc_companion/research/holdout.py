@@ -35,7 +35,8 @@ import numpy as np
 from aftc_companion.core.faults import FaultSpec
 from sitl_shim.scenario import GustStep, ReferenceStep, ScenarioConfig
 
-from aftc_companion.research.evaluate import method_config, run_jobs, worker_models
+from aftc_companion.core.diagnosis import DiagnoserConfig, Method
+from aftc_companion.research.jobs import run_jobs, worker_models
 
 
 __all__ = ["HOLDOUT_SEED_BASE", "holdout_config", "run_holdout_suite"]
@@ -75,8 +76,7 @@ def _run(args) -> dict:
 
     method, kind, i = args
     cfg = holdout_config(kind, i)
-    model_set, dcfg = method_config(method)
-    res = run_aftc(cfg, worker_models()[model_set], dcfg)
+    res = run_aftc(cfg, worker_models()[Method(method)], DiagnoserConfig.for_method(method))
     fault = cfg.faults[0] if cfg.faults else None
     return {"method": method, "kind": kind, "i": i, "t_f": fault.t_s if fault else None, "size": fault.display_size() if fault else None, "detections": res.detections}
 

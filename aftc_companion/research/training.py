@@ -290,7 +290,7 @@ def fit_regressor(ds: Dataset, n_estimators: int, max_features: int, seed: int =
 
 def train_default_models(directory: str | Path, seed: int = 0, log=print) -> dict:
     """Train and save every model the diagnoser ships with; returns a summary."""
-    from aftc_companion.core.forest import save_artifact
+    from aftc_companion.research.forest_compiler import save_forest
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -312,7 +312,7 @@ def train_default_models(directory: str | Path, seed: int = 0, log=print) -> dic
         model = fit_classifier(ds, n, m, seed) if task == "classifier" else fit_regressor(ds, n, m, seed)
         oob = float(1.0 - model.oob_score_) if task == "classifier" else float(np.mean((model.oob_prediction_ - ds.y) ** 2))
         training = {"seed": seed, "rows": len(ds), "n_estimators": n, "max_features": m, "oob_error" if task == "classifier" else "oob_mse": oob, **ds.meta}
-        save_artifact(directory, name, model, feature_names=list(ds.feature_names), classes=[int(c) for c in model.classes_] if task == "classifier" else None, training=training, compress=True)
+        save_forest(directory, name, model, feature_names=list(ds.feature_names), classes=[int(c) for c in model.classes_] if task == "classifier" else None, training=training, compress=True)
         summary[name] = training
         log(f"{name}: {task}, {n} trees, m={m}, rows {len(ds)}, OOB {'error' if task == 'classifier' else 'MSE'} {oob:.4g} ({time.perf_counter() - t:.1f} s)")
     return summary

@@ -45,7 +45,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features_one, feature_names
-from aftc_companion.core.forest import ForestRegressorRuntime, ForestRuntime, load_artifact
+from aftc_companion.core.diagnosis.config import DiagnoserConfig, Method
+from aftc_companion.core.forest import ForestRegressorRuntime, ForestRuntime
 from aftc_companion.core.history import History
 from aftc_companion.core.samples import ImuSample
 from aftc_companion.core.decision import Decider, SequentialConfig, SequentialDecider, SlidingWindowConfig, SlidingWindowDecider
@@ -53,75 +54,15 @@ from aftc_companion.core.tracker import ResidualTracker, TrackerConfig, TrackerO
 from aftc_companion.core.witness import NOISE_FLOOR_RAD, witness_glr
 
 __all__ = [
-    "DiagnoserConfig",
     "DiagnoserModels",
     "Diagnoser",
     "DiagnoserOutput",
     "Detection",
     "FaultStatus",
-    "default_models_dir",
-    "load_models",
 ]
 
 WINDOW = 200
 _DEG = math.pi / 180.0
-
-
-def default_models_dir() -> Path:
-    """``$AFTC_MODELS_DIR`` or the repository's ``models/``."""
-    env = os.environ.get("AFTC_MODELS_DIR")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "models"
-
-
-class DiagnoserConfig(BaseModel):
-    """Configuration of the streaming diagnoser; the defaults are our method."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    method: Literal["witness", "paper"] = Field("witness", description="witness: ours; paper: the paper's Sec. 3 as printed.")
-    decision: Literal["sequential", "sliding"] = Field("sequential", description="sequential: auto sequential RF (Eq. 23-24); sliding: the contrast method of Tables 4-7.")
-    hop_samples: int = Field(10, ge=1, le=200, description="Decision period in samples. Paper: 20 (0.02 s at 1 kHz); ours decides every 10 ms.")
-    tracker: TrackerConfig = Field(default_factory=lambda: TrackerConfig(innovation_gate_rad=0.025), description="Residual tracker and witness; ours gates innovations beyond 0.025 rad (~6 sigma).")
-    sequential: SequentialConfig = Field(
-        default_factory=lambda: SequentialConfig(any_fault_test=True, change_threshold=5.4, change_kinds=(FaultKind.HARD_OVER, FaultKind.SLOW_VARYING, FaultKind.OUTLIER)),
-        description="Auto sequential RF decider; ours adds the any-fault test and the witness GLR change test (z >= 5.4).",
-    )
-    sliding: SlidingWindowConfig = Field(default_factory=SlidingWindowConfig, description="Sliding-window contrast decider.")
-    refine_s: float = Field(0.3, ge=0, le=5, description="Witness method: identification keeps refining the size this long after the onset (s).")
-    onset_search_samples: int = Field(40, ge=1, le=400, description="Witness method: how far back from the decision the onset is looked for (samples).")
-    baseline_samples: int = Field(800, ge=50, le=HISTORY_SAMPLES - 100, description="Witness method: pre-onset samples that set the normal innovation level.")
-    gain_low_range: tuple[float, float] = Field((0.89, 0.975), description="Witness method: gains below 1 that count as slow_varying (paper Sec. 4: 0.90-0.97, widened by the identification noise).")
-    gain_high_range: tuple[float, float] = Field((1.035, 1.11), description="Witness method: gains above 1 that count as slow_varying (paper Sec. 4: 1.04-1.10, widened).")
-    min_bias_deg: float = Field(1.2, ge=0, le=90, description="Witness method: smallest bias that counts as hard_over when the same step also reads as an in-range gain (paper: 1.275 deg).")
-    identify_min_samples: int = Field(
-        10,
-        ge=1,
-        le=200,
-        description=(
-            "Witness method: a bias or gain confirmed fewer samples than this after its onset is not yet applied; "
-            "the firmware gets the gyro witness until the identification holds this many samples (a one-sample "
-            "estimate errs by the 0.26 deg noise)."
-        ),
-    )
-    withdraw_below_z: float = Field(
-        4.0,
-        ge=0,
-        le=20,
-        description=(
-            "Witness method: when identification ends (refine_s after the onset), a bias or gain whose step over the "
-            "whole refinement is below this many standard errors (sigma / sqrt(n)) is withdrawn: it was a noise "
-            "excursion, not a fault. The smallest fault of interest (a 0.97 gain at 4 deg) is about 8. 0: never."
-        ),
-    )
-
-    @classmethod
-    def paper(cls, decision: Literal["sequential", "sliding"] = "sequential") -> DiagnoserConfig:
-        """The paper's method: e_l features, paper-mode SPRT, RF identifiers, no gate."""
-        return cls(method="paper", decision=decision, hop_samples=20, tracker=TrackerConfig(), sequential=SequentialConfig(mode="paper"))
-
-    @property
-    def feature_set(self) -> FeatureSet:
-        return FeatureSet.PAPER if self.method == "paper" else FeatureSet.WITNESS
 
 
 @dataclass(frozen=True)
@@ -133,20 +74,6 @@ class DiagnoserModels:
     hard_over: ForestRegressorRuntime | None = None
     slow_varying: ForestRegressorRuntime | None = None
     manifests: dict = field(default_factory=dict)
-
-
-def load_models(method: Literal["witness", "paper"] = "witness", directory: str | Path | None = None) -> DiagnoserModels:
-    """Load a method's shipped models (checked against their manifests)."""
-    directory = default_models_dir() if directory is None else Path(directory)
-    fs = FeatureSet.PAPER if method == "paper" else FeatureSet.WITNESS
-    names = feature_names(fs)
-    clf, man = load_artifact(directory, f"{method}_classifier", expected_feature_names=list(names))
-    manifests = {"classifier": man}
-    ho = sv = None
-    if method == "paper":
-        ho, manifests["hard_over"] = load_artifact(directory, "paper_hard_over", expected_feature_names=list(names))
-        sv, manifests["slow_varying"] = load_artifact(directory, "paper_slow_varying", expected_feature_names=list(names))
-    return DiagnoserModels(classifier=clf, feature_names=names, hard_over=ho, slow_varying=sv, manifests=manifests)
 
 
 @dataclass
@@ -250,10 +177,10 @@ class Diagnoser:
         expected = feature_names(self.config.feature_set)
         if tuple(models.feature_names) != expected:
             raise ValueError(f"models were trained on another feature set than the '{self.config.method}' method uses")
-        if self.config.method == "paper" and (models.hard_over is None or models.slow_varying is None):
+        if self.config.method is not Method.OURS and (models.hard_over is None or models.slow_varying is None):
             raise ValueError("the paper method needs the hard_over and slow_varying identifiers")
         self.models = models
-        self._change_test = self.config.method == "witness" and self.config.decision == "sequential" and self.config.sequential.change_threshold is not None
+        self._change_test = self.config.method is Method.OURS and self.config.decision == "sequential" and self.config.sequential.change_threshold is not None
         self.reset()
 
     def reset(self) -> None:
@@ -304,14 +231,14 @@ class Diagnoser:
         self._raw.push(sample.pitch_rad)
         self._k += 1
         detection = None
-        if self.config.method == "witness" and self._refine is not None:
+        if self.config.method is Method.OURS and self._refine is not None:
             detection = self._refine_step(sample.pitch_rad, float(out[TrackerOutput.CF]), sample.time_s)
         probs = None
         change, rising = self._change_step()
         on_grid = k >= WINDOW - 1 and (k - (WINDOW - 1)) % self.config.hop_samples == 0
         # the hop grid, plus the sample where the witness change statistic crosses its threshold
         decide = (on_grid or rising) and k >= self._holdoff_until
-        if decide and self._stuck and self.config.method == "witness":
+        if decide and self._stuck and self.config.method is Method.OURS:
             # a dead sensor tells nothing new; watch only for it coming back
             detection = self._check_recovery(k, sample.time_s)
         elif decide:
@@ -319,7 +246,7 @@ class Diagnoser:
             st = self.decider.update(probs, sample.time_s, change_statistic=change, sprt=on_grid)
             if st.changed and st.kind is not FaultKind.NORMAL:
                 detection = self._confirm(st.kind, k, sample.time_s)
-        theta = float(out[TrackerOutput.USED]) if self.config.method == "witness" else y_in
+        theta = float(out[TrackerOutput.USED]) if self.config.method is Method.OURS else y_in
         if self._refine is not None and k - self._refine.onset < self.config.identify_min_samples:
             # confirmed within a few samples of the onset (the change test can fire on the first
             # one): the size is known to a sample's noise only, so fly on the gyro witness, as
@@ -372,7 +299,7 @@ class Diagnoser:
         return FaultStatus(t, kind, size, conf, probs, gated, bool(self._chain) or self._stuck)
 
     def _confirm(self, kind: FaultKind, k: int, t: float) -> Detection:
-        if self.config.method == "paper":
+        if self.config.method is not Method.OURS:
             det = self._confirm_paper(kind, t)
         else:
             det = self._confirm_witness(kind, k, t)
