@@ -1,5 +1,8 @@
 """Compiled step kernel of the simulated vehicle: plant, IMU, faults, firmware.
 
+(One idea, one module: the numba-compiled step on flat arrays, whose state layout and
+parameter indices must stay side by side with the code that reads them.)
+
 Paper Sec. 2 (Eq. 1-3, 8-14) and Sec. 4. The kernel works on flat float64
 arrays so that one step costs about a microsecond; :mod:`sitl_shim.vehicle`
 and :mod:`sitl_shim.scenario` give it names and types. One step ``k`` (time

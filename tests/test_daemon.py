@@ -15,12 +15,12 @@ from aftc_companion.io import mavlink_codec as codec
 from aftc_companion.apps.daemon import (
     CORRECTION_QUALITY_FAILED,
     STATUSTEXT_SEVERITY,
-    Companion,
     CompanionSettings,
     detection_text,
     load_settings,
     statustext_messages,
 )
+from aftc_companion.apps.daemon.companion import Companion
 from aftc_companion.core.diagnosis import Detection, Diagnoser, DiagnoserConfig
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.io.link import MavlinkEndpoint, memory_pair
@@ -372,3 +372,41 @@ def test_an_autopilot_restart_resets_the_diagnosis(witness_models):
     (text,) = [m for m in texts if "restarted" in m.text]
     assert text.severity == mavlink.MAV_SEVERITY_INFO
 
+
+
+def test_a_re_read_detection_is_announced_and_the_summary_holds_the_revision(witness_models):
+    """A 1.275 deg bias at 10 deg confirmed as a 0.98 gain (seed 5, passive flight) is re-read as
+    hard_over when identification ends: a second STATUSTEXT ("now ...") and the revised record
+    in the summary, from the diagnoser's Revision event."""
+    veh = Vehicle(seed=SEED, reference=REFERENCE, faults=(parse_fault("hard_over:1.275@1.5"),))
+    samples = []
+    for _ in range(1850):
+        veh.sense()
+        samples.append(quantize_sample(veh.sample()))
+        veh.actuate()
+
+    async def scenario():
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        async with Companion(_settings(), fa.companion_link, models=witness_models) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            texts = []
+
+            def odometry(m):
+                if m.get_type() == "STATUSTEXT":
+                    texts.append(m.text)
+                return m.get_type() == "ODOMETRY"
+
+            for s in samples:
+                await fa.autopilot.send(*codec.sample_messages(s))
+                await fa.answer(odometry)
+            stop.set()
+            await task
+            return comp.summary(), texts
+
+    summary, texts = _run(scenario())
+    assert [t.split(" @")[0].split(" ")[:2] for t in texts] == [["AFTC:", "slow_varying"], ["AFTC:", "now"]]
+    assert texts[1].startswith("AFTC: now hard_over 1.") and texts[1].endswith("@1.800s")
+    (record,) = summary["detections"]
+    assert (record["kind"], record["kind_at_decision"]) == ("hard_over", "slow_varying")
+    assert record["size_final"] == pytest.approx(1.275, rel=0.1)

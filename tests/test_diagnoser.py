@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import replace
 
 import pytest
 
 from aftc_companion.research.closed_loop import run_aftc
-from aftc_companion.core.diagnosis import Diagnoser, DiagnoserConfig
+from aftc_companion.core.diagnosis import Detection, Diagnoser, DiagnoserConfig, Revision
 from aftc_companion.io.models import load_models
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.forest import ModelArtifactError
@@ -75,10 +76,19 @@ def test_outlier_reported_without_compensation(ours):
     assert res.diagnoser.status.kind is FaultKind.NORMAL
 
 
-def test_paper_method_runs_with_its_identifiers(paper):
+def test_paper_method_identifies_with_its_regressors_and_compensates(paper):
+    """Table 5: a 3 deg hard-over is classified in one or two hops; the hard-over RF sizes it
+    (Eq. 25) and the fixed compensation (Eq. 26) removes the 3 deg error the passive loop keeps."""
+    config = ScenarioConfig(seed=1, faults=(parse_fault("hard_over:3@1.5"),))
+    pftc = run_scenario(config)
     res = _aftc(paper, ["hard_over:3@1.5"], seed=1, config=DiagnoserConfig.for_method("paper"))
-    dets = [d for d in res.detections if d["t_s"] >= FAULT_T_S]
-    assert dets and dets[0]["kind"] in {k.label for k in FaultKind}
+    (first, *_) = [d for d in res.detections if d["t_s"] >= FAULT_T_S]
+    assert first["kind"] == "hard_over"
+    assert first["t_s"] - FAULT_T_S <= 0.04
+    assert first["size_est"] == pytest.approx(3.0, rel=0.10)
+    assert first["size_final"] == first["size_est"]  # the paper's sizes are fixed at t_d
+    assert pftc.metrics.steady_state_error_deg > 2.5
+    assert res.metrics.steady_state_error_deg < 0.3
 
 
 def test_bad_samples_are_refused_not_fatal(ours):
@@ -126,7 +136,7 @@ def test_a_lone_float32_repeat_is_not_a_stuck_sensor(ours):
         out = diag.update(s)
         veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)
         previous = s
-    assert diag.detections == []
+    assert diag.detections == ()
 
 
 def test_the_witness_change_test_decides_between_hops_and_earlier(ours):
@@ -163,6 +173,9 @@ def test_a_noise_excursion_is_withdrawn_once_identified(ours):
         veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)
     fault, withdrawal = diag.detections
     assert fault.kind.is_fault and 1.5 <= fault.t_s <= 1.53
+    events = [e for out in outputs for e in out.events]
+    assert [type(e).__name__ for e in events] == ["Detection", "Revision", "Detection"]
+    assert events[1].reason == "withdrawn" and events[1].previous is events[0] and events[2] is withdrawal
     assert withdrawal.kind is FaultKind.NORMAL and withdrawal.withdrawn is fault.kind
     assert withdrawal.to_json()["withdrawn"] == fault.kind.label
     assert 0.25 <= withdrawal.t_s - fault.onset_t_s <= 0.35
@@ -180,3 +193,31 @@ def test_other_noise_levels_raise_no_false_alarm_and_still_detect(ours, scale):
         assert _aftc(ours, seed=seed, sim=sim).detections == []
     (det, *_) = _aftc(ours, ["hard_over:2@1.5"], seed=3, sim=sim).detections
     assert det["kind"] == "hard_over" and FAULT_T_S <= det["t_s"] <= FAULT_T_S + 0.03
+
+
+def test_a_re_read_detection_is_a_new_event_and_the_confirmed_one_is_unchanged(ours):
+    """A 1.275 deg bias at 10 deg is also a 0.98 gain: confirmed as slow_varying, identification
+    re-reads it as hard_over. The re-reading is a Revision event naming the detection it revises;
+    the Detection returned at the decision is never changed, the record holds the revision."""
+    config = ScenarioConfig(controller="aftc", seed=5, faults=(parse_fault("hard_over:1.275@1.5"),))
+    veh = Vehicle(config.sim, seed=config.seed, reference=[(r.t_s, r.pitch_rad) for r in config.reference], faults=config.faults)
+    diag = Diagnoser(ours)
+    events = []
+    for _ in range(config.n_steps):
+        veh.sense()
+        s = quantize_sample(veh.sample())
+        out = diag.update(s)
+        events += out.events
+        veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)
+    confirmed, revision = events
+    assert isinstance(confirmed, Detection) and isinstance(revision, Revision)
+    assert confirmed.kind is FaultKind.SLOW_VARYING and confirmed.size_final == confirmed.size_est
+    assert revision.previous is confirmed and revision.reclassified and revision.reason == "identified"
+    assert revision.t_s == pytest.approx(confirmed.onset_t_s + 0.3, abs=0.002)
+    (record,) = diag.detections
+    assert record is revision.detection
+    assert record.kind is FaultKind.HARD_OVER and record.kind_at_decision is FaultKind.SLOW_VARYING
+    assert record.size_final == pytest.approx(1.275, rel=0.1)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        confirmed.kind = FaultKind.HARD_OVER  # type: ignore[misc]
+

@@ -97,56 +97,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _simulate(args: argparse.Namespace) -> int:
-    from sitl_shim.params import ImuParams, SimulationParams
-    from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, ScenarioConfig, run_scenario
-
-    imu = ImuParams()
-    if args.noise_scale != 1.0:
-        imu = ImuParams(**{k: v * args.noise_scale for k, v in imu.model_dump().items()})
-    sim_kwargs = {"imu": imu}
-    if args.uncertainty is not None:
-        sim_kwargs["uncertainty"] = args.uncertainty
-    reference = DEFAULT_REFERENCE if args.reference is None else tuple(ReferenceStep(t_s=t, pitch_rad=r) for t, r in args.reference)
-    config = ScenarioConfig(
-        controller=args.controller,
-        seed=args.seed,
-        duration_s=args.duration,
-        reference=reference,
-        faults=tuple(args.fault),
-        gusts=tuple(GustStep(t_s=t, moment_nm=nm) for t, nm in args.gust),
-        sim=SimulationParams(**sim_kwargs),
-    )
-    if config.controller == "aftc":
-        from aftc_companion.research.closed_loop import run_aftc
-        from aftc_companion.core.diagnosis import DiagnoserConfig
-        from aftc_companion.core.forest import ModelArtifactError
-        from aftc_companion.io.models import load_models
-
-        dcfg = DiagnoserConfig.for_method(args.method)
-        try:
-            models = load_models(args.method)
-        except ModelArtifactError as exc:
-            print(f"aftc simulate: error: models: {exc}", file=sys.stderr)
-            return EXIT_USAGE
-        result = run_aftc(config, models, dcfg)
-    else:
-        result = run_scenario(config)
-    doc = result.to_json()
-    if args.json == "-":
-        json.dump(doc, sys.stdout, indent=2)
-        sys.stdout.write("\n")
-    else:
-        _print_summary(doc)
-        if args.json:
-            with open(args.json, "w", encoding="utf-8") as fh:
-                json.dump(doc, fh, indent=2)
-                fh.write("\n")
-    if args.trace:
-        result.trace.save(args.trace)
-    return 0
-
-
 def _evaluate(args: argparse.Namespace) -> int:
     if args.suite == "holdout":
         from aftc_companion.research.holdout import run_holdout_suite
@@ -164,39 +114,14 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fmt(v, unit: str = "", digits: int = 3) -> str:
-    return "null" if v is None else f"{v:.{digits}f}{unit}"
-
-
-def _print_summary(doc: dict) -> None:
-    faults = ", ".join(f"{f['kind']} {('hold' if f['size'] is None else format(f['size'], 'g'))} @ {f['t_s']:g} s" for f in doc["faults"]) or "none"
-    m = doc["metrics"]
-    print(f"controller {doc['controller']}  seed {doc['seed']}  duration {doc['duration_s']:g} s  faults: {faults}")
-    for d in doc["detections"]:
-        size = "" if d.get("size_est") is None else f" size {d['size_est']:.4g}"
-        print(f"  detected {d['kind']} at {d['t_s']:.3f} s{size}")
-    print(
-        "  settling "
-        + _fmt(m["settling_time_s"], " s")
-        + "  fault settling "
-        + _fmt(m["fault_settling_time_s"], " s")
-        + "  overshoot "
-        + _fmt(m["overshoot_pct"], " %", 2)
-        + "  steady-state error "
-        + _fmt(m["steady_state_error_deg"], " deg")
-        + "  max error "
-        + _fmt(m["max_abs_error_deg"], " deg")
-        + "  IAE "
-        + _fmt(m["iae_deg_s"], " deg s")
-    )
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         if args.command == "simulate":
-            return _simulate(args)
+            from aftc_companion.research.simulate import run_simulate
+
+            return run_simulate(args)
         if args.command == "evaluate":
             return _evaluate(args)
         if args.command == "train":

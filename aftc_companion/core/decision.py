@@ -1,5 +1,9 @@
 """Streaming fault decision from random-forest class probabilities.
 
+(One idea, hence one module of about 750 lines, a fifth of them this docstring: the rule that
+turns Eq. 22's vote shares into a confirmed state, in the paper's reading and its contrast,
+sharing one interface, one input validation and one status type.)
+
 Two interchangeable deciders (both satisfy :class:`Decider`) turn the
 classifier's per-hop class-probability vector into a confirmed sensor state:
 

@@ -1,0 +1,102 @@
+"""``aftc run``: the daemon's command line, ``python -m aftc_companion.apps.daemon`` alike.
+
+Exit codes of :func:`run_daemon`: 0 after a clean stop (duration, SIGINT, SIGTERM), 1 when
+the link cannot be opened, 2 for a bad setting (one line naming the field) or unusable models.
+Only :func:`add_run_arguments` is needed to build the parser; it imports the settings alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+import sys
+from collections.abc import Sequence
+
+from aftc_companion.apps.daemon.settings import CompanionSettings, SettingsError, load_settings
+from aftc_companion.io.argparsing import OneLineParser
+
+__all__ = ["add_run_arguments", "run_daemon", "build_parser", "main"]
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_USAGE = 2
+
+
+_SETTING_OPTIONS = {name: f"--{name.replace('_', '-')}" for name in CompanionSettings.model_fields}
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--config`` and one option per setting to ``parser`` (unset options stay unset)."""
+    parser.add_argument("--config", metavar="PATH", default=None, help="TOML file of settings (overridden by AFTC_* environment variables, which command-line options override)")
+    for name, info in CompanionSettings.model_fields.items():
+        opt = _SETTING_OPTIONS[name]
+        help_ = (info.description or "").replace("%", "%%")
+        if info.annotation is bool:
+            parser.add_argument(opt, dest=name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_)
+        else:
+            parser.add_argument(opt, dest=name, default=argparse.SUPPRESS, metavar=name.upper(), help=help_)
+
+
+def run_daemon(args: argparse.Namespace) -> int:
+    """Run the daemon from parsed :func:`add_run_arguments` options; returns the exit code."""
+    prog = getattr(args, "prog", None) or "aftc run"
+    cli = {name: getattr(args, name) for name in CompanionSettings.model_fields if hasattr(args, name)}
+    try:
+        settings = load_settings(getattr(args, "config", None), cli)
+    except SettingsError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    from aftc_companion.apps.daemon.logs import configure_logging
+    from aftc_companion.core.forest import ModelArtifactError
+    from aftc_companion.io.models import load_models
+
+    configure_logging(settings.log_format, settings.log_level)
+    try:
+        models = load_models(settings.method, settings.models_dir)
+    except (ModelArtifactError, OSError) as exc:
+        print(f"{prog}: error: models_dir: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return asyncio.run(_serve(settings, models, prog))
+    except KeyboardInterrupt:  # a second Ctrl-C
+        return 130
+
+
+async def _serve(settings: CompanionSettings, models, prog: str) -> int:
+    from aftc_companion.apps.daemon.companion import Companion
+    from aftc_companion.io.link import LinkError, open_link
+
+    try:
+        link = await open_link(settings.connection)
+    except LinkError as exc:
+        print(f"{prog}: error: connection: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        async with Companion(settings, link, models=models) as companion:
+            await companion.run(stop)
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.remove_signal_handler(sig)
+    return EXIT_OK
+
+
+def build_parser(prog: str = "python -m aftc_companion.apps.daemon") -> argparse.ArgumentParser:
+    parser = OneLineParser(prog=prog, description="The AFTC companion daemon (see docs/daemon.md).")
+    add_run_arguments(parser)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.prog = parser.prog
+    return run_daemon(args)
+

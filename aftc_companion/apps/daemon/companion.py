@@ -1,0 +1,378 @@
+"""The companion on one MAVLink link: :class:`Companion`, ``async with`` and :meth:`Companion.run`.
+
+Its tasks, under one :class:`asyncio.TaskGroup`: receive (assemble one :class:`ImuSample` per
+step from the autopilot's own messages, run the diagnoser, answer with an ODOMETRY correction
+for that very sample, report the diagnoser's events), heartbeat (wall clock), stream requests
+(MAV_CMD_SET_MESSAGE_INTERVAL until data flows) and the optional run-time limit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from aftc_companion.apps.daemon.reports import (
+    CORRECTION_QUALITY_FAILED,
+    NAME_CONF,
+    NAME_KIND,
+    NAME_SIZE,
+    STATUSTEXT_SEVERITY,
+    detection_text,
+    fault_command,
+    statustext_messages,
+)
+from aftc_companion.apps.daemon.settings import CompanionSettings
+from aftc_companion.apps.daemon.stats import CompanionStats
+from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, DiagnoserConfig, DiagnoserModels, FaultStatus, Revision
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.samples import ImuSample
+from aftc_companion.io.link import Link, LinkClosed, MavlinkEndpoint
+from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, SAMPLE_MESSAGE_IDS, SampleAssembler, correction_message, mavlink, time_usec_of
+from aftc_companion.io.models import load_models
+from aftc_companion.io.tlog import TlogWriter
+
+__all__ = ["Companion", "STREAM_MESSAGE_IDS"]
+
+log = logging.getLogger("aftc_companion.daemon")
+
+#: Streams the daemon needs, requested with MAV_CMD_SET_MESSAGE_INTERVAL.
+STREAM_MESSAGE_IDS = SAMPLE_MESSAGE_IDS
+
+
+class Companion:
+    """The companion on one MAVLink link; use ``async with`` and :meth:`run`.
+
+    Parameters
+    ----------
+    settings : the daemon's settings (the link itself is injected, not opened here).
+    link : the link to the autopilot (UDP, serial or in memory).
+    models : the diagnoser's forests; default: :func:`load_models` for ``settings.method``.
+    clock : monotonic wall clock (s) for heartbeats, stream requests and latencies.
+    """
+
+    def __init__(
+        self,
+        settings: CompanionSettings,
+        link: Link,
+        *,
+        models: DiagnoserModels | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.settings = settings
+        self._clock = clock
+        dcfg = DiagnoserConfig.for_method(settings.method)
+        self.models = load_models(settings.method, settings.models_dir) if models is None else models
+        self.diagnoser = Diagnoser(self.models, dcfg)
+        _warm_up(self.models, dcfg)
+        self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id)
+        self._autopilot = (settings.system_id, settings.autopilot_component_id)
+        self._assembler = SampleAssembler(*self._autopilot)
+        self._restarts_seen = 0
+        self._invalid_before_restarts = 0
+        self.stats = CompanionStats()
+        self.detections: list[Detection] = []
+        self._tlog: TlogWriter | None = None
+        self._heard = asyncio.Event()  # anyone spoke: a udpin link can now send
+        self._autopilot_seen = False
+        self._last_stream_wall: dict[int, float] = {}
+        self._next_named_us = 0
+        self._named_interval_us = round(1e6 / settings.named_value_rate_hz) if settings.named_value_rate_hz > 0 else 0
+        self._chunk_id = 0
+        self._latency_sum_s = 0.0
+        self._fault_command = fault_command(settings.on_fault_command, self._autopilot)
+        self._ran = False
+        self._t0 = self._cpu0 = 0.0
+
+    # --- lifecycle -------------------------------------------------------------------
+
+    async def __aenter__(self) -> Companion:
+        if self.settings.tlog is not None:
+            self._tlog = TlogWriter(self.settings.tlog)
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the link and the tlog (idempotent)."""
+        self.endpoint.close()
+        if self._tlog is not None:
+            self._tlog.close()
+
+    @property
+    def status(self) -> FaultStatus:
+        """The diagnoser's current snapshot."""
+        return self.diagnoser.status
+
+    async def run(self, stop: asyncio.Event | None = None) -> CompanionStats:
+        """Serve until ``stop`` is set, ``duration_s`` has passed or the link closes; returns the stats."""
+        if self._ran:
+            raise RuntimeError("a Companion runs once")
+        self._ran = True
+        stop = asyncio.Event() if stop is None else stop
+        self._t0, self._cpu0 = self._clock(), time.process_time()
+        log.info(
+            "companion ready: system %d component %d, autopilot component %d, method %s, link %s",
+            self.settings.system_id, self.settings.component_id, self.settings.autopilot_component_id, self.settings.method, self.settings.connection,
+            extra={"aftc": {"event": "ready", "connection": self.settings.connection, "method": self.settings.method}},
+        )
+        try:
+            async with asyncio.TaskGroup() as tg:
+                receiver = tg.create_task(self._receive())
+                tasks = [tg.create_task(self._heartbeats()), tg.create_task(self._stream_requests())]
+                waiters = [receiver, tg.create_task(stop.wait())]
+                if self.settings.duration_s is not None:
+                    waiters.append(tg.create_task(asyncio.sleep(self.settings.duration_s)))
+                await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+                for t in (*tasks, *waiters):
+                    t.cancel()
+        finally:
+            self._finish()
+        return self.stats
+
+    def _finish(self) -> None:
+        s = self.stats
+        s.wall_time_s = self._clock() - self._t0
+        s.cpu_time_s = time.process_time() - self._cpu0
+        es = self.endpoint.stats
+        s.frames_in, s.frames_out = es.frames_in, es.frames_out
+        s.bad_frames, s.unknown_frames = es.bad_frames, es.unknown_frames
+        s.invalid_samples = self._invalid_before_restarts + self.diagnoser.invalid_samples
+        s.incomplete_steps = self._assembler.incomplete
+        link_stats = getattr(self.endpoint.link, "stats", None)
+        s.link_dropped_in = getattr(link_stats, "dropped_in", 0)
+        s.mean_latency_ms = 1e3 * self._latency_sum_s / s.samples if s.samples else 0.0
+        hop = self.diagnoser.config.hop_samples
+        valid = s.samples - s.invalid_samples
+        s.decisions_expected = max(0, (valid - WINDOW) // hop + 1) if valid >= WINDOW else 0
+        if self._tlog is not None:
+            self._tlog.flush()
+        if self.settings.summary_json is not None:
+            try:
+                self.write_summary(self.settings.summary_json)
+            except OSError as exc:
+                log.error("cannot write the summary %s: %s", self.settings.summary_json, exc)
+        log.info(s.summary_line(), extra={"aftc": {"event": "stats", **s.to_json()}})
+
+    def summary(self) -> dict:
+        """``{detections: [...], stats: {...}}``, as written to ``summary_json``."""
+        return {"detections": [d.to_json() for d in self.detections], "stats": self.stats.to_json()}
+
+    def write_summary(self, path: str | Path) -> None:
+        tmp = Path(f"{path}.tmp")
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(self.summary(), fh, indent=2)
+            fh.write("\n")
+        os.replace(tmp, path)
+
+    # --- sending ------------------------------------------------------------------------
+
+    def _queue(self, msg: mavlink.MAVLink_message) -> None:
+        frame = self.endpoint.pack(msg)
+        if self._tlog is not None:
+            self._tlog.write(frame)
+        self.endpoint.queue_raw(frame)
+
+    async def _flush(self) -> None:
+        if self.endpoint.pending:
+            await self.endpoint.flush()
+
+    def _heartbeat(self) -> mavlink.MAVLink_heartbeat_message:
+        if self.stats.samples == 0:
+            state = mavlink.MAV_STATE_STANDBY
+        elif self.diagnoser.status.kind is not FaultKind.NORMAL:
+            state = mavlink.MAV_STATE_CRITICAL  # compensating a confirmed fault
+        else:
+            state = mavlink.MAV_STATE_ACTIVE
+        return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, state, 3)
+
+    async def _heartbeats(self) -> None:
+        # nothing goes out before somebody spoke: a udpin link has nowhere to send it
+        await self._heard.wait()
+        period = 1.0 / self.settings.heartbeat_rate_hz
+        while True:
+            self._queue(self._heartbeat())
+            self.stats.heartbeats += 1
+            await self._flush()
+            await asyncio.sleep(period)
+
+    async def _stream_requests(self) -> None:
+        interval_us = float(round(1e6 / self.settings.stream_rate_hz))
+        retry = self.settings.stream_retry_s
+        await self._heard.wait()
+        while True:
+            now = self._clock()
+            silent = [mid for mid in STREAM_MESSAGE_IDS if now - self._last_stream_wall.get(mid, -math.inf) > 2 * retry]
+            if silent:
+                # always all four together: one interval change keeps the streams in phase
+                for mid in STREAM_MESSAGE_IDS:
+                    self._queue(mavlink.MAVLink_command_long_message(*self._autopilot, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), interval_us, 0, 0, 0, 0, 0))
+                self.stats.stream_requests += 1
+                log.debug("requesting streams at %g Hz (silent: %s)", self.settings.stream_rate_hz, silent)
+                await self._flush()
+            await asyncio.sleep(retry)
+
+    # --- receiving ----------------------------------------------------------------------
+
+    async def _receive(self) -> None:
+        while True:
+            try:
+                data = await self.endpoint.link.recv()
+            except LinkClosed:
+                log.warning("link closed")
+                return
+            t_rx = self._clock()
+            self.stats.datagrams += 1
+            self._heard.set()
+            for m in self.endpoint.parse(data):
+                try:
+                    answered = self._handle(m, t_rx)
+                except Exception:  # malformed content must never end the loop
+                    self.stats.handler_errors += 1
+                    log.exception("error handling %s", m.get_type())
+                    continue
+                if answered:  # a datagram may carry several steps: each answer leaves at once
+                    await self._flush()
+            await self._flush()
+
+    def _handle(self, m: mavlink.MAVLink_message, t_rx: float) -> bool:
+        """Handle one message; True when it completed a sample (an answer is queued)."""
+        if self._tlog is not None:
+            self._tlog.write(bytes(m.get_msgbuf()))
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if src == (self.settings.system_id, self.settings.component_id):
+            return False  # our own frame echoed back
+        mid = m.get_msgId()
+        if mid in SAMPLE_MESSAGE_IDS:
+            if src != self._autopilot:
+                self.stats.spoofed += 1
+                if self.stats.spoofed == 1 or self.stats.spoofed % 1000 == 0:
+                    log.warning("ignoring %s from %d/%d: samples are accepted only from %d/%d (%d so far)", m.get_type(), *src, *self._autopilot, self.stats.spoofed)
+                return False
+            name = m.get_type()
+            self.stats.sample_messages[name] = self.stats.sample_messages.get(name, 0) + 1
+            self._last_stream_wall[mid] = t_rx
+            sample = self._assembler.add(m)
+            if sample is not None:
+                self._on_sample(sample, t_rx)
+                return True
+        elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            if src == self._autopilot and not self._autopilot_seen:
+                self._autopilot_seen = True
+                log.info("autopilot %d/%d found (type %d, autopilot %d)", *src, m.type, m.autopilot, extra={"aftc": {"event": "autopilot", "type": m.type, "autopilot": m.autopilot}})
+        elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK:
+            self._on_ack(m, src)
+        return False
+
+    def _on_ack(self, m: mavlink.MAVLink_command_ack_message, src: tuple[int, int]) -> None:
+        if (m.target_system, m.target_component) not in ((0, 0), (self.settings.system_id, self.settings.component_id)):
+            return
+        key = f"{m.command}:{m.result}"
+        self.stats.command_acks[key] = self.stats.command_acks.get(key, 0) + 1
+        if m.command != mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            log.info("COMMAND_ACK from %d/%d: command %d result %d", *src, m.command, m.result, extra={"aftc": {"event": "ack", "command": m.command, "result": m.result}})
+
+    def _on_sample(self, s: ImuSample, t_rx: float) -> None:
+        st = self.stats
+        st.samples += 1
+        if self._assembler.restarts != self._restarts_seen:
+            self._restart_diagnosis(s)
+        out = self.diagnoser.update(s)
+        if out.status.probabilities is not None:
+            st.decisions += 1
+        t_us = time_usec_of(s)
+        theta = out.theta_aftc_rad
+        if self.settings.send_correction:
+            if theta is not None and math.isfinite(theta):
+                self._queue(correction_message(t_us, theta, s.roll_rad, s.yaw_rad, CORRECTION_QUALITY_TRUSTED))
+                st.corrections_sent += 1
+            else:  # answered, but not with a pitch we stand behind: the vehicle flies on its own
+                self._queue(correction_message(t_us, _finite_or_zero(s.pitch_rad), _finite_or_zero(s.roll_rad), _finite_or_zero(s.yaw_rad), CORRECTION_QUALITY_FAILED))
+                st.corrections_failed += 1
+        latency = self._clock() - t_rx
+        self._latency_sum_s += latency
+        st.max_latency_ms = max(st.max_latency_ms, 1e3 * latency)
+        if latency > 1e-3:
+            st.samples_over_1ms += 1
+        for event in out.events:
+            if isinstance(event, Detection):
+                self._report(event)
+            else:
+                self._report_revision(event)
+        if self._named_interval_us and t_us >= self._next_named_us:
+            self._named_values(t_us, out.status)
+            nxt = self._next_named_us + self._named_interval_us
+            self._next_named_us = nxt if nxt > t_us else t_us + self._named_interval_us
+
+    def _restart_diagnosis(self, s: ImuSample) -> None:
+        """The autopilot restarted (its clock jumped back): start the diagnosis afresh."""
+        self._restarts_seen = self._assembler.restarts
+        self._invalid_before_restarts += self.diagnoser.invalid_samples
+        self.diagnoser.reset()
+        self._next_named_us = 0
+        log.warning("autopilot restarted (sample time went back to %.3f s): diagnosis reset", s.time_s, extra={"aftc": {"event": "autopilot_restart", "t_s": s.time_s}})
+        self._statustext(mavlink.MAV_SEVERITY_INFO, "AFTC: autopilot restarted, diagnosis reset")
+
+    def _named_values(self, t_us: int, status: FaultStatus) -> None:
+        t_ms = t_us // 1000
+        size = math.nan if status.size_est is None else float(status.size_est)
+        self._queue(mavlink.MAVLink_named_value_int_message(t_ms, NAME_KIND, int(status.kind)))
+        self._queue(mavlink.MAVLink_named_value_float_message(t_ms, NAME_SIZE, size))
+        self._queue(mavlink.MAVLink_named_value_float_message(t_ms, NAME_CONF, float(status.confidence)))
+        self.stats.named_values += 3
+
+    def _statustext(self, severity: int, text: str) -> None:
+        self._chunk_id = self._chunk_id % 0xFFFF + 1
+        for msg in statustext_messages(severity, text, self._chunk_id):
+            self._queue(msg)
+            self.stats.statustexts += 1
+
+    def _report_revision(self, rev: Revision) -> None:
+        """Identification ended: the record takes the refined size; a re-read class is announced
+        (at a constant pitch a bias and a gain look alike)."""
+        for i in range(len(self.detections) - 1, -1, -1):
+            if self.detections[i] is rev.previous:
+                self.detections[i] = rev.detection
+                break
+        if not rev.reclassified:
+            return
+        det = rev.detection
+        text = detection_text(dataclasses.replace(det, t_s=rev.t_s, size_est=det.size_final)).replace("AFTC: ", "AFTC: now ", 1)
+        self._statustext(STATUSTEXT_SEVERITY[det.kind], text)
+        log.warning("detection revised: %s (was %s)", text, rev.previous.kind.label, extra={"aftc": {"event": "revision", "was": rev.previous.kind.label, **det.to_json()}})
+
+    def _report(self, det: Detection) -> None:
+        self.detections.append(det)
+        self.stats.detections += 1
+        text = detection_text(det)
+        self._statustext(STATUSTEXT_SEVERITY[det.kind], text)
+        log.log(
+            logging.WARNING if det.kind.is_fault else logging.INFO,
+            "detection: %s", text,
+            extra={"aftc": {"event": "detection", **det.to_json()}},
+        )
+        if det.kind.is_fault and self._fault_command is not None:
+            self._queue(self._fault_command)
+            self.stats.commands_sent += 1
+            log.warning("sent %s (command %d) for the confirmed %s", self.settings.on_fault_command, self._fault_command.command, det.kind.label,
+                        extra={"aftc": {"event": "command", "command": self._fault_command.command}})
+
+
+def _warm_up(models: DiagnoserModels, config) -> None:
+    """Run a throwaway diagnoser through two decisions: the first call compiles kernels (~0.5 s),
+    which must not happen on the first real sample."""
+    d = Diagnoser(models, config)
+    for k in range(WINDOW + 2 * d.config.hop_samples):
+        w = 1e-4 * math.sin(0.1 * k)
+        d.update(ImuSample(k * 1e-3, 0.17 + w, 0.0, 0.0, 0.0, 1e-2 * math.cos(0.1 * k), 0.0, 0.0, 0.0, -9.81, 0.17, 0.0))
+
+
+def _finite_or_zero(x: float) -> float:
+    return x if math.isfinite(x) else 0.0

@@ -1,0 +1,104 @@
+"""What the daemon tells the ground: STATUSTEXT of detections, NAMED_VALUE series, fault commands."""
+
+from __future__ import annotations
+
+import math
+
+from aftc_companion.core.diagnosis import Detection
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.io.mavlink_codec import mavlink
+
+__all__ = [
+    "CORRECTION_QUALITY_FAILED",
+    "NAME_CONF",
+    "NAME_KIND",
+    "NAME_SIZE",
+    "ON_FAULT_COMMANDS",
+    "STATUSTEXT_SEVERITY",
+    "detection_text",
+    "fault_command",
+    "statustext_messages",
+]
+
+#: ODOMETRY.quality of an answer the companion cannot stand behind: "fly on your own measurement".
+CORRECTION_QUALITY_FAILED = -1
+
+#: STATUSTEXT severity of a confirmed detection, by fault kind.
+STATUSTEXT_SEVERITY: dict[FaultKind, int] = {
+    FaultKind.STUCK: mavlink.MAV_SEVERITY_CRITICAL,  # a dead sensor: the pitch is now the gyro's alone
+    FaultKind.HARD_OVER: mavlink.MAV_SEVERITY_WARNING,
+    FaultKind.SLOW_VARYING: mavlink.MAV_SEVERITY_WARNING,
+    FaultKind.OUTLIER: mavlink.MAV_SEVERITY_NOTICE,  # a glitch, gated and gone
+    FaultKind.NORMAL: mavlink.MAV_SEVERITY_INFO,  # back to normal
+}
+
+#: ``on_fault_command`` choices -> (command, params 1-7). ``hold`` uses PX4's custom
+#: modes (main mode AUTO = 4, sub mode LOITER = 3), as QGroundControl sends it.
+ON_FAULT_COMMANDS: dict[str, tuple[int, tuple[float, ...]] | None] = {
+    "none": None,
+    "land": (mavlink.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan)),
+    "rtl": (mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, (0.0,) * 7),
+    "hold": (mavlink.MAV_CMD_DO_SET_MODE, (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 4.0, 3.0, 0.0, 0.0, 0.0, 0.0)),
+}
+
+_STATUSTEXT_CHUNK = 50
+_NAMED_VALUE_NAME_MAX = 10
+
+
+def detection_text(det: Detection) -> str:
+    """The STATUSTEXT of a confirmed detection, e.g. ``AFTC: hard_over 2.04 deg @1.519s``."""
+    kind = det.kind
+    if kind is FaultKind.NORMAL:
+        if det.withdrawn is not None:
+            return f"AFTC: {det.withdrawn.label} withdrawn, was noise @{det.t_s:.3f}s"
+        return f"AFTC: back to normal @{det.t_s:.3f}s"
+    size = det.size_est
+    if size is None or not math.isfinite(size):
+        what = ""
+    elif kind is FaultKind.SLOW_VARYING:
+        what = f" x{size:.3f}"
+    else:
+        what = f" {size:.2f} deg"
+    return f"AFTC: {kind.label}{what} @{det.t_s:.3f}s"
+
+
+def statustext_messages(severity: int, text: str, chunk_id: int) -> list[mavlink.MAVLink_statustext_message]:
+    """STATUSTEXT chunks of ``text`` (50 characters each, MAVLink 2 ``id``/``chunk_seq``).
+
+    A text of at most 50 characters is one message with id 0. A longer one
+    gets ``chunk_id`` (1..65535) and chunks 0, 1, ...; when its length is a
+    multiple of 50 an empty chunk ends it (a receiver waits for a chunk
+    shorter than 50).
+    """
+    raw = text.encode("ascii", "replace")
+    if len(raw) <= _STATUSTEXT_CHUNK:
+        return [mavlink.MAVLink_statustext_message(severity, raw, 0, 0)]
+    if not 1 <= chunk_id <= 0xFFFF:
+        raise ValueError(f"chunk_id must be within [1, 65535], got {chunk_id}")
+    parts = [raw[i : i + _STATUSTEXT_CHUNK] for i in range(0, len(raw), _STATUSTEXT_CHUNK)]
+    if len(parts[-1]) == _STATUSTEXT_CHUNK:
+        parts.append(b"")
+    if len(parts) > 256:
+        raise ValueError("text too long for 256 STATUSTEXT chunks")
+    return [mavlink.MAVLink_statustext_message(severity, p, chunk_id, i) for i, p in enumerate(parts)]
+
+
+def fault_command(name: str, target: tuple[int, int]) -> mavlink.MAVLink_command_long_message | None:
+    """The COMMAND_LONG for an ``on_fault_command`` choice (None for ``none``)."""
+    spec = ON_FAULT_COMMANDS[name]
+    if spec is None:
+        return None
+    cmd, p = spec
+    return mavlink.MAVLink_command_long_message(target[0], target[1], cmd, 0, *p)
+
+
+def _named_value_name(name: str) -> bytes:
+    raw = name.encode("ascii")
+    if len(raw) > _NAMED_VALUE_NAME_MAX:
+        raise ValueError(f"NAMED_VALUE names have at most 10 characters, got {name!r}")
+    return raw
+
+
+NAME_KIND = _named_value_name("aftc_kind")
+NAME_SIZE = _named_value_name("aftc_size")
+NAME_CONF = _named_value_name("aftc_conf")

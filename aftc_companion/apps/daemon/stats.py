@@ -1,0 +1,54 @@
+"""What the daemon did: the counters of its summary JSON and its last log line."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+__all__ = ["CompanionStats"]
+
+
+@dataclass
+class CompanionStats:
+    """What the daemon did; written under ``stats`` in the summary JSON."""
+
+    datagrams: int = 0
+    frames_in: int = 0
+    frames_out: int = 0
+    bad_frames: int = 0  # bad CRC, length, prefix or a frame cut off
+    unknown_frames: int = 0  # ids not in common.xml
+    spoofed: int = 0  # sample messages from anyone but the configured autopilot
+    handler_errors: int = 0
+    sample_messages: dict[str, int] = field(default_factory=dict)  # accepted, by type
+    samples: int = 0  # assembled ImuSamples
+    invalid_samples: int = 0  # refused by the diagnoser (non-finite, time not increasing)
+    incomplete_steps: int = 0  # steps whose four messages never all arrived
+    corrections_sent: int = 0  # ODOMETRY quality 100
+    corrections_failed: int = 0  # ODOMETRY quality -1
+    decisions: int = 0  # classifier decisions run
+    decisions_expected: int = 0  # decision points of the schedule over the valid samples
+    detections: int = 0
+    statustexts: int = 0
+    named_values: int = 0
+    heartbeats: int = 0
+    stream_requests: int = 0
+    commands_sent: int = 0
+    command_acks: dict[str, int] = field(default_factory=dict)  # "COMMAND:RESULT" -> count
+    max_latency_ms: float = 0.0  # datagram received -> correction queued, per sample
+    mean_latency_ms: float = 0.0
+    samples_over_1ms: int = 0
+    link_dropped_in: int = 0
+    wall_time_s: float = 0.0
+    cpu_time_s: float = 0.0
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    def summary_line(self) -> str:
+        cpu = 100 * self.cpu_time_s / self.wall_time_s if self.wall_time_s > 0 else math.nan
+        return (
+            f"companion: {self.samples} samples in {self.wall_time_s:.3f} s, corrections {self.corrections_sent} "
+            f"(failed {self.corrections_failed}), decisions {self.decisions}/{self.decisions_expected} expected, "
+            f"detections {self.detections}, spoofed {self.spoofed}, invalid {self.invalid_samples}, bad frames {self.bad_frames}, "
+            f"latency max {self.max_latency_ms:.3f} ms mean {self.mean_latency_ms:.3f} ms, cpu {cpu:.0f} %"
+        )
