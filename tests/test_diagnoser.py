@@ -114,14 +114,6 @@ def test_models_must_match_the_method(ours, paper):
         load_models("ours", "/nonexistent")
 
 
-def test_shipped_models_hold_no_pickle():
-    from aftc_companion.io.models import default_models_dir
-
-    for path in default_models_dir().iterdir():
-        head = path.read_bytes()[:2]
-        assert head != b"\x80\x04" and head[:1] != b"\x80", path
-
-
 def test_a_lone_float32_repeat_is_not_a_stuck_sensor(ours):
     """Two consecutive float32 pitch samples can be equal by chance (about once per
     10**6 samples); the stuck signature is a run of repeats, so nothing is confirmed."""

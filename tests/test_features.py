@@ -1,4 +1,5 @@
-"""Tests for aftc_companion.core.features (paper Sec. 3.2, Eq. 16)."""
+"""Tests for aftc_companion.core.features (paper Sec. 3.2, Eq. 16), held to the plain
+pywt + scipy oracle in tests/oracles.py."""
 
 from __future__ import annotations
 
@@ -16,14 +17,13 @@ from aftc_companion.core.features import (
     NODE_ZERO_RTOL,
     STAT_NAMES,
     FeatureConfig,
-    StreamingWindow,
     feature_names,
     node_paths,
-    reference_features,
-    sliding_windows,
     wavelet_packet_features,
 )
 from aftc_companion.core.features import _node_signals  # white-box check of reconstruction
+
+from .oracles import reference_features
 
 SEED = 20240613
 RTOL = 1e-9
@@ -34,7 +34,6 @@ N_FEATURES = 72
 N_NODES = 8
 N_RANDOM_WINDOWS = 25
 BATCH_SIZE = 40
-STREAM_LENGTH = 1234  # not a whole number of hops past the first window
 STEP_INDEX = 83
 IMPULSE_INDEX = 117
 IMPULSE_HEIGHT = 4.0
@@ -276,113 +275,6 @@ def test_overflowing_input_raises_instead_of_inf(rng: np.random.Generator) -> No
         wavelet_packet_features(huge)
     with pytest.raises(ValueError, match="overflow"):
         reference_features(huge)
-
-
-# --------------------------------------------------------------------------- sliding windows
-
-
-def test_sliding_windows_alignment_default_hop(rng: np.random.Generator) -> None:
-    signal = rng.standard_normal(STREAM_LENGTH)
-    win = sliding_windows(signal)
-    assert win.shape == ((STREAM_LENGTH - WINDOW) // HOP + 1, WINDOW)
-    assert np.shares_memory(win, signal)  # a view, not a copy
-    assert not win.flags.writeable
-    for i in (0, 1, win.shape[0] - 1):
-        end = i * HOP + WINDOW - 1
-        np.testing.assert_array_equal(win[i], signal[end - WINDOW + 1 : end + 1])
-
-
-def test_sliding_windows_hop_of_one_sample(rng: np.random.Generator) -> None:
-    cfg = FeatureConfig(hop_s=1.0 / DEFAULT_CONFIG.sample_rate_hz)
-    assert cfg.hop_samples == 1
-    signal = rng.standard_normal(WINDOW + 30)
-    win = sliding_windows(signal, cfg)
-    assert win.shape == (31, WINDOW)
-    np.testing.assert_array_equal(win[17], signal[17 : 17 + WINDOW])
-    feats = wavelet_packet_features(win, cfg)
-    assert feats.shape == (31, N_FEATURES)
-    np.testing.assert_allclose(feats[17], reference_features(signal[17 : 17 + WINDOW], cfg), rtol=RTOL, atol=ATOL)
-
-
-def test_sliding_windows_short_signal_and_bad_ndim() -> None:
-    assert sliding_windows(np.zeros(WINDOW - 1)).shape == (0, WINDOW)
-    assert sliding_windows(np.zeros(WINDOW)).shape == (1, WINDOW)
-    with pytest.raises(ValueError, match="1-D"):
-        sliding_windows(np.zeros((2, WINDOW)))
-
-
-# --------------------------------------------------------------------------- streaming
-
-
-def _stream(sw: StreamingWindow, signal: np.ndarray) -> list[np.ndarray]:
-    out = []
-    for sample in signal:
-        if sw.push(float(sample)):
-            out.append(sw.window())
-    return out
-
-
-@pytest.mark.parametrize("hop_samples", [HOP, 1, 7, WINDOW, WINDOW + 13])
-def test_streaming_matches_sliding_windows(rng: np.random.Generator, hop_samples: int) -> None:
-    cfg = FeatureConfig(hop_s=hop_samples / DEFAULT_CONFIG.sample_rate_hz)
-    signal = rng.standard_normal(STREAM_LENGTH)
-    streamed = _stream(StreamingWindow(cfg), signal)
-    expected = sliding_windows(signal, cfg)
-    assert len(streamed) == expected.shape[0]
-    np.testing.assert_array_equal(np.array(streamed), expected)
-
-
-def test_streaming_due_indices() -> None:
-    sw = StreamingWindow()
-    due = [i for i in range(STREAM_LENGTH) if sw.push(0.0)]
-    assert due == [WINDOW - 1 + k * HOP for k in range(len(due))]
-    assert due[-1] + HOP >= STREAM_LENGTH
-
-
-def test_streaming_rejects_non_finite_without_corruption(rng: np.random.Generator) -> None:
-    signal = rng.standard_normal(STREAM_LENGTH)
-    sw = StreamingWindow()
-    streamed = []
-    for i, sample in enumerate(signal):
-        if i % 37 == 0:
-            for bad in (math.nan, math.inf, -math.inf):
-                with pytest.raises(ValueError, match="finite"):
-                    sw.push(bad)
-        if sw.push(sample):
-            streamed.append(sw.window())
-    np.testing.assert_array_equal(np.array(streamed), sliding_windows(signal))
-
-
-def test_streaming_window_before_full_reset_and_out(rng: np.random.Generator) -> None:
-    sw = StreamingWindow()
-    assert not sw.is_full
-    with pytest.raises(RuntimeError, match="no full window"):
-        sw.window()
-    signal = rng.standard_normal(WINDOW)
-    flags = [sw.push(s) for s in signal]
-    assert flags == [False] * (WINDOW - 1) + [True]
-    assert sw.is_full
-    out = np.empty(WINDOW)
-    assert sw.window(out=out) is out
-    np.testing.assert_array_equal(out, signal)
-    copy = sw.window()
-    copy[:] = 0.0  # a copy: mutating it does not touch the buffer
-    np.testing.assert_array_equal(sw.window(), signal)
-    sw.reset()
-    assert not sw.is_full
-    with pytest.raises(RuntimeError):
-        sw.window()
-    after_reset = _stream(sw, signal[::-1])
-    assert len(after_reset) == 1
-    np.testing.assert_array_equal(after_reset[0], signal[::-1])
-
-
-def test_streaming_reset_restarts_alignment(rng: np.random.Generator) -> None:
-    sw = StreamingWindow()
-    _stream(sw, rng.standard_normal(WINDOW + 5))  # mid-hop
-    sw.reset()
-    signal = rng.standard_normal(STREAM_LENGTH)
-    np.testing.assert_array_equal(np.array(_stream(sw, signal)), sliding_windows(signal))
 
 
 # --------------------------------------------------------------------------- config

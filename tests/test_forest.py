@@ -17,6 +17,8 @@ from aftc_companion.core.forest import ForestRegressorRuntime, ForestRuntime, Mo
 from aftc_companion.io.artifacts import FORMAT_VERSION, ModelManifest, feature_schema_hash, load_artifact, save_artifact
 from aftc_companion.research.forest_compiler import compile_forest, save_forest
 
+from .oracles import audit_artifact_directory
+
 N_FEATURES = 72
 N_CLASSES = 5
 FEATURE_NAMES = [f"feat_{i:02d}" for i in range(N_FEATURES)]
@@ -440,15 +442,14 @@ def test_regressor_artifact_from_onnx_bytes(tmp_path, reg, reg_onnx, data):
     np.testing.assert_allclose(rt.predict(data["Xt"]), reg.predict(data["Xt"]), rtol=1e-6)
 
 
-def test_artifact_directory_contains_no_pickle(artifact, tmp_path, reg_onnx):
+def test_artifact_directory_holds_only_manifests_and_checked_onnx(artifact, reg_onnx):
+    """Plain and gzip artifacts alike, read as data (tests/oracles.py; tests/test_models.py
+    shows the audit catching a pickle, plain or gzipped)."""
     directory, _ = artifact
-    save_artifact(directory, "size", reg_onnx, feature_names=FEATURE_NAMES, training={})
-    files = [p for p in Path(directory).rglob("*") if p.is_file()]
-    assert len(files) == 4
-    for p in files:
-        head = p.read_bytes()[:2]
-        assert not head.startswith(b"\x80"), f"{p.name} looks like a pickle"
-        assert p.suffix in {".onnx", ".json"}
+    save_artifact(directory, "size", reg_onnx, feature_names=FEATURE_NAMES, training={}, compress=True)
+    assert sorted(p.name for p in directory.iterdir()) == ["diag_clf.manifest.json", "diag_clf.onnx", "size.manifest.json", "size.onnx.gz"]
+    manifests = audit_artifact_directory(directory)
+    assert sorted(manifests) == ["diag_clf", "size"] and manifests["size"].compression == "gzip"
 
 
 def test_flipped_byte_is_detected_as_corrupt(artifact):

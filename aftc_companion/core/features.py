@@ -69,7 +69,7 @@ Extension mode
     into the high-frequency detail nodes. ``"periodization"`` would add a
     jump wherever the two ends of the window differ. Symmetric padding keeps
     the window edges continuous. The mode is the :attr:`FeatureConfig.mode`
-    field, and :func:`reference_features` uses the same value.
+    field; the test oracle (``tests/oracles.py``) uses the same value.
 
 Degenerate values (never NaN or inf)
     * A ratio whose denominator is exactly zero (shape, margin, pulse, crest
@@ -97,24 +97,23 @@ Degenerate values (never NaN or inf)
       (they stay finite).
 
 Entry points
-    :func:`wavelet_packet_features` is the fast path. It handles a whole
-    batch of windows in one vectorised pass (``pywt.dwt`` and ``pywt.idwt``
-    with ``axis=-1`` on the full array, looping only over the levels).
-    :func:`reference_features` is the plain per-window version, used only to
-    test the fast path. :func:`sliding_windows` is for offline framing and
-    :class:`StreamingWindow` for the real-time path. Both use the same window
-    alignment: window ``i`` covers samples ``i*hop ... i*hop + window - 1``.
+    :func:`wavelet_packet_features` handles a whole batch of windows in one
+    vectorised pass (``pywt.dwt`` and ``pywt.idwt`` with ``axis=-1`` on the
+    full array, looping only over the levels). The callers cut the windows:
+    training takes a strided view of a whole run and passes every window it
+    labels at once; the diagnoser passes the last window of its residual
+    history, one per decision (:mod:`aftc_companion.core.feature_sets`).
+    The plain per-window version the fast path is held to
+    (``pywt.WaveletPacket`` and ``scipy.stats``) is a test oracle and lives
+    in ``tests/oracles.py``, so scipy is not a run-time dependency.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 
 import numpy as np
 import pywt
-import scipy.stats
-from numpy.lib.stride_tricks import sliding_window_view
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 __all__ = [
@@ -124,11 +123,8 @@ __all__ = [
     "NODE_ZERO_RTOL",
     "STAT_NAMES",
     "FeatureConfig",
-    "StreamingWindow",
     "feature_names",
     "node_paths",
-    "reference_features",
-    "sliding_windows",
     "wavelet_packet_features",
 ]
 
@@ -397,8 +393,8 @@ def _node_signals(x: np.ndarray, config: FeatureConfig) -> np.ndarray:
     # zero. Each level's output is trimmed to that level's analysis length,
     # as pywt does when reconstructing a decomposed WaveletPacket. So node
     # j's signal equals that packet's reconstruct(update=False) with every
-    # other level-L node zeroed, which is exactly what reference_features
-    # computes.
+    # other level-L node zeroed, which is exactly what the test oracle
+    # (tests/oracles.py) computes.
     rec = coeffs
     for s, is_detail in enumerate(_detail_masks(level)):
         rec = pywt.idwt(
@@ -421,8 +417,8 @@ def _stats(r: np.ndarray, window_peak: np.ndarray) -> np.ndarray:
     ``scipy.stats.skew/kurtosis``. The scipy functions cost about 0.4 ms
     *each* per call, which is over the whole per-window budget. They also
     return NaN (with a warning) for constant node signals. The formulas
-    match scipy's biased defaults (Fisher kurtosis), and the reference path
-    checks them against scipy.
+    match scipy's biased defaults (Fisher kurtosis), and the test oracle
+    (``tests/oracles.py``) checks them against scipy.
     """
     absr = np.abs(r)
     peak = absr.max(axis=-1)
@@ -501,190 +497,3 @@ def wavelet_packet_features(
     features = stats.transpose(1, 0, 2).reshape(n_windows, config.n_features)
     _check_finite_output(features)
     return features[0] if single else features
-
-
-# ---------------------------------------------------------------------------
-# Reference path (plain, per window; used by the tests)
-# ---------------------------------------------------------------------------
-
-
-def reference_features(window: np.ndarray, config: FeatureConfig = DEFAULT_CONFIG) -> np.ndarray:
-    """Plain, obviously-correct Eq. 16 features of ONE window (test oracle).
-
-    Uses ``pywt.WaveletPacket`` directly. For every level-``L`` node in
-    natural order, a fresh packet of the window is fully decomposed, the
-    data of every *other* level-``L`` node is set to zeros, and the packet
-    is reconstructed with ``reconstruct(update=False)``. The 9 statistics
-    are then computed one node at a time with numpy and
-    ``scipy.stats.skew/kurtosis`` (biased, Fisher), using the
-    degenerate-value rules from the module docstring (round-off flush,
-    zero-denominator ratios, constant-signal skew and kurtosis). Slow, so do
-    not use it on the real-time path.
-
-    Why zero the other nodes rather than build an empty packet holding only
-    the one node? Because the decomposed packet keeps every intermediate
-    node's length, and pywt trims each level's idwt output to that length.
-    An empty ``WaveletPacket(data=None)`` has no intermediate lengths, so
-    only the final output can be trimmed. For the default ``symmetric``
-    mode the two give bit-identical results (the test suite checks this),
-    since the surplus idwt samples only touch the tail. For
-    ``periodization`` with a window length not divisible by ``2**level``,
-    the untrimmed surplus wraps around, and the node signals no longer add
-    up to the window.
-    """
-    n = config.window_samples
-    x = _as_windows(window, n, allow_2d=False)
-    paths = node_paths(config.level)
-    features: list[float] = []
-    for keep in paths:
-        wp = pywt.WaveletPacket(
-            data=x, wavelet=config.wavelet, mode=config.mode, maxlevel=config.level
-        )
-        for node in wp.get_level(config.level, order="natural"):
-            if node.path != keep:
-                node.data = np.zeros_like(node.data)
-        rec = np.asarray(wp.reconstruct(update=False))[:n]
-        if np.max(np.abs(rec)) <= NODE_ZERO_RTOL * np.max(np.abs(x)):
-            rec = np.zeros_like(rec)  # round-off flush
-        with np.errstate(over="ignore", invalid="ignore"):  # caught below
-            features.extend(_reference_stats(rec))
-    return _check_finite_output(np.asarray(features, dtype=np.float64))
-
-
-def _reference_stats(x: np.ndarray) -> list[float]:
-    """The 9 statistics of one node signal, one at a time."""
-
-    def ratio(num: float, den: float) -> float:
-        return num / den if den > 0 else 0.0
-
-    abs_mean = float(np.mean(np.abs(x)))
-    rms = float(np.sqrt(np.mean(x**2)))
-    peak = float(np.max(np.abs(x)))
-    mean_sqrt_abs = float(np.mean(np.sqrt(np.abs(x))))
-    std = float(np.std(x))
-    mean = np.mean(x)
-    m2 = np.mean((x - mean) ** 2)
-    if _degenerate_moments(np.max(np.abs(x - mean)), m2, mean):
-        skew, kurt = 0.0, 0.0
-    else:
-        skew = float(scipy.stats.skew(x))
-        kurt = float(scipy.stats.kurtosis(x, fisher=True, bias=True))
-    return [
-        ratio(rms, abs_mean),
-        ratio(peak, mean_sqrt_abs**2),
-        ratio(peak, abs_mean),
-        ratio(peak, rms),
-        abs_mean,
-        std,
-        skew,
-        kurt,
-        float(np.mean(x**2)),
-    ]
-
-
-# ---------------------------------------------------------------------------
-# Framing: offline (sliding_windows) and real-time (StreamingWindow)
-# ---------------------------------------------------------------------------
-
-
-def sliding_windows(signal: np.ndarray, config: FeatureConfig = DEFAULT_CONFIG) -> np.ndarray:
-    """Read-only strided view of all complete windows of a 1-D signal.
-
-    Window ``i`` is ``signal[i*hop : i*hop + window]``. It ends at sample
-    index ``i*hop + window - 1``, so the first window ends at
-    ``window - 1`` and a new one ends every ``hop`` samples after that.
-    Trailing samples that do not complete another window are dropped.
-    Returns shape ``(n_windows, window)`` with
-    ``n_windows = (len(signal) - window) // hop + 1``, or ``(0, window)`` if
-    the signal is shorter than one window. No data is copied. Pass the result
-    straight to :func:`wavelet_packet_features`.
-    """
-    x = np.asarray(signal)
-    if x.ndim != 1:
-        raise ValueError(f"signal must be 1-D, got shape {x.shape}")
-    w = config.window_samples
-    if x.shape[0] < w:
-        return np.empty((0, w), dtype=x.dtype)
-    return sliding_window_view(x, w)[:: config.hop_samples]
-
-
-class StreamingWindow:
-    """Fixed-size ring buffer of residual samples for the real-time path.
-
-    It gives the same windows, with the same alignment, as
-    :func:`sliding_windows`. :meth:`push` returns True on the sample with
-    index ``window - 1 + k*hop`` (0-based), so the k-th True comes after the
-    sample that ends window ``k``.
-
-    Each sample is written twice, at ``i`` and ``i + window`` in a buffer of
-    length ``2*window``, so the latest window is always one contiguous slice.
-    ``push`` is O(1) and allocates no arrays. ``window`` copies ``window``
-    floats, into ``out`` if one is given.
-    """
-
-    __slots__ = ("_buf", "_head", "_filled", "_until_due", "_w", "_hop")
-
-    def __init__(self, config: FeatureConfig = DEFAULT_CONFIG) -> None:
-        self._w = config.window_samples
-        self._hop = config.hop_samples
-        self._buf = np.zeros(2 * self._w, dtype=np.float64)
-        self.reset()
-
-    @property
-    def window_samples(self) -> int:
-        return self._w
-
-    @property
-    def hop_samples(self) -> int:
-        return self._hop
-
-    @property
-    def is_full(self) -> bool:
-        """True once at least ``window_samples`` samples have been pushed."""
-        return self._filled >= self._w
-
-    def reset(self) -> None:
-        """Discard all samples. The next window is due after ``window_samples`` pushes."""
-        self._buf.fill(0.0)
-        self._head = 0  # index of the oldest sample (= next write position)
-        self._filled = 0
-        self._until_due = self._w
-
-    def push(self, sample: float) -> bool:
-        """Append one sample. Return True if a new window is now due.
-
-        Raises ValueError for NaN or inf, and leaves the buffer and the hop
-        counter unchanged.
-        """
-        value = float(sample)
-        if not math.isfinite(value):
-            raise ValueError(f"residual sample must be finite, got {value!r}")
-        h = self._head
-        self._buf[h] = value
-        self._buf[h + self._w] = value
-        h += 1
-        self._head = 0 if h == self._w else h
-        if self._filled < self._w:
-            self._filled += 1
-        self._until_due -= 1
-        if self._until_due == 0:
-            self._until_due = self._hop
-            return True
-        return False
-
-    def window(self, out: np.ndarray | None = None) -> np.ndarray:
-        """Copy of the latest ``window_samples`` samples, oldest first.
-
-        If ``out`` (float64, shape ``(window_samples,)``) is given, the data
-        is written into it and ``out`` is returned, with no allocation.
-        Raises RuntimeError before the buffer is full.
-        """
-        if self._filled < self._w:
-            raise RuntimeError(
-                f"only {self._filled} of {self._w} samples pushed; no full window yet"
-            )
-        latest = self._buf[self._head : self._head + self._w]
-        if out is None:
-            return latest.copy()
-        np.copyto(out, latest)
-        return out
