@@ -30,6 +30,10 @@ measurement. Definitions, the contract of ``aftc simulate --json``:
     trajectory, the firmware's tracking-differentiator output (Eq. 9). A
     reference step is thus not counted as error, while every fault-induced
     departure is.
+
+:func:`fault_effect_settling` measures the fault's *effect* instead: the true pitch against
+a twin flight of the same seed, reference, gusts and parameters without the fault, so that
+sensor noise common to both does not count (``aftc evaluate``, ``aftc demo``).
 """
 
 from __future__ import annotations
@@ -39,7 +43,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["ScenarioMetrics", "compute_metrics", "BAND_FRACTION", "STEADY_WINDOW_S", "LOST_CONTROL_RAD"]
+from sitl_shim.vehicle import onset_step
+
+__all__ = ["ScenarioMetrics", "compute_metrics", "fault_effect_settling", "BAND_FRACTION", "STEADY_WINDOW_S", "LOST_CONTROL_RAD"]
 
 BAND_FRACTION = 0.02  # 2 % settling band
 STEADY_WINDOW_S = 0.3  # steady-state error window at the end of the run
@@ -134,3 +140,16 @@ def compute_metrics(
         iae_deg_s=float(np.degrees(track.sum() * dt_s)),
         lost_control_t_s=float(t_s[lost[0]]) if lost.size else None,
     )
+
+
+def fault_effect_settling(theta: np.ndarray, twin: np.ndarray, reference: np.ndarray, t_f: float, dt: float, max_ref: float) -> float | None:
+    """Time after ``t_f`` until |theta - twin| (the fault's effect) stays within the 2 % band; None if never."""
+    k_f = onset_step(t_f, dt)
+    dev = np.abs(theta[k_f:] - twin[k_f:])
+    band = BAND_FRACTION * np.where(np.abs(reference[k_f:]) > 0, np.abs(reference[k_f:]), max_ref)
+    outside = np.flatnonzero(dev > band)
+    if outside.size == 0:
+        return 0.0
+    if outside[-1] == dev.size - 1:
+        return None
+    return (outside[-1] + 1) * dt

@@ -103,9 +103,9 @@ def command_long(command: int, *params: float, target=(1, 1)) -> mavlink.MAVLink
 
 
 class SitlProcess:
-    """``python -m sitl_shim.mavlink.vehicle ARGS`` as a child; always reaped by :meth:`stop`."""
+    """``python -m sitl_shim.mavlink ARGS`` as a child; always reaped by :meth:`stop`."""
 
-    module = "sitl_shim.mavlink.vehicle"
+    module = "sitl_shim.mavlink"
     name = "sitl"
 
     def __init__(self, workdir: Path, *args: object) -> None:

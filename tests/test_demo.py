@@ -1,27 +1,133 @@
-"""``aftc demo`` end to end (lockstep, free ports) and the CLI wiring of run, sitl and demo."""
+"""``aftc demo``: its report from the two summary files, end to end (lockstep, free ports), and the CLI wiring of run, sitl and demo."""
 
 from __future__ import annotations
 
+import io
+import json
 import re
+import types
 
 import pytest
 
-from aftc_companion.apps import cli
+from aftc_companion.apps import cli, demo
+from aftc_companion.io.processes import ProcessPair, write_json_atomic
+from sitl_shim.mavlink import SitlStats
 
 from tests.mavlink_peers import free_udp_port
 
 DEMO_DURATION_S = 2.5
+ONSET_S = 1.5
+STEPS = 2500
+
+
+def _vehicle_summary(faults=(("hard_over", 2.0, ONSET_S),), metrics=True) -> dict:
+    """A vehicle summary JSON as the vehicle writes it (its stats from SitlStats itself)."""
+    stats = SitlStats(steps=STEPS, sim_time_s=2.5, wall_time_s=5.0, cpu_time_s=1.0, corrections_used=STEPS, steps_on_correction=2400, lockstep_timeouts=3)
+    return {
+        "stats": stats.to_json(),
+        "faults": [{"kind": k, "size": size, "unit": "deg", "t_s": t, "source": "scripted", "cleared_t_s": None} for k, size, t in faults],
+        "metrics": None if not metrics else {
+            "settling_time_s": 0.5, "fault_settling_time_s": 0.9, "overshoot_pct": 1.0, "steady_state_error_deg": 0.1,
+            "max_abs_error_deg": 1.047, "iae_deg_s": 0.3, "lost_control_t_s": None, "fault_effect_settling_s": 0.25,
+        },
+    }
+
+
+def _daemon_summary(*detections) -> dict:
+    stats = {"samples": STEPS, "corrections_sent": STEPS, "corrections_failed": 0, "decisions": 200, "max_latency_ms": 2.5, "mean_latency_ms": 0.4}
+    return {"detections": [{"t_s": t, "kind": k, "size_est": 1.9, "size_final": 2.0} for k, t in detections], "stats": stats}
+
+
+def _report(vehicle, daemon) -> tuple[bool, str]:
+    out = io.StringIO()
+    ok = demo.report(vehicle, daemon, out)
+    return ok, out.getvalue()
+
+
+def test_report_reads_the_vehicle_and_daemon_summaries():
+    ok, text = _report(_vehicle_summary(), _daemon_summary(("hard_over", 1.52)))
+    assert ok
+    assert "sitl: 2500 steps (2.500 s simulated) in 5.000 s, real-time factor 0.50, cpu 20 %" in text
+    assert "flew 2400 of 2500 steps on the companion's pitch (96.0 %); corrections used 2500; lockstep timeouts 3" in text
+    assert "fault:     hard_over:2@1.5 (scripted)" in text and "decision hard_over at 1.520 s, 20 ms after the onset, size 1.9 (refined 2)" in text
+    assert "fault effect settled 0.250 s after the onset" in text and "strict fault settling 0.900 s" in text and "lost control no" in text
+
+
+@pytest.mark.parametrize(
+    ("faults", "detections", "needle"),
+    [
+        ((("hard_over", 2.0, ONSET_S),), (), "NOT DETECTED"),
+        ((("hard_over", 2.0, ONSET_S),), (("stuck", 1.6),), "WRONG CLASS: expected hard_over"),
+        ((("hard_over", 2.0, ONSET_S),), (("hard_over", 1.0),), "early (false) detection: hard_over at 1.000 s"),  # before the onset: not the fault's
+        ((), (("hard_over", 1.6),), "none went through the vehicle"),  # nothing injected is no success
+        ((("hard_over", 2.0, 1.0), ("stuck", None, 2.0)), (("hard_over", 1.2),), "stuck:hold@2 (scripted)\n  NOT DETECTED"),  # the second one missed
+    ],
+)
+def test_report_fails_when_a_fault_the_vehicle_went_through_was_missed(faults, detections, needle):
+    ok, text = _report(_vehicle_summary(faults), _daemon_summary(*detections))
+    assert not ok and needle in text, text
+
+
+def test_report_without_vehicle_metrics():
+    ok, text = _report(_vehicle_summary(metrics=False), _daemon_summary(("hard_over", 1.52)))
+    assert ok and "metrics:   n/a (the vehicle recorded no trace)" in text
+
+
+class _FakeChild:
+    lines: list[str] = []
+
+    def wait(self, timeout_s):
+        return 0
+
+    def stop(self, *args):
+        return 0
+
+    def close(self):
+        pass
+
+
+def _fake_start_pair(vehicle_doc):
+    """start_pair without processes: the children 'wrote' the given summaries into the workdir."""
+
+    def start_pair(workdir, **kwargs):
+        paths = types.SimpleNamespace(vehicle=workdir / "vehicle_summary.json", daemon=workdir / "summary.json")
+        if vehicle_doc is not None:
+            write_json_atomic(paths.vehicle, vehicle_doc)
+        write_json_atomic(paths.daemon, _daemon_summary(("hard_over", 1.52)))
+        return ProcessPair(_FakeChild(), _FakeChild(), workdir, paths.daemon, paths.vehicle, workdir / "trace.npz")
+
+    return start_pair
+
+
+def _demo_argv(tmp_path):
+    return ["demo", "--quiet", "--duration", str(DEMO_DURATION_S), "--fault", f"hard_over:2@{ONSET_S:g}", "--workdir", str(tmp_path)]
+
+
+def test_demo_judges_from_the_summary_files(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(demo, "start_pair", _fake_start_pair(_vehicle_summary()))
+    assert cli.main(_demo_argv(tmp_path)) == 0
+    assert "every fault detected and classified" in capsys.readouterr().out
+
+
+def test_demo_without_a_vehicle_summary_is_a_one_line_error(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(demo, "start_pair", _fake_start_pair(None))
+    assert cli.main(_demo_argv(tmp_path)) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the vehicle wrote no summary" in err
 
 
 def test_demo_fast_detects_the_fault_and_reports(capsys, tmp_path):
     argv = [
-        "demo", "--fast", "--quiet", "--duration", str(DEMO_DURATION_S), "--fault", "hard_over:2@1.5", "--workdir", str(tmp_path),
+        "demo", "--fast", "--quiet", "--duration", str(DEMO_DURATION_S), "--fault", f"hard_over:2@{ONSET_S:g}", "--workdir", str(tmp_path),
         "--gcs-port", str(free_udp_port()), "--gcs-local-port", "0", "--onboard-port", str(free_udp_port()), "--onboard-local-port", "0",
     ]
     assert cli.main(argv) == 0
     out = capsys.readouterr().out
     assert re.search(r"decision hard_over at 1\.5\d\d s, \d+ ms after the onset, size", out), out
     assert "lockstep timeouts 0" in out and "every fault detected and classified" in out
+    vehicle = json.loads((tmp_path / "vehicle_summary.json").read_text(encoding="utf-8"))
+    assert vehicle["stats"]["steps"] == STEPS and vehicle["metrics"]["fault_effect_settling_s"] is not None
+    assert f"fault effect settled {vehicle['metrics']['fault_effect_settling_s']:.3f} s" in out  # the vehicle's figure, as reported
     assert (tmp_path / "trace.npz").exists() and (tmp_path / "summary.json").exists() and (tmp_path / "companion.tlog").exists()
 
 
@@ -29,6 +135,7 @@ def test_demo_fast_detects_the_fault_and_reports(capsys, tmp_path):
     ("argv", "needle"),
     [
         (["sitl", "--gcs-port", "0"], "argument --gcs-port"),
+        (["sitl", "--summary-json", "/nonexistent-aftc-folder/summary.json", "--duration", "0.01"], "argument --summary-json: no such directory"),
         (["demo", "--fault", "bogus:1@1"], "argument --fault"),
         (["demo", "--fault", "hard_over:2@20", "--duration", "10"], "argument --fault"),
         (["run", "--log-format", "xml"], "log_format"),

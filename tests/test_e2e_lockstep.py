@@ -1,12 +1,13 @@
 """The contract of lockstep equality: vehicle and daemon as processes over UDP = ``run_aftc`` in process.
 
-The vehicle (``python -m sitl_shim.mavlink.vehicle --lockstep``) and the
+The vehicle (``python -m sitl_shim.mavlink --lockstep``) and the
 daemon (``python -m aftc_companion.apps.daemon``) run as separate processes over
 UDP loopback, with a ground-station peer on the vehicle's GCS link. The
 vehicle's trace must equal ``run_aftc``'s for the same seed, fault, reference
-and duration bit for bit, and the daemon's detections (its summary JSON) must
-equal ``run_aftc``'s exactly. The same run checks the daemon's clean SIGTERM
-exit, its tlog and that its STATUSTEXT reaches the ground station.
+and duration bit for bit, its summary JSON must carry ``run_aftc``'s metrics,
+and the daemon's detections (its summary JSON) must equal ``run_aftc``'s
+exactly. The same run checks the daemon's clean SIGTERM exit, its tlog and
+that its STATUSTEXT reaches the ground station.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from aftc_companion.core.diagnosis import DiagnoserConfig
 from aftc_companion.io.mavlink_codec import mavlink
 from sitl_shim import kernel as K
 from aftc_companion.core.faults import parse_fault
-from sitl_shim.scenario import ScenarioConfig
+from sitl_shim.metrics import fault_effect_settling
+from sitl_shim.scenario import ScenarioConfig, run_batch
 
 from tests.mavlink_peers import LOCALHOST, DaemonProcess, SitlProcess, UdpPeer, free_udp_port
 
@@ -42,11 +44,11 @@ def e2e(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("e2e")
     gcs = UdpPeer(255, 190)
     port = free_udp_port()
-    trace, summary, tlog = tmp / "trace.npz", tmp / "summary.json", tmp / "companion.tlog"
+    trace, summary, tlog, vehicle_summary = tmp / "trace.npz", tmp / "summary.json", tmp / "companion.tlog", tmp / "vehicle_summary.json"
     daemon = DaemonProcess(tmp, "--connection", f"udpin://{LOCALHOST}:{port}", "--summary-json", summary, "--tlog", tlog, "--log-format", "json", "--log-level", "info")
     vehicle = SitlProcess(
         tmp, "--lockstep", "--lockstep-timeout-ms", LOCKSTEP_TIMEOUT_MS, "--duration", DURATION_S, "--seed", SEED, "--fault", FAULT, "--trace", trace,
-        "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", port, "--onboard-local-port", 0, "--log-level", "warning",
+        "--summary-json", vehicle_summary, "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", port, "--onboard-local-port", 0, "--log-level", "warning",
     )
     try:
         deadline = time.monotonic() + FLIGHT_TIMEOUT_S
@@ -58,7 +60,7 @@ def e2e(tmp_path_factory):
         vehicle_code = vehicle.wait()
         daemon_code = daemon.stop(signal.SIGTERM)
         yield {
-            "vehicle_code": vehicle_code, "vehicle_out": vehicle.stdout, "vehicle_err": vehicle.stderr,
+            "vehicle_code": vehicle_code, "vehicle_err": vehicle.stderr, "vehicle_summary": json.loads(vehicle_summary.read_text(encoding="utf-8")),
             "daemon_code": daemon_code, "daemon_err": daemon.stderr, "gcs": gcs.log,
             "trace": np.load(trace), "summary": json.loads(summary.read_text(encoding="utf-8")), "tlog": tlog,
         }
@@ -78,14 +80,24 @@ def in_process(witness_models):
 def test_both_processes_exit_cleanly(e2e):
     assert e2e["vehicle_code"] == 0, e2e["vehicle_err"]
     assert e2e["daemon_code"] == 0, e2e["daemon_err"]
-    assert f"sitl: {STEPS} steps" in e2e["vehicle_out"] and "lockstep timeouts 0" in e2e["vehicle_out"]
-    assert f"corrections used {STEPS} " in e2e["vehicle_out"]
+    stats = e2e["vehicle_summary"]["stats"]
+    assert (stats["steps"], stats["lockstep_timeouts"], stats["corrections_used"], stats["steps_on_correction"]) == (STEPS, 0, STEPS, STEPS)
 
 
 def test_trace_equals_run_aftc_bit_for_bit(e2e, in_process):
     npz = e2e["trace"]
     data = np.column_stack([npz[name] for name in K.TRACE_NAMES])
     np.testing.assert_array_equal(data, in_process.trace.data)
+
+
+def test_vehicle_summary_carries_the_faults_and_run_aftc_metrics(e2e, in_process):
+    doc = e2e["vehicle_summary"]
+    assert doc["faults"] == [{**parse_fault(FAULT).to_json(), "unit": "deg", "source": "scripted", "cleared_t_s": None}]
+    cfg = in_process.config
+    (twin,) = run_batch([cfg.model_copy(update={"controller": "pftc", "faults": ()})])  # as aftc evaluate flies the twin
+    tr = in_process.trace
+    effect = fault_effect_settling(tr["pitch_true_rad"], twin.trace["pitch_true_rad"], tr["reference_rad"], 1.5, cfg.sim.firmware.dt_s, max(abs(r.pitch_rad) for r in cfg.reference))
+    assert doc["metrics"] == {**in_process.metrics.to_json(), "fault_effect_settling_s": effect}
 
 
 def test_detections_equal_run_aftc_exactly(e2e, in_process):

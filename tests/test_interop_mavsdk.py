@@ -8,7 +8,7 @@ import re
 import pytest
 
 from aftc_companion.core.fault_kind import FaultKind
-from sitl_shim.mavlink.vehicle import DEFAULT_FAULT_SIZES
+from sitl_shim.mavlink import DEFAULT_FAULT_SIZES
 
 from tests.mavlink_peers import LOCALHOST, SitlProcess, free_udp_port
 

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
+import heapq
+import itertools
+import json
 import math
 import re
 import select
@@ -18,18 +22,20 @@ from aftc_companion.io.mavlink_codec import mavlink
 from aftc_companion.core.samples import correction_roundtrip, quantize_sample
 from sitl_shim import kernel as K
 from aftc_companion.core.faults import FaultSpec, parse_fault
-from sitl_shim.mavlink.vehicle import (
+from sitl_shim.mavlink import (
     DEFAULT_FAULT_SIZES,
     ClearFaults,
     LinkRole,
     MavlinkVehicle,
     MavlinkVehicleConfig,
-    build_parser,
     fault_from_failure,
     main,
     run_sitl,
 )
-from sitl_shim.scenario import DEFAULT_REFERENCE
+from sitl_shim.mavlink.cli import build_parser
+from sitl_shim.mavlink.summary import vehicle_summary
+from sitl_shim.metrics import compute_metrics, fault_effect_settling
+from sitl_shim.scenario import DEFAULT_REFERENCE, ScenarioConfig, run_scenario
 from sitl_shim.vehicle import Vehicle
 
 from tests.conftest import DEG, DT_S
@@ -83,13 +89,56 @@ def _twin(n_steps, faults, answers, before_sense=None):
     return np.array(rows)
 
 
+class VirtualClock:
+    """A wall clock that moves only while every task waits: the vehicle's ``clock`` and ``sleep`` in one.
+
+    ``sleep(d)`` parks the caller until the virtual time reaches now + d (at least
+    ``TICK_S`` on: a real clock always moves). :meth:`run`, a task of its own, lets every
+    other task run for ``IDLE_TURNS`` turns of the event loop (a datagram's round trip over
+    memory links takes a few), then moves the time to the earliest deadline and wakes that
+    sleeper. What happens in a virtual millisecond thus never depends on the machine's load.
+    :meth:`stall` jumps the time, as a descheduled process sees it.
+    """
+
+    IDLE_TURNS = 20
+    TICK_S = 1e-6
+
+    def __init__(self) -> None:
+        self.now_s = 0.0
+        self._sleepers: list = []
+        self._order = itertools.count()
+
+    def __call__(self) -> float:
+        return self.now_s
+
+    async def sleep(self, delay_s: float) -> None:
+        woken = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._sleepers, (self.now_s + max(delay_s, self.TICK_S), next(self._order), woken))
+        await woken
+
+    def stall(self, dt_s: float) -> None:
+        self.now_s += dt_s
+
+    async def run(self) -> None:
+        while True:
+            for _ in range(self.IDLE_TURNS):
+                await asyncio.sleep(0)
+            while self._sleepers and self._sleepers[0][2].done():  # cancelled
+                heapq.heappop(self._sleepers)
+            if self._sleepers:
+                t_s, _, woken = heapq.heappop(self._sleepers)
+                self.now_s = max(self.now_s, t_s)
+                woken.set_result(None)
+
+
 class Harness:
     """A MavlinkVehicle on two memory links, with a companion end and a GCS end."""
 
-    def __init__(self, vehicle: Vehicle, config: MavlinkVehicleConfig) -> None:
+    def __init__(self, vehicle: Vehicle, config: MavlinkVehicleConfig, clock: VirtualClock | None = None) -> None:
         onboard_v, onboard = memory_pair()
         gcs_v, gcs = memory_pair()
-        self.mv = MavlinkVehicle(vehicle, {LinkRole.ONBOARD: onboard_v, LinkRole.GCS: gcs_v}, config)
+        paced = {} if clock is None else {"clock": clock, "sleep": clock.sleep}
+        self.mv = MavlinkVehicle(vehicle, {LinkRole.ONBOARD: onboard_v, LinkRole.GCS: gcs_v}, config, **paced)
         self.companion = MavlinkEndpoint(onboard, 1, codec.COMPANION_COMPONENT_ID)
         self.gcs = MavlinkEndpoint(gcs, 255, 190)
         self.gcs_log: list = []
@@ -137,10 +186,15 @@ async def _echo_companion(h: Harness, plan=lambda k, s: ("echo",)):
 
 # --- in process ------------------------------------------------------------------
 
-def test_lockstep_in_process_matches_the_twin_bit_for_bit():
-    n = 300
-    scripted = [parse_fault("stuck:hold@0.1")]
-    veh = Vehicle(seed=SEED, reference=REFERENCE, faults=scripted)
+IN_PROCESS_STEPS = 300
+IN_PROCESS_SCRIPTED = "stuck:hold@0.1"
+
+
+@pytest.fixture(scope="module")
+def lockstep_in_process():
+    """A lockstep flight on memory links: a scripted stuck fault at 0.1 s, a hard-over injected at step 100, a clear at step 200."""
+    n = IN_PROCESS_STEPS
+    veh = Vehicle(seed=SEED, reference=REFERENCE, faults=[parse_fault(IN_PROCESS_SCRIPTED)])
     # a generous timeout: a timed-out step would (rightly) break the twin; timeouts have their own test
     h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=n * DT_S, record_trace=True, lockstep_timeout_ms=LONG_TIMEOUT_MS))
 
@@ -162,7 +216,12 @@ def test_lockstep_in_process_matches_the_twin_bit_for_bit():
         gcs.cancel()
         return stats
 
-    stats = _run(scenario())
+    return h, _run(scenario())
+
+
+def test_lockstep_in_process_matches_the_twin_bit_for_bit(lockstep_in_process):
+    h, stats = lockstep_in_process
+    n = IN_PROCESS_STEPS
     assert (stats.steps, stats.corrections_used, stats.corrections_rejected, stats.lockstep_timeouts, stats.faults_injected) == (n, n - 1, 1, 0, 1)
 
     def runtime_commands(k, twin_vehicle):
@@ -171,7 +230,7 @@ def test_lockstep_in_process_matches_the_twin_bit_for_bit():
         if k == 201:
             twin_vehicle.clear_faults()
 
-    twin = _twin(n, scripted, lambda k, qs: None if k == 150 else qs.pitch_rad + CORRECTION_OFFSET_RAD, runtime_commands)
+    twin = _twin(n, [parse_fault(IN_PROCESS_SCRIPTED)], lambda k, qs: None if k == 150 else qs.pitch_rad + CORRECTION_OFFSET_RAD, runtime_commands)
     np.testing.assert_array_equal(h.mv.trace().data, twin)
     texts = [(m.severity, m.text) for m in h.gcs_log if m.get_type() == "STATUSTEXT"]
     assert texts == [
@@ -181,6 +240,54 @@ def test_lockstep_in_process_matches_the_twin_bit_for_bit():
     ]
     acks = [m for m in h.gcs_log if m.get_type() == "COMMAND_ACK"]
     assert acks == []  # the companion's command was answered on the onboard link only
+
+
+# --- the summary JSON (in process) ---------------------------------------------------
+
+def test_summary_lists_every_fault_with_its_source_and_clear(lockstep_in_process):
+    h, stats = lockstep_in_process
+    doc = vehicle_summary(h.mv, REFERENCE)
+    assert json.loads(json.dumps(doc, allow_nan=False)) == doc  # plain JSON, no NaN
+    assert doc["faults"] == [
+        {"kind": "stuck", "size": None, "unit": "deg", "t_s": 0.1, "source": "scripted", "cleared_t_s": 0.201},
+        {"kind": "hard_over", "size": pytest.approx(3.0), "unit": "deg", "t_s": 0.101, "source": "command", "cleared_t_s": 0.201},
+    ]
+    assert doc["stats"] == {**dataclasses.asdict(stats), "real_time_factor": stats.real_time_factor, "cpu_fraction": stats.cpu_fraction}
+
+
+def test_summary_metrics_are_the_flown_trace_and_the_twin_without_the_fault(lockstep_in_process):
+    h, _ = lockstep_in_process
+    metrics = vehicle_summary(h.mv, REFERENCE)["metrics"]
+    data = h.mv.trace().data
+    onsets = [0.1, 0.101]
+    expected = compute_metrics(data[:, K.T_TIME], data[:, K.T_PITCH_TRUE], data[:, K.T_REF], data[:, K.T_REF_TD], list(REFERENCE), onsets, DT_S).to_json()
+    twin = run_scenario(ScenarioConfig(seed=SEED, duration_s=IN_PROCESS_STEPS * DT_S)).trace.data  # the same flight without the faults
+    effect = fault_effect_settling(data[:, K.T_PITCH_TRUE], twin[:, K.T_PITCH_TRUE], data[:, K.T_REF], 0.1, DT_S, max(abs(r) for _, r in REFERENCE))
+    assert metrics == {**expected, "fault_effect_settling_s": effect}
+
+
+def test_summary_has_no_metrics_without_a_trace():
+    h = Harness(Vehicle(seed=SEED, reference=REFERENCE, faults=[parse_fault("hard_over:2@0")]), MavlinkVehicleConfig(lockstep=True, duration_s=3 * DT_S, lockstep_timeout_ms=2))
+
+    async def scenario():
+        async with h.mv:
+            await h.companion.send(_heartbeat())
+            return await h.mv.run()
+
+    _run(scenario())
+    doc = vehicle_summary(h.mv, REFERENCE)
+    assert doc["metrics"] is None and doc["stats"]["steps"] == 3
+    assert doc["faults"] == [{"kind": "hard_over", "size": pytest.approx(2.0), "unit": "deg", "t_s": 0.0, "source": "scripted", "cleared_t_s": None}]
+
+
+def test_fault_effect_settling_is_the_time_the_effect_leaves_the_band_for_good():
+    dt = 0.1
+    reference = np.full(8, 1.0)  # band 0.02
+    twin = np.zeros(8)
+    theta = np.array([0.0, 0.0, 0.5, 0.03, 0.01, 0.03, 0.0, 0.0])  # fault at t=0.2: outside at k 2, 3 and 5
+    assert fault_effect_settling(theta, twin, reference, 0.2, dt, 1.0) == pytest.approx(0.4)  # last outside k=5: 4 steps after k=2
+    assert fault_effect_settling(twin, twin, reference, 0.2, dt, 1.0) == 0.0  # never leaves
+    assert fault_effect_settling(np.full(8, 0.5), twin, reference, 0.2, dt, 1.0) is None  # outside at the end
 
 
 def test_stream_intervals_are_per_link_and_counted_in_simulated_time():
@@ -238,43 +345,77 @@ def test_lockstep_without_answers_times_out_and_flies_on_its_own_measurement():
     np.testing.assert_array_equal(h.mv.trace().data, _twin(n, [], lambda k, qs: None))
 
 
-def test_real_time_flies_on_corrections_carried_over_as_offsets():
-    """Real-time mode flies on the companion's corrections. They arrive for samples a step or more old; the firmware applies their offset
-    (corrected minus measured pitch of that sample) to its newest measurement."""
-    veh = Vehicle(seed=SEED, reference=REFERENCE)
-    h = Harness(veh, MavlinkVehicleConfig(duration_s=0.2, record_trace=True))
+REAL_TIME_STEPS = 200
+STALL_S = 0.1  # longer than max_lag_ms (50 ms): a backlog to skip
+
+
+def _real_time_flight(plan=lambda k, s, clock: ("echo",)):
+    """A real-time flight of REAL_TIME_STEPS on a virtual clock with an echoing companion."""
+    clock = VirtualClock()
+    h = Harness(Vehicle(seed=SEED, reference=REFERENCE), MavlinkVehicleConfig(duration_s=REAL_TIME_STEPS * DT_S, record_trace=True), clock)
 
     async def scenario():
-        comp = asyncio.ensure_future(_echo_companion(h))
+        ticking = asyncio.ensure_future(clock.run())
+        comp = asyncio.ensure_future(_echo_companion(h, lambda k, s: plan(k, s, clock)))
+        gcs = asyncio.ensure_future(h.drain_gcs())
         async with h.mv:
             stats = await h.mv.run()
-        comp.cancel()
+        for t in (comp, gcs, ticking):
+            t.cancel()
         return stats
 
-    stats = _run(scenario())
-    assert stats.steps == 200
-    assert stats.corrections_used > 0 and stats.steps_on_correction > 0
-    # (pacing itself is measured by `aftc bench daemon`, not asserted in a timed unit test)
+    return h, _run(scenario()), clock
+
+
+def test_real_time_flies_on_corrections_carried_over_as_offsets():
+    """Real-time mode flies on the companion's corrections. They arrive for the sample a step before; the firmware applies their offset
+    (corrected minus measured pitch of that sample) to its newest measurement."""
+    h, stats, clock = _real_time_flight()
+    n = REAL_TIME_STEPS
+    # the companion answers within the virtual millisecond: every step but the first flies on the previous sample's correction
+    assert (stats.steps, stats.corrections_used, stats.steps_on_correction, stats.overruns) == (n, n - 1, n - 1, 0)
+    assert stats.wall_time_s == pytest.approx(n * DT_S, abs=2 * DT_S) and stats.real_time_factor == pytest.approx(1.0, rel=0.01)
     rows = h.mv.trace().data
     used = rows[:, K.T_EXT_USED] == 1.0
-    assert used.sum() >= 0.5 * stats.steps  # most steps fly on a correction, fresh or carried over
+    assert not used[0] and used[1:].all()
     offset = rows[used, K.T_PITCH_FEEDBACK] - rows[used, K.T_PITCH_MEAS]
     np.testing.assert_allclose(offset, CORRECTION_OFFSET_RAD, atol=1e-6)  # float32 wire precision
 
 
-def test_stop_event_ends_an_open_ended_run():
-    h = Harness(Vehicle(seed=SEED), MavlinkVehicleConfig())
+def test_real_time_skips_a_backlog_as_one_overrun():
+    def stall_at_100(k, s, clock):
+        if k == 100:
+            clock.stall(STALL_S)  # the process is descheduled for 100 ms after step 100
+        return ("echo",)
+
+    _, stats, _ = _real_time_flight(stall_at_100)
+    assert (stats.steps, stats.overruns) == (REAL_TIME_STEPS, 1)
+    # skipped, not caught up: the flight takes the stall longer in wall time
+    assert stats.wall_time_s == pytest.approx(REAL_TIME_STEPS * DT_S + STALL_S, abs=2 * DT_S)
+
+
+def test_stop_event_ends_an_open_ended_run_paced_by_the_clock():
+    clock = VirtualClock()
+    h = Harness(Vehicle(seed=SEED), MavlinkVehicleConfig(), clock)
     stop = asyncio.Event()
+    stop_after_ms = 1500
 
     async def scenario():
+        ticking = asyncio.ensure_future(clock.run())
         async with h.mv:
             run = asyncio.ensure_future(h.mv.run(stop))
-            await h.gcs_until(lambda m: m.get_type() == "ATTITUDE")
+            await h.gcs_until(lambda m: m.get_type() == "ATTITUDE" and m.time_boot_ms >= stop_after_ms)
             stop.set()
-            return await run
+            stats = await run
+        ticking.cancel()
+        return stats
 
     stats = _run(scenario())
-    assert stats.steps > 0 and stats.overruns == 0
+    assert stats.overruns == 0
+    assert stop_after_ms < stats.steps <= stop_after_ms + 2  # it stops within the batch that sent the ATTITUDE
+    assert stats.steps == pytest.approx(clock.now_s / DT_S, abs=2)  # one step per millisecond of the (virtual) wall clock
+    # HEARTBEAT and SYS_STATUS at 1 Hz of wall time: at 0 s and 1 s
+    assert [sum(1 for m in h.gcs_log if m.get_type() == t) for t in ("HEARTBEAT", "SYS_STATUS")] == [2, 2]
 
 
 def test_commands_params_ping_and_timesync_in_process():
@@ -415,9 +556,10 @@ def lockstep_run(tmp_path_factory):
     """
     tmp = tmp_path_factory.mktemp("lockstep")
     gcs, onboard = UdpPeer(255, 190), UdpPeer(1, codec.COMPANION_COMPONENT_ID)
-    trace = tmp / "trace.npz"
+    trace, summary = tmp / "trace.npz", tmp / "vehicle_summary.json"
     proc = SitlProcess(
         tmp, "--lockstep", "--lockstep-timeout-ms", LONG_TIMEOUT_MS, "--duration", LOCKSTEP_STEPS * DT_S, "--seed", SEED, "--fault", SCRIPTED, "--trace", trace,
+        "--summary-json", summary,
         "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", onboard.port, "--onboard-local-port", 0, "--log-level", "warning",
     )
     try:
@@ -458,6 +600,7 @@ def lockstep_run(tmp_path_factory):
         yield {
             "code": code, "stdout": proc.stdout, "stderr": proc.stderr, "gcs": gcs.log, "onboard": onboard.log, "samples": samples,
             "acks": acks, "inject_ack": inject_ack, "trace": np.load(trace), "named_bytes": named_bytes,
+            "summary": json.loads(summary.read_text(encoding="utf-8")), "files": sorted(p.name for p in tmp.iterdir()),
         }
     finally:
         proc.close()
@@ -471,9 +614,34 @@ def _count(log, type_name):
 
 def test_process_exits_cleanly_with_a_summary(lockstep_run):
     assert lockstep_run["code"] == 0, lockstep_run["stderr"]
-    out = lockstep_run["stdout"]
-    assert f"sitl: {LOCKSTEP_STEPS} steps" in out
-    assert "lockstep timeouts 0" in out and f"corrections used {LOCKSTEP_STEPS} " in out and "faults injected 1" in out
+    stats = lockstep_run["summary"]["stats"]
+    assert (stats["steps"], stats["lockstep_timeouts"], stats["corrections_used"], stats["faults_injected"]) == (LOCKSTEP_STEPS, 0, LOCKSTEP_STEPS, 1)
+    assert stats["sim_time_s"] == pytest.approx(LOCKSTEP_STEPS * DT_S) and stats["real_time_factor"] > 0
+    assert lockstep_run["stdout"].startswith(f"sitl: {LOCKSTEP_STEPS} steps")  # the human line, still on stdout
+
+
+def test_process_summary_lists_the_faults_and_the_metrics(lockstep_run):
+    doc = lockstep_run["summary"]
+    injected_at = _injection_time(lockstep_run)
+    assert doc["faults"] == [
+        {"kind": "hard_over", "size": pytest.approx(2.0), "unit": "deg", "t_s": pytest.approx(injected_at, abs=1e-12), "source": "command", "cleared_t_s": None},
+        {"kind": "stuck", "size": None, "unit": "deg", "t_s": 0.7, "source": "scripted", "cleared_t_s": None},
+    ]
+    trace = lockstep_run["trace"]
+    data = np.column_stack([trace[name] for name in K.TRACE_NAMES])
+    expected = compute_metrics(data[:, K.T_TIME], data[:, K.T_PITCH_TRUE], data[:, K.T_REF], data[:, K.T_REF_TD], list(REFERENCE), [injected_at, 0.7], DT_S)
+    twin = run_scenario(ScenarioConfig(seed=SEED, duration_s=LOCKSTEP_STEPS * DT_S)).trace.data  # the same flight without the faults
+    effect = fault_effect_settling(data[:, K.T_PITCH_TRUE], twin[:, K.T_PITCH_TRUE], data[:, K.T_REF], injected_at, DT_S, max(abs(r) for _, r in REFERENCE))
+    assert doc["metrics"] == {**expected.to_json(), "fault_effect_settling_s": effect}
+    assert lockstep_run["files"] == ["sitl.stderr", "sitl.stdout", "trace.npz", "vehicle_summary.json"]  # written through a temporary file, none left
+
+
+@pytest.mark.parametrize("option", ["--summary-json", "--trace"])
+def test_an_output_path_in_a_missing_folder_is_refused_before_flying(option, tmp_path, capsys):
+    code = main([option, str(tmp_path / "missing" / "out.json"), "--duration", "0.01", "--gcs-local-port", "0", "--onboard-local-port", "0"])
+    out, err = capsys.readouterr()
+    assert code == 2 and out == ""  # nothing flew: no summary line
+    assert err.count("\n") == 1 and f"argument {option}: no such directory: {tmp_path / 'missing'}" in err
 
 
 def test_heartbeat_identity(lockstep_run):
@@ -501,6 +669,7 @@ def test_trace_equals_the_in_process_twin_bit_for_bit(lockstep_run):
 
 
 def _injection_time(run) -> float:
+    """Onset of the commanded fault, from the STATUSTEXT the ground station received."""
     texts = [m.text for m in run["gcs"] if m.get_type() == "STATUSTEXT" and m.severity == mavlink.MAV_SEVERITY_WARNING]
     hits = [re.fullmatch(r"Pitch fault: hard_over 2 deg @ ([0-9.]+) s", t) for t in texts]
     (t_s,) = [float(h.group(1)) for h in hits if h]
@@ -539,17 +708,20 @@ def test_forwarding_between_links(lockstep_run):
 
 
 def test_malformed_bytes_are_counted_not_fatal(lockstep_run):
-    m = re.search(r"bad frames (\d+)", lockstep_run["stdout"])
-    assert m and int(m.group(1)) >= 2
+    assert lockstep_run["summary"]["stats"]["bad_frames"] >= 2
 
 
 @pytest.fixture
 def realtime_vehicle(tmp_path):
     gcs, onboard = UdpPeer(255, 190), UdpPeer(1, 191)
-    proc = SitlProcess(tmp_path, "--speed", 2, "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", onboard.port, "--onboard-local-port", 0, "--log-level", "warning")
+    summary = tmp_path / "vehicle_summary.json"
+    proc = SitlProcess(
+        tmp_path, "--speed", 2, "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", onboard.port, "--onboard-local-port", 0, "--log-level", "warning",
+        "--summary-json", summary,
+    )
     try:
         gcs.wait_type("HEARTBEAT", 10.0)
-        yield proc, gcs, onboard
+        yield proc, gcs, summary
     finally:
         proc.close()
         gcs.close()
@@ -557,7 +729,7 @@ def realtime_vehicle(tmp_path):
 
 
 def test_real_time_process_answers_commands_and_stops_on_sigterm(realtime_vehicle):
-    proc, gcs, onboard = realtime_vehicle
+    proc, gcs, summary = realtime_vehicle
     gcs.send(command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
     ack = gcs.wait_type("COMMAND_ACK", command=mavlink.MAV_CMD_REQUEST_MESSAGE)
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED
@@ -572,4 +744,5 @@ def test_real_time_process_answers_commands_and_stops_on_sigterm(realtime_vehicl
     gcs.wait_for(lambda m: m.get_type() == "ATTITUDE" and (stamps.append(m.time_boot_ms) or m.time_boot_ms >= t0 + 1000), 10.0)
     assert sum(1 for t in stamps if t0 <= t < t0 + 1000) == 50
     assert proc.stop() == 0
-    assert re.search(r"sitl: \d+ steps .* real-time factor", proc.stdout)
+    doc = json.loads(summary.read_text(encoding="utf-8"))  # written at exit on SIGTERM too
+    assert doc["stats"]["steps"] > t0 + 1000 and doc["faults"] == [] and doc["metrics"] is None  # flown past the last ATTITUDE seen; no --trace, no metrics

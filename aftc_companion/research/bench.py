@@ -85,14 +85,16 @@ def _free_udp_port() -> int:
 
 
 def bench_daemon(duration_s: float = 60.0) -> dict:
-    """Vehicle and daemon processes over UDP in real time; returns the numbers it printed."""
-    import json
-    import re
+    """Vehicle and daemon processes over UDP in real time; returns the numbers it printed.
+
+    Both processes' figures come from their summary JSON files (``docs/mavlink.md``,
+    ``docs/daemon.md``), the CPU over each process's life from ``os.wait4``.
+    """
     import signal
     import tempfile
     from pathlib import Path
 
-    from aftc_companion.apps.demo import start_pair
+    from aftc_companion.io.processes import read_summary, sitl_summary_line, start_pair
 
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="aftc-bench-") as tmp:
@@ -105,20 +107,17 @@ def bench_daemon(duration_s: float = 60.0) -> dict:
             pair.vehicle.wait(duration_s * 2 + 30.0)
             vehicle_life_s = time.monotonic() - t0
             pair.daemon.stop(signal.SIGTERM)
-            summary = json.loads(pair.summary_path.read_text(encoding="utf-8"))
+            vehicle = read_summary(pair.vehicle_summary_path, "vehicle")["stats"]
+            st = read_summary(pair.daemon_summary_path, "companion")["stats"]
         finally:
             pair.close()
     load_after = os.getloadavg()
-    vline = next((line for line in pair.vehicle.stdout_lines if line.startswith("sitl:")), "")
-    num = lambda pattern: int(re.search(pattern, vline).group(1)) if re.search(pattern, vline) else -1  # noqa: E731
-    steps, used, flown, overruns = num(r"sitl: (\d+) steps"), num(r"corrections used (\d+)"), num(r"flown (\d+)"), num(r"overruns (\d+)")
-    vcpu = re.search(r"cpu (\d+) %", vline)
-    st = summary["stats"]
+    steps, used, flown, overruns = vehicle["steps"], vehicle["corrections_used"], vehicle["steps_on_correction"], vehicle["overruns"]
+    vcpu = vehicle["cpu_fraction"]
     received = st["sample_messages"]
-    sent_each = steps
     print(f"machine: {os.cpu_count()} cores, load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
-    print(f"vehicle: {vline}")
-    print(f"sample messages: sent {4 * sent_each} (4 x {steps} steps), received by the daemon {sum(received.values())} "
+    print(f"vehicle: {sitl_summary_line(vehicle)}")
+    print(f"sample messages: sent {4 * steps} (4 x {steps} steps), received by the daemon {sum(received.values())} "
           + ", ".join(f"{k} {v}" for k, v in sorted(received.items()))
           + f"; datagrams {st['datagrams']}, dropped in the daemon's queue {st['link_dropped_in']}, bad frames {st['bad_frames']}")
     print(f"samples processed: {st['samples']} (incomplete steps {st['incomplete_steps']}, invalid {st['invalid_samples']})")
@@ -130,12 +129,13 @@ def bench_daemon(duration_s: float = 60.0) -> dict:
           f"over 1 ms {st['samples_over_1ms']} ({100 * st['samples_over_1ms'] / max(1, st['samples']):.1f} %)")
     d_life = pair.daemon.cpu_s
     print(f"cpu: vehicle {pair.vehicle.cpu_s:.1f} s over its life ({100 * pair.vehicle.cpu_s / vehicle_life_s:.0f} % of a core; "
-          f"{vcpu.group(1) if vcpu else '?'} % while flying); daemon {d_life:.1f} s over its life "
+          f"{'?' if vcpu is None else f'{100 * vcpu:.0f}'} % while flying); daemon {d_life:.1f} s over its life "
           f"({100 * st['cpu_time_s'] / max(1e-9, st['wall_time_s']):.0f} % of a core while serving, {st['cpu_time_s']:.1f} s in {st['wall_time_s']:.1f} s)")
     return {
         "steps": steps, "messages_sent": 4 * steps, "messages_received": sum(received.values()), "samples": st["samples"],
         "decisions": st["decisions"], "decisions_expected": st["decisions_expected"], "corrections_sent": st["corrections_sent"],
-        "corrections_used": used, "steps_flown": flown, "vehicle_cpu_s": pair.vehicle.cpu_s, "daemon_cpu_s": d_life,
+        "corrections_used": used, "steps_flown": flown, "overruns": overruns, "vehicle_cpu_s": pair.vehicle.cpu_s,
+        "vehicle_cpu_fraction_flying": vcpu, "daemon_cpu_s": d_life,
         "daemon_cpu_fraction": st["cpu_time_s"] / max(1e-9, st["wall_time_s"]), "max_latency_ms": st["max_latency_ms"],
     }
 

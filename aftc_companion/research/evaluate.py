@@ -52,7 +52,7 @@ import numpy as np
 
 from aftc_companion.core.faults import FaultSpec, parse_fault
 from sitl_shim.kernel import T_PITCH_TRUE
-from sitl_shim.metrics import BAND_FRACTION
+from sitl_shim.metrics import fault_effect_settling
 from sitl_shim.scenario import ScenarioConfig, run_batch
 from sitl_shim.vehicle import onset_step
 
@@ -61,7 +61,7 @@ from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.io.models import load_models
 from aftc_companion.research.jobs import run_jobs, worker_models
 
-__all__ = ["PAPER", "run_paper_suite", "hybrid_accuracy", "METHODS", "fault_effect_settling"]
+__all__ = ["PAPER", "run_paper_suite", "hybrid_accuracy"]
 
 FAULT_T_S = 1.5
 DEG = math.pi / 180.0
@@ -155,19 +155,6 @@ class Outcome:
     effect_settling_s: float | None
     steady_state_error_deg: float
     detections: list = field(default_factory=list)
-
-
-def fault_effect_settling(theta: np.ndarray, twin: np.ndarray, reference: np.ndarray, t_f: float, dt: float, max_ref: float) -> float | None:
-    """Time after ``t_f`` until |theta - twin| (the fault's effect) stays within the 2 % band; None if never."""
-    k_f = onset_step(t_f, dt)
-    dev = np.abs(theta[k_f:] - twin[k_f:])
-    band = BAND_FRACTION * np.where(np.abs(reference[k_f:]) > 0, np.abs(reference[k_f:]), max_ref)
-    outside = np.flatnonzero(dev > band)
-    if outside.size == 0:
-        return 0.0
-    if outside[-1] == dev.size - 1:
-        return None
-    return (outside[-1] + 1) * dt
 
 
 def _run_case(args) -> Outcome:

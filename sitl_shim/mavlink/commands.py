@@ -1,0 +1,190 @@
+"""What the autopilot answers: commands, parameters, TIMESYNC and PING, and the messages that say who it is.
+
+:class:`CommandHandler` answers, on the link a request came in on, COMMAND_LONG and
+COMMAND_INT (REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES, SET/GET_MESSAGE_INTERVAL,
+INJECT_FAILURE; every other command UNSUPPORTED), PARAM_REQUEST_LIST/READ/SET (a read-only
+set of two parameters), TIMESYNC requests and PING requests (``docs/mavlink.md``, "Other
+protocol"). :func:`heartbeat_message`, :func:`sys_status_message` and
+:func:`autopilot_version_message` build the identity messages from plain values.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from collections.abc import Callable
+
+from aftc_companion import __version__
+from aftc_companion.io.mavlink_codec import SAMPLE_MESSAGE_IDS, mavlink
+from sitl_shim.mavlink.config import MavlinkVehicleConfig, param_int
+from sitl_shim.mavlink.failures import FaultInjector, fault_from_failure
+from sitl_shim.mavlink.streams import LinkState, Publisher
+
+__all__ = ["CommandHandler", "heartbeat_message", "sys_status_message", "autopilot_version_message"]
+
+log = logging.getLogger(__name__)
+
+_SENSORS = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink.MAV_SYS_STATUS_AHRS
+)
+_CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+)
+_PX4_MAIN_MODE_STABILIZED = 7  # PX4 custom_mode: main mode in bits 16-23
+_UID = 0x4146544300000000  # "AFTC" in the high bytes; the system id in the low byte
+_PARAM_MESSAGE_IDS = (mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST, mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ, mavlink.MAVLINK_MSG_ID_PARAM_SET)
+_COMMAND_MESSAGE_IDS = (mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT)
+
+
+def heartbeat_message(flying: bool) -> mavlink.MAVLink_heartbeat_message:
+    """PX4 quadrotor in STABILIZED; armed and ACTIVE while ``flying``, STANDBY before."""
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+    if flying:
+        base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    state = mavlink.MAV_STATE_ACTIVE if flying else mavlink.MAV_STATE_STANDBY
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, _PX4_MAIN_MODE_STABILIZED << 16, state, 3)
+
+
+def sys_status_message(load_permille: int, bad_frames: int, lockstep_timeouts: int) -> mavlink.MAVLink_sys_status_message:
+    """SYS_STATUS: every sensor present and healthy, CPU load, bad frames (errors_comm), lockstep timeouts (errors_count1)."""
+    return mavlink.MAVLink_sys_status_message(
+        _SENSORS, _SENSORS, _SENSORS,  # health stays set: the firmware has no detector of its own
+        load_permille, 0xFFFF, -1, -1, 0, min(bad_frames, 0xFFFF),
+        min(lockstep_timeouts, 0xFFFF), 0, 0, 0,
+    )
+
+
+def autopilot_version_message(system_id: int) -> mavlink.MAVLink_autopilot_version_message:
+    """AUTOPILOT_VERSION: MAVLink 2, COMMAND_INT, bytewise parameters; the package version as a dev build."""
+    major, minor, patch = (int(p) for p in [*__version__.split("."), "0", "0"][:3])
+    sw = (major << 24) | (minor << 16) | (patch << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV
+    return mavlink.MAVLink_autopilot_version_message(_CAPABILITIES, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, _UID | system_id, [0] * 18)
+
+
+def _int32_as_float(v: int) -> float:
+    """PX4's bytewise parameter encoding: the int32's bytes in the float field."""
+    return struct.unpack("<f", struct.pack("<i", v))[0]
+
+
+class CommandHandler:
+    """Answers the requests addressed to the autopilot (see the module docstring).
+
+    Parameters
+    ----------
+    config : the vehicle's identity (system and component id).
+    publisher : the links' streams (message intervals, the newest sample).
+    faults : where MAV_CMD_INJECT_FAILURE's accepted actions go.
+    status_message : the current HEARTBEAT or SYS_STATUS, by message id.
+    clock : monotonic wall clock in seconds (TIMESYNC answers time since :attr:`boot_wall_s`).
+    """
+
+    def __init__(
+        self,
+        config: MavlinkVehicleConfig,
+        publisher: Publisher,
+        faults: FaultInjector,
+        status_message: Callable[[int], mavlink.MAVLink_message],
+        clock: Callable[[], float],
+    ) -> None:
+        self.config = config
+        self.publisher = publisher
+        self.faults = faults
+        self._status_message = status_message
+        self._clock = clock
+        self.boot_wall_s = clock()
+        self._params = (
+            ("MAV_SYS_ID", config.system_id),
+            ("SYS_FAILURE_EN", 1),  # PX4's switch for MAV_CMD_INJECT_FAILURE: always on here
+        )
+
+    def _for_us(self, target: tuple[int, int]) -> bool:
+        return target[0] in (0, self.config.system_id) and target[1] in (0, self.config.component_id)
+
+    def handle(self, ls: LinkState, m: mavlink.MAVLink_message, src: tuple[int, int], target: tuple[int, int]) -> None:
+        """Answer ``m`` from ``src`` (system, component) on ``ls`` when it is a request for us; ignore it otherwise."""
+        mid = m.get_msgId()
+        if mid in _COMMAND_MESSAGE_IDS:
+            if self._for_us(target):
+                self._on_command(ls, m, src)
+        elif mid == mavlink.MAVLINK_MSG_ID_TIMESYNC:
+            if m.tc1 == 0:  # a request: answer with our boot time in ns (wall clock)
+                now_ns = int((self._clock() - self.boot_wall_s) * 1e9) + 1
+                ls.endpoint.queue(mavlink.MAVLink_timesync_message(now_ns, m.ts1))
+        elif mid == mavlink.MAVLINK_MSG_ID_PING:
+            if target == (0, 0):  # a request; a targeted one is an answer to someone
+                ls.endpoint.queue(mavlink.MAVLink_ping_message(m.time_usec, m.seq, src[0], src[1]))
+        elif mid in _PARAM_MESSAGE_IDS:
+            if self._for_us(target):
+                self._on_param(ls, m)
+
+    def _on_command(self, ls: LinkState, m: mavlink.MAVLink_message, src: tuple[int, int]) -> None:
+        params = [float(m.param1), float(m.param2), float(m.param3), float(m.param4)]
+        if m.get_msgId() == mavlink.MAVLINK_MSG_ID_COMMAND_LONG:
+            params += [float(m.param5), float(m.param6), float(m.param7)]
+        else:
+            params += [float(m.x), float(m.y), float(m.z)]
+        cmd = int(m.command)
+        replies: list[mavlink.MAVLink_message] = []
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            result = self._request_message(params[0], replies)
+        elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            result = mavlink.MAV_RESULT_ACCEPTED
+            replies.append(autopilot_version_message(self.config.system_id))
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self.publisher.set_interval(ls, params[0], params[1])
+        elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            result, reply = self.publisher.message_interval(ls, params[0])
+            if reply is not None:
+                replies.append(reply)
+        elif cmd == mavlink.MAV_CMD_INJECT_FAILURE:
+            result, action = fault_from_failure(*params[:4])
+            if action is not None:
+                result = self.faults.request(action)
+        else:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+        log.debug("command %d (param1 %g) from %s on the %s link: result %d", cmd, params[0], src, ls.role.value, result)
+        ls.endpoint.queue(mavlink.MAVLink_command_ack_message(cmd, result, 0, 0, src[0], src[1]))
+        for r in replies:
+            ls.endpoint.queue(r)
+
+    def _request_message(self, msg_id: float, replies: list) -> int:
+        mid = param_int(msg_id)
+        if mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            replies.append(autopilot_version_message(self.config.system_id))
+        elif mid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS):
+            replies.append(self._status_message(mid))
+        elif mid in SAMPLE_MESSAGE_IDS:
+            msg = self.publisher.current_sample_message(mid)
+            if msg is None:
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            replies.append(msg)
+        else:
+            return mavlink.MAV_RESULT_DENIED
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _on_param(self, ls: LinkState, m: mavlink.MAVLink_message) -> None:
+        mid = m.get_msgId()
+        n = len(self._params)
+        if mid == mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
+            indices = range(n)
+        else:
+            name = m.param_id.decode("ascii", "replace").rstrip("\x00") if isinstance(m.param_id, bytes) else str(m.param_id)
+            index = getattr(m, "param_index", -1)
+            if mid == mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ and 0 <= index < n:
+                indices = [index]
+            else:
+                indices = [i for i, (p, _) in enumerate(self._params) if p == name]
+            if mid == mavlink.MAVLINK_MSG_ID_PARAM_SET and indices:
+                log.info("PARAM_SET %s ignored: the parameters are read-only", name)
+        for i in indices:
+            pid, value = self._params[i]
+            ls.endpoint.queue(mavlink.MAVLink_param_value_message(pid.encode(), _int32_as_float(value), mavlink.MAV_PARAM_TYPE_INT32, n, i))

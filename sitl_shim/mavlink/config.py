@@ -1,0 +1,107 @@
+"""What the MAVLink vehicle is told and what it counts: :class:`MavlinkVehicleConfig`, :class:`LinkRole`, :class:`SitlStats`.
+
+Also one MAVLink convention every handler shares: a command parameter travels as a float,
+and :func:`param_int` reads a whole number from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from dataclasses import dataclass
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from aftc_companion.io.mavlink_codec import COMPANION_COMPONENT_ID, mavlink
+from aftc_companion.io.processes import sitl_summary_line
+
+__all__ = ["LinkRole", "MavlinkVehicleConfig", "SitlStats", "param_int"]
+
+
+class LinkRole(enum.Enum):
+    """What a link connects to; it picks the default stream rates."""
+
+    GCS = "gcs"
+    ONBOARD = "onboard"
+
+
+class MavlinkVehicleConfig(BaseModel):
+    """MAVLink behaviour of the simulated vehicle (the plant is the Vehicle's business)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    system_id: int = Field(1, ge=1, le=255, description="MAVLink system id of the vehicle.")
+    component_id: int = Field(mavlink.MAV_COMP_ID_AUTOPILOT1, ge=1, le=255, description="Component id of the autopilot (1, as QGroundControl and MAVSDK require).")
+    companion_component_id: int = Field(COMPANION_COMPONENT_ID, ge=1, le=255, description="Component whose HEARTBEAT starts lockstep and whose ODOMETRY is the correction (191, MAV_COMP_ID_ONBOARD_COMPUTER).")
+    onboard_rate_hz: float = Field(1000.0, gt=0, le=1e6, description="Onboard link: HIGHRES_IMU, ATTITUDE, ATTITUDE_TARGET, ACTUATOR_CONTROL_TARGET per second of simulated time; capped at the step rate.")
+    gcs_rate_hz: float = Field(50.0, gt=0, le=1e6, description="GCS link: the same four messages (Hz of simulated time).")
+    onboard_actuator_output_rate_hz: float = Field(50.0, gt=0, le=1e6, description="Onboard link: ACTUATOR_OUTPUT_STATUS (Hz of simulated time).")
+    gcs_actuator_output_rate_hz: float = Field(10.0, gt=0, le=1e6, description="GCS link: ACTUATOR_OUTPUT_STATUS (Hz of simulated time).")
+    heartbeat_rate_hz: float = Field(1.0, gt=0, le=100, description="HEARTBEAT and SYS_STATUS on every link (Hz of wall time).")
+    lockstep: bool = Field(False, description="Wait for the companion's correction of every step instead of pacing by the wall clock.")
+    lockstep_timeout_ms: float = Field(200.0, gt=0, le=60_000, description="Lockstep: longest wait for one step's correction before actuating on the own measurement (ms of wall time).")
+    speed: float = Field(1.0, gt=0, le=1000, description="Real-time mode: simulated seconds per wall second.")
+    max_lag_ms: float = Field(50.0, gt=0, le=10_000, description="Real-time mode: a backlog longer than this (ms of wall time, e.g. after the process was descheduled) is skipped, not caught up at full speed (counted as an overrun).")
+    correction_max_age_ms: float = Field(
+        200.0,
+        ge=0,
+        le=1000,
+        description=(
+            "Real-time mode: a correction for an older sample still counts while it is at most this "
+            "old (ms of simulated time); the firmware then applies its offset (corrected minus "
+            "measured pitch of that sample) to its newest measurement. Lockstep corrections are "
+            "always for the step itself. A bias or gain offset is constant, so holding it through a "
+            "companion stall beats falling back to the faulty measurement."
+        ),
+    )
+    duration_s: float | None = Field(None, gt=0, le=1e6, description="Simulated seconds to run; None runs until stopped.")
+    record_trace: bool = Field(False, description="Keep every step's trace row (about 264 bytes per step) for :meth:`MavlinkVehicle.trace`.")
+    forwarding: bool = Field(True, description="Re-send every message received on one link on the others, as PX4 does with forwarding on.")
+
+
+@dataclass
+class SitlStats:
+    """What a run did; :meth:`summary_line` is printed at the end of ``run_sitl``, :meth:`to_json` goes in its summary JSON."""
+
+    steps: int = 0
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0  # from the first step to the end
+    cpu_time_s: float = 0.0  # process CPU time over the same span
+    corrections_used: int = 0  # handed to the firmware through actuate()
+    corrections_rejected: int = 0  # undecodable, or quality -1 (failed)
+    corrections_stale: int = 0  # lockstep: arrived for a step already done
+    steps_on_correction: int = 0  # steps whose firmware flew on the correction (freshness rule)
+    lockstep_timeouts: int = 0
+    overruns: int = 0  # real time: backlogs skipped
+    faults_injected: int = 0  # through MAV_CMD_INJECT_FAILURE (scripted faults are not counted here)
+    bad_frames: int = 0
+    handler_errors: int = 0
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated seconds per wall second."""
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else math.nan
+
+    @property
+    def cpu_fraction(self) -> float:
+        """Share of one core used while stepping."""
+        return self.cpu_time_s / self.wall_time_s if self.wall_time_s > 0 else math.nan
+
+    def to_json(self) -> dict:
+        """Every counter, plus ``real_time_factor`` and ``cpu_fraction`` (None before the first step)."""
+        doc: dict = dataclasses.asdict(self)
+        for name in ("real_time_factor", "cpu_fraction"):
+            value = getattr(self, name)
+            doc[name] = None if math.isnan(value) else value
+        return doc
+
+    def summary_line(self) -> str:
+        return sitl_summary_line(self.to_json())
+
+
+def param_int(x: float) -> int | None:
+    """A MAVLink command parameter (a float) as a whole number; None when it is not one."""
+    if not math.isfinite(x) or x != round(x):
+        return None
+    return round(x)
