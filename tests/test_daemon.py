@@ -27,7 +27,7 @@ from aftc_companion.io.link import MavlinkEndpoint, memory_pair
 from aftc_companion.io.mavlink_codec import mavlink
 from aftc_companion.core.samples import quantize_sample
 from aftc_companion.core.faults import parse_fault
-from sitl_shim.mavlink.vehicle import LinkRole, MavlinkVehicle, MavlinkVehicleConfig
+from sitl_shim.mavlink import LinkRole, MavlinkVehicle, MavlinkVehicleConfig
 from sitl_shim.scenario import DEFAULT_REFERENCE
 from sitl_shim.vehicle import Vehicle
 
@@ -75,6 +75,8 @@ def test_settings_precedence_file_then_environment_then_command_line(tmp_path, m
         ([], {}, "named_value_rate_hz = -1\n", "named_value_rate_hz: "),
         ([], {}, "this is not toml", "config "),
         (["--config", "/nonexistent/companion.toml"], {}, None, "config /nonexistent/companion.toml"),
+        (["--summary-json", "/nonexistent/dir/summary.json"], {}, None, "summary_json: no such directory: /nonexistent/dir"),
+        (["--tlog", "/nonexistent/dir/c.tlog"], {}, None, "tlog: no such directory: /nonexistent/dir"),
     ],
 )
 def test_bad_settings_are_refused_in_one_line_naming_the_field(argv, env, toml, needle, tmp_path, monkeypatch, capsys):

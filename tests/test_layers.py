@@ -250,3 +250,25 @@ def test_core_imports_no_io_library():
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
             bad += [f"{module_name(path)}:{node.lineno} imports {n}" for n in names if banned.match(n)]
     assert not bad, bad
+
+
+def _modules_loaded_by(code: str) -> list[str]:
+    import subprocess
+    import sys
+
+    probe = f"import sys\n{code}\nprint('\\n'.join(sorted(sys.modules)))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=ROOT).stdout.split()
+
+
+def test_the_command_line_builds_its_parser_without_the_heavy_libraries():
+    """``aftc --help`` and argument errors do not pay for the forests, the simulator's kernels
+    or the training libraries."""
+    loaded = _modules_loaded_by("from aftc_companion.apps import cli\ncli.build_parser()")
+    heavy = ("onnxruntime", "onnx", "sklearn", "skl2onnx", "numba", "pywt", "sitl_shim.vehicle", "aftc_companion.core.diagnosis")
+    assert [m for m in loaded if m in heavy] == []
+
+
+def test_the_daemon_loads_neither_the_simulator_nor_the_training_libraries():
+    loaded = _modules_loaded_by("import aftc_companion.apps.daemon.companion")
+    assert "aftc_companion.core.diagnosis" in loaded  # the probe did load the daemon
+    assert [m for m in loaded if m.split(".")[0] in ("sitl_shim", "sklearn", "skl2onnx") or m.startswith("aftc_companion.research")] == []

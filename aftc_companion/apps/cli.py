@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--repeat", type=bounded(1, 1000, "repeat", int), default=20, metavar="N", help="repetitions of the single-scenario run (default 20)")
     bench.add_argument("--duration", type=bounded(1.0, 3600.0, "duration"), default=60.0, metavar="S", help="daemon: seconds of real-time flight (default 60)")
 
-    from sitl_shim.mavlink.vehicle import add_sitl_arguments
+    from sitl_shim.mavlink.cli import add_sitl_arguments
 
     from aftc_companion.apps.daemon import add_run_arguments
     from aftc_companion.apps.demo import add_demo_arguments
@@ -140,7 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.prog = "aftc run"
             return run_daemon(args)
         if args.command == "sitl":
-            from sitl_shim.mavlink.vehicle import run_sitl
+            from sitl_shim.mavlink.cli import run_sitl
 
             args.prog = "aftc sitl"
             return run_sitl(args)

@@ -15,21 +15,13 @@ and online (one window per decision) alike.
 
 from __future__ import annotations
 
-import enum
-
 import numpy as np
 
+from aftc_companion.core.method import FeatureSet
 from aftc_companion.core.features import DEFAULT_CONFIG, FEATURE_NAMES, FeatureConfig, wavelet_packet_features
 from aftc_companion.core.witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_one
 
 __all__ = ["FeatureSet", "feature_names", "compute_features", "compute_features_one", "HISTORY_SAMPLES"]
-
-
-class FeatureSet(str, enum.Enum):
-    """Which features the classifier sees."""
-
-    PAPER = "paper"
-    WITNESS = "witness"
 
 
 def feature_names(feature_set: FeatureSet) -> tuple[str, ...]:

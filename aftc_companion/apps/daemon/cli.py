@@ -51,7 +51,13 @@ def run_daemon(args: argparse.Namespace) -> int:
     from aftc_companion.apps.daemon.logs import configure_logging
     from aftc_companion.core.forest import ModelArtifactError
     from aftc_companion.io.models import load_models
+    from aftc_companion.io.processes import output_path_problem
 
+    for name in ("summary_json", "tlog"):  # refused now, not after the whole run
+        path = getattr(settings, name)
+        if path is not None and (problem := output_path_problem(path)):
+            print(f"{prog}: error: {name}: {problem}", file=sys.stderr)
+            return EXIT_USAGE
     configure_logging(settings.log_format, settings.log_level)
     try:
         models = load_models(settings.method, settings.models_dir)

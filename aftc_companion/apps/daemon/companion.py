@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import json
 import logging
 import math
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -36,6 +34,7 @@ from aftc_companion.core.samples import ImuSample
 from aftc_companion.io.link import Link, LinkClosed, MavlinkEndpoint
 from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, SAMPLE_MESSAGE_IDS, SampleAssembler, correction_message, mavlink, time_usec_of
 from aftc_companion.io.models import load_models
+from aftc_companion.io.processes import write_json_atomic
 from aftc_companion.io.tlog import TlogWriter
 
 __all__ = ["Companion", "STREAM_MESSAGE_IDS"]
@@ -157,7 +156,7 @@ class Companion:
         if self.settings.summary_json is not None:
             try:
                 self.write_summary(self.settings.summary_json)
-            except OSError as exc:
+            except (OSError, ValueError) as exc:  # ValueError: a non-finite number
                 log.error("cannot write the summary %s: %s", self.settings.summary_json, exc)
         log.info(s.summary_line(), extra={"aftc": {"event": "stats", **s.to_json()}})
 
@@ -166,11 +165,8 @@ class Companion:
         return {"detections": [d.to_json() for d in self.detections], "stats": self.stats.to_json()}
 
     def write_summary(self, path: str | Path) -> None:
-        tmp = Path(f"{path}.tmp")
-        with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(self.summary(), fh, indent=2)
-            fh.write("\n")
-        os.replace(tmp, path)
+        """Write :meth:`summary` atomically (a reader never sees half a file)."""
+        write_json_atomic(path, self.summary())
 
     # --- sending ------------------------------------------------------------------------
 

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-from aftc_companion.core.diagnosis import Detection
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.io.mavlink_codec import mavlink
+
+if TYPE_CHECKING:  # the reports need no diagnoser at import time (aftc --help stays light)
+    from aftc_companion.core.diagnosis import Detection
 
 __all__ = [
     "CORRECTION_QUALITY_FAILED",

@@ -15,7 +15,7 @@ from typing import Any, ClassVar, Literal
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from aftc_companion.core.diagnosis.config import Method
+from aftc_companion.core.method import Method
 from aftc_companion.io.link import parse_url
 from aftc_companion.io.mavlink_codec import COMPANION_COMPONENT_ID, mavlink
 

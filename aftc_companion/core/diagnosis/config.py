@@ -1,23 +1,7 @@
-"""Configuration of the streaming diagnoser, and the one vocabulary of its methods.
-
-``ours``
-    Features of e_l plus the gyro-witness features, the any-fault SPRT, the witness change
-    test, 10 ms decisions, onset-traced identification, withdrawal, the innovation gate
-    (each change documented in ``docs/diagnosis.md``).
-``paper``
-    The paper's Sec. 3 as printed: features of e_l only (Eq. 16), the auto sequential RF in
-    the paper's mode (Algorithm 1), sizes from the RF identifiers at the decision, 20 ms hop.
-``contrast``
-    The paper's features and identifiers through the 0.1 s sliding-window decider, the
-    contrast method of Tables 4-7.
-
-The same names run from the command line (``--method``) and the daemon's settings to the
-JSON documents.
-"""
+"""Configuration of the streaming diagnoser (the methods' names: :mod:`aftc_companion.core.method`)."""
 
 from __future__ import annotations
 
-import enum
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -25,26 +9,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from aftc_companion.core.decision import SequentialConfig, SlidingWindowConfig
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet
+from aftc_companion.core.method import METHODS, Method
 from aftc_companion.core.tracker import TrackerConfig
 
 __all__ = ["Method", "METHODS", "DiagnoserConfig"]
-
-
-class Method(enum.StrEnum):
-    """A diagnosis method; the value is its name on the command line and in JSON."""
-
-    OURS = "ours"
-    PAPER = "paper"
-    CONTRAST = "contrast"
-
-    @property
-    def feature_set(self) -> FeatureSet:
-        """The features its classifier reads; also the name of its model set (``models/``)."""
-        return FeatureSet.WITNESS if self is Method.OURS else FeatureSet.PAPER
-
-
-#: Every method, in the order the evaluation prints them.
-METHODS: tuple[Method, ...] = (Method.PAPER, Method.CONTRAST, Method.OURS)
 
 
 class DiagnoserConfig(BaseModel):
