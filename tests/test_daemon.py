@@ -380,12 +380,7 @@ def test_a_re_read_detection_is_announced_and_the_summary_holds_the_revision(wit
     """A 1.275 deg bias at 10 deg confirmed as a 0.98 gain (seed 5, passive flight) is re-read as
     hard_over when identification ends: a second STATUSTEXT ("now ...") and the revised record
     in the summary, from the diagnoser's Revision event."""
-    veh = Vehicle(seed=SEED, reference=REFERENCE, faults=(parse_fault("hard_over:1.275@1.5"),))
-    samples = []
-    for _ in range(1850):
-        veh.sense()
-        samples.append(quantize_sample(veh.sample()))
-        veh.actuate()
+    samples = _samples(1850, faults=(parse_fault("hard_over:1.275@1.5"),))
 
     async def scenario():
         fa = FakeAutopilot()

@@ -55,21 +55,8 @@ Regressor} schema requires: ``|dy| <= 2**-24 * |y|`` plus double rounding, about
 3e-8 for probabilities and about 6e-8 relative for regressions. This matches the
 measurements: max error 3.0e-8 on held-out and on-threshold rows.
 
-Measured latency (``python -m aftc_companion.research.forest_compiler``)
-------------------------------------------------------
-2-core Xeon dev machine, 500 trees, max_features=8, 72 features, 5 classes, trained on
-4000 rows (about 1000 nodes per tree, depth about 23), one 1-D row per call, medians:
-
-* ``ForestRuntime.predict_proba``, a different row on every call: 0.17 ms.
-* The same, with caches flushed (64 MB touched) before each call: 0.47-0.63 ms
-  median, under 1 ms p99 (two runs). This is the realistic figure for a 20 ms loop
-  that does other work between calls.
-* The same row repeated (hot cache): 0.04 ms.
-* sklearn ``predict_proba``: 22 ms, warm or cold.
-
-Evaluation time is dominated by cache misses while walking the trees, so it grows
-with tree size (training-set size). Float64 nodes cost about 15-20 % over skl2onnx's
-stock float32 graph (0.15 ms per row on the same test), which is not exact.
+Latency of the compiled forests: :mod:`aftc_companion.core.forest` (measured by
+:func:`latency_benchmark`, ``python -m aftc_companion.research.forest_compiler``).
 """
 
 from __future__ import annotations
