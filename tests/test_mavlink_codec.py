@@ -46,27 +46,63 @@ def test_assembled_sample_equals_quantized_vehicle_sample():
     count = 0
     for sample, alt in _vehicle_steps():
         got = [asm.add(m) for m in _wire(codec.sample_messages(sample, alt))]
-        assert got[:3] == [None, None, None]
+        assert got[:3] == [None, None, None]  # ATTITUDE, last, makes the sample
         assert got[3] == quantize_sample(sample)
         count += 1
-    assert (asm.samples, asm.incomplete, asm.late) == (count, 0, 0)
+    assert (asm.samples, asm.late) == (count, 0)
+    assert asm.unjoined == {"HIGHRES_IMU": 0, "ATTITUDE_TARGET": 0, "ACTUATOR_CONTROL_TARGET": 0}
 
 
-def test_assembler_takes_messages_in_any_order_and_drops_incomplete_steps():
-    rng = random.Random(SEED)
+def _px4_like(sample: ImuSample, imu_lag_us: int = 0, act_lag_us: int = 300):
+    """Messages as PX4 stamps them: the actuator topic after the gyro, the attitude in ms."""
+    t_us = round(sample.time_s * 1e6)
+    imu = codec.highres_imu_message(sample)
+    imu.time_usec = t_us - imu_lag_us
+    act = codec.actuator_control_target_message(sample)
+    act.time_usec = t_us + act_lag_us
+    return [imu, act, codec.attitude_message(sample)]
+
+
+def test_unaligned_streams_at_other_rates_are_joined_with_their_latest_values():
+    """PX4-like: attitude at 250 Hz, IMU at 250 Hz, setpoint at 50 Hz, the actuator topic 300 us
+    after the gyro; each attitude makes a sample with the newest value of each stream."""
     asm = codec.SampleAssembler()
-    steps = list(_vehicle_steps(60))
-    wires = [_wire(codec.sample_messages(s, a)) for s, a in steps]
-    wires[10] = wires[10][:3]  # step 10 loses one message
     out = []
-    for w in wires:
-        rng.shuffle(w)
-        out.extend(s for m in w if (s := asm.add(m)) is not None)
-    expected = [quantize_sample(s) for i, (s, _) in enumerate(steps) if i != 10]
-    assert out == expected
-    assert asm.incomplete == 1
-    # a part of a step older than the last sample is late, not a new step
-    assert asm.add(wires[10][0]) is None and asm.late == 1
+    for k in range(100):
+        t = 10.0 + 0.004 * k
+        s = ImuSample(t, 0.01 * k, 0.0, 0.0, 0.0, 0.001 * k, 0.0, 0.1, 0.0, -9.8, 0.05 * (k // 5), 0.01 * k)
+        msgs = _px4_like(s)
+        if k % 5 == 0:
+            msgs.insert(0, codec.attitude_target_message(s))
+        out.extend(x for m in _wire(msgs) if (x := asm.add(m)) is not None)
+    assert len(out) == 100 and asm.late == 0
+    assert [round(x.time_s, 6) for x in out] == [round(10.0 + 0.004 * k, 6) for k in range(100)]  # the IMU's microseconds
+    assert out[7].reference_pitch_rad == pytest.approx(0.05, abs=1e-6)  # the setpoint of k = 5, still fresh
+    assert out[42].u_pitch_nm == pytest.approx(0.42, abs=1e-6) and out[42].accel_x_m_s2 == pytest.approx(0.1)
+    assert asm.unjoined == {"HIGHRES_IMU": 0, "ATTITUDE_TARGET": 0, "ACTUATOR_CONTROL_TARGET": 0}
+
+
+def test_missing_and_stale_streams_leave_their_fields_nan_and_are_counted():
+    asm = codec.SampleAssembler(target_max_age_s=0.1)
+    s0 = ImuSample(1.0, 0.1, 0.0, 0.0, 0.0, 0.2, 0.0, 0.0, 0.0, -9.8, 0.05, 0.01)
+    assert [asm.add(m) for m in _wire([codec.attitude_target_message(s0)])] == [None]
+    only_attitude = [asm.add(m) for m in _wire([codec.attitude_message(dataclasses.replace(s0, time_s=1.05))])][-1]
+    assert only_attitude is not None and only_attitude.has_reference and not only_attitude.has_control and not only_attitude.has_accel
+    assert only_attitude.time_s == pytest.approx(1.05) and only_attitude.gyro_y_rad_s == pytest.approx(0.2)
+    stale = [asm.add(m) for m in _wire([codec.attitude_message(dataclasses.replace(s0, time_s=1.2))])][-1]
+    assert not stale.has_reference  # 200 ms old: no longer the setpoint in force
+    assert asm.unjoined == {"HIGHRES_IMU": 2, "ATTITUDE_TARGET": 1, "ACTUATOR_CONTROL_TARGET": 2}
+    assert stale.is_valid() and not stale.is_finite()
+
+
+def test_a_gap_in_the_streams_is_no_error():
+    asm = codec.SampleAssembler()
+    times = [0.0, 0.004, 0.008, 0.130, 0.134]  # a 122 ms gap, as in real logs
+    got = []
+    for t in times:
+        s = ImuSample(t, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -9.8, 0.0, 0.0)
+        got.extend(x for m in _wire(_px4_like(s)) if (x := asm.add(m)) is not None)
+    assert [round(x.time_s, 6) for x in got] == times and asm.late == 0
 
 
 def test_assembler_filters_by_source():
@@ -78,7 +114,7 @@ def test_assembler_filters_by_source():
 
 def test_all_messages_of_a_step_carry_the_sample_time():
     sample = ImuSample(1.234, 0.1, 0.01, -0.02, 0.1, 0.2, 0.3, 0.0, 0.0, -9.81, 0.17, 0.05)
-    imu, att, tgt, act = _wire(codec.sample_messages(sample, 1.5))
+    imu, tgt, act, att = _wire(codec.sample_messages(sample, 1.5))
     assert imu.time_usec == act.time_usec == 1_234_000
     assert att.time_boot_ms == tgt.time_boot_ms == 1234
     aos = _wire([codec.actuator_output_status_message(1_234_000, [500.0, 501.0, 502.0, 503.0])])[0]
@@ -87,7 +123,8 @@ def test_all_messages_of_a_step_carry_the_sample_time():
 
 def test_message_contents_follow_the_documented_mapping():
     sample = ImuSample(0.5, 0.1, 0.01, -0.02, 0.1, 0.2, 0.3, 0.4, 0.5, -9.81, math.radians(10), 0.05)
-    imu, att, tgt, act = _wire(codec.sample_messages(sample, 10.0))
+    imu, tgt, act, att = _wire(codec.sample_messages(sample, 10.0))
+    assert [m.get_type() for m in _wire(codec.sample_messages(dataclasses.replace(sample, reference_pitch_rad=math.nan, u_pitch_nm=math.nan)))] == ["HIGHRES_IMU", "ATTITUDE"]
     assert (att.rollspeed, att.pitchspeed, att.yawspeed) == pytest.approx((0.1, 0.2, 0.3), abs=1e-7)
     assert (imu.xgyro, imu.ygyro, imu.zgyro) == (att.rollspeed, att.pitchspeed, att.yawspeed)
     assert imu.fields_updated == 0x3F | mavlink.HIGHRES_IMU_UPDATED_ABS_PRESSURE | mavlink.HIGHRES_IMU_UPDATED_PRESSURE_ALT
@@ -101,7 +138,7 @@ def test_message_contents_follow_the_documented_mapping():
 
 def test_out_of_range_values_pack_as_infinity_not_an_error():
     sample = ImuSample(0.0, 1e39, 0.0, 0.0, -1e300, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    _, att, _, _ = _wire(codec.sample_messages(sample))
+    *_, att = _wire(codec.sample_messages(sample))
     assert att.pitch == math.inf and att.rollspeed == -math.inf
 
 
@@ -174,6 +211,6 @@ def test_assembler_starts_afresh_when_the_autopilot_restarts():
     got = [asm.add(m) for m in _wire(codec.sample_messages(*steps[0]))]
     assert got[-1] == quantize_sample(steps[0][0])
     assert (asm.restarts, asm.late) == (1, 0)
-    # a small step back is a late message, not a restart
+    # a small step back is a late attitude, not a restart
     assert all(asm.add(m) is None for m in _wire(codec.sample_messages(*steps[0])))
-    assert (asm.restarts, asm.late) == (1, 4)
+    assert (asm.restarts, asm.late) == (1, 1)

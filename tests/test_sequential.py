@@ -10,7 +10,7 @@ import numpy as np
 import pydantic
 import pytest
 
-from aftc_companion.core.fault_kind import FAULT_KINDS, FaultKind
+from aftc_companion.core.fault_kind import CLASSES, FAULT_KINDS, FaultKind
 from aftc_companion.core.decision import (
     N_CLASSES,
     N_FAULTS,
@@ -105,19 +105,21 @@ def rng() -> np.random.Generator:
 
 
 def test_fault_kind_values_and_labels() -> None:
-    assert [int(k) for k in FaultKind] == [0, 1, 2, 3, 4]
+    assert [int(k) for k in FaultKind] == [0, 1, 2, 3, 4, 5]
     assert [k.label for k in FaultKind] == [
         "normal",
         "hard_over",
         "stuck",
         "slow_varying",
         "outlier",
+        "unknown",
     ]
+    assert [int(k) for k in CLASSES] == [0, 1, 2, 3, 4]  # the forest's columns, the paper's labels
     for k in FaultKind:
         assert FaultKind.from_label(k.label) is k
     assert FaultKind.from_label(" Hard_Over ") is FaultKind.HARD_OVER
     assert FAULT_KINDS == (1, 2, 3, 4)
-    assert not FaultKind.NORMAL.is_fault
+    assert not FaultKind.NORMAL.is_fault and not FaultKind.UNKNOWN.is_fault
 
 
 @pytest.mark.parametrize("bad", ["hard-over", "", "bias", 1])

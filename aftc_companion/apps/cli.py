@@ -7,6 +7,7 @@ Sub-commands::
     aftc run        the companion daemon over MAVLink (docs/daemon.md)
     aftc sitl       the simulated vehicle as a PX4-like MAVLink vehicle (docs/mavlink.md)
     aftc demo       vehicle and daemon as processes over UDP, with a fault (docs/daemon.md)
+    aftc replay     a real flight log through the daemon's assembler and diagnoser
 
 Bad arguments get a one-line error naming the argument and exit code 2.
 """
@@ -94,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_sitl_arguments(sitl)
     demo = sub.add_parser("demo", help="vehicle and daemon over UDP with a fault", description="Start the simulated vehicle and the daemon as processes over UDP on PX4's ports, inject a fault, report (docs/daemon.md).")
     add_demo_arguments(demo)
+    rep = sub.add_parser("replay", help="a real flight log through the daemon's diagnosis", description="Replay a PX4 ULog or a MAVLink .tlog through the daemon's assembler and diagnoser at the log's timing (docs/replay.md).")
+    from aftc_companion.apps.replay import add_replay_arguments
+
+    add_replay_arguments(rep)
     return parser
 
 
@@ -144,6 +149,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             args.prog = "aftc sitl"
             return run_sitl(args)
+        if args.command == "replay":
+            from aftc_companion.apps.replay import run_replay
+
+            args.prog = "aftc replay"
+            return run_replay(args)
         if args.command == "demo":
             from aftc_companion.apps.demo import run_demo
 

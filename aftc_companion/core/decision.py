@@ -147,7 +147,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from aftc_companion.core.fault_kind import FAULT_KINDS, FaultKind
+from aftc_companion.core.fault_kind import CLASSES, FAULT_KINDS, FaultKind
 
 __all__ = [
     "N_CLASSES",
@@ -165,7 +165,7 @@ __all__ = [
 ]
 
 #: K + 1: number of classes in the probability vector (normal + K faults).
-N_CLASSES: int = len(FaultKind)
+N_CLASSES: int = len(CLASSES)
 #: K: number of fault classes, i.e. of sequential statistics LR_k.
 N_FAULTS: int = len(FAULT_KINDS)
 

@@ -1,17 +1,20 @@
 """Sensor-fault classes of the pitch-angle measurement.
 
-The integer values are the paper's labels (Sec. 2.3 / Sec. 3.2: 0 normal,
+The integer values 0-4 are the paper's labels (Sec. 2.3 / Sec. 3.2: 0 normal,
 1 hard-over, 2 stuck, 3 slow-varying, 4 outlier) and are the column index of
-the random forest's class-probability vector (Eq. 22). The lowercase labels
-("normal", "hard_over", "stuck", "slow_varying", "outlier") are a CLI/JSON
-contract: do not rename them.
+the random forest's class-probability vector (Eq. 22, :data:`CLASSES`). 5,
+``unknown``, is ours: evidence of something wrong that fits none of the four
+sensor faults (a motor failure, vibration, a noisier gyro); it is reported,
+never compensated, and no forest has it as a class. The lowercase labels
+("normal", "hard_over", "stuck", "slow_varying", "outlier", "unknown") are a
+CLI/JSON contract: do not rename them.
 """
 
 from __future__ import annotations
 
 import enum
 
-__all__ = ["FAULT_KINDS", "FaultKind"]
+__all__ = ["CLASSES", "FAULT_KINDS", "FaultKind"]
 
 
 class FaultKind(enum.IntEnum):
@@ -22,6 +25,7 @@ class FaultKind(enum.IntEnum):
     STUCK = 2
     SLOW_VARYING = 3
     OUTLIER = 4
+    UNKNOWN = 5
 
     @property
     def label(self) -> str:
@@ -30,8 +34,8 @@ class FaultKind(enum.IntEnum):
 
     @property
     def is_fault(self) -> bool:
-        """True for every class except :attr:`NORMAL`."""
-        return self is not FaultKind.NORMAL
+        """True for the four sensor faults (not :attr:`NORMAL`, not :attr:`UNKNOWN`)."""
+        return self not in (FaultKind.NORMAL, FaultKind.UNKNOWN)
 
     @classmethod
     def from_label(cls, label: str) -> FaultKind:
@@ -50,5 +54,7 @@ class FaultKind(enum.IntEnum):
         raise ValueError(f"unknown fault label {label!r}; expected one of {valid}")
 
 
-#: The K fault classes (everything but NORMAL), in label order.
-FAULT_KINDS: tuple[FaultKind, ...] = tuple(k for k in FaultKind if k.is_fault)
+#: The paper's K + 1 classes, the columns of a forest's probability vector (Eq. 22).
+CLASSES: tuple[FaultKind, ...] = (FaultKind.NORMAL, FaultKind.HARD_OVER, FaultKind.STUCK, FaultKind.SLOW_VARYING, FaultKind.OUTLIER)
+#: The K sensor-fault classes (the paper's, without normal), in label order.
+FAULT_KINDS: tuple[FaultKind, ...] = tuple(k for k in CLASSES if k.is_fault)

@@ -25,7 +25,11 @@ __all__ = [
     "quaternion_to_euler",
     "correction_roundtrip",
     "PITCH_MOMENT_SCALE_NM",
+    "REQUIRED_FIELDS",
 ]
+
+#: Fields every sample carries; the others may be NaN, "not streamed".
+REQUIRED_FIELDS = frozenset({"time_s", "pitch_rad", "roll_rad", "yaw_rad", "gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s"})
 
 #: Full-scale pitch moment of ACTUATOR_CONTROL_TARGET.controls[1] (N m). The
 #: shim publishes u / scale in [-1, 1]; the companion multiplies back.
@@ -46,6 +50,11 @@ class ImuSample:
     accel_x_m_s2, accel_y_m_s2, accel_z_m_s2 : specific force (HIGHRES_IMU), FRD.
     reference_pitch_rad : attitude setpoint pitch (ATTITUDE_TARGET), the raw reference r.
     u_pitch_nm : pitch moment the firmware's LESO takes as applied (ACTUATOR_CONTROL_TARGET).
+
+    The time, the angles and the gyro are always there. The accelerometer, the reference
+    and the applied moment are NaN when the autopilot does not stream them (PX4 1.14 and
+    later stream no applied control; a log may lack the setpoint): :attr:`has_control`,
+    :attr:`has_reference`, :attr:`has_accel` tell.
     """
 
     time_s: float
@@ -65,6 +74,32 @@ class ImuSample:
         """True when every field is a finite number."""
         return all(math.isfinite(getattr(self, f.name)) for f in fields(self))
 
+    def is_valid(self) -> bool:
+        """True when the fields always present are finite and the optional ones are finite or
+        NaN (not streamed); an infinity anywhere is invalid."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if math.isfinite(v):
+                continue
+            if f.name in REQUIRED_FIELDS or not math.isnan(v):
+                return False
+        return True
+
+    @property
+    def has_control(self) -> bool:
+        """The applied pitch moment was streamed."""
+        return math.isfinite(self.u_pitch_nm)
+
+    @property
+    def has_reference(self) -> bool:
+        """The attitude setpoint was streamed."""
+        return math.isfinite(self.reference_pitch_rad)
+
+    @property
+    def has_accel(self) -> bool:
+        """The accelerometer was streamed."""
+        return math.isfinite(self.accel_x_m_s2) and math.isfinite(self.accel_y_m_s2) and math.isfinite(self.accel_z_m_s2)
+
 
 def quantize_sample(s: ImuSample) -> ImuSample:
     """The sample as MAVLink carries it: float32 values, time in whole microseconds.
@@ -77,12 +112,8 @@ def quantize_sample(s: ImuSample) -> ImuSample:
         (s.pitch_rad, s.roll_rad, s.yaw_rad, s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s, s.accel_x_m_s2, s.accel_y_m_s2, s.accel_z_m_s2, s.u_pitch_nm / PITCH_MOMENT_SCALE_NM),
         dtype=np.float32,
     ).tolist()
-    return ImuSample(
-        t_us * 1e-6,
-        *v[:9],
-        quaternion_to_euler(pitch_to_quaternion(s.reference_pitch_rad))[1],
-        v[9] * PITCH_MOMENT_SCALE_NM,
-    )
+    reference = quaternion_to_euler(pitch_to_quaternion(s.reference_pitch_rad))[1] if math.isfinite(s.reference_pitch_rad) else math.nan
+    return ImuSample(t_us * 1e-6, *v[:9], reference, v[9] * PITCH_MOMENT_SCALE_NM)
 
 
 def pitch_to_quaternion(pitch_rad: float, roll_rad: float = 0.0, yaw_rad: float = 0.0) -> tuple[float, float, float, float]:

@@ -37,7 +37,8 @@ while it trusts its compensated pitch. The vehicle reads the pitch back with
 ``quaternion_to_euler(q)[1]``.
 
 Exactness: every float travels as float32 and the time in whole microseconds,
-so ``SampleAssembler`` rebuilds exactly ``quantize_sample(vehicle.sample())``.
+so ``SampleAssembler`` rebuilds exactly ``quantize_sample(vehicle.sample())`` (the body
+rates from ATTITUDE, the accelerometer from HIGHRES_IMU, both the same float32 gyro).
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ __all__ = [
     "mavlink",
     "COMPANION_COMPONENT_ID",
     "SAMPLE_MESSAGE_IDS",
+    "REQUIRED_MESSAGE_IDS",
     "CORRECTION_QUALITY_TRUSTED",
     "time_usec_of",
     "attitude_message",
@@ -65,18 +67,22 @@ __all__ = [
     "correction_message",
     "decode_correction",
     "SampleAssembler",
+    "FlightPhase",
 ]
 
 #: MAV_COMP_ID_ONBOARD_COMPUTER: the component id the companion speaks as.
 COMPANION_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 
-#: The four messages that together make one :class:`ImuSample`.
+#: The messages that make one :class:`ImuSample`, in the order the simulated vehicle sends
+#: them within a step: ATTITUDE, which drives the assembler, last.
 SAMPLE_MESSAGE_IDS = (
     mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
-    mavlink.MAVLINK_MSG_ID_ATTITUDE,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET,
     mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE,
 )
+#: Of those, the messages a sample cannot be made without.
+REQUIRED_MESSAGE_IDS = (mavlink.MAVLINK_MSG_ID_ATTITUDE,)
 
 #: ODOMETRY.quality of a compensated pitch the companion trusts.
 CORRECTION_QUALITY_TRUSTED = 100
@@ -194,13 +200,15 @@ def actuator_output_status_message(time_usec: int, rotor_cmd_rad_s) -> mavlink.M
 
 
 def sample_messages(sample: ImuSample, altitude_m: float | None = None) -> list[mavlink.MAVLink_message]:
-    """The four messages of one step, in the order the vehicle sends them."""
-    return [
-        highres_imu_message(sample, altitude_m),
-        attitude_message(sample),
-        attitude_target_message(sample),
-        actuator_control_target_message(sample),
-    ]
+    """The messages of one step, in the order the vehicle sends them (ATTITUDE last); the
+    setpoint and the applied control only when the sample has them."""
+    msgs: list[mavlink.MAVLink_message] = [highres_imu_message(sample, altitude_m)]
+    if sample.has_reference:
+        msgs.append(attitude_target_message(sample))
+    if sample.has_control:
+        msgs.append(actuator_control_target_message(sample))
+    msgs.append(attitude_message(sample))
+    return msgs
 
 
 @dataclass(frozen=True, slots=True)
@@ -281,44 +289,75 @@ def decode_correction(msg: mavlink.MAVLink_odometry_message) -> Correction:
 
 
 class SampleAssembler:
-    """Companion side: one :class:`ImuSample` per step from the four sample messages.
+    """Companion side: one :class:`ImuSample` per ATTITUDE, joined causally with the latest
+    HIGHRES_IMU, ATTITUDE_TARGET and ACTUATOR_CONTROL_TARGET.
 
-    Feed every received message to :meth:`add`; it returns the sample once
-    HIGHRES_IMU, ATTITUDE, ATTITUDE_TARGET and ACTUATOR_CONTROL_TARGET of one
-    step have all arrived, in any order. Messages are matched on the step
-    time: ``time_usec`` for the first and the last, ``time_boot_ms`` for the
-    other two, so steps must be at least 1 ms apart (the vehicle checks).
-    A newer complete step discards older incomplete ones (counted in
-    ``incomplete``); parts older than the last sample are counted in ``late``.
-    A step more than ``restart_jump_ms`` older than the last sample means the
-    autopilot restarted (its boot clock began again): the assembler starts
-    afresh and counts it in ``restarts``.
+    The attitude drives: every new ATTITUDE makes a sample of its angles and body rates
+    (PX4 fills them from its attitude estimate and the angular velocity it flies on),
+    joined with the newest value of each other stream received so far, if that value is
+    not older than the stream's ``max_age_s`` against the attitude's time:
+
+    - HIGHRES_IMU gives the accelerometer; when it is within one millisecond of the
+      attitude's ``time_boot_ms`` (the estimate of that IMU sample; ATTITUDE carries whole
+      milliseconds only) its ``time_usec`` becomes the sample time and its raw gyro the body
+      rates (PX4 fills ATTITUDE's rates from a filtered angular velocity; measured on the
+      real logs, the witness follows the estimate four to eighteen times closer on the raw
+      gyro), else the body rates are ATTITUDE's;
+    - ATTITUDE_TARGET gives the reference pitch, ACTUATOR_CONTROL_TARGET (group 0) the
+      applied pitch moment;
+    - a stream that is missing or too old leaves its fields NaN ("not streamed") and is
+      counted in ``unjoined``.
+
+    Nothing waits for a message that may never come (PX4 1.14 and later stream no
+    ACTUATOR_CONTROL_TARGET), nothing needs the streams aligned (PX4 stamps the actuator
+    topic 50-480 us after the gyro) or at one rate. The simulated vehicle sends ATTITUDE
+    after the other messages of its step, so a lockstep run joins exactly its own step.
+
+    An attitude not newer than the last is counted in ``late`` and dropped; one more than
+    ``restart_jump_s`` older means the autopilot restarted (its boot clock began again):
+    the assembler starts afresh and counts it in ``restarts``.
 
     Parameters
     ----------
     system_id, component_id : accept only messages from this source (None: any).
-    max_pending : incomplete steps kept at most.
-    restart_jump_ms : how far back a time stamp must jump to count as an autopilot restart.
+    imu_max_age_s, target_max_age_s, control_max_age_s : how old a joined value may be (s).
+    restart_jump_s : how far back the attitude time must jump to count as a restart (s).
     """
 
-    def __init__(self, system_id: int | None = None, component_id: int | None = None, max_pending: int = 64, restart_jump_ms: int = 1000) -> None:
-        if max_pending < 1:
-            raise ValueError(f"max_pending must be >= 1, got {max_pending}")
-        if restart_jump_ms < 1:
-            raise ValueError(f"restart_jump_ms must be >= 1, got {restart_jump_ms}")
-        self.restart_jump_ms = restart_jump_ms
-        self.restarts = 0
+    def __init__(
+        self,
+        system_id: int | None = None,
+        component_id: int | None = None,
+        *,
+        imu_max_age_s: float = 0.05,
+        target_max_age_s: float = 0.25,
+        control_max_age_s: float = 0.02,
+        restart_jump_s: float = 1.0,
+    ) -> None:
+        for name, v in (("imu_max_age_s", imu_max_age_s), ("target_max_age_s", target_max_age_s), ("control_max_age_s", control_max_age_s), ("restart_jump_s", restart_jump_s)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
         self.system_id = system_id
         self.component_id = component_id
-        self.max_pending = max_pending
-        self._pending: dict[int, dict[int, mavlink.MAVLink_message]] = {}
-        self._last_ms = -1
+        self.max_age_s = {
+            mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: imu_max_age_s,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: target_max_age_s,
+            mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET: control_max_age_s,
+        }
+        self.restart_jump_s = restart_jump_s
         self.samples = 0
-        self.incomplete = 0
         self.late = 0
+        self.restarts = 0
+        #: samples that lacked a stream (message name -> count), by the stream joined
+        self.unjoined: dict[str, int] = {"HIGHRES_IMU": 0, "ATTITUDE_TARGET": 0, "ACTUATOR_CONTROL_TARGET": 0}
+        self._reset()
+
+    def _reset(self) -> None:
+        self._latest: dict[int, tuple[float, mavlink.MAVLink_message]] = {}
+        self._last_t = -math.inf
 
     def add(self, msg: mavlink.MAVLink_message) -> ImuSample | None:
-        """Take one message; returns a completed sample or None."""
+        """Take one message; returns the sample an ATTITUDE completes, or None."""
         mid = msg.get_msgId()
         if mid not in SAMPLE_MESSAGE_IDS:
             return None
@@ -326,59 +365,98 @@ class SampleAssembler:
             return None
         if self.component_id is not None and msg.get_srcComponent() != self.component_id:
             return None
-        if mid in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET):
-            key = int(msg.time_boot_ms)
-        else:
-            key = int(msg.time_usec) // 1000
-        if key <= self._last_ms - self.restart_jump_ms:
-            self._pending.clear()  # the autopilot's boot clock began again
-            self._last_ms = -1
+        if mid != mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            t = msg.time_usec * 1e-6 if mid != mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET else msg.time_boot_ms * 1e-3
+            self._latest[mid] = (t, msg)
+            return None
+        t_att = msg.time_boot_ms * 1e-3
+        if t_att < self._last_t - self.restart_jump_s:
+            # the autopilot's boot clock began again; the parts kept from before the restart
+            # lie in the new clock's future and are never joined
+            self._last_t = -math.inf
             self.restarts += 1
-        if key <= self._last_ms:
+        imu = self._joined(mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, t_att)
+        t_s = t_att
+        gyro = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
+        if imu is not None and abs(imu[0] - t_att) < 1e-3:
+            # the estimate of this very IMU sample: its time to the microsecond, and its raw
+            # gyro, which the estimator integrated (PX4's ATTITUDE rates are filtered)
+            t_s = int(imu[1].time_usec) * 1e-6
+            gyro = (float(imu[1].xgyro), float(imu[1].ygyro), float(imu[1].zgyro))
+        if t_s <= self._last_t:
             self.late += 1
             return None
-        parts = self._pending.get(key)
-        if parts is None:
-            if len(self._pending) >= self.max_pending:
-                del self._pending[min(self._pending)]
-                self.incomplete += 1
-            parts = self._pending[key] = {}
-        parts[mid] = msg
-        if len(parts) < len(SAMPLE_MESSAGE_IDS):
-            return None
-        imu = parts[mavlink.MAVLINK_MSG_ID_HIGHRES_IMU]
-        act = parts[mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET]
-        if imu.time_usec != act.time_usec:  # two steps in one millisecond: wait for a matching pair
-            return None
-        for old in [k for k in self._pending if k <= key]:
-            if old != key:
-                self.incomplete += 1
-            del self._pending[old]
-        self._last_ms = key
-        self.samples += 1
-        return _sample_from_parts(parts)
-
-
-def _sample_from_parts(parts: dict[int, mavlink.MAVLink_message]) -> ImuSample:
-    imu = parts[mavlink.MAVLINK_MSG_ID_HIGHRES_IMU]
-    att = parts[mavlink.MAVLINK_MSG_ID_ATTITUDE]
-    tgt = parts[mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET]
-    act = parts[mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET]
-    try:
-        reference = quaternion_to_euler(tuple(tgt.q))[1]
-    except ValueError:
+        self._last_t = t_s
+        target = self._joined(mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, t_att)
+        control = self._joined(mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET, t_att)
+        if control is not None and (control[1].group_mlx != 0 or not math.isfinite(control[1].controls[1])):
+            control = None
         reference = math.nan
-    return ImuSample(
-        time_s=int(imu.time_usec) * 1e-6,
-        pitch_rad=float(att.pitch),
-        roll_rad=float(att.roll),
-        yaw_rad=float(att.yaw),
-        gyro_x_rad_s=float(imu.xgyro),
-        gyro_y_rad_s=float(imu.ygyro),
-        gyro_z_rad_s=float(imu.zgyro),
-        accel_x_m_s2=float(imu.xacc),
-        accel_y_m_s2=float(imu.yacc),
-        accel_z_m_s2=float(imu.zacc),
-        reference_pitch_rad=reference,
-        u_pitch_nm=float(act.controls[1]) * PITCH_MOMENT_SCALE_NM,
-    )
+        if target is not None:
+            try:
+                reference = quaternion_to_euler(tuple(target[1].q))[1]
+            except ValueError:
+                target = None
+        for name, part in (("HIGHRES_IMU", imu), ("ATTITUDE_TARGET", target), ("ACTUATOR_CONTROL_TARGET", control)):
+            if part is None:
+                self.unjoined[name] += 1
+        self.samples += 1
+        nan = math.nan
+        acc = (float(imu[1].xacc), float(imu[1].yacc), float(imu[1].zacc)) if imu is not None else (nan, nan, nan)
+        return ImuSample(
+            time_s=t_s,
+            pitch_rad=float(msg.pitch),
+            roll_rad=float(msg.roll),
+            yaw_rad=float(msg.yaw),
+            gyro_x_rad_s=gyro[0],
+            gyro_y_rad_s=gyro[1],
+            gyro_z_rad_s=gyro[2],
+            accel_x_m_s2=acc[0],
+            accel_y_m_s2=acc[1],
+            accel_z_m_s2=acc[2],
+            reference_pitch_rad=reference,
+            u_pitch_nm=float(control[1].controls[1]) * PITCH_MOMENT_SCALE_NM if control is not None else nan,
+        )
+
+    def _joined(self, mid: int, t_att: float) -> tuple[float, mavlink.MAVLink_message] | None:
+        """The newest message of a stream if it is recent enough for an attitude at ``t_att``."""
+        part = self._latest.get(mid)
+        if part is None or t_att - part[0] > self.max_age_s[mid] or part[0] - t_att > 1e-3:
+            return None
+        return part
+
+
+class FlightPhase:
+    """What the autopilot says of the flight: armed (HEARTBEAT ``base_mode``) and airborne
+    (EXTENDED_SYS_STATE ``landed_state``); None while it has not said.
+
+    Feed it every message from the autopilot; :meth:`add` returns True when the phase changed.
+    """
+
+    _AIRBORNE = {
+        mavlink.MAV_LANDED_STATE_ON_GROUND: False,
+        mavlink.MAV_LANDED_STATE_IN_AIR: True,
+        mavlink.MAV_LANDED_STATE_TAKEOFF: True,
+        mavlink.MAV_LANDED_STATE_LANDING: True,
+    }
+
+    def __init__(self, system_id: int | None = None, component_id: int | None = None) -> None:
+        self.system_id = system_id
+        self.component_id = component_id
+        self.armed: bool | None = None
+        self.airborne: bool | None = None
+
+    def add(self, msg: mavlink.MAVLink_message) -> bool:
+        mid = msg.get_msgId()
+        if mid not in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE):
+            return False
+        if self.system_id is not None and msg.get_srcSystem() != self.system_id:
+            return False
+        if self.component_id is not None and msg.get_srcComponent() != self.component_id:
+            return False
+        before = (self.armed, self.airborne)
+        if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        else:
+            self.airborne = self._AIRBORNE.get(int(msg.landed_state))
+        return (self.armed, self.airborne) != before

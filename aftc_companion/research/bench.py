@@ -120,7 +120,7 @@ def bench_daemon(duration_s: float = 60.0) -> dict:
     print(f"sample messages: sent {4 * steps} (4 x {steps} steps), received by the daemon {sum(received.values())} "
           + ", ".join(f"{k} {v}" for k, v in sorted(received.items()))
           + f"; datagrams {st['datagrams']}, dropped in the daemon's queue {st['link_dropped_in']}, bad frames {st['bad_frames']}")
-    print(f"samples processed: {st['samples']} (incomplete steps {st['incomplete_steps']}, invalid {st['invalid_samples']})")
+    print(f"samples processed: {st['samples']} (late {st['late_samples']}, joined without: {st['unjoined']}, invalid {st['invalid_samples']})")
     print(f"decisions: {st['decisions']} made, {st['decisions_expected']} on the schedule ({100 * st['decisions'] / max(1, st['decisions_expected']):.1f} %; "
           f"the difference is the hold-off after a detection)")
     print(f"corrections: sent {st['corrections_sent']} (quality -1: {st['corrections_failed']}); used by the vehicle {used}, "

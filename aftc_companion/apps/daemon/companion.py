@@ -32,7 +32,7 @@ from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, Diagnose
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.samples import ImuSample
 from aftc_companion.io.link import Link, LinkClosed, MavlinkEndpoint
-from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, SAMPLE_MESSAGE_IDS, SampleAssembler, correction_message, mavlink, time_usec_of
+from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, mavlink, time_usec_of
 from aftc_companion.io.models import load_models
 from aftc_companion.io.processes import write_json_atomic
 from aftc_companion.io.tlog import TlogWriter
@@ -41,8 +41,11 @@ __all__ = ["Companion", "STREAM_MESSAGE_IDS"]
 
 log = logging.getLogger("aftc_companion.daemon")
 
-#: Streams the daemon needs, requested with MAV_CMD_SET_MESSAGE_INTERVAL.
+#: Streams the daemon asks for with MAV_CMD_SET_MESSAGE_INTERVAL; of them only ATTITUDE is
+#: required (PX4 1.14 and later stream no ACTUATOR_CONTROL_TARGET, and a log may lack the rest).
 STREAM_MESSAGE_IDS = SAMPLE_MESSAGE_IDS
+#: Requests for a stream that stays silent while the required ones flow, before giving up on it.
+OPTIONAL_STREAM_TRIES = 3
 
 
 class Companion:
@@ -73,6 +76,10 @@ class Companion:
         self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id)
         self._autopilot = (settings.system_id, settings.autopilot_component_id)
         self._assembler = SampleAssembler(*self._autopilot)
+        self._phase = FlightPhase(*self._autopilot)
+        self._last_sample_t = 0.0
+        self._mode_reported: tuple[str, str | None] | None = None
+        self._failures_reported = 0
         self._restarts_seen = 0
         self._invalid_before_restarts = 0
         self.stats = CompanionStats()
@@ -144,7 +151,8 @@ class Companion:
         s.frames_in, s.frames_out = es.frames_in, es.frames_out
         s.bad_frames, s.unknown_frames = es.bad_frames, es.unknown_frames
         s.invalid_samples = self._invalid_before_restarts + self.diagnoser.invalid_samples
-        s.incomplete_steps = self._assembler.incomplete
+        s.unjoined = dict(self._assembler.unjoined)
+        s.late_samples = self._assembler.late
         link_stats = getattr(self.endpoint.link, "stats", None)
         s.link_dropped_in = getattr(link_stats, "dropped_in", 0)
         s.mean_latency_ms = 1e3 * self._latency_sum_s / s.samples if s.samples else 0.0
@@ -202,13 +210,17 @@ class Companion:
     async def _stream_requests(self) -> None:
         interval_us = float(round(1e6 / self.settings.stream_rate_hz))
         retry = self.settings.stream_retry_s
+        tries: dict[int, int] = {}
         await self._heard.wait()
         while True:
             now = self._clock()
             silent = [mid for mid in STREAM_MESSAGE_IDS if now - self._last_stream_wall.get(mid, -math.inf) > 2 * retry]
-            if silent:
-                # always all four together: one interval change keeps the streams in phase
-                for mid in STREAM_MESSAGE_IDS:
+            required = any(mid in REQUIRED_MESSAGE_IDS for mid in silent)
+            # a silent optional stream is asked for a few times, then left alone (the autopilot may not have it)
+            ask = [mid for mid in silent if required or tries.get(mid, 0) < OPTIONAL_STREAM_TRIES]
+            if ask:
+                for mid in ask:
+                    tries[mid] = tries.get(mid, 0) + 1
                     self._queue(mavlink.MAVLink_command_long_message(*self._autopilot, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), interval_us, 0, 0, 0, 0, 0))
                 self.stats.stream_requests += 1
                 log.debug("requesting streams at %g Hz (silent: %s)", self.settings.stream_rate_hz, silent)
@@ -259,10 +271,13 @@ class Companion:
             if sample is not None:
                 self._on_sample(sample, t_rx)
                 return True
-        elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-            if src == self._autopilot and not self._autopilot_seen:
+        elif mid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE):
+            if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and src == self._autopilot and not self._autopilot_seen:
                 self._autopilot_seen = True
                 log.info("autopilot %d/%d found (type %d, autopilot %d)", *src, m.type, m.autopilot, extra={"aftc": {"event": "autopilot", "type": m.type, "autopilot": m.autopilot}})
+            if self._phase.add(m) and self.settings.flight_phase == "wait":
+                self.diagnoser.set_flight_phase(self._phase.armed, self._phase.airborne, self._last_sample_t)
+                log.info("flight phase: armed %s, airborne %s", self._phase.armed, self._phase.airborne, extra={"aftc": {"event": "phase", "armed": self._phase.armed, "airborne": self._phase.airborne}})
         elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK:
             self._on_ack(m, src)
         return False
@@ -281,8 +296,10 @@ class Companion:
         if self._assembler.restarts != self._restarts_seen:
             self._restart_diagnosis(s)
         out = self.diagnoser.update(s)
+        self._last_sample_t = s.time_s
         if out.status.probabilities is not None:
             st.decisions += 1
+        self._report_mode(out.status)
         t_us = time_usec_of(s)
         theta = out.theta_aftc_rad
         if self.settings.send_correction:
@@ -306,6 +323,25 @@ class Companion:
             self._named_values(t_us, out.status)
             nxt = self._next_named_us + self._named_interval_us
             self._next_named_us = nxt if nxt > t_us else t_us + self._named_interval_us
+
+    def _report_mode(self, status: FaultStatus) -> None:
+        """How the stream is diagnosed, once per change (not the flight phase: it is routine),
+        and the first numerical failure."""
+        d = self.diagnoser
+        if d.numerical_failures > self._failures_reported:
+            if self._failures_reported == 0:
+                log.error("numerical failure in the diagnosis (%s): the sample passed uncorrected, the diagnosis restarted", d.first_failure, extra={"aftc": {"event": "numerical_failure", "error": d.first_failure}})
+                self._statustext(mavlink.MAV_SEVERITY_ERROR, "AFTC: numerical failure, diagnosis restarted")
+            self._failures_reported = d.numerical_failures
+        phase_reasons = ("disarmed", "landed", "settling after takeoff")
+        key = (status.mode, None if status.reason in phase_reasons else status.reason)
+        if key == self._mode_reported:
+            return
+        self._mode_reported = key
+        rate = d.rate_hz
+        text = f"AFTC: {status.mode} diagnosis" + (f" ({status.reason})" if key[1] else (f" at {rate:.0f} Hz" if rate else ""))
+        log.info("diagnosis: %s", text.removeprefix("AFTC: "), extra={"aftc": {"event": "mode", "mode": status.mode, "reason": status.reason, "rate_hz": rate}})
+        self._statustext(mavlink.MAV_SEVERITY_NOTICE if status.mode != "off" else mavlink.MAV_SEVERITY_WARNING, text)
 
     def _restart_diagnosis(self, s: ImuSample) -> None:
         """The autopilot restarted (its clock jumped back): start the diagnosis afresh."""

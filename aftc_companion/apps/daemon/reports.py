@@ -33,6 +33,7 @@ STATUSTEXT_SEVERITY: dict[FaultKind, int] = {
     FaultKind.SLOW_VARYING: mavlink.MAV_SEVERITY_WARNING,
     FaultKind.OUTLIER: mavlink.MAV_SEVERITY_NOTICE,  # a glitch, gated and gone
     FaultKind.NORMAL: mavlink.MAV_SEVERITY_INFO,  # back to normal
+    FaultKind.UNKNOWN: mavlink.MAV_SEVERITY_WARNING,  # something outside the fault model: look, nothing compensated
 }
 
 #: ``on_fault_command`` choices -> (command, params 1-7). ``hold`` uses PX4's custom
@@ -55,6 +56,8 @@ def detection_text(det: Detection) -> str:
         if det.withdrawn is not None:
             return f"AFTC: {det.withdrawn.label} withdrawn, was noise @{det.t_s:.3f}s"
         return f"AFTC: back to normal @{det.t_s:.3f}s"
+    if kind is FaultKind.UNKNOWN:
+        return f"AFTC: unknown anomaly, not a sensor fault @{det.t_s:.3f}s"
     size = det.size_est
     if size is None or not math.isfinite(size):
         what = ""

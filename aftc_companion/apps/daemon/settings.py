@@ -48,6 +48,7 @@ class CompanionSettings(BaseSettings):
     stream_retry_s: float = Field(1.0, ge=0.1, le=60, description="Stream requests are repeated this often (s of wall time) while a stream is silent.")
     named_value_rate_hz: float = Field(10.0, ge=0, le=1000, description="NAMED_VALUE_INT aftc_kind and NAMED_VALUE_FLOAT aftc_size, aftc_conf per second of sample time (Hz); 0 = off.")
     heartbeat_rate_hz: float = Field(1.0, ge=0.2, le=10, description="HEARTBEAT rate (Hz of wall time); peers count a link lost after 4-5 missed ones.")
+    flight_phase: Literal["wait", "ignore"] = Field("wait", description="wait: diagnose once the autopilot says armed (HEARTBEAT) and airborne (EXTENDED_SYS_STATE), plus a settling time; ignore: diagnose from the first sample (a bench or a lockstep comparison).")
     send_correction: bool = Field(True, description="Send the ODOMETRY correction for every sample. Turn off against a real PX4, which cannot take a pitch from a companion.")
     on_fault_command: Literal["none", "land", "rtl", "hold"] = Field("none", description="Command sent once per confirmed fault: none, land (MAV_CMD_NAV_LAND), rtl (MAV_CMD_NAV_RETURN_TO_LAUNCH), hold (MAV_CMD_DO_SET_MODE PX4 AUTO.LOITER).")
     tlog: Path | None = Field(None, description="Record both directions to this .tlog file (pymavlink's format).")

@@ -22,7 +22,8 @@ class CompanionStats:
     sample_messages: dict[str, int] = field(default_factory=dict)  # accepted, by type
     samples: int = 0  # assembled ImuSamples
     invalid_samples: int = 0  # refused by the diagnoser (non-finite, time not increasing)
-    incomplete_steps: int = 0  # steps whose four messages never all arrived
+    unjoined: dict[str, int] = field(default_factory=dict)  # samples made without a recent value of this stream
+    late_samples: int = 0  # attitudes not newer than the last sample (dropped)
     corrections_sent: int = 0  # ODOMETRY quality 100
     corrections_failed: int = 0  # ODOMETRY quality -1
     decisions: int = 0  # classifier decisions run

@@ -1,11 +1,14 @@
 """Streaming diagnosis and compensation of the pitch sensor (paper Sec. 3, Fig. 3, Eq. 22-26)."""
 
-from aftc_companion.core.diagnosis.config import METHODS, DiagnoserConfig, Method
-from aftc_companion.core.diagnosis.diagnoser import WINDOW, Diagnoser, DiagnoserModels
+from aftc_companion.core.diagnosis.config import METHODS, DiagnoserConfig, Method, ModelFreeConfig
+from aftc_companion.core.diagnosis.diagnoser import MODE_FREE, MODE_NOMINAL, MODE_OFF, WINDOW, Diagnoser, DiagnoserModels
 from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus, Revision
 
 __all__ = [
     "METHODS",
+    "MODE_FREE",
+    "MODE_NOMINAL",
+    "MODE_OFF",
     "WINDOW",
     "Detection",
     "Diagnoser",
@@ -15,5 +18,6 @@ __all__ = [
     "DiagnosisEvent",
     "FaultStatus",
     "Method",
+    "ModelFreeConfig",
     "Revision",
 ]

@@ -12,7 +12,42 @@ from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet
 from aftc_companion.core.method import METHODS, Method
 from aftc_companion.core.tracker import TrackerConfig
 
-__all__ = ["Method", "METHODS", "DiagnoserConfig"]
+__all__ = ["Method", "METHODS", "DiagnoserConfig", "ModelFreeConfig"]
+
+_DEG = 0.017453292519943295
+
+
+class ModelFreeConfig(BaseModel):
+    """The model-free, rate-independent diagnosis (:mod:`.model_free`); windows in seconds,
+    thresholds in the innovation's own scale or in physical units. Values measured on the
+    real logs of ``../shared/data/real-flight/`` say so; the rest are assumed."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    cf_gain_rad_s: float = Field(0.5, ge=0, le=50, description="Witness crossover (rad/s), as the nominal path's.")
+    cf_bias_gain: float = Field(0.05, ge=0, le=10, description="Witness gyro-bias learning gain (1/s^2), as the nominal path's.")
+    gyro_integration: Literal["newest", "trapezoid"] = Field(
+        "newest",
+        description="newest: a gyro sample is the mean rate over the period ending at it (PX4's delta angles; measured: the witness then follows vehicle_attitude to 0.0001 deg per sample in hover, five times closer than the trapezoid); trapezoid: instantaneous samples.",
+    )
+    baseline_s: float = Field(1.0, gt=0, le=10, description="Window of the innovation step's robust scale (s); diagnosis starts when it is full.")
+    step_z: float = Field(60.0, gt=0, le=1e4, description="A step of the innovation beyond this many robust scales is a candidate (measured: healthy hover reaches 28 at most).")
+    scale_floor_rad: float = Field(5e-7, gt=0, le=1e-2, description="Least robust scale (rad): well above the float32 resolution of ATTITUDE (4e-9 rad at 2 deg), below the 8e-7 rad measured on the CubeOrange log.")
+    motion_factor: float = Field(1.0, ge=0, le=10, description="Times |rate change| x period added to the threshold: the witness's own error over a long period while the rate changes.")
+    step_hold: float = Field(0.25, gt=0, lt=1, description="The sample after a candidate: a step when the innovation moves by less than this share of it.")
+    outlier_return: float = Field(0.5, gt=0, lt=1, description="The sample after a candidate: an outlier when the innovation comes back to within this share of the candidate.")
+    stuck_repeats: int = Field(2, ge=1, le=100, description="Exact repeats of the estimate in a row that make it stuck (an estimator's output never repeats: 0 repeats on the real logs).")
+    recovery_agreement_rad: float = Field(0.025, gt=0, le=1, description="A stuck sensor is back when it varies again and agrees with the witness to this (rad).")
+    anomaly_window_s: float = Field(0.05, gt=0, le=1, description="Window before a candidate in which the IMU is checked for leaving its recent range (s).")
+    anomaly_rate_factor: float = Field(5.0, gt=1, le=1000, description="A pitch rate beyond this times its recent peak is the vehicle moving, not the sensor.")
+    anomaly_rate_floor_rad_s: float = Field(0.5, ge=0, le=50, description="... and beyond this (rad/s); measured: hover peaks at 0.03, the RflyMAD motor failure reaches 1.9 within 0.4 s.")
+    anomaly_accel_m_s2: float = Field(3.0, gt=0, le=100, description="A specific force this far from its recent median (m/s^2) is the vehicle, not the sensor.")
+    holdoff_s: float = Field(0.2, ge=0, le=10, description="No new decision this long after a confirmation (s).")
+    unknown_holdoff_s: float = Field(1.0, ge=0, le=60, description="No new decision this long after an unknown (s): one report per episode.")
+    refine_s: float = Field(0.3, ge=0, le=5, description="Identification refines the size this long after the onset (s), as ours at 1 kHz.")
+    base_samples: int = Field(5, ge=1, le=100, description="Samples before the onset whose median is the innovation's level (it wanders slowly: the last values predict it best).")
+    observable_span_rad: float = Field(1.0 * _DEG, gt=0, le=1, description="Once the pitch has moved this much since the onset (rad), bias and gain are told apart by regression, not by size ranges.")
+    gap_s: float = Field(0.25, gt=0, le=10, description="A period longer than this (s) is a gap the witness does not bridge: it re-anchors and the baseline starts again.")
 
 
 class DiagnoserConfig(BaseModel):
@@ -54,6 +89,20 @@ class DiagnoserConfig(BaseModel):
             "excursion, not a fault. The smallest fault of interest (a 0.97 gain at 4 deg) is about 8. 0: never."
         ),
     )
+
+    model: Literal["auto", "nominal", "free"] = Field(
+        "auto",
+        description=(
+            "nominal: the nominal-model residual of Eq. 15 and the forests, at the models' rate, with the applied control; "
+            "free: the model-free witness diagnosis at any rate from min_rate_hz (ours only); "
+            "auto: nominal when the stream carries the control at the models' rate, else free."
+        ),
+    )
+    model_free: ModelFreeConfig = Field(default_factory=ModelFreeConfig, description="The model-free diagnosis.")
+    models_rate_hz: float = Field(1000.0, gt=0, le=10_000, description="Sample rate the nominal model and the shipped forests were built for (Hz): the shim's 1 kHz.")
+    rate_tolerance: float = Field(0.02, gt=0, lt=0.5, description="A stream whose median period is within this share of 1/models_rate_hz counts as at the models' rate.")
+    min_rate_hz: float = Field(50.0, gt=0, le=1000, description="Lowest stream rate diagnosed (Hz); below it the diagnoser says so and stands aside.")
+    settle_s: float = Field(0.5, ge=0, le=60, description="With a flight phase given: diagnosis starts this long after the vehicle is armed and airborne (s).")
 
     @classmethod
     def for_method(cls, method: Method | str) -> DiagnoserConfig:

@@ -1,59 +1,55 @@
-"""The streaming diagnoser and compensator (paper Sec. 3, Fig. 3, Eq. 25-26).
+"""The streaming diagnoser: one sample in, a pitch to fly on, a status and events out.
 
-One :class:`ImuSample` in per firmware step, one compensated pitch
-theta_AFTC out. Inside, in this order:
+A small orchestrator over parts that each do one thing:
 
-1. the current compensation chain maps the measured pitch to y_in
-   (bias subtracted, gain divided; a stuck sensor is replaced by the gyro
-   witness, Eq. 26);
-2. the :class:`~aftc_companion.core.tracker.ResidualTracker` updates the residual
-   e_l (Eq. 15) and the witness innovation nu;
-3. every hop (20 ms) on the online window grid, the feature vector of the
-   last window goes through the compiled random forest (Eq. 22) and the
-   sequential decider (Eq. 23-24, Algorithm 1) or the sliding-window
-   contrast;
-4. a confirmed fault is identified and added to the compensation chain.
-
-The diagnoser is a small orchestrator over parts that each do one thing:
-
-- :mod:`.config` the configuration and the method vocabulary (ours, paper, contrast);
-- :mod:`.state` the tracker, decider, signal histories, compensation chain and record;
-- :mod:`.methods` the paper's method and ours, as two strategies (what a confirmed fault
-  means, what the firmware is told);
-- :mod:`.identification` onset, size, class and withdrawal as pure functions (ours);
+- :mod:`.config` the configuration; the method names are in :mod:`aftc_companion.core.method`;
+- :mod:`.nominal` the paper's structure with the nominal-model residual (Eq. 15), the forests
+  and the sequential decision, at the models' rate with the applied control, and
+  :mod:`.methods` the paper's method and ours on it, as two strategies;
+- :mod:`.model_free` ours on an autopilot's estimate and gyro alone, at any rate from
+  ``min_rate_hz``;
+- :mod:`.identification` onset, size, class and withdrawal as pure functions;
 - :mod:`.compensation` the chain of corrections (Eq. 26);
 - :mod:`.status` the immutable events (detection, revision) and the status snapshot.
+
+:class:`Diagnoser` checks every sample (refused and counted when it is not finite, not later
+than the last, or lacks what the engine needs), picks the engine for the stream (``model``:
+nominal when the samples carry the control at the models' rate, else model-free; the paper's
+method and its contrast exist only as nominal), watches the rate (a nominal engine that finds
+its stream at another rate hands over to the model-free one before its first decision could
+be taken), holds decisions until the vehicle is armed, airborne and settled when it is told
+the flight phase, and never raises on input: a numerical failure inside an engine is caught,
+counted, reported once in the status, the engine starts afresh and the sample passes
+uncorrected.
 """
 
 from __future__ import annotations
 
+import collections
 import math
-from dataclasses import dataclass, field
+from dataclasses import replace
 
 import numpy as np
 
 from aftc_companion.core.diagnosis.config import DiagnoserConfig
-from aftc_companion.core.diagnosis.methods import WINDOW, method_for
-from aftc_companion.core.diagnosis.state import DiagnosisState
-from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus
+from aftc_companion.core.diagnosis.methods import WINDOW
+from aftc_companion.core.diagnosis.model_free import ModelFreeDiagnosis
+from aftc_companion.core.diagnosis.nominal import DiagnoserModels, NominalDiagnosis
+from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, FaultStatus
 from aftc_companion.core.fault_kind import FaultKind
-from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features_one, feature_names
-from aftc_companion.core.forest import ForestRegressorRuntime, ForestRuntime
+from aftc_companion.core.feature_sets import feature_names
+from aftc_companion.core.method import Method
 from aftc_companion.core.samples import ImuSample
-from aftc_companion.core.tracker import TrackerOutput
 
-__all__ = ["WINDOW", "DiagnoserModels", "Diagnoser"]
+__all__ = ["WINDOW", "DiagnoserModels", "Diagnoser", "MODE_NOMINAL", "MODE_FREE", "MODE_OFF"]
 
-
-@dataclass(frozen=True)
-class DiagnoserModels:
-    """The forests a diagnoser runs; feature names must match the method's set."""
-
-    classifier: ForestRuntime
-    feature_names: tuple[str, ...]
-    hard_over: ForestRegressorRuntime | None = None
-    slow_varying: ForestRegressorRuntime | None = None
-    manifests: dict = field(default_factory=dict)
+MODE_NOMINAL = "nominal"
+MODE_FREE = "model-free"
+MODE_OFF = "off"
+#: Periods whose median measures the stream's rate.
+_RATE_WINDOW = 64
+#: Samples after which the rate is judged (well before the nominal engine's first decision).
+_RATE_JUDGED_AFTER = 32
 
 
 class Diagnoser:
@@ -61,27 +57,41 @@ class Diagnoser:
 
     Parameters
     ----------
-    models : the forests (:func:`aftc_companion.io.models.load_models`).
+    models : the forests (:func:`aftc_companion.io.models.load_models`); the model-free
+        diagnosis needs none (None is accepted with ``config.model = "free"``).
     config : method and tuning; defaults to ours.
     """
 
-    def __init__(self, models: DiagnoserModels, config: DiagnoserConfig | None = None) -> None:
+    def __init__(self, models: DiagnoserModels | None, config: DiagnoserConfig | None = None) -> None:
         self.config = DiagnoserConfig() if config is None else config
-        expected = feature_names(self.config.feature_set)
-        if tuple(models.feature_names) != expected:
-            raise ValueError(f"models were trained on another feature set than the '{self.config.method}' method uses")
+        cfg = self.config
+        if models is None:
+            if cfg.method is not Method.OURS or cfg.model != "free":
+                raise ValueError("only ours, model-free (model = 'free'), runs without models")
+        else:
+            if tuple(models.feature_names) != feature_names(cfg.feature_set):
+                raise ValueError(f"models were trained on another feature set than the '{cfg.method}' method uses")
+            if cfg.method is not Method.OURS and (models.hard_over is None or models.slow_varying is None):
+                raise ValueError("the paper method needs the hard_over and slow_varying identifiers")
         self.models = models
-        self._method = method_for(self.config, models)
         self.reset()
 
     def reset(self) -> None:
-        """Start afresh: no history, no compensation, an empty record."""
-        self._state = DiagnosisState(self.config)
-        self._method.reset()
+        """Start afresh: no history, no compensation, an empty record, the engine chosen again."""
+        self._engine: NominalDiagnosis | ModelFreeDiagnosis | None = None
+        self._mode = MODE_OFF
+        self._reason: str | None = "no sample yet"
         self._last_t = -math.inf
-        self._features: np.ndarray | None = None
+        self._periods: collections.deque[float] = collections.deque(maxlen=_RATE_WINDOW)
+        self._samples = 0
+        self._record: list[Detection] = []  # detections of engines handed over
         self.invalid_samples = 0
-        self._status = FaultStatus(0.0, FaultKind.NORMAL, None, 1.0, None, False, False)
+        self.refused: dict[str, int] = {}
+        self.numerical_failures = 0
+        self.first_failure: str | None = None
+        self._phase: tuple[bool | None, bool | None] = (None, None)
+        self._airborne_since = math.nan
+        self._status = FaultStatus(0.0, FaultKind.NORMAL, None, 1.0, None, False, False, mode=MODE_OFF, diagnosing=False, reason=self._reason)
 
     # --- public ----------------------------------------------------------------
     @property
@@ -89,72 +99,150 @@ class Diagnoser:
         return self._status
 
     @property
+    def mode(self) -> str:
+        """nominal, model-free, or off (not diagnosing this stream)."""
+        return self._mode
+
+    @property
     def detections(self) -> tuple[Detection, ...]:
         """Every detection since the start or the last reset, with its revisions applied."""
-        return tuple(self._state.detections)
+        own = self._engine.detections if self._engine is not None else ()
+        return (*self._record, *own)
+
+    @property
+    def rate_hz(self) -> float | None:
+        """The stream's rate from the median of its recent periods (None before two samples)."""
+        if not self._periods:
+            return None
+        return 1.0 / float(np.median(self._periods))
+
+    def set_flight_phase(self, armed: bool | None, airborne: bool | None, t_s: float) -> None:
+        """What the autopilot says of the flight (None: it does not say). With a phase given,
+        decisions wait for armed and airborne plus ``settle_s``."""
+        flying = armed is not False and airborne is not False and (armed is not None or airborne is not None)
+        if flying and math.isnan(self._airborne_since):
+            self._airborne_since = t_s
+        elif not flying:
+            self._airborne_since = math.nan
+        self._phase = (armed, airborne)
 
     def update(self, sample: ImuSample) -> DiagnoserOutput:
-        """Process one sample; never raises on bad data (it is counted and refused)."""
-        if not sample.is_finite() or sample.time_s <= self._last_t:
+        """Process one sample; never raises on input (bad samples are counted and refused)."""
+        why = self._refusal(sample)
+        if why is not None:
             self.invalid_samples += 1
+            self.refused[why] = self.refused.get(why, 0) + 1
             return DiagnoserOutput(None, self._status)
-        self._last_t = t = sample.time_s
-        st = self._state
-        sig = st.signals
-        k = st.k
-        if k == 0:
-            sig.y.reset(sample.pitch_rad)
-        # 1. compensation (Eq. 26), 2. the tracker (Eq. 15) and the witness
-        y_in = st.chain.apply(sample.pitch_rad)
-        out = st.tracker.update(y_in, sample.u_pitch_nm, sample.reference_pitch_rad, sample.roll_rad, sample.gyro_y_rad_s, sample.gyro_z_rad_s)
-        if st.stuck:
-            y_in = float(out[TrackerOutput.USED])
-        rate = sample.gyro_y_rad_s * math.cos(sample.roll_rad) - sample.gyro_z_rad_s * math.sin(sample.roll_rad)
-        sig.push(out[TrackerOutput.EL], y_in, out[TrackerOutput.NU], out[TrackerOutput.CF], rate, sample.pitch_rad)
-        st.k += 1
-        events: list[DiagnosisEvent] = list(self._method.after_sample(st, sample.pitch_rad, float(out[TrackerOutput.CF]), t))
-        # 3. decisions: the hop grid, plus the samples where the method's change test crosses
-        change, rising = self._method.change_statistic(st)
-        on_grid = k >= WINDOW - 1 and (k - (WINDOW - 1)) % self.config.hop_samples == 0
-        decide = (on_grid or rising) and k >= st.holdoff_until
-        probs = None
-        handled = self._method.decide_while_stuck(st, k, t) if decide and st.stuck else None
-        if handled is not None:
-            events += handled
-        elif decide:
-            probs = self._classify()
-            dst = st.decider.update(probs, t, change_statistic=change, sprt=on_grid)
-            if dst.changed and dst.kind is not FaultKind.NORMAL:
-                # 4. a confirmed fault: identified and compensated by the method
-                events += self._method.confirm(st, dst.kind, k, t, self._features)
-        theta = self._method.theta(st, out, y_in, k)
-        self._status = self._snapshot(t, probs, bool(out[TrackerOutput.GATED]))
-        return DiagnoserOutput(theta, self._status, tuple(events))
+        if self._last_t > -math.inf:
+            self._periods.append(sample.time_s - self._last_t)
+        self._last_t = sample.time_s
+        self._samples += 1
+        if self._engine is None and self._mode == MODE_OFF:
+            self._choose(sample)
+        self._watch_rate()
+        if self._engine is None:
+            self._status = replace(self._status, t_s=sample.time_s, mode=self._mode, diagnosing=False, reason=self._reason)
+            return DiagnoserOutput(None, self._status)
+        decide, reason = self._may_decide(sample.time_s)
+        try:
+            out = self._step(sample, decide)
+        except (ArithmeticError, ValueError, FloatingPointError) as exc:  # a numerical failure, never the caller's problem
+            return self._failed(sample, exc)
+        self._status = replace(out.status, mode=self._mode, diagnosing=decide, reason=reason)
+        return DiagnoserOutput(out.theta_aftc_rad, self._status, out.events)
 
     # --- internals -------------------------------------------------------------
-    def _classify(self) -> np.ndarray:
-        """Class probabilities of the newest window (Eq. 22), indexed by FaultKind."""
-        sig = self._state.signals
-        fs = self.config.feature_set
-        el = sig.el.last(WINDOW)
-        if fs is FeatureSet.PAPER:
-            x = compute_features_one(fs, el)
-        else:
-            x = compute_features_one(fs, el, sig.y.last(HISTORY_SAMPLES), sig.nu.last(HISTORY_SAMPLES))
-        self._features = x
-        p = self.models.classifier.predict_proba(x)[0]
-        full = np.zeros(len(FaultKind))
-        full[self.models.classifier.classes] = p
-        return full
+    def _refusal(self, s: ImuSample) -> str | None:
+        if not s.is_valid():
+            return "not finite"
+        if s.time_s <= self._last_t:
+            return "time not increasing"
+        if isinstance(self._engine, NominalDiagnosis) and not (s.has_control and s.has_reference):
+            return "no applied control or setpoint"
+        return None
 
-    def _snapshot(self, t: float, probs, gated: bool) -> FaultStatus:
-        st = self._state
-        active = st.chain.active
-        if st.stuck:
+    def _choose(self, s: ImuSample) -> None:
+        cfg = self.config
+        with_model = s.has_control and s.has_reference
+        if cfg.method is not Method.OURS:
+            if with_model:
+                self._start(MODE_NOMINAL)
+            else:
+                self._stand_aside(f"the {cfg.method} method needs the applied control (ACTUATOR_CONTROL_TARGET) and the setpoint; use ours")
+        elif cfg.model == "nominal" or (cfg.model == "auto" and with_model):
+            if not with_model:
+                self._stand_aside("model = nominal needs the applied control (ACTUATOR_CONTROL_TARGET) and the setpoint")
+            else:
+                self._start(MODE_NOMINAL)
+        else:
+            self._start(MODE_FREE)
+
+    def _start(self, mode: str) -> None:
+        self._mode = mode
+        self._reason = None
+        self._engine = NominalDiagnosis(self.models, self.config) if mode == MODE_NOMINAL else ModelFreeDiagnosis(self.config)
+
+    def _stand_aside(self, reason: str) -> None:
+        if self._engine is not None:
+            self._record.extend(self._engine.detections)
+        self._engine = None
+        self._mode = MODE_OFF
+        self._reason = reason
+
+    def _watch_rate(self) -> None:
+        cfg = self.config
+        if self._samples < _RATE_JUDGED_AFTER or not self._periods:
+            return
+        rate = self.rate_hz
+        if rate is None:
+            return
+        if isinstance(self._engine, NominalDiagnosis) and abs(rate / cfg.models_rate_hz - 1.0) > cfg.rate_tolerance:
+            if cfg.method is Method.OURS and cfg.model != "nominal":
+                self._record.extend(self._engine.detections)
+                self._start(MODE_FREE)
+                self._reason = f"stream at {rate:.0f} Hz, the nominal model is for {cfg.models_rate_hz:.0f} Hz: model-free"
+            else:
+                self._stand_aside(f"stream at {rate:.0f} Hz: the {cfg.method} method runs at {cfg.models_rate_hz:.0f} Hz only")
+        elif rate < cfg.min_rate_hz and self._engine is not None:
+            self._stand_aside(f"stream at {rate:.0f} Hz, below the {cfg.min_rate_hz:.0f} Hz the diagnosis needs")
+
+    def _may_decide(self, t_s: float) -> tuple[bool, str | None]:
+        armed, airborne = self._phase
+        if armed is None and airborne is None:
+            return True, self._reason
+        if armed is False:
+            return False, "disarmed"
+        if airborne is False:
+            return False, "landed"
+        if math.isnan(self._airborne_since) or t_s - self._airborne_since < self.config.settle_s:
+            return False, "settling after takeoff"
+        return True, self._reason
+
+    def _step(self, s: ImuSample, decide: bool) -> DiagnoserOutput:
+        engine = self._engine
+        if isinstance(engine, NominalDiagnosis):
+            return engine.update(s, decide)
+        theta, events, gated = engine.update(s, decide)
+        if not math.isfinite(theta):
+            raise FloatingPointError(f"the model-free witness gave {theta!r}")
+        active = engine.active
+        if engine.stuck:
             kind, size = FaultKind.STUCK, None
         elif active is not None:
             kind, size = active.kind, active.display()
         else:
             kind, size = FaultKind.NORMAL, None
-        conf = float(probs[int(kind)]) if probs is not None else self._status.confidence
-        return FaultStatus(t, kind, size, conf, probs, gated, bool(st.chain) or st.stuck)
+        status = FaultStatus(s.time_s, kind, size, 1.0, None, gated, engine.compensating)
+        return DiagnoserOutput(theta, status, tuple(events))
+
+    def _failed(self, s: ImuSample, exc: Exception) -> DiagnoserOutput:
+        self.numerical_failures += 1
+        if self.first_failure is None:
+            self.first_failure = f"{type(exc).__name__}: {exc}"
+        # the engine's state may be half updated: it starts afresh on the next sample
+        mode = self._mode
+        self._record.extend(self._engine.detections)
+        self._start(mode)
+        reason = f"numerical failure ({self.first_failure}); diagnosis restarted"
+        self._status = replace(self._status, t_s=s.time_s, diagnosing=False, reason=reason)
+        return DiagnoserOutput(None, self._status)

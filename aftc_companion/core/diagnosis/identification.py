@@ -32,6 +32,8 @@ __all__ = [
     "spike_onset",
     "change_onset",
     "gyro_rollback",
+    "gyro_rollback_timed",
+    "regression_kind",
     "estimate",
     "consistent_kind",
     "is_noise",
@@ -77,6 +79,33 @@ def gyro_rollback(start_rad: float, rates_rad_s: np.ndarray, dt_s: float, gyro_b
         prev = prev + dt_s * (0.5 * (rates_rad_s[i] + rates_rad_s[i + 1]) - gyro_bias_rad_s)
         w[i] = prev
     return w
+
+
+def gyro_rollback_timed(start_rad: float, rates_rad_s: np.ndarray, dts_s: np.ndarray, gyro_bias_rad_s: float, *, newest: bool) -> np.ndarray:
+    """:func:`gyro_rollback` at the samples' own periods: ``rates`` as there, ``dts[i]`` the
+    period that ends at sample i of the onset on. ``newest``: each gyro sample is the mean rate
+    over the period ending at it (PX4's delta angles), else the trapezoid of its two ends."""
+    w = np.empty(rates_rad_s.size - 1)
+    prev = start_rad
+    for i in range(w.size):
+        r = rates_rad_s[i + 1] if newest else 0.5 * (rates_rad_s[i] + rates_rad_s[i + 1])
+        prev = prev + dts_s[i] * (r - gyro_bias_rad_s)
+        w[i] = prev
+    return w
+
+
+def regression_kind(y_measured: np.ndarray, witness: np.ndarray, base: float, min_span_rad: float) -> FaultKind | None:
+    """hard_over or slow_varying from how the error grows with the pitch, once the pitch has
+    moved by ``min_span_rad`` since the onset (a bias is a constant error, a gain an error in
+    proportion); None while it has not."""
+    truth = witness + base
+    if truth.size < 3 or float(np.ptp(truth)) < min_span_rad:
+        return None
+    err = y_measured - truth
+    bias_res = float(np.sum((err - np.mean(err)) ** 2))
+    gain = float(np.dot(truth, y_measured) / np.dot(truth, truth))
+    gain_res = float(np.sum((y_measured - gain * truth) ** 2))
+    return FaultKind.HARD_OVER if bias_res <= gain_res else FaultKind.SLOW_VARYING
 
 
 def estimate(kind: FaultKind, y_measured: np.ndarray, witness: np.ndarray, base: float) -> float:

@@ -90,7 +90,12 @@ DiagnosisEvent = Detection | Revision
 
 @dataclass(frozen=True)
 class FaultStatus:
-    """Snapshot of the diagnoser for reporting (STATUSTEXT, NAMED_VALUE_*)."""
+    """Snapshot of the diagnoser for reporting (STATUSTEXT, NAMED_VALUE_*).
+
+    ``mode`` is how the stream is diagnosed (nominal, model-free, off); ``diagnosing`` whether
+    decisions are taken now, and ``reason`` why not, or how (e.g. the flight phase, a rate the
+    diagnosis does not serve, a numerical failure).
+    """
 
     t_s: float
     kind: FaultKind  # the fault being compensated, NORMAL when none
@@ -99,6 +104,9 @@ class FaultStatus:
     probabilities: np.ndarray | None
     gated: bool
     compensating: bool
+    mode: str = "nominal"
+    diagnosing: bool = True
+    reason: str | None = None
 
 
 @dataclass(frozen=True)

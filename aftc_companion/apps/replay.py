@@ -1,0 +1,173 @@
+"""``aftc replay LOG``: a real flight log through the daemon's assembler and diagnoser, at its timing.
+
+The log (PX4 ULog or MAVLink ``.tlog``, :mod:`aftc_companion.io.flightlog`) becomes the
+messages a PX4 streams to its companion, in the order and with the time stamps it would
+have sent them; they go through the same :class:`~aftc_companion.io.mavlink_codec.SampleAssembler`,
+:class:`~aftc_companion.io.mavlink_codec.FlightPhase` and
+:class:`~aftc_companion.core.diagnosis.Diagnoser` as in ``aftc run``. ``--inject`` adds one of
+our fault kinds to the logged pitch at the log's own rate (``KIND:SIZE@T``, T on the log's
+clock: seconds from its start). It prints a timeline (flight phase, the diagnosis mode, every
+detection and revision) and, with ``--json``, the document::
+
+    {log, format, attitude_rate_hz, imu_rate_hz, setpoint_rate_hz, control_rate_hz,
+     duration_s, software, hardware, method, mode, injected: [{kind, size, t_s}],
+     samples, invalid_samples, refused, numerical_failures, diagnosing_s,
+     phases: [{t_s, armed, airborne}], detections: [{t_s, kind, size_est, size_final,
+     kind_at_decision, onset_t_s, withdrawn}], revisions: [{t_s, kind, size_final, reason, was}]}
+
+Every ``t_s`` is in seconds on the log's clock, the clock of ``--inject``. A log whose
+attitude comes slower than the method can serve is refused with one line naming both rates.
+Exit codes: 0 after the replay, 2 for a bad argument or a log that cannot be replayed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from typing import TYPE_CHECKING
+
+from aftc_companion.core.faults import FaultSpec, parse_fault
+from aftc_companion.core.method import Method
+from aftc_companion.io.argparsing import EXIT_USAGE, arg_type, bounded
+
+if TYPE_CHECKING:  # the parser is built without the diagnoser (aftc --help stays light)
+    from aftc_companion.core.diagnosis import DiagnoserConfig
+    from aftc_companion.io.flightlog import FlightLog
+
+__all__ = ["add_replay_arguments", "run_replay", "replay"]
+
+EXIT_OK = 0
+
+
+def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("log", metavar="LOG", help="PX4 ULog (.ulg) or MAVLink telemetry log (.tlog)")
+    parser.add_argument("--json", metavar="PATH", help="write the replay document (- for stdout)")
+    parser.add_argument("--inject", action="append", default=[], type=arg_type(parse_fault, "inject"), metavar="KIND:SIZE@T", help="add a pitch-sensor fault to the logged attitude from T (s on the log's clock); repeatable")
+    parser.add_argument("--from", dest="t_from", type=bounded(0.0, 1e7, "from"), default=0.0, metavar="S", help="start at S seconds of the log's clock (default 0)")
+    parser.add_argument("--to", dest="t_to", type=bounded(0.0, 1e7, "to"), default=math.inf, metavar="S", help="stop at S seconds of the log's clock (default: the end)")
+    parser.add_argument("--method", choices=[m.value for m in Method], default="ours", help="diagnosis method (default ours); the paper's needs the applied control at 1 kHz")
+    parser.add_argument("--quiet", action="store_true", help="print no timeline")
+
+
+def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0.0, t_to: float = math.inf, out=None) -> dict:
+    """Run a read (and possibly injected) log through the daemon's pipeline; the JSON document."""
+    from aftc_companion.core.diagnosis import Detection, Diagnoser, Revision
+    from aftc_companion.io.mavlink_codec import FlightPhase, SampleAssembler
+
+    say = (lambda text: print(text, file=out)) if out is not None else (lambda text: None)
+    diag = Diagnoser(models, config)
+    asm = SampleAssembler()
+    phase = FlightPhase()
+    phases: list[dict] = []
+    revisions: list[dict] = []
+    mode, reason = None, None
+    diagnosing_s, last_t, last_diag = 0.0, math.nan, False
+    for t, m in log.messages:
+        if t < t_from or t > t_to:
+            continue
+        if phase.add(m):
+            diag.set_flight_phase(phase.armed, phase.airborne, t)
+            phases.append({"t_s": t, "armed": phase.armed, "airborne": phase.airborne})
+            say(f"{t:9.3f}  phase: armed {phase.armed}, airborne {phase.airborne}")
+            continue
+        s = asm.add(m)
+        if s is None:
+            continue
+        o = diag.update(s)
+        st = o.status
+        if last_diag and math.isfinite(last_t):
+            diagnosing_s += s.time_s - last_t
+        last_t, last_diag = s.time_s, st.diagnosing
+        if (st.mode, st.reason) != (mode, reason):
+            mode, reason = st.mode, st.reason
+            say(f"{s.time_s:9.3f}  diagnosis: {mode}" + (f" ({reason})" if reason else ""))
+        for e in o.events:
+            if isinstance(e, Detection):
+                size = "" if e.size_est is None else f" size {e.size_est:.4g}"
+                say(f"{e.t_s:9.3f}  detected {e.kind.label}{size}" + (f" (onset {e.onset_t_s:.3f})" if e.onset_t_s is not None else ""))
+            elif isinstance(e, Revision):
+                d = e.detection
+                revisions.append({"t_s": e.t_s, "kind": d.kind.label, "size_final": d.size_final, "reason": e.reason, "was": e.previous.kind.label})
+                say(f"{e.t_s:9.3f}  identified {d.kind.label} size {d.size_final:.4g} ({e.reason})")
+    doc = log.to_json()
+    doc.update(
+        method=config.method.value,
+        mode=diag.mode,
+        samples=asm.samples,
+        invalid_samples=diag.invalid_samples,
+        refused=dict(diag.refused),
+        unjoined=dict(asm.unjoined),
+        numerical_failures=diag.numerical_failures,
+        diagnosing_s=diagnosing_s,
+        phases=phases,
+        detections=[d.to_json() for d in diag.detections],
+        revisions=revisions,
+    )
+    return doc
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    """``aftc replay`` from its parsed options; returns the exit code."""
+    from aftc_companion.core.diagnosis import DiagnoserConfig
+    from aftc_companion.io.flightlog import FlightLogError, inject_faults, read_flight_log
+    from aftc_companion.io.processes import output_path_problem, write_json_atomic
+
+    prog = getattr(args, "prog", None) or "aftc replay"
+    if args.json and args.json != "-" and (problem := output_path_problem(args.json)):
+        print(f"{prog}: error: argument --json: {problem}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.t_to <= args.t_from:
+        print(f"{prog}: error: argument --to: must be after --from ({args.t_from:g} s)", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        log = read_flight_log(args.log)
+    except FlightLogError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    config = DiagnoserConfig.for_method(args.method)
+    if log.attitude_rate_hz < config.min_rate_hz:
+        print(f"{prog}: error: {log.path}: attitude at {log.attitude_rate_hz:.0f} Hz, below the {config.min_rate_hz:.0f} Hz the diagnosis needs", file=sys.stderr)
+        return EXIT_USAGE
+    late = [f for f in args.inject if f.t_s >= log.duration_s]
+    if late:
+        print(f"{prog}: error: argument --inject: {late[0].kind.label} at {late[0].t_s:g} s is after the log's end ({log.duration_s:.3f} s)", file=sys.stderr)
+        return EXIT_USAGE
+    inject_faults(log, args.inject)
+    from aftc_companion.core.forest import ModelArtifactError
+    from aftc_companion.io.models import load_models
+
+    try:
+        models = load_models(args.method)
+    except ModelArtifactError as exc:
+        print(f"{prog}: error: models: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    to_stdout = args.json == "-"
+    say = None if (args.quiet or to_stdout) else sys.stdout
+    if say is not None:
+        print(f"replay {log.path} ({log.format}, {log.software or 'unknown software'}, {log.hardware or 'unknown board'}): "
+              f"{log.duration_s:.3f} s, attitude {log.attitude_rate_hz:.0f} Hz, imu {_hz(log.imu_rate_hz)}, setpoint {_hz(log.setpoint_rate_hz)}, control {_hz(log.control_rate_hz)}")
+        for f in args.inject:
+            print(f"  injected {_fault_text(f)}")
+    doc = replay(log, config, models, t_from=args.t_from, t_to=args.t_to, out=say)
+    doc["injected"] = [f.to_json() for f in args.inject]
+    if say is not None:
+        print(f"{doc['samples']} samples, diagnosing {doc['diagnosing_s']:.3f} s, {len(doc['detections'])} detections, invalid {doc['invalid_samples']}, numerical failures {doc['numerical_failures']}")
+    if to_stdout:
+        json.dump(doc, sys.stdout, indent=2, allow_nan=False)
+        sys.stdout.write("\n")
+    elif args.json:
+        write_json_atomic(Path(args.json), doc)
+    return EXIT_OK
+
+
+def _hz(v: float | None) -> str:
+    return "none" if v is None else f"{v:.0f} Hz"
+
+
+def _fault_text(f: FaultSpec) -> str:
+    size = f.display_size()
+    return f"{f.kind.label}:{'hold' if size is None else format(size, 'g')}@{f.t_s:g}"

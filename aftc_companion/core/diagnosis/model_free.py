@@ -1,0 +1,382 @@
+"""Model-free, rate-independent diagnosis on an autopilot's attitude estimate and gyro (ours).
+
+What a PX4 streams to a companion: ATTITUDE (the EKF2 estimate, smooth, propagated with the
+very gyro that HIGHRES_IMU reports) and HIGHRES_IMU, at 50-250 Hz with jittery time stamps,
+and no applied control (PX4 1.14 and later). The paper's residual of Eq. 15 needs the applied
+moment and a nominal model of the autopilot's own controller; neither exists here. What does:
+
+**The gyro witness at the samples' own periods.** A complementary filter integrates the Euler
+pitch rate theta_dot = q cos(phi) - r sin(phi) over each sample's own period dt_k (from the
+time stamps) and pulls slowly towards the measurement (``cf_gain_rad_s``), learning the gyro
+bias (``cf_bias_gain``). PX4 propagates its attitude with the IMU's delta angles, so each gyro
+sample is the mean rate over the period ending at it (``gyro_integration = "newest"``).
+Measured on the real logs in ``../shared/data/real-flight/`` (hover): the witness innovation
+nu = y - theta_predicted then changes by 0.0001 deg per sample (RflyMAD; 0.00001 deg on the
+CubeOrange), five times less than with the trapezoid rule, whose residual correlates 0.99
+with |d rate| dt. The innovation's slow wander (0.02 deg) is the EKF's accelerometer
+correction, spread over many samples by its output predictor.
+
+**Detection: a step of the innovation.** A sensor fault changes the attitude output from one
+sample to the next; the estimator never does. The statistic is d_k = nu_k - nu_{k-1},
+against a robust scale s (1.4826 x the median |d| of the last ``baseline_s``, floored at
+``scale_floor_rad``): a candidate when
+
+    |d_k| > step_z * s + motion_factor * |rate_k - rate_{k-1}| dt_k
+
+(the second term bounds the witness's own error when the samples are far apart and the rate
+changes: a dropped attitude sample). Healthy hover on the real logs reaches 28 s at most,
+so ``step_z`` is 60; the smallest fault of the acceptance tests, a 0.92 gain at -0.08 deg of
+pitch, is a step of 213 s.
+
+**Isolation, one sample later** (a delay of one period: 4 ms at 250 Hz, 20 ms at 50 Hz):
+
+- the innovation comes back (d_{k+1} about -d_k): an **outlier** of size d_k;
+- it stays (|d_{k+1}| < ``step_hold`` |d_k|): a **bias or a gain**, identified as ours does
+  (onset, gyro roll-back, sizes from every sample since the onset, the class by the size
+  ranges of the paper's Sec. 4, or by regression once the pitch has moved) and compensated
+  (Eq. 26);
+- anything else, or the IMU itself moving out of its recent range at the same time (a rate
+  above ``anomaly_rate_factor`` x its recent peak and ``anomaly_rate_floor_rad_s``, or the
+  specific force off its recent median by ``anomaly_accel_m_s2``: a motor failure shakes the
+  vehicle first and the estimate follows), is **unknown**: reported, not compensated.
+
+A **stuck** estimate repeats its value exactly (``stuck_repeats`` times in a row): an
+estimator's output never does, a frozen one always. The witness then stands in for it, and
+the sensor is back when it varies again and agrees with the witness.
+
+Every window is in seconds, every threshold in units of the innovation's own scale or in
+physical units, so nothing depends on the sample rate; the minimum rate served is the
+configuration's ``min_rate_hz``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from aftc_companion.core.diagnosis.compensation import CompensationChain, Correction
+from aftc_companion.core.diagnosis.config import DiagnoserConfig, ModelFreeConfig
+from aftc_companion.core.diagnosis.identification import consistent_kind, estimate, gyro_rollback_timed, regression_kind
+from aftc_companion.core.diagnosis.status import Detection, DiagnosisEvent, Revision
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.history import History
+from aftc_companion.core.samples import ImuSample
+
+__all__ = ["ModelFreeDiagnosis", "MODEL_FREE_CAPACITY"]
+
+#: Samples each history keeps: the baseline and the identification at up to 1 kHz.
+MODEL_FREE_CAPACITY = 4096
+_STANDARD_MAD = 1.4826  # MAD to standard deviation for Gaussian noise
+
+
+@dataclass
+class _Candidate:
+    k: int  # sample of the step
+    step: float  # d_k (rad)
+    t_s: float
+
+
+@dataclass
+class _Identification:
+    correction: int
+    record: int
+    reported: Detection
+    onset: int
+    base: float
+    t_onset_s: float
+    y_before: list
+    witness: list
+
+
+class ModelFreeDiagnosis:
+    """The model-free engine: one sample in, the pitch to fly on and the events out.
+
+    The orchestrator (:class:`~aftc_companion.core.diagnosis.Diagnoser`) owns flight phase,
+    rate checks and reporting; this class holds the witness, the histories, the compensation
+    chain and the record.
+    """
+
+    def __init__(self, config: DiagnoserConfig) -> None:
+        self.config = config
+        self.cfg: ModelFreeConfig = config.model_free
+        self.reset()
+
+    def reset(self) -> None:
+        cap = MODEL_FREE_CAPACITY
+        self.t = History(cap)
+        self.dt = History(cap)
+        self.raw = History(cap)  # measured pitch
+        self.y = History(cap)  # compensated pitch as the witness saw it
+        self.nu = History(cap)
+        self.d = History(cap)  # nu_k - nu_{k-1}
+        self.cf = History(cap)  # witness pitch after the update
+        self.rate = History(cap)
+        self.acc = History(cap)  # specific-force magnitude (NaN when not streamed)
+        self.chain = CompensationChain()
+        self.detections: list[Detection] = []
+        self.k = 0
+        self._cf = 0.0
+        self._bias = 0.0
+        self._frozen = False
+        self._stuck = False
+        self._since_gap = 0  # samples since the start or the last gap
+        self._t_since_gap = math.nan
+        self._holdoff_until_s = -math.inf
+        self._candidate: _Candidate | None = None
+        self._ident: _Identification | None = None
+        self.gaps = 0
+
+    # --- status ---------------------------------------------------------------------
+    @property
+    def stuck(self) -> bool:
+        return self._stuck
+
+    @property
+    def witness_pitch_rad(self) -> float:
+        return self._cf
+
+    def scale_rad(self) -> float:
+        """The innovation step's robust scale over the last ``baseline_s`` (rad); inf until
+        the baseline holds a few samples."""
+        n = self._window(self.cfg.baseline_s)
+        if n < 8:
+            return math.inf
+        d = self.d.view_last(n)
+        return max(_STANDARD_MAD * float(np.median(np.abs(d))), self.cfg.scale_floor_rad)
+
+    def _window(self, seconds: float) -> int:
+        """How many of the newest samples lie within ``seconds`` of the newest, since the last gap."""
+        avail = min(self._since_gap, self.k, MODEL_FREE_CAPACITY)
+        if avail <= 0:
+            return 0
+        times = self.t.view_last(avail)
+        return int(times.size - np.searchsorted(times, times[-1] - seconds, side="left"))
+
+    def _baseline_ready(self, t_s: float) -> bool:
+        return self._since_gap > 2 and t_s - self._t_since_gap >= self.cfg.baseline_s
+
+    # --- one sample ---------------------------------------------------------------------
+    def update(self, s: ImuSample, decide: bool) -> tuple[float, list[DiagnosisEvent], bool]:
+        """Process one sample: (pitch to fly on, events, gated)."""
+        cfg = self.cfg
+        k = self.k
+        y_raw = s.pitch_rad
+        y_in = self.chain.apply(y_raw)
+        rate = s.gyro_y_rad_s * math.cos(s.roll_rad) - s.gyro_z_rad_s * math.sin(s.roll_rad)
+        acc = math.sqrt(s.accel_x_m_s2**2 + s.accel_y_m_s2**2 + s.accel_z_m_s2**2) if s.has_accel else math.nan
+        dt = s.time_s - self.t[k - 1] if k else 0.0
+        gap = k > 0 and dt > cfg.gap_s
+        if k == 0 or gap:
+            # start, or a gap the witness cannot bridge: re-anchor on the measurement
+            if gap:
+                self.gaps += 1
+            pred = self._cf = y_in if not self._stuck else self._cf
+            nu = 0.0
+            self._since_gap = 0
+            self._t_since_gap = s.time_s
+            self._candidate = None
+        else:
+            r_prev = self.rate[k - 1]
+            r_int = rate if cfg.gyro_integration == "newest" else 0.5 * (rate + r_prev)
+            pred = self._cf + dt * (r_int - self._bias)
+            nu = y_in - pred
+        d = nu - (self.nu[k - 1] if k and not gap else 0.0)
+        threshold = self.scale_rad() * cfg.step_z + cfg.motion_factor * abs(rate - (self.rate[k - 1] if k else rate)) * dt
+        gated = bool(abs(d) > threshold or (self._candidate is not None and abs(nu) > threshold))
+        if k and not gap:
+            if self._frozen or self._stuck or gated:
+                self._cf = pred
+            else:
+                self._cf = pred + dt * cfg.cf_gain_rad_s * nu
+                self._bias -= dt * cfg.cf_bias_gain * nu
+        for h, v in ((self.t, s.time_s), (self.dt, dt), (self.raw, y_raw), (self.y, y_in), (self.nu, nu), (self.d, d), (self.cf, self._cf), (self.rate, rate), (self.acc, acc)):
+            h.push(v)
+        self.k += 1
+        self._since_gap += 1
+        events: list[DiagnosisEvent] = []
+        if self._ident is not None:
+            events += self._refine(y_raw, s.time_s)
+        if decide and self._baseline_ready(s.time_s) and s.time_s >= self._holdoff_until_s:
+            events += self._decide(k, s.time_s, d, threshold)
+        elif not decide:
+            self._candidate = None
+        if self._stuck:
+            theta = self._cf
+        elif gated and self._ident is None:
+            theta = pred  # a step not yet isolated: the witness is the better pitch for one sample
+        else:
+            theta = y_in
+        return theta, events, gated
+
+    # --- decisions ----------------------------------------------------------------------
+    def _decide(self, k: int, t_s: float, d: float, threshold: float) -> list[DiagnosisEvent]:
+        cfg = self.cfg
+        if self._stuck:
+            return self._check_recovery(k, t_s)
+        n = cfg.stuck_repeats + 1
+        if self.k >= n and self._since_gap >= n:
+            raw = self.raw.view_last(n)
+            if np.all(raw == raw[0]):
+                return self._confirm_stuck(k - cfg.stuck_repeats, t_s)
+        cand = self._candidate
+        if cand is not None:
+            self._candidate = None
+            s = cand.step
+            if abs(d + s) < cfg.outlier_return * abs(s):
+                return self._confirm_outlier(cand, t_s)
+            if abs(d) < cfg.step_hold * abs(s) and not self._imu_anomaly(cand.k):
+                return self._confirm_step(cand, k, t_s)
+            return self._confirm_unknown(cand, t_s)
+        if abs(d) > threshold:
+            self._candidate = _Candidate(k, d, t_s)
+        return []
+
+    def _imu_anomaly(self, onset: int) -> bool:
+        """The IMU itself left its recent range around the onset: the vehicle, not the sensor."""
+        cfg = self.cfg
+        n = min(self._window(cfg.baseline_s + cfg.anomaly_window_s), self.k)
+        if n < 8:
+            return False
+        times = self.t.view_last(n)
+        rates = self.rate.view_last(times.size)
+        accs = self.acc.view_last(times.size)
+        t_on = self.t[onset]
+        before = times < t_on - cfg.anomaly_window_s
+        near = ~before
+        if not before.any():
+            return False
+        peak = float(np.max(np.abs(rates[before])))
+        if float(np.max(np.abs(rates[near]))) > max(cfg.anomaly_rate_factor * peak, cfg.anomaly_rate_floor_rad_s):
+            return True
+        a_before = accs[before][np.isfinite(accs[before])]
+        a_near = accs[near][np.isfinite(accs[near])]
+        if a_before.size and a_near.size:
+            return float(np.max(np.abs(a_near - np.median(a_before)))) > cfg.anomaly_accel_m_s2
+        return False
+
+    def _hold_off(self, t_s: float, seconds: float) -> None:
+        self._holdoff_until_s = t_s + seconds
+
+    def _confirm_outlier(self, cand: _Candidate, t_s: float) -> list[DiagnosisEvent]:
+        # the spike must not bias the witness or later statistics: it was gated, and its step
+        # and the step back are replaced by the neighbours' level
+        k = cand.k  # the spike; the decision is on the sample after it
+        self.d.assign(k, [0.0, 0.0])
+        self.nu.assign(k, [self.nu[k - 1]])
+        self._hold_off(t_s, self.cfg.holdoff_s)
+        det = Detection(t_s, FaultKind.OUTLIER, math.degrees(cand.step), cand.t_s)
+        self.detections.append(det)
+        return [det]
+
+    def _confirm_unknown(self, cand: _Candidate, t_s: float) -> list[DiagnosisEvent]:
+        self._hold_off(t_s, self.cfg.unknown_holdoff_s)
+        det = Detection(t_s, FaultKind.UNKNOWN, None, cand.t_s)
+        self.detections.append(det)
+        return [det]
+
+    def _rollback(self, onset: int) -> tuple[np.ndarray, float]:
+        """The gyro-only witness from ``onset`` to the newest sample, and the innovation's
+        level just before the onset."""
+        cfg = self.cfg
+        k = self.k - 1
+        rates = self.rate.range(onset - 1, k + 1)
+        dts = self.dt.range(onset, k + 1)
+        w = gyro_rollback_timed(self.cf[onset - 1], rates, dts, self._bias, newest=cfg.gyro_integration == "newest")
+        n_base = max(1, min(cfg.base_samples, onset - 1))
+        base = float(np.median(self.nu.range(onset - n_base, onset)))
+        return w, base
+
+    def _confirm_stuck(self, onset: int, t_s: float) -> list[DiagnosisEvent]:
+        events = self._supersede(t_s)
+        w, _ = self._rollback(onset)
+        self._cf = float(w[-1])
+        self._stuck = True
+        self._hold_off(t_s, self.cfg.holdoff_s)
+        det = Detection(t_s, FaultKind.STUCK, math.degrees(self.raw[onset]), self.t[onset])
+        self.detections.append(det)
+        return [*events, det]
+
+    def _check_recovery(self, k: int, t_s: float) -> list[DiagnosisEvent]:
+        """A stuck sensor is back when its output varies again and agrees with the witness."""
+        cfg = self.cfg
+        n = cfg.stuck_repeats + 1
+        raw = self.raw.view_last(n)
+        if np.any(np.diff(raw) == 0.0):
+            return []
+        if abs(float(raw[-1]) - self._cf) > cfg.recovery_agreement_rad:
+            return []
+        self._stuck = False
+        self.chain.clear()
+        self._hold_off(t_s, cfg.holdoff_s)
+        det = Detection(t_s, FaultKind.NORMAL, None, None)
+        self.detections.append(det)
+        return [det]
+
+    def _confirm_step(self, cand: _Candidate, k: int, t_s: float) -> list[DiagnosisEvent]:
+        onset = cand.k
+        w, base = self._rollback(onset)
+        y_before = self.y.range(onset, k + 1)
+        kind = self._read_kind(FaultKind.HARD_OVER, y_before, w, base)
+        corr = Correction(kind, estimate(kind, y_before, w, base))
+        det = Detection(t_s, kind, corr.display(), cand.t_s)
+        events = self._supersede(t_s)
+        index = self.chain.append(corr)
+        self._frozen = True
+        self._cf = float(w[-1])
+        self.detections.append(det)
+        self._ident = _Identification(index, len(self.detections) - 1, det, onset, base, cand.t_s, list(y_before), list(w))
+        # the histories since the onset become what the compensated sensor says
+        y_new = corr.apply(np.asarray(y_before))
+        shift = y_new - y_before
+        self.y.assign(onset, y_new)
+        self.nu.assign(onset, self.nu.range(onset, k + 1) + shift)
+        self.d.assign(onset, [self.d[onset] + shift[0]])
+        self._hold_off(t_s, self.cfg.holdoff_s)
+        return [*events, det]
+
+    def _read_kind(self, kind: FaultKind, y_before: np.ndarray, w: np.ndarray, base: float) -> FaultKind:
+        cfg = self.config
+        moved = regression_kind(y_before, w, base, self.cfg.observable_span_rad)
+        if moved is not None:
+            return moved
+        return consistent_kind(kind, y_before, w, base, gain_low_range=cfg.gain_low_range, gain_high_range=cfg.gain_high_range, min_bias_deg=cfg.min_bias_deg)
+
+    def _supersede(self, t_s: float) -> list[DiagnosisEvent]:
+        ident, self._ident = self._ident, None
+        if ident is None:
+            return []
+        self._frozen = False
+        return [Revision(t_s, ident.reported, self.detections[ident.record], "superseded")]
+
+    def _refine(self, y_raw: float, t_s: float) -> list[DiagnosisEvent]:
+        r = self._ident
+        assert r is not None
+        y_b = self.chain.apply_before(r.correction, y_raw)
+        r.y_before.append(y_b)
+        r.witness.append(self._cf)
+        yb, wt = np.asarray(r.y_before), np.asarray(r.witness)
+        corr = self.chain[r.correction]
+        corr = Correction(corr.kind, estimate(corr.kind, yb, wt, r.base))
+        self.chain.replace(r.correction, corr)
+        self.detections[r.record] = replace(self.detections[r.record], size_final=corr.display())
+        if t_s - r.t_onset_s < self.cfg.refine_s:
+            return []
+        kind = self._read_kind(corr.kind, yb, wt, r.base)
+        if kind is not corr.kind:
+            corr = Correction(kind, estimate(kind, yb, wt, r.base))
+            self.chain.replace(r.correction, corr)
+            self.detections[r.record] = replace(self.detections[r.record], kind=kind, size_final=corr.display())
+        # the witness follows the compensated measurement again
+        self._frozen = False
+        self._ident = None
+        return [Revision(t_s, r.reported, self.detections[r.record], "identified")]
+
+    @property
+    def compensating(self) -> bool:
+        return bool(self.chain) or self._stuck
+
+    @property
+    def active(self) -> Correction | None:
+        return self.chain.active

@@ -1,0 +1,149 @@
+"""The nominal-model diagnosis of the paper (Sec. 3, Fig. 3, Eq. 15, 22-26), at the models' rate.
+
+One :class:`ImuSample` in per firmware step, one compensated pitch theta_AFTC out. Inside,
+in this order:
+
+1. the current compensation chain maps the measured pitch to y_in (bias subtracted, gain
+   divided; a stuck sensor is replaced by the gyro witness, Eq. 26);
+2. the :class:`~aftc_companion.core.tracker.ResidualTracker` updates the residual e_l
+   (Eq. 15) and the witness innovation nu;
+3. every hop on the online window grid, the feature vector of the last window goes through
+   the compiled random forest (Eq. 22) and the sequential decider (Eq. 23-24, Algorithm 1)
+   or the sliding-window contrast;
+4. a confirmed fault is identified and added to the compensation chain by the method
+   (:mod:`.methods`: the paper's, or ours).
+
+It needs the applied pitch control and the setpoint of every sample, at the rate the nominal
+model and the forests were built for (1 kHz); :class:`~aftc_companion.core.diagnosis.Diagnoser`
+picks it, or the model-free diagnosis, per stream.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from aftc_companion.core.diagnosis.config import DiagnoserConfig
+from aftc_companion.core.diagnosis.methods import WINDOW, method_for
+from aftc_companion.core.diagnosis.state import DiagnosisState
+from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus
+from aftc_companion.core.fault_kind import CLASSES, FaultKind
+from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features_one, feature_names
+from aftc_companion.core.forest import ForestRegressorRuntime, ForestRuntime
+from aftc_companion.core.samples import ImuSample
+from aftc_companion.core.tracker import TrackerOutput
+
+__all__ = ["WINDOW", "DiagnoserModels", "NominalDiagnosis"]
+
+
+@dataclass(frozen=True)
+class DiagnoserModels:
+    """The forests a diagnoser runs; feature names must match the method's set."""
+
+    classifier: ForestRuntime
+    feature_names: tuple[str, ...]
+    hard_over: ForestRegressorRuntime | None = None
+    slow_varying: ForestRegressorRuntime | None = None
+    manifests: dict = field(default_factory=dict)
+
+
+class NominalDiagnosis:
+    """The nominal-model engine for one vehicle (see the module docstring).
+
+    Parameters
+    ----------
+    models : the forests (:func:`aftc_companion.io.models.load_models`).
+    config : method and tuning; defaults to ours.
+    """
+
+    def __init__(self, models: DiagnoserModels, config: DiagnoserConfig | None = None) -> None:
+        self.config = DiagnoserConfig() if config is None else config
+        expected = feature_names(self.config.feature_set)
+        if tuple(models.feature_names) != expected:
+            raise ValueError(f"models were trained on another feature set than the '{self.config.method}' method uses")
+        self.models = models
+        self._method = method_for(self.config, models)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start afresh: no history, no compensation, an empty record."""
+        self._state = DiagnosisState(self.config)
+        self._method.reset()
+        self._features: np.ndarray | None = None
+        self._status = FaultStatus(0.0, FaultKind.NORMAL, None, 1.0, None, False, False)
+
+    # --- public ----------------------------------------------------------------
+    @property
+    def status(self) -> FaultStatus:
+        return self._status
+
+    @property
+    def detections(self) -> tuple[Detection, ...]:
+        """Every detection since the start or the last reset, with its revisions applied."""
+        return tuple(self._state.detections)
+
+    def update(self, sample: ImuSample, decide: bool = True) -> DiagnoserOutput:
+        """Process one valid sample (finite, with control and setpoint, later than the last:
+        the caller checks); ``decide`` False runs the tracker but takes no decision."""
+        t = sample.time_s
+        st = self._state
+        sig = st.signals
+        k = st.k
+        if k == 0:
+            sig.y.reset(sample.pitch_rad)
+        # 1. compensation (Eq. 26), 2. the tracker (Eq. 15) and the witness
+        y_in = st.chain.apply(sample.pitch_rad)
+        out = st.tracker.update(y_in, sample.u_pitch_nm, sample.reference_pitch_rad, sample.roll_rad, sample.gyro_y_rad_s, sample.gyro_z_rad_s)
+        if st.stuck:
+            y_in = float(out[TrackerOutput.USED])
+        rate = sample.gyro_y_rad_s * math.cos(sample.roll_rad) - sample.gyro_z_rad_s * math.sin(sample.roll_rad)
+        sig.push(out[TrackerOutput.EL], y_in, out[TrackerOutput.NU], out[TrackerOutput.CF], rate, sample.pitch_rad)
+        st.k += 1
+        events: list[DiagnosisEvent] = list(self._method.after_sample(st, sample.pitch_rad, float(out[TrackerOutput.CF]), t))
+        # 3. decisions: the hop grid, plus the samples where the method's change test crosses
+        change, rising = self._method.change_statistic(st)
+        on_grid = k >= WINDOW - 1 and (k - (WINDOW - 1)) % self.config.hop_samples == 0
+        decide = decide and (on_grid or rising) and k >= st.holdoff_until
+        probs = None
+        handled = self._method.decide_while_stuck(st, k, t) if decide and st.stuck else None
+        if handled is not None:
+            events += handled
+        elif decide:
+            probs = self._classify()
+            dst = st.decider.update(probs, t, change_statistic=change, sprt=on_grid)
+            if dst.changed and dst.kind is not FaultKind.NORMAL:
+                # 4. a confirmed fault: identified and compensated by the method
+                events += self._method.confirm(st, dst.kind, k, t, self._features)
+        theta = self._method.theta(st, out, y_in, k)
+        self._status = self._snapshot(t, probs, bool(out[TrackerOutput.GATED]))
+        return DiagnoserOutput(theta, self._status, tuple(events))
+
+    # --- internals -------------------------------------------------------------
+    def _classify(self) -> np.ndarray:
+        """Class probabilities of the newest window (Eq. 22), indexed by FaultKind."""
+        sig = self._state.signals
+        fs = self.config.feature_set
+        el = sig.el.last(WINDOW)
+        if fs is FeatureSet.PAPER:
+            x = compute_features_one(fs, el)
+        else:
+            x = compute_features_one(fs, el, sig.y.last(HISTORY_SAMPLES), sig.nu.last(HISTORY_SAMPLES))
+        self._features = x
+        p = self.models.classifier.predict_proba(x)[0]
+        full = np.zeros(len(CLASSES))
+        full[self.models.classifier.classes] = p
+        return full
+
+    def _snapshot(self, t: float, probs, gated: bool) -> FaultStatus:
+        st = self._state
+        active = st.chain.active
+        if st.stuck:
+            kind, size = FaultKind.STUCK, None
+        elif active is not None:
+            kind, size = active.kind, active.display()
+        else:
+            kind, size = FaultKind.NORMAL, None
+        conf = float(probs[int(kind)]) if probs is not None else self._status.confidence
+        return FaultStatus(t, kind, size, conf, probs, gated, bool(st.chain) or st.stuck)
