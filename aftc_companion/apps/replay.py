@@ -129,7 +129,7 @@ def run_replay(args: argparse.Namespace) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     config = DiagnoserConfig.for_method(args.method)
-    if log.attitude_rate_hz < config.min_rate_hz:
+    if not config.serves_rate(log.attitude_rate_hz):
         print(f"{prog}: error: {log.path}: attitude at {log.attitude_rate_hz:.0f} Hz, below the {config.min_rate_hz:.0f} Hz the diagnosis needs", file=sys.stderr)
         return EXIT_USAGE
     late = [f for f in args.inject if f.t_s >= log.duration_s]

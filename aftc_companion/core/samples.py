@@ -26,10 +26,28 @@ __all__ = [
     "correction_roundtrip",
     "PITCH_MOMENT_SCALE_NM",
     "REQUIRED_FIELDS",
+    "PLAUSIBLE_LIMITS",
 ]
 
 #: Fields every sample carries; the others may be NaN, "not streamed".
 REQUIRED_FIELDS = frozenset({"time_s", "pitch_rad", "roll_rad", "yaw_rad", "gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s"})
+
+#: Physical bounds of each field: a value beyond them is no measurement (a MEMS gyro saturates
+#: at 2000 deg/s = 35 rad/s, an accelerometer at 16 g); the diagnoser refuses such a sample.
+PLAUSIBLE_LIMITS: dict[str, float] = {
+    "time_s": 1e9,
+    "pitch_rad": math.pi / 2 + 1e-6,
+    "roll_rad": math.pi + 1e-6,
+    "yaw_rad": 2 * math.pi + 1e-6,
+    "gyro_x_rad_s": 35.0,
+    "gyro_y_rad_s": 35.0,
+    "gyro_z_rad_s": 35.0,
+    "accel_x_m_s2": 160.0,
+    "accel_y_m_s2": 160.0,
+    "accel_z_m_s2": 160.0,
+    "reference_pitch_rad": math.pi / 2 + 1e-6,
+    "u_pitch_nm": 100.0,
+}
 
 #: Full-scale pitch moment of ACTUATOR_CONTROL_TARGET.controls[1] (N m). The
 #: shim publishes u / scale in [-1, 1]; the companion multiplies back.
@@ -84,6 +102,14 @@ class ImuSample:
             if f.name in REQUIRED_FIELDS or not math.isnan(v):
                 return False
         return True
+
+    def implausible(self) -> str | None:
+        """The first field beyond its physical bound (:data:`PLAUSIBLE_LIMITS`), or None."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if math.isfinite(v) and abs(v) > PLAUSIBLE_LIMITS[f.name]:
+                return f.name
+        return None
 
     @property
     def has_control(self) -> bool:

@@ -117,6 +117,11 @@ class DiagnoserConfig(BaseModel):
     def feature_set(self) -> FeatureSet:
         return self.method.feature_set
 
+    def serves_rate(self, rate_hz: float) -> bool:
+        """Whether a stream at ``rate_hz`` is diagnosed: at least ``min_rate_hz``, less 10 %
+        for the jitter of its periods."""
+        return rate_hz >= 0.9 * self.min_rate_hz
+
     @property
     def decision(self) -> Literal["sequential", "sliding"]:
         """sequential: auto sequential RF (Eq. 23-24); sliding: the contrast method."""

@@ -149,12 +149,17 @@ class Diagnoser:
         except (ArithmeticError, ValueError, FloatingPointError) as exc:  # a numerical failure, never the caller's problem
             return self._failed(sample, exc)
         self._status = replace(out.status, mode=self._mode, diagnosing=decide, reason=reason)
-        return DiagnoserOutput(out.theta_aftc_rad, self._status, out.events)
+        theta = out.theta_aftc_rad
+        if theta is not None and not (math.isfinite(theta) and abs(theta) <= math.pi / 2):
+            return self._failed(sample, FloatingPointError(f"the engine answered a pitch of {theta!r} rad"))
+        return DiagnoserOutput(theta, self._status, out.events)
 
     # --- internals -------------------------------------------------------------
     def _refusal(self, s: ImuSample) -> str | None:
         if not s.is_valid():
             return "not finite"
+        if (name := s.implausible()) is not None:
+            return f"{name} beyond its physical bound"
         if s.time_s <= self._last_t:
             return "time not increasing"
         if isinstance(self._engine, NominalDiagnosis) and not (s.has_control and s.has_reference):
@@ -203,7 +208,7 @@ class Diagnoser:
                 self._reason = f"stream at {rate:.0f} Hz, the nominal model is for {cfg.models_rate_hz:.0f} Hz: model-free"
             else:
                 self._stand_aside(f"stream at {rate:.0f} Hz: the {cfg.method} method runs at {cfg.models_rate_hz:.0f} Hz only")
-        elif rate < cfg.min_rate_hz and self._engine is not None:
+        elif not cfg.serves_rate(rate) and self._engine is not None:
             self._stand_aside(f"stream at {rate:.0f} Hz, below the {cfg.min_rate_hz:.0f} Hz the diagnosis needs")
 
     def _may_decide(self, t_s: float) -> tuple[bool, str | None]:

@@ -1,0 +1,189 @@
+"""The model-free, rate-independent diagnosis on synthetic PX4-like streams, 50 Hz to 1 kHz.
+
+The stream is what a PX4 sends: an attitude estimate propagated with the gyro's delta angles
+(each gyro sample the mean rate over the period ending at it), with a slow correction wander,
+jittery periods, no applied control. The real logs are in ``test_replay.py``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from aftc_companion.core.diagnosis import Detection, Diagnoser, DiagnoserConfig
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.samples import ImuSample
+
+DEG = math.pi / 180.0
+RATES_HZ = (50.0, 100.0, 250.0, 1000.0)
+FAULT_T_S = 4.0
+DURATION_S = 5.0
+DELAY_LIMIT_S = 0.05
+WANDER_RAD = 2e-6  # estimator correction per sample (measured on RflyMAD: ~0.0001 deg)
+GYRO_NOISE_RAD_S = 0.002
+
+
+def stream(rate_hz: float, seed: int = 0, duration_s: float = DURATION_S, pitch0_deg: float = 5.0, motion=None):
+    """(time, pitch, gyro_y, accel_z) of a PX4-like hover with a gentle pitch oscillation."""
+    rng = np.random.default_rng(seed)
+    n = int(duration_s * rate_hz)
+    dt = (1.0 / rate_hz) * (1.0 + 0.1 * rng.uniform(-1, 1, n))  # 10 % period jitter
+    t = np.cumsum(dt)
+    theta = pitch0_deg * DEG + 0.5 * DEG * np.sin(2 * math.pi * 0.3 * t)
+    if motion is not None:
+        theta = theta + motion(t)
+    # the gyro sample is the mean rate over the period ending at it (a delta angle / dt)
+    gyro = np.empty(n)
+    gyro[0] = 0.0
+    gyro[1:] = np.diff(theta) / np.diff(t)
+    gyro += GYRO_NOISE_RAD_S * rng.standard_normal(n)
+    # the estimate: the gyro propagated, plus the slow correction of an accelerometer fusion
+    est = np.empty(n)
+    est[0] = theta[0]
+    for k in range(1, n):
+        est[k] = est[k - 1] + gyro[k] * (t[k] - t[k - 1]) + 0.01 * (theta[k] - est[k - 1]) + WANDER_RAD * rng.standard_normal()
+    acc = np.full(n, -9.81) + 0.05 * rng.standard_normal(n)
+    return t, est, gyro, acc
+
+
+def samples(t, pitch, gyro, acc):
+    for k in range(t.size):
+        yield ImuSample(float(t[k]), float(np.float32(pitch[k])), 0.0, 0.0, 0.0, float(np.float32(gyro[k])), 0.0, 0.0, 0.0, float(acc[k]), math.nan, math.nan)
+
+
+def run(t, pitch, gyro, acc, config=None, phase=None):
+    d = Diagnoser(None, DiagnoserConfig(model="free") if config is None else config)
+    if phase is not None:
+        d.set_flight_phase(*phase, 0.0)
+    outs = [d.update(s) for s in samples(t, pitch, gyro, acc)]
+    return d, outs
+
+
+def inject(t, pitch, kind: str, size: float | None):
+    y = pitch.copy()
+    on = t >= FAULT_T_S
+    k0 = int(np.argmax(on))
+    if kind == "hard_over":
+        y[on] += size * DEG
+    elif kind == "slow_varying":
+        y[on] *= size
+    elif kind == "stuck":
+        y[on] = y[k0]
+    elif kind == "outlier":
+        y[k0] += size * DEG
+    return y, t[k0]
+
+
+@pytest.mark.parametrize("rate_hz", RATES_HZ)
+def test_a_healthy_stream_raises_nothing_at_any_rate(rate_hz):
+    d, outs = run(*stream(rate_hz, seed=1, duration_s=8.0))
+    assert d.mode == "model-free" and d.detections == ()
+    assert all(o.theta_aftc_rad is not None for o in outs)
+    assert d.rate_hz == pytest.approx(rate_hz, rel=0.05)
+
+
+@pytest.mark.parametrize("rate_hz", RATES_HZ)
+@pytest.mark.parametrize(("kind", "size"), [("hard_over", 2.0), ("slow_varying", 0.92), ("stuck", None), ("outlier", 30.0)])
+def test_each_fault_is_detected_classified_and_sized_at_any_rate(rate_hz, kind, size):
+    t, pitch, gyro, acc = stream(rate_hz, seed=2)
+    y, t_on = inject(t, pitch, kind, size)
+    d, outs = run(t, y, gyro, acc)
+    first, *_ = d.detections
+    assert first.kind is FaultKind(FaultKind.from_label(kind))
+    assert 0.0 <= first.t_s - t_on <= DELAY_LIMIT_S
+    if size is not None:
+        assert first.size_est == pytest.approx(size, rel=0.05)
+        assert first.size_final == pytest.approx(size, rel=0.05)
+    if kind in ("hard_over", "slow_varying"):
+        # compensated: the pitch flown on is back on the truth within 0.05 deg once identified
+        after = [o.theta_aftc_rad for o, tk in zip(outs, t) if tk > t_on + 0.4]
+        truth = pitch[t > t_on + 0.4]
+        assert np.max(np.abs(np.array(after) - truth)) < 0.05 * DEG
+    if kind == "stuck":
+        flown = np.array([o.theta_aftc_rad for o in outs])[t > t_on + 0.1]
+        assert np.max(np.abs(flown - pitch[t > t_on + 0.1])) < 0.2 * DEG  # the gyro witness stands in
+
+
+def test_a_motion_the_imu_saw_first_is_unknown_not_a_sensor_fault():
+    """A motor failure: the rates ramp up first, the estimate then corrects by a step."""
+    rate = 250.0
+
+    def tumble(t):
+        return np.where(t > FAULT_T_S, 2.0 * (t - FAULT_T_S) ** 2, 0.0)  # 4 rad/s^2 of pitch
+
+    t, pitch, gyro, acc = stream(rate, seed=3, motion=tumble)
+    k = int(np.argmax(t > FAULT_T_S + 0.03))
+    pitch[k:] += 0.2 * DEG  # the estimator's correction, a step 30 ms into the tumble
+    acc[t > FAULT_T_S] -= 4.0  # thrust lost
+    d, _ = run(t, pitch, gyro, acc)
+    kinds = [x.kind for x in d.detections]
+    assert kinds and all(k in (FaultKind.UNKNOWN,) for k in kinds), kinds
+
+
+def test_decisions_wait_for_armed_airborne_and_settled():
+    t, pitch, gyro, acc = stream(250.0, seed=4)
+    y, t_on = inject(t, pitch, "hard_over", 2.0)
+    d, outs = run(t, y, gyro, acc, phase=(True, False))  # armed on the ground
+    assert d.detections == () and outs[-1].status.reason == "landed" and not outs[-1].status.diagnosing
+    d = Diagnoser(None, DiagnoserConfig(model="free"))
+    got = []
+    for s in samples(t, y, gyro, acc):
+        if abs(s.time_s - (t_on - 0.3)) < 0.003:
+            d.set_flight_phase(True, True, s.time_s)  # takes off 0.3 s before the fault: still settling
+        got.append(d.update(s))
+    assert d.detections == ()
+    assert any(o.status.reason == "settling after takeoff" for o in got)
+
+
+def test_bad_and_absurd_samples_are_refused_and_counted():
+    t, pitch, gyro, acc = stream(250.0, seed=5, duration_s=2.0)
+    d = Diagnoser(None, DiagnoserConfig(model="free"))
+    ss = list(samples(t, pitch, gyro, acc))
+    for s in ss[:100]:
+        d.update(s)
+    import dataclasses
+
+    assert d.update(dataclasses.replace(ss[100], gyro_y_rad_s=1e30)).theta_aftc_rad is None  # beyond any gyro's range
+    assert d.update(dataclasses.replace(ss[101], pitch_rad=math.inf)).theta_aftc_rad is None
+    assert d.update(dataclasses.replace(ss[102], time_s=ss[99].time_s)).theta_aftc_rad is None
+    assert d.refused == {"gyro_y_rad_s beyond its physical bound": 1, "not finite": 1, "time not increasing": 1}
+    assert d.update(ss[103]).theta_aftc_rad is not None
+
+
+def test_a_numerical_failure_inside_is_caught_counted_and_passes_the_sample(monkeypatch):
+    t, pitch, gyro, acc = stream(250.0, seed=6, duration_s=2.0)
+    d = Diagnoser(None, DiagnoserConfig(model="free"))
+    ss = list(samples(t, pitch, gyro, acc))
+    for s in ss[:50]:
+        d.update(s)
+    engine = d._engine
+
+    def boom(*a, **k):
+        raise FloatingPointError("overflow in the witness")
+
+    monkeypatch.setattr(engine, "update", boom)
+    out = d.update(ss[50])
+    assert out.theta_aftc_rad is None and d.numerical_failures == 1
+    assert "numerical failure" in out.status.reason and "overflow in the witness" in d.first_failure
+    assert d.update(ss[51]).theta_aftc_rad is not None  # a fresh engine takes the next sample
+
+
+def test_the_paper_method_stands_aside_without_the_control():
+    t, pitch, gyro, acc = stream(250.0, seed=7, duration_s=1.0)
+    from aftc_companion.io.models import load_models
+
+    d = Diagnoser(load_models("paper"), DiagnoserConfig.for_method("paper"))
+    outs = [d.update(s) for s in samples(t, pitch, gyro, acc)]
+    assert d.mode == "off" and all(o.theta_aftc_rad is None for o in outs)
+    assert "needs the applied control" in outs[-1].status.reason
+
+
+def test_a_detection_is_reported_as_an_event():
+    t, pitch, gyro, acc = stream(100.0, seed=8)
+    y, _ = inject(t, pitch, "hard_over", 2.0)
+    _, outs = run(t, y, gyro, acc)
+    events = [e for o in outs for e in o.events]
+    assert isinstance(events[0], Detection) and events[0].kind is FaultKind.HARD_OVER
+    assert type(events[1]).__name__ == "Revision" and events[1].previous is events[0]
