@@ -46,6 +46,8 @@ log = logging.getLogger("aftc_companion.daemon")
 STREAM_MESSAGE_IDS = SAMPLE_MESSAGE_IDS
 #: Requests for a stream that stays silent while the required ones flow, before giving up on it.
 OPTIONAL_STREAM_TRIES = 3
+#: The flight phase's stream (landed state) and its rate (Hz): PX4 may not stream it by default.
+PHASE_STREAM = (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)
 
 
 class Companion:
@@ -218,13 +220,17 @@ class Companion:
             required = any(mid in REQUIRED_MESSAGE_IDS for mid in silent)
             # a silent optional stream is asked for a few times, then left alone (the autopilot may not have it)
             ask = [mid for mid in silent if required or tries.get(mid, 0) < OPTIONAL_STREAM_TRIES]
+            phase_mid, phase_hz = PHASE_STREAM
+            if self.settings.flight_phase == "wait" and now - self._last_stream_wall.get(phase_mid, -math.inf) > 2 * retry and tries.get(phase_mid, 0) < OPTIONAL_STREAM_TRIES:
+                tries[phase_mid] = tries.get(phase_mid, 0) + 1
+                self._queue(mavlink.MAVLink_command_long_message(*self._autopilot, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(phase_mid), float(round(1e6 / phase_hz)), 0, 0, 0, 0, 0))
             if ask:
                 for mid in ask:
                     tries[mid] = tries.get(mid, 0) + 1
                     self._queue(mavlink.MAVLink_command_long_message(*self._autopilot, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), interval_us, 0, 0, 0, 0, 0))
                 self.stats.stream_requests += 1
                 log.debug("requesting streams at %g Hz (silent: %s)", self.settings.stream_rate_hz, silent)
-                await self._flush()
+            await self._flush()
             await asyncio.sleep(retry)
 
     # --- receiving ----------------------------------------------------------------------
@@ -275,6 +281,8 @@ class Companion:
             if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and src == self._autopilot and not self._autopilot_seen:
                 self._autopilot_seen = True
                 log.info("autopilot %d/%d found (type %d, autopilot %d)", *src, m.type, m.autopilot, extra={"aftc": {"event": "autopilot", "type": m.type, "autopilot": m.autopilot}})
+            if mid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE and src == self._autopilot:
+                self._last_stream_wall[mid] = t_rx
             if self._phase.add(m) and self.settings.flight_phase == "wait":
                 self.diagnoser.set_flight_phase(self._phase.armed, self._phase.airborne, self._last_sample_t)
                 log.info("flight phase: armed %s, airborne %s", self._phase.armed, self._phase.airborne, extra={"aftc": {"event": "phase", "armed": self._phase.armed, "airborne": self._phase.airborne}})
