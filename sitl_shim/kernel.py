@@ -31,6 +31,15 @@ Rotors, X configuration, seen from above: 1 front-right, 2 front-left,
 3 rear-left, 4 rear-right; 1 and 3 turn clockwise, 2 and 4 anticlockwise, so
 the gyroscopic speed of Eq. 2 is Omega_r = -w1 + w2 - w3 + w4.
 
+**The px4 sensing profile** (:func:`px4_sense` replaces phase 1): the IMU samples gyro
+and accelerometer with white noise, vibration and biases at every step; the attitude
+estimator of :mod:`sitl_shim.estimator` runs on them; on the steps that publish a sample
+(at ``rate_hz``, the schedule is an input) the IMU sample integrated since the previous one
+and the estimate, its pitch through the fault chain, become the published sample. The
+firmware flies on the newest sample carried forward by the estimate's own change since it
+(PX4's attitude controller runs on each vehicle_attitude, its rate loop on the gyro in
+between); the external pitch likewise. A hover turbulence moment acts on pitch and roll.
+
 Timing reading of the faults (Eq. 14): a fault with onset t_f acts on every
 sample k with t_k >= t_f; the outlier's impulse delta_o is one sample long
 (the sample at onset). Faults act on the sensor's output, which already
@@ -46,6 +55,7 @@ import numpy as np
 from numba import njit, prange
 
 from aftc_companion.core.control import ladrc_control, leso3_update, second_order_lag_update, td_update
+from sitl_shim.estimator import N_E, estimator_update, quaternion_euler
 
 # --- parameter vector ---------------------------------------------------------
 P_MASS, P_JX, P_JY, P_JZ, P_JR, P_KF, P_KM, P_ARM, P_DX, P_DY, P_DZ = range(11)
@@ -60,7 +70,14 @@ P_ACT_WN, P_ACT_ZETA, P_ACT_ON = 47, 48, 49
 P_YAW_KP, P_YAW_KD, P_YAW_B1, P_YAW_B2, P_YAW_B3 = range(50, 55)
 P_INV_MASS, P_INV_JX, P_INV_JY, P_INV_JZ = range(55, 59)  # reciprocals: the plant step has no divisions
 P_B0_PITCH, P_B0_ROLL, P_B0_YAW, P_B0_ALT = range(59, 63)  # nominal input gains 1/J_y, 1/J_x, 1/J_z, 1/m
-N_PARAMS = 63
+P_PROFILE = 63  # 0: paper, 1: px4
+# px4 profile: raw white-noise sd of gyro and accelerometer; vibration AR(2) coefficients and
+# input gains; turbulence and aiding first-order (phi, input gain); estimator weights; the
+# heading noise; the attitude publication latency
+P_X_GYRO_WN, P_X_ACC_WN, P_X_VIB_A1, P_X_VIB_A2, P_X_GYRO_VIB, P_X_ACC_VIB_XY, P_X_ACC_VIB_Z = range(64, 71)
+P_X_TURB_PHI, P_X_TURB_G, P_X_AID_PHI, P_X_AID_G = range(71, 75)
+P_X_W_ACC, P_X_W_MAG, P_X_W_BIAS, P_X_BIAS_MAX, P_X_SPIN_MAX, P_X_HEAD_NOISE, P_X_LATENCY = range(75, 82)
+N_PARAMS = 82
 
 # --- plant state ----------------------------------------------------------------
 # position NED (3), velocity NED (3), Euler angles (3), Euler rates (3),
@@ -75,15 +92,44 @@ FW_U_PITCH, FW_U_ROLL, FW_U_YAW, FW_U_ALT = 14, 15, 16, 17
 FW_WCMD = 18  # four rotor commands
 FW_EXT_VALUE, FW_EXT_STAMP = 22, 23
 FW_ACT = 24  # actuator-model filter: (value, rate) for pitch, roll, yaw, altitude
-N_FW = 32
+# px4 profile: hover turbulence moments on pitch and roll (N m), set by px4_sense; the
+# estimate's pitch and the time of the newest published sample; the estimate's pitch at the
+# sample the external pitch refers to
+FW_TURB = 32
+FW_PUB_EST, FW_PUB_TIME, FW_EXT_EST = 34, 35, 36
+N_FW = 37
 
 # --- sensor state -------------------------------------------------------------
 S_GYRO_BIAS = 0
 N_S = 3
+# px4 profile, after the paper's: estimator (quaternion, bias correction), accelerometer bias
+# and the estimator's value of it, vibration filters (two lags per axis, gyro then
+# accelerometer), aiding error, turbulence, previous velocity, the IMU integrator's sums and
+# count, the published sample (pitch, roll, yaw, gyro, accelerometer, attitude time)
+S_EST = 3
+S_ACC_BIAS = S_EST + N_E
+S_ACC_BIAS_EST = S_ACC_BIAS + 3
+S_GVIB = S_ACC_BIAS_EST + 3
+S_AVIB = S_GVIB + 6
+S_AID = S_AVIB + 6
+S_TURB = S_AID + 3
+S_VPREV = S_TURB + 2
+S_GSUM = S_VPREV + 3
+S_ASUM = S_GSUM + 3
+S_NSUM = S_ASUM + 3
+S_PUB = S_NSUM + 1
+PUB_PITCH, PUB_ROLL, PUB_YAW, PUB_GYRO, PUB_ACC, PUB_ATT_TIME = 0, 1, 2, 3, 6, 9
+S_RATE_PREV = S_PUB + 10  # the body rates and specific force of the previous step
+S_FORCE_PREV = S_RATE_PREV + 3
+N_S_PX4 = S_FORCE_PREV + 3
 
 # --- noise channels, standard normal draws per step --------------------------
 NZ_PITCH, NZ_ROLL, NZ_YAW, NZ_GYRO, NZ_GYRO_WALK, NZ_ACC, NZ_ALT = 0, 1, 2, 3, 6, 9, 12
 N_NOISE = 13
+# px4 profile, after the paper's (it reads NZ_YAW as the heading noise and leaves NZ_PITCH,
+# NZ_ROLL unused): vibration drives of gyro and accelerometer, aiding error, turbulence
+NZ_GYRO_VIB, NZ_ACC_VIB, NZ_AID, NZ_TURB = 13, 16, 19, 22
+N_NOISE_PX4 = 24
 
 # --- fault table columns and kinds ----------------------------------------------
 F_KIND, F_SIZE, F_ONSET_STEP = 0, 1, 2
@@ -122,6 +168,15 @@ KIND_NONE, KIND_HARD_OVER, KIND_STUCK, KIND_SLOW_VARYING, KIND_OUTLIER = 0, 1, 2
     T_ROTOR_CMD,
 ) = range(29)
 N_TRACE = T_ROTOR_CMD + 4
+# px4 profile only, appended (the paper trace keeps exactly its N_TRACE columns)
+T_PUBLISHED = N_TRACE  # 1 on a step that publishes a sample
+T_ROLL_EST, T_PITCH_EST, T_YAW_EST = N_TRACE + 1, N_TRACE + 2, N_TRACE + 3  # the estimate at every step, before the fault chain
+T_GYRO_RAW = N_TRACE + 4  # the 1 kHz IMU the estimator reads (3 + 3)
+T_ACC_RAW = N_TRACE + 7
+T_BIAS_EST = N_TRACE + 10  # the estimator's gyro bias (3)
+T_TURB_PITCH, T_TURB_ROLL = N_TRACE + 13, N_TRACE + 14
+T_ATT_TIME = N_TRACE + 15  # publication time of the published estimate (s)
+N_TRACE_PX4 = N_TRACE + 16
 TRACE_NAMES = (
     "time_s",
     "pitch_true_rad",
@@ -157,11 +212,30 @@ TRACE_NAMES = (
     "rotor4_cmd_rad_s",
 )
 assert len(TRACE_NAMES) == N_TRACE
+TRACE_NAMES_PX4 = TRACE_NAMES + (
+    "published",
+    "roll_est_rad",
+    "pitch_est_rad",
+    "yaw_est_rad",
+    "gyro_raw_x_rad_s",
+    "gyro_raw_y_rad_s",
+    "gyro_raw_z_rad_s",
+    "accel_raw_x_m_s2",
+    "accel_raw_y_m_s2",
+    "accel_raw_z_m_s2",
+    "gyro_bias_est_x_rad_s",
+    "gyro_bias_est_y_rad_s",
+    "gyro_bias_est_z_rad_s",
+    "turbulence_pitch_nm",
+    "turbulence_roll_nm",
+    "attitude_time_s",
+)
+assert len(TRACE_NAMES_PX4) == N_TRACE_PX4
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def plant_rhs(x, wcmd, gust_nm, p, dx):  # pragma: no cover - compiled
-    """Right-hand side of Eq. 1-3: dx = f(x, w_cmd, gust)."""
+def plant_rhs(x, wcmd, gust_nm, roll_nm, p, dx):  # pragma: no cover - compiled
+    """Right-hand side of Eq. 1-3: dx = f(x, w_cmd, gust); ``gust_nm`` and ``roll_nm`` are external pitch and roll moments."""
     inv_m = p[P_INV_MASS]
     inv_jx = p[P_INV_JX]
     inv_jy = p[P_INV_JY]
@@ -213,7 +287,7 @@ def plant_rhs(x, wcmd, gust_nm, p, dx):  # pragma: no cover - compiled
     dx[X_EUL] = dphi
     dx[X_EUL + 1] = dtheta
     dx[X_EUL + 2] = dpsi
-    dx[X_RATE] = ((jy - jz) * dtheta * dpsi + jr * dtheta * omega_r + u_roll) * inv_jx
+    dx[X_RATE] = ((jy - jz) * dtheta * dpsi + jr * dtheta * omega_r + u_roll + roll_nm) * inv_jx
     dx[X_RATE + 1] = ((jz - jx) * dphi * dpsi - jr * dphi * omega_r + u_pitch + gust_nm) * inv_jy
     dx[X_RATE + 2] = ((jx - jy) * dphi * dtheta + u_yaw) * inv_jz
     # Eq. 3: w'' = wn^2 (w_cmd - w) - 2 xi wn w'
@@ -241,7 +315,7 @@ def pitch_accel(x, gust_nm, p):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def rk4_step(x, wcmd, gust_nm, p, dt_s, work):  # pragma: no cover - compiled
+def rk4_step(x, wcmd, gust_nm, roll_nm, p, dt_s, work):  # pragma: no cover - compiled
     """Classical fourth-order Runge-Kutta step, inputs held over dt (in place)."""
     k1 = work[0]
     k2 = work[1]
@@ -249,23 +323,28 @@ def rk4_step(x, wcmd, gust_nm, p, dt_s, work):  # pragma: no cover - compiled
     k4 = work[3]
     xt = work[4]
     n = x.shape[0]
-    plant_rhs(x, wcmd, gust_nm, p, k1)
+    plant_rhs(x, wcmd, gust_nm, roll_nm, p, k1)
     for j in range(n):
         xt[j] = x[j] + 0.5 * dt_s * k1[j]
-    plant_rhs(xt, wcmd, gust_nm, p, k2)
+    plant_rhs(xt, wcmd, gust_nm, roll_nm, p, k2)
     for j in range(n):
         xt[j] = x[j] + 0.5 * dt_s * k2[j]
-    plant_rhs(xt, wcmd, gust_nm, p, k3)
+    plant_rhs(xt, wcmd, gust_nm, roll_nm, p, k3)
     for j in range(n):
         xt[j] = x[j] + dt_s * k3[j]
-    plant_rhs(xt, wcmd, gust_nm, p, k4)
+    plant_rhs(xt, wcmd, gust_nm, roll_nm, p, k4)
     for j in range(n):
         x[j] = x[j] + dt_s / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def apply_faults(y, k, faults, fault_state):  # pragma: no cover - compiled
-    """Eq. 13-14: pass the sensor output through the active faults, in onset order."""
+def apply_faults(y, k, faults, fault_state, sampled):  # pragma: no cover - compiled
+    """Eq. 13-14: pass the sensor output through the active faults, in onset order.
+
+    ``sampled``: the output is a published sample that not every step carries (the px4
+    profile); the outlier then hits the first sample at or after its onset (its
+    ``fault_state`` marks it done), rather than the onset step.
+    """
     for i in range(faults.shape[0]):
         kind = int(faults[i, F_KIND])
         onset = faults[i, F_ONSET_STEP]
@@ -282,7 +361,11 @@ def apply_faults(y, k, faults, fault_state):  # pragma: no cover - compiled
                 fault_state[i] = y if math.isnan(size) else size
             y = fault_state[i]  # Eq. 14, theta_s
         elif kind == KIND_OUTLIER:
-            if k == onset:
+            if sampled:
+                if math.isnan(fault_state[i]):
+                    fault_state[i] = 1.0
+                    y = y + size  # Eq. 14, delta_o(t_f): the first published sample
+            elif k == onset:
                 y = y + size  # Eq. 14, delta_o(t_f): one-sample impulse
     return y
 
@@ -310,15 +393,12 @@ def schedule_sum(table, count, t_s):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def vehicle_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, out):  # pragma: no cover - compiled
-    """Phase 1 of step k: sample the IMU and attitude outputs into ``out``.
+def body_rates_and_force(x, p):  # pragma: no cover - compiled
+    """True body rates (p, q, r from the Euler rates, ZYX kinematics) and specific force in FRD axes.
 
-    Also records what a companion needs alongside them: the reference in force
-    and the pitch control the firmware's LESO takes as applied over the last
-    step (``T_U_APPLIED``).
+    The specific force is thrust along body -z plus the drag of Eq. 1 rotated into the body
+    (R^T d, R the body-to-NED rotation): what an ideal gyro and accelerometer read.
     """
-    dt = p[P_DT]
-    t = k * dt
     phi = x[X_EUL]
     theta = x[X_EUL + 1]
     psi = x[X_EUL + 2]
@@ -331,17 +411,9 @@ def vehicle_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, o
     cth = math.cos(theta)
     spsi = math.sin(psi)
     cpsi = math.cos(psi)
-    # gyro bias random walk
-    for a in range(3):
-        sens[S_GYRO_BIAS + a] += p[P_N_GYRO_WALK] * noise[NZ_GYRO_WALK + a]
-    # body rates from Euler rates (ZYX kinematics)
     rate_p = dphi - dpsi * sth
     rate_q = dtheta * cphi + dpsi * cth * sphi
     rate_r = -dtheta * sphi + dpsi * cth * cphi
-    out[T_GYRO_X] = rate_p + sens[S_GYRO_BIAS] + p[P_N_GYRO] * noise[NZ_GYRO]
-    out[T_GYRO_Y] = rate_q + sens[S_GYRO_BIAS + 1] + p[P_N_GYRO] * noise[NZ_GYRO + 1]
-    out[T_GYRO_Z] = rate_r + sens[S_GYRO_BIAS + 2] + p[P_N_GYRO] * noise[NZ_GYRO + 2]
-    # specific force in FRD body axes: thrust along -z plus drag rotated into the body
     kf = p[P_KF]
     thrust = 0.0
     for i in range(4):
@@ -353,18 +425,169 @@ def vehicle_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, o
     dn = -p[P_DX] * vn * abs(vn) * inv_m
     de = -p[P_DY] * ve * abs(ve) * inv_m
     dd = -p[P_DZ] * vd * abs(vd) * inv_m
-    # R^T d, R the body-to-NED rotation
     fx = cth * cpsi * dn + cth * spsi * de - sth * dd
     fy = (sphi * sth * cpsi - cphi * spsi) * dn + (sphi * sth * spsi + cphi * cpsi) * de + sphi * cth * dd
     fz = (cphi * sth * cpsi + sphi * spsi) * dn + (cphi * sth * spsi - sphi * cpsi) * de + cphi * cth * dd
+    return rate_p, rate_q, rate_r, fx, fy, fz - thrust * inv_m
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def vehicle_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, out):  # pragma: no cover - compiled
+    """Phase 1 of step k: sample the IMU and attitude outputs into ``out``.
+
+    Also records what a companion needs alongside them: the reference in force
+    and the pitch control the firmware's LESO takes as applied over the last
+    step (``T_U_APPLIED``).
+    """
+    dt = p[P_DT]
+    t = k * dt
+    phi = x[X_EUL]
+    theta = x[X_EUL + 1]
+    psi = x[X_EUL + 2]
+    dtheta = x[X_RATE + 1]
+    # gyro bias random walk
+    for a in range(3):
+        sens[S_GYRO_BIAS + a] += p[P_N_GYRO_WALK] * noise[NZ_GYRO_WALK + a]
+    rate_p, rate_q, rate_r, fx, fy, fz = body_rates_and_force(x, p)
+    out[T_GYRO_X] = rate_p + sens[S_GYRO_BIAS] + p[P_N_GYRO] * noise[NZ_GYRO]
+    out[T_GYRO_Y] = rate_q + sens[S_GYRO_BIAS + 1] + p[P_N_GYRO] * noise[NZ_GYRO + 1]
+    out[T_GYRO_Z] = rate_r + sens[S_GYRO_BIAS + 2] + p[P_N_GYRO] * noise[NZ_GYRO + 2]
     out[T_ACC_X] = fx + p[P_N_ACC] * noise[NZ_ACC]
     out[T_ACC_Y] = fy + p[P_N_ACC] * noise[NZ_ACC + 1]
-    out[T_ACC_Z] = fz - thrust * inv_m + p[P_N_ACC] * noise[NZ_ACC + 2]
+    out[T_ACC_Z] = fz + p[P_N_ACC] * noise[NZ_ACC + 2]
     # attitude outputs; the pitch goes through the sensor-fault chain
     y = theta + p[P_N_PITCH] * noise[NZ_PITCH]
-    out[T_PITCH_MEAS] = apply_faults(y, k, faults, fault_state)
+    out[T_PITCH_MEAS] = apply_faults(y, k, faults, fault_state, False)
     out[T_ROLL_MEAS] = phi + p[P_N_RY] * noise[NZ_ROLL]
     out[T_YAW_MEAS] = psi + p[P_N_RY] * noise[NZ_YAW]
+    out[T_ALT_MEAS] = -x[X_POS + 2] + p[P_N_ALT] * noise[NZ_ALT]
+    out[T_TIME] = t
+    out[T_REF] = schedule_value(refs, n_refs, t, 0.0)
+    out[T_U_APPLIED] = fw[FW_U_PITCH]
+    out[T_PITCH_TRUE] = theta
+    out[T_ROLL_TRUE] = phi
+    out[T_YAW_TRUE] = psi
+    out[T_PITCH_RATE_TRUE] = dtheta
+    out[T_ALT_TRUE] = -x[X_POS + 2]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _first_order(state, i, phi, gain, n):  # pragma: no cover - compiled
+    """Advance the first-order (Ornstein-Uhlenbeck) process ``state[i]`` by one step; returns it."""
+    state[i] = phi * state[i] + gain * n
+    return state[i]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _resonance(state, i, a1, a2, gain, n):  # pragma: no cover - compiled
+    """Advance the AR(2) resonance held in ``state[i:i+2]`` (newest first) by one step; returns it."""
+    v = a1 * state[i] + a2 * state[i + 1] + gain * n
+    state[i + 1] = state[i]
+    state[i] = v
+    return v
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, published, out):  # pragma: no cover - compiled
+    """Phase 1 of step k in the px4 profile: IMU, estimator and, if ``published``, a new sample.
+
+    The 1 kHz IMU (gyro: rate + bias + white noise + vibration; accelerometer: specific force
+    + bias + white noise + vibration) feeds the attitude estimator
+    (:func:`sitl_shim.estimator.estimator_update`) and the IMU integrator. A published step
+    turns the integrated IMU (the mean since the previous published step, PX4's
+    sensor_combined) and the estimate (its pitch through the fault chain, Eq. 13-14, the
+    outlier on that sample) into the published sample. The attitude columns of the trace hold
+    the newest published sample, which :func:`vehicle_actuate` carries forward by the
+    estimate's change; the estimate at every step is in ``T_ROLL_EST`` .. ``T_YAW_EST``.
+    """
+    dt = p[P_DT]
+    t = k * dt
+    phi = x[X_EUL]
+    theta = x[X_EUL + 1]
+    psi = x[X_EUL + 2]
+    dtheta = x[X_RATE + 1]
+    for a in range(3):
+        sens[S_GYRO_BIAS + a] += p[P_N_GYRO_WALK] * noise[NZ_GYRO_WALK + a]
+    # gyro: body rates, bias, white noise, vibration. A raw sample is the mean over the step it
+    # closes, (t_{k-1}, t_k], as an IMU's delta angle: the mean of the two ends (the first
+    # sample has no previous step); the accelerometer likewise
+    a1 = p[P_X_VIB_A1]
+    a2 = p[P_X_VIB_A2]
+    rate_p, rate_q, rate_r, fx, fy, fz = body_rates_and_force(x, p)
+    rates = (rate_p, rate_q, rate_r)
+    if k == 0:
+        for a in range(3):
+            sens[S_RATE_PREV + a] = rates[a]
+    for a in range(3):
+        vib = _resonance(sens, S_GVIB + 2 * a, a1, a2, p[P_X_GYRO_VIB], noise[NZ_GYRO_VIB + a])
+        mean_rate = 0.5 * (rates[a] + sens[S_RATE_PREV + a])
+        sens[S_RATE_PREV + a] = rates[a]
+        out[T_GYRO_RAW + a] = mean_rate + sens[S_GYRO_BIAS + a] + p[P_X_GYRO_WN] * noise[NZ_GYRO + a] + vib
+    force = (fx, fy, fz)
+    if k == 0:
+        for a in range(3):
+            sens[S_FORCE_PREV + a] = force[a]
+    for a in range(3):
+        vib = _resonance(sens, S_AVIB + 2 * a, a1, a2, p[P_X_ACC_VIB_XY] if a < 2 else p[P_X_ACC_VIB_Z], noise[NZ_ACC_VIB + a])
+        mean_force = 0.5 * (force[a] + sens[S_FORCE_PREV + a])  # the delta velocity's mean, as the gyro
+        sens[S_FORCE_PREV + a] = force[a]
+        out[T_ACC_RAW + a] = mean_force + sens[S_ACC_BIAS + a] + p[P_X_ACC_WN] * noise[NZ_ACC + a] + vib
+    # velocity aiding: the motion acceleration over the same step, NED, with its error
+    vn = x[X_VEL]
+    ve = x[X_VEL + 1]
+    vd = x[X_VEL + 2]
+    aid_n = (vn - sens[S_VPREV]) / dt + _first_order(sens, S_AID, p[P_X_AID_PHI], p[P_X_AID_G], noise[NZ_AID])
+    aid_e = (ve - sens[S_VPREV + 1]) / dt + _first_order(sens, S_AID + 1, p[P_X_AID_PHI], p[P_X_AID_G], noise[NZ_AID + 1])
+    aid_d = (vd - sens[S_VPREV + 2]) / dt + _first_order(sens, S_AID + 2, p[P_X_AID_PHI], p[P_X_AID_G], noise[NZ_AID + 2])
+    sens[S_VPREV] = vn
+    sens[S_VPREV + 1] = ve
+    sens[S_VPREV + 2] = vd
+    # hover turbulence on pitch and roll, applied by vehicle_actuate
+    fw[FW_TURB] = _first_order(sens, S_TURB, p[P_X_TURB_PHI], p[P_X_TURB_G], noise[NZ_TURB])
+    fw[FW_TURB + 1] = _first_order(sens, S_TURB + 1, p[P_X_TURB_PHI], p[P_X_TURB_G], noise[NZ_TURB + 1])
+    # the estimator on this IMU sample
+    est = sens[S_EST : S_EST + N_E]
+    estimator_update(
+        est,
+        out[T_GYRO_RAW], out[T_GYRO_RAW + 1], out[T_GYRO_RAW + 2],
+        out[T_ACC_RAW] - sens[S_ACC_BIAS_EST], out[T_ACC_RAW + 1] - sens[S_ACC_BIAS_EST + 1], out[T_ACC_RAW + 2] - sens[S_ACC_BIAS_EST + 2],
+        aid_n, aid_e, aid_d,
+        psi + p[P_X_HEAD_NOISE] * noise[NZ_YAW],
+        dt if k > 0 else 0.0,  # the first sample closes no step: the estimate starts there
+        p[P_X_W_ACC], p[P_X_W_MAG], p[P_X_W_BIAS], p[P_X_BIAS_MAX], p[P_X_SPIN_MAX],
+    )
+    quaternion_euler(est, out[T_ROLL_EST : T_ROLL_EST + 3])
+    # the IMU integrator (sensor_combined): sums since the last published sample
+    for a in range(3):
+        sens[S_GSUM + a] += out[T_GYRO_RAW + a]
+        sens[S_ASUM + a] += out[T_ACC_RAW + a]
+    sens[S_NSUM] += 1.0
+    pub = sens[S_PUB : S_PUB + 10]
+    if published:
+        n_sum = sens[S_NSUM]
+        for a in range(3):
+            pub[PUB_GYRO + a] = sens[S_GSUM + a] / n_sum
+            pub[PUB_ACC + a] = sens[S_ASUM + a] / n_sum
+            sens[S_GSUM + a] = 0.0
+            sens[S_ASUM + a] = 0.0
+        sens[S_NSUM] = 0.0
+        pub[PUB_PITCH] = apply_faults(out[T_PITCH_EST], k, faults, fault_state, True)
+        pub[PUB_ROLL] = out[T_ROLL_EST]
+        pub[PUB_YAW] = out[T_YAW_EST]
+        pub[PUB_ATT_TIME] = t + p[P_X_LATENCY]
+        fw[FW_PUB_EST] = out[T_PITCH_EST]
+        fw[FW_PUB_TIME] = t
+    out[T_PITCH_MEAS] = pub[PUB_PITCH]
+    out[T_ROLL_MEAS] = pub[PUB_ROLL]
+    out[T_YAW_MEAS] = pub[PUB_YAW]
+    for a in range(3):
+        out[T_GYRO_X + a] = pub[PUB_GYRO + a]
+        out[T_ACC_X + a] = pub[PUB_ACC + a]
+        out[T_BIAS_EST + a] = -est[4 + a]  # the sensor's bias; PX4 keeps the correction, its negative
+    out[T_ATT_TIME] = pub[PUB_ATT_TIME]
+    out[T_PUBLISHED] = 1.0 if published else 0.0
+    out[T_TURB_PITCH] = fw[FW_TURB]
+    out[T_TURB_ROLL] = fw[FW_TURB + 1]
     out[T_ALT_MEAS] = -x[X_POS + 2] + p[P_N_ALT] * noise[NZ_ALT]
     out[T_TIME] = t
     out[T_REF] = schedule_value(refs, n_refs, t, 0.0)
@@ -429,17 +652,37 @@ def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_st
 
     ``ext_stamp_s`` is the sample time the external pitch refers to, NaN when
     this step brings none; the last value received is kept and used while
-    t_k - stamp <= the timeout (and not from the future).
+    t_k - stamp <= the timeout (and not from the future). In the px4 profile the
+    timeout is one publication period longer (``P_EXT_TIMEOUT`` packs it) and the
+    pitch flown, the external one or the newest published sample, is carried
+    forward by the estimate's change since its sample; roll and yaw are the
+    estimate's.
     """
     dt = p[P_DT]
     t = k * dt
+    px4 = p[P_PROFILE] != 0.0
     # --- hook: the companion's theta_AFTC (Eq. 25) ---
     if not math.isnan(ext_stamp_s):
         fw[FW_EXT_VALUE] = ext_value
         fw[FW_EXT_STAMP] = ext_stamp_s
+        if px4:  # the estimate at the sample it refers to: this step's, or the newest published one's
+            same_as_published = abs(ext_stamp_s - fw[FW_PUB_TIME]) <= 1e-9 and abs(ext_stamp_s - t) > 1e-9
+            fw[FW_EXT_EST] = fw[FW_PUB_EST] if same_as_published else out[T_PITCH_EST]
     age = t - fw[FW_EXT_STAMP]
     use_ext = (not math.isnan(fw[FW_EXT_STAMP])) and age <= p[P_EXT_TIMEOUT] + 1e-9 and age >= -1e-9
-    y_pitch = fw[FW_EXT_VALUE] if use_ext else out[T_PITCH_MEAS]
+    if px4:
+        # between samples a sample is carried forward by the estimate's own change since it
+        # (gyro-driven), as PX4's rate loop flies on the gyro between attitude samples
+        if use_ext:
+            y_pitch = fw[FW_EXT_VALUE] + (out[T_PITCH_EST] - fw[FW_EXT_EST])
+        else:
+            y_pitch = out[T_PITCH_MEAS] + (out[T_PITCH_EST] - fw[FW_PUB_EST])
+        y_roll = out[T_ROLL_EST]
+        y_yaw = out[T_YAW_EST]
+    else:
+        y_pitch = fw[FW_EXT_VALUE] if use_ext else out[T_PITCH_MEAS]
+        y_roll = out[T_ROLL_MEAS]
+        y_yaw = out[T_YAW_MEAS]
     # --- pitch: TD (Eq. 9) + LESO (Eq. 8) + LADRC (Eq. 11) ---
     r = out[T_REF]  # written by vehicle_sense
     td = fw[FW_TD : FW_TD + 2]
@@ -447,25 +690,30 @@ def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_st
     z_p = fw[FW_LESO_PITCH : FW_LESO_PITCH + 3]
     b0_pitch = p[P_B0_PITCH]
     gust = schedule_sum(gusts, n_gusts, t)
+    moment_pitch = gust
+    moment_roll = 0.0
+    if px4:  # the hover turbulence drawn by px4_sense
+        moment_pitch = gust + fw[FW_TURB]
+        moment_roll = fw[FW_TURB + 1]
     # the total disturbance the pitch LESO should see (Eq. 6-7): f = theta'' - b0 u
-    out[T_DIST_TRUE] = pitch_accel(x, gust, p) - b0_pitch * fw[FW_U_PITCH]
+    out[T_DIST_TRUE] = pitch_accel(x, moment_pitch, p) - b0_pitch * fw[FW_U_PITCH]
     leso3_update(z_p, y_pitch, fw[FW_U_PITCH], dt, p[P_PITCH_B1], p[P_PITCH_B2], p[P_PITCH_B3], b0_pitch)
     u_pitch = ladrc_control(td[0], td[1], z_p, p[P_PITCH_KP], p[P_PITCH_KD], b0_pitch)
     # --- roll and yaw held at zero by the same LADRC structure ---
     z_r = fw[FW_LESO_ROLL : FW_LESO_ROLL + 3]
     b0_roll = p[P_B0_ROLL]
-    leso3_update(z_r, out[T_ROLL_MEAS], fw[FW_U_ROLL], dt, p[P_ROLL_B1], p[P_ROLL_B2], p[P_ROLL_B3], b0_roll)
+    leso3_update(z_r, y_roll, fw[FW_U_ROLL], dt, p[P_ROLL_B1], p[P_ROLL_B2], p[P_ROLL_B3], b0_roll)
     u_roll = ladrc_control(0.0, 0.0, z_r, p[P_ROLL_KP], p[P_ROLL_KD], b0_roll)
     z_y = fw[FW_LESO_YAW : FW_LESO_YAW + 3]
     b0_yaw = p[P_B0_YAW]
-    leso3_update(z_y, out[T_YAW_MEAS], fw[FW_U_YAW], dt, p[P_YAW_B1], p[P_YAW_B2], p[P_YAW_B3], b0_yaw)
+    leso3_update(z_y, y_yaw, fw[FW_U_YAW], dt, p[P_YAW_B1], p[P_YAW_B2], p[P_YAW_B3], b0_yaw)
     u_yaw = ladrc_control(0.0, 0.0, z_y, p[P_YAW_KP], p[P_YAW_KD], b0_yaw)
     # --- altitude held at zero: u is the vertical force above hover, b0 = 1/m ---
     z_a = fw[FW_LESO_ALT : FW_LESO_ALT + 3]
     b0_alt = p[P_B0_ALT]
     leso3_update(z_a, out[T_ALT_MEAS], fw[FW_U_ALT], dt, p[P_ALT_B1], p[P_ALT_B2], p[P_ALT_B3], b0_alt)
     u_alt = ladrc_control(0.0, 0.0, z_a, p[P_ALT_KP], p[P_ALT_KD], b0_alt)
-    tilt = math.cos(out[T_ROLL_MEAS]) * math.cos(y_pitch)
+    tilt = math.cos(y_roll) * math.cos(y_pitch)
     tilt = max(tilt, 0.5)
     thrust_cmd = (p[P_MASS_N] * p[P_G] + u_alt) / tilt
     thrust = mixer(fw, p, thrust_cmd, u_roll, u_pitch, u_yaw)
@@ -476,7 +724,7 @@ def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_st
     fw[FW_U_YAW] = actuator_model(fw[FW_ACT + 4 : FW_ACT + 6], fw[FW_U_YAW], p, dt)
     fw[FW_U_ALT] = actuator_model(fw[FW_ACT + 6 : FW_ACT + 8], thrust * tilt - p[P_MASS_N] * p[P_G], p, dt)
     # --- integrate the plant over dt ---
-    rk4_step(x, fw[FW_WCMD : FW_WCMD + 4], gust, p, dt, work)
+    rk4_step(x, fw[FW_WCMD : FW_WCMD + 4], moment_pitch, moment_roll, p, dt, work)
     # --- record ---
     out[T_PITCH_FEEDBACK] = y_pitch
     out[T_REF_TD] = td[0]
@@ -492,17 +740,25 @@ def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_st
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def run_one(x, fw, sens, p, faults, fault_state, refs, n_refs, gusts, n_gusts, noise, trace):  # pragma: no cover - compiled
-    """Advance one scenario over all rows of ``trace`` with no external pitch."""
+def run_one(x, fw, sens, p, faults, fault_state, refs, n_refs, gusts, n_gusts, noise, published, trace):  # pragma: no cover - compiled
+    """Advance one scenario over all rows of ``trace`` with no external pitch.
+
+    ``published`` flags the steps that publish a sample (px4 profile; the paper profile
+    publishes every step and does not read it).
+    """
     work = np.empty((5, x.shape[0]))
+    px4 = p[P_PROFILE] != 0.0
     for k in range(trace.shape[0]):
         row = trace[k]
-        vehicle_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise[k], row)
+        if px4:
+            px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise[k], published[k] != 0, row)
+        else:
+            vehicle_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise[k], row)
         vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, 0.0, np.nan, row, work)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def run_batch_kernel(x, fw, sens, p, faults, fault_state, refs, n_refs, gusts, n_gusts, noise, trace):  # pragma: no cover - compiled
+def run_batch_kernel(x, fw, sens, p, faults, fault_state, refs, n_refs, gusts, n_gusts, noise, published, trace):  # pragma: no cover - compiled
     """Advance N independent scenarios (leading axis) in parallel, each as :func:`run_one`."""
     for i in prange(x.shape[0]):
-        run_one(x[i], fw[i], sens[i], p[i], faults[i], fault_state[i], refs[i], n_refs[i], gusts[i], n_gusts[i], noise[i], trace[i])
+        run_one(x[i], fw[i], sens[i], p[i], faults[i], fault_state[i], refs[i], n_refs[i], gusts[i], n_gusts[i], noise[i], published[i], trace[i])

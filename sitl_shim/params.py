@@ -21,17 +21,36 @@ j_r); every other value is assumed for a 450 mm quadrotor with T-Motor MN2214
 - IMU noise: the paper gives only the pitch-angle noise 0.0045 rad (read as a
   standard deviation). Gyro and accelerometer figures are those of an
   MPU-6000/ICM-20602 class MEMS IMU sampled at 1 kHz.
+
+Two sensing profiles (:attr:`SimulationParams.profile`): ``paper``, the reproduction's
+1 kHz noisy pitch sensor (the default), and ``px4``, an attitude estimate in the manner of
+PX4 streamed at ``rate_hz`` (:class:`Px4SensingParams`, whose figures were measured on the
+real PX4 logs in ``../shared/data/real-flight/``; docs/firmware.md, "The PX4-like sensing
+profile").
 """
 
 from __future__ import annotations
 
 import math
 
-from pydantic import BaseModel, ConfigDict, Field, computed_field
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, computed_field, model_validator
 
 from aftc_companion.core import nominal as N
 
-__all__ = ["PlantParams", "ImuParams", "FirmwareParams", "SimulationParams"]
+__all__ = ["PlantParams", "ImuParams", "FirmwareParams", "Px4SensingParams", "SimulationParams", "Profile", "PAPER_RATE_HZ", "PX4_DEFAULT_RATE_HZ", "PX4_RATE_RANGE_HZ"]
+
+#: The sensing profiles: the paper's 1 kHz pitch sensor, or a PX4-like attitude estimate.
+Profile = Literal["paper", "px4"]
+#: The paper profile streams every firmware step.
+PAPER_RATE_HZ = 1000.0
+#: The px4 profile's attitude and IMU rate when none is given: vehicle_attitude and
+#: sensor_combined run at 200-255 Hz in the real logs (CubeOrange 204.6 Hz, RflyMAD 222-227 Hz
+#: on average, 253 Hz between dropped samples).
+PX4_DEFAULT_RATE_HZ = 250.0
+#: Rates the px4 profile serves (Hz): the 50 Hz default of PX4's HIGHRES_IMU stream up to the step rate.
+PX4_RATE_RANGE_HZ = (50.0, 1000.0)
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 
@@ -132,6 +151,71 @@ class FirmwareParams(BaseModel):
     )
 
 
+_LOGS = "../shared/data/real-flight/"
+_RFLY = "RflyMAD HIL logs a and b, hover 11-18.5 s"
+_CUBE = "CubeOrange log, airborne 2.45-3.15 s"
+
+
+class Px4SensingParams(BaseModel):
+    """The ``px4`` sensing profile: IMU, vibration, hover turbulence, attitude estimator, stream timing.
+
+    Measured figures come from the PX4 ULog files in ``../shared/data/real-flight/`` (hover:
+    RflyMAD a and b from 11 to 18.5 s of the log clock, the CubeOrange log while airborne,
+    2.45-3.15 s); each description says which. The noise figures of the simulated IMU are
+    those of the 1 kHz raw samples; the published (integrated) IMU sample averages them over
+    its interval, as PX4's sensor_combined does, so its noise falls with the stream rate as
+    the real one does (docs/firmware.md gives the side-by-side table).
+    """
+
+    model_config = _FROZEN
+
+    # --- stream timing ------------------------------------------------------------
+    setpoint_rate_hz: float = Field(100.0, gt=0, le=1000, description=f"Rate of the attitude setpoint (ATTITUDE_TARGET) in simulated time (Hz). Measured: vehicle_attitude_setpoint at 100.1-100.3 Hz in the {_RFLY} logs (the CubeOrange log keeps it at 10 Hz, a logging rate).")
+    attitude_latency_s: float = Field(300e-6, ge=0, le=0.01, description="Time from the IMU sample to the publication of the attitude estimate (vehicle_attitude.timestamp - timestamp_sample) (s); ATTITUDE.time_boot_ms carries the publication time. Measured: median 296-315 us on the RflyMAD logs (p99 0.43 ms on b).")
+    jitter_std_s: float = Field(0.0, ge=0, le=0.01, description="Standard deviation of a seeded jitter of each sample's time (s), clipped to 0.45 periods; it moves the sample from its step by the jitter rounded to whole 1 kHz steps. Measured, and off by default: the real board (CubeOrange) publishes every 4.888 ms to 0.011 ms (std); the RflyMAD HIL logs show 0.12-0.14 ms (robust std), below the 1 ms step.")
+    drop_probability: float = Field(0.0, ge=0, lt=1, description="Seeded probability that a sample is not published (the next one integrates over both intervals). Measured, and off by default as on the real board (CubeOrange: no dropped sample); RflyMAD HIL: 10-12 % of the periods are doubled.")
+    gap_rate_hz: float = Field(0.0, ge=0, le=10, description="Seeded rate of stream gaps (per second of simulated time). Measured, and off by default: the only gap of 100 ms or more in these logs is the CubeOrange's 161 ms at the start of its log; RflyMAD's longest period is 41 ms.")
+    gap_duration_s: float = Field(0.1, gt=0, le=5, description="Length of a stream gap (s): no sample is published while it lasts (the firmware holds its last estimate). Assumed, the ~100 ms gaps reported for PX4 logs.")
+    # --- IMU --------------------------------------------------------------------------
+    gyro_noise_density_rad_s_sqrt_hz: float = Field(2.6e-4, ge=0, le=0.1, description=f"Gyro white noise density (rad/s/sqrt(Hz)); a 1 kHz raw sample has sd = density * sqrt(500 Hz). Fitted so that the published gyro's first-difference noise (sd of the difference / sqrt 2) in the simulated hover is the measured 0.0029-0.0033 rad/s at 221-227 Hz on the {_RFLY} (CubeOrange: 0.0022-0.0025 rad/s at 204 Hz).")
+    accel_noise_density_m_s2_sqrt_hz: float = Field(1.5e-3, ge=0, le=1, description=f"Accelerometer white noise density (m/s^2/sqrt(Hz)), per axis. Fitted with the vibration so that the published accelerometer's first-difference noise in the simulated hover is the measured 0.029 (x, y) and 0.057-0.059 (z) m/s^2 at 221-227 Hz on the {_RFLY}.")
+    vibration_freq_hz: float = Field(45.0, gt=0, le=400, description="Centre of the vibration band seen by gyro and accelerometer (Hz). Fitted: 70-75 % of the published accelerometer's variance lies in 10-70 Hz on the RflyMAD logs (the rotor vibration as sampling and integration alias it); a 45 Hz band gives their ratio of first-difference noise to sd (0.7) at 221-227 Hz and the fall of the sd when the log is integrated to 111 and 55 Hz.")
+    vibration_damping: float = Field(0.5, gt=0, lt=1, description="Damping ratio of the vibration band's second-order resonance: a broad band. Fitted to the measured 10-70 Hz band (see vibration_freq_hz).")
+    gyro_vibration_rad_s: float = Field(0.0015, ge=0, le=1, description="Gyro vibration, sd of the 1 kHz raw samples (rad/s). Fitted: the published gyro's variance above 20 Hz is about twice its white floor on the RflyMAD logs.")
+    accel_vibration_xy_m_s2: float = Field(0.04, ge=0, le=10, description=f"Accelerometer vibration on x and y, sd of the 1 kHz raw samples (m/s^2). Fitted so that the published accelerometer's x/y sd in the simulated hover is the measured 0.041-0.043 m/s^2 at 221-227 Hz on the {_RFLY} (CubeOrange: 0.022-0.032).")
+    accel_vibration_z_m_s2: float = Field(0.10, ge=0, le=10, description=f"Accelerometer vibration on z, sd of the 1 kHz raw samples (m/s^2). Fitted so that the published accelerometer's z sd in the simulated hover is the measured 0.093-0.098 m/s^2 on the {_RFLY} (CubeOrange: 0.040).")
+    gyro_bias_rad_s: float = Field(3e-4, ge=0, le=0.1, description="Gyro bias left in the published gyro after calibration, sd per axis drawn from the seed (rad/s). Measured: EKF2's estimator_sensor_bias in the RflyMAD hover, 1e-5 to 4.4e-4 rad/s (y: 2.2e-4 and 3.2e-4); the companion's witness must learn it, which sets much of its innovation. (The CubeOrange shows 0.0045 rad/s on x.)")
+    gyro_bias_walk_rad_s_sqrt_s: float = Field(1e-4, ge=0, le=0.1, description="Gyro bias random walk (rad/s/sqrt(s)). Assumed, as the paper profile; EKF2's bias estimates move by 1e-4 to 4e-4 rad/s over 6-18 s in these logs.")
+    gyro_bias_residual_rad_s: float = Field(1e-4, ge=0, le=0.1, description="Error of the estimator's gyro bias at take-off, sd per axis from the seed (rad/s): the estimator has learnt the bias on the ground. Measured: EKF2's gyro_bias_variance gives 7-8e-5 rad/s (x, y) in the RflyMAD hover.")
+    accel_bias_m_s2: float = Field(0.02, ge=0, le=2, description="Accelerometer bias, sd per axis drawn from the seed (m/s^2). Measured: EKF2's accel_bias on the RflyMAD logs, x 0.012-0.015, y -0.023 to -0.028, z 0.006 m/s^2.")
+    accel_bias_residual_m_s2: float = Field(0.005, ge=0, le=2, description="Error of the estimator's accelerometer bias, sd per axis from the seed (m/s^2); it tilts the estimate by about residual / g. Measured: EKF2's accel_bias_variance gives 0.005 m/s^2 (x, y) in the RflyMAD hover.")
+    altitude_noise_m: float = Field(0.0005, ge=0, le=10, description="Noise of the altitude the firmware holds, per 1 kHz step, sd (m). Assumed: EKF2's altitude is smooth; the paper profile's 0.01 m shakes the vertical loop to 0.48 m/s^2 on the accelerometer's z, where the hover logs show 0.04 m/s^2 below 10 Hz (RflyMAD).")
+    # --- the vehicle in hover -------------------------------------------------------------
+    turbulence_moment_nm: float = Field(0.0022, ge=0, le=1, description=f"Hover turbulence, sd of a random pitch and roll moment (N m), first-order correlated. Fitted so that the simulated hover moves as the real one: pitch change per sample 0.0021-0.0025 deg and gyro x/y sd 0.008-0.0095 rad/s at 221-227 Hz on the {_RFLY}, mostly 2-10 Hz motion (the CubeOrange hovered more quietly: 0.0007 deg, 0.0025 rad/s).")
+    turbulence_time_constant_s: float = Field(0.02, gt=0, le=10, description="Correlation time of the hover turbulence (s). Assumed: the real gyro's motion lies at 2-10 Hz (peak 4-9 Hz on the RflyMAD logs).")
+    # --- the attitude estimator (PX4's attitude_estimator_q) --------------------------------
+    accel_weight: float = Field(0.2, ge=0, le=10, description="Weight of the accelerometer tilt correction (rad/s per rad of tilt error). PX4's ATT_W_ACC default.")
+    heading_weight: float = Field(0.1, ge=0, le=10, description="Weight of the heading (magnetometer) correction (rad/s per rad). PX4's ATT_W_MAG default.")
+    gyro_bias_weight: float = Field(0.1, ge=0, le=10, description="Gain of the gyro bias estimation on the correction (1/s). PX4's ATT_W_GYRO_BIAS default.")
+    gyro_bias_max_rad_s: float = Field(0.05, ge=0, le=1, description="Clamp of the gyro bias estimate (rad/s). PX4's ATT_BIAS_MAX default.")
+    bias_spin_rate_max_rad_s: float = Field(0.175, ge=0, le=10, description="The bias is learnt only while the body rate is below this (rad/s). PX4's attitude_estimator_q (10 deg/s).")
+    heading_noise_rad: float = Field(0.01, ge=0, le=1, description="Noise of the heading reference per 1 kHz step, sd (rad). Assumed (a magnetometer heading after PX4's filtering).")
+    aiding_accel_noise_m_s2: float = Field(0.015, ge=0, le=10, description=f"Error of the motion acceleration that the estimator removes from the accelerometer before using it as tilt reference (velocity aiding, as EKF2 fuses GNSS velocity and PX4's ATT_ACC_COMP does), sd per NED axis, first-order correlated (m/s^2). Fitted so that the witness innovation (the pitch minus a 0.5 rad/s complementary filter on the gyro, as core.tracker, started at the hover) in the simulated hover is the measured 0.010-0.012 deg on the {_RFLY}, at 55-227 Hz alike.")
+    aiding_time_constant_s: float = Field(0.2, gt=0, le=10, description="Correlation time of the aiding error (s). Assumed: a 5 Hz GNSS velocity.")
+
+    def scaled(self, factor: float) -> Px4SensingParams:
+        """A copy with every noise, bias, vibration and turbulence figure multiplied by ``factor`` (0: noise-free)."""
+        if not (factor >= 0 and math.isfinite(factor)):
+            raise ValueError(f"factor must be a finite number >= 0, got {factor!r}")
+        names = (
+            "gyro_noise_density_rad_s_sqrt_hz", "accel_noise_density_m_s2_sqrt_hz", "gyro_vibration_rad_s",
+            "accel_vibration_xy_m_s2", "accel_vibration_z_m_s2", "gyro_bias_rad_s", "gyro_bias_walk_rad_s_sqrt_s",
+            "gyro_bias_residual_rad_s", "accel_bias_m_s2", "accel_bias_residual_m_s2", "turbulence_moment_nm",
+            "heading_noise_rad", "aiding_accel_noise_m_s2", "altitude_noise_m",
+        )
+        return self.model_copy(update={n: getattr(self, n) * factor for n in names})
+
+
 class SimulationParams(BaseModel):
     """Everything that defines the simulated vehicle apart from the scenario."""
 
@@ -150,3 +234,43 @@ class SimulationParams(BaseModel):
             "from the scenario seed. Paper Sec. 4: 10 %. The firmware always uses the nominal values."
         ),
     )
+    profile: Profile = Field(
+        "paper",
+        description=(
+            "Sensing profile. 'paper': the reproduction's pitch sensor, white noise at every 1 kHz "
+            "firmware step (the default). 'px4': the pitch that leaves the vehicle is an attitude "
+            "estimate in the manner of PX4's, fed by the simulated IMU and published at rate_hz "
+            "(see px4)."
+        ),
+    )
+    rate_hz: float | None = Field(
+        None,
+        description=(
+            "Rate of the attitude and IMU streams (Hz of simulated time); None: the profile's "
+            "default, 1000 (every step) for 'paper', 250 for 'px4'. The px4 profile serves 50 to "
+            "1000 Hz, non-integer ratios to the 1 kHz step included; the paper profile only 1000."
+        ),
+    )
+    px4: Px4SensingParams = Field(default_factory=Px4SensingParams, description="The px4 profile's IMU, turbulence, estimator and timing (unused by 'paper').")
+
+    @model_validator(mode="after")
+    def _check_rate(self) -> SimulationParams:
+        step_rate = 1.0 / self.firmware.dt_s
+        if self.profile == "paper":
+            if self.rate_hz is not None and abs(self.rate_hz - step_rate) > 1e-9 * step_rate:
+                raise ValueError(
+                    f"rate_hz: the paper profile streams every firmware step ({step_rate:g} Hz), got {self.rate_hz:g}; "
+                    "use profile='px4' for another rate"
+                )
+        elif self.rate_hz is not None:
+            lo, hi = PX4_RATE_RANGE_HZ
+            if not (lo <= self.rate_hz <= min(hi, step_rate)) or not math.isfinite(self.rate_hz):
+                raise ValueError(f"rate_hz: the px4 profile serves {lo:g} to {min(hi, step_rate):g} Hz, got {self.rate_hz:g}")
+        return self
+
+    @property
+    def stream_rate_hz(self) -> float:
+        """The rate in force: ``rate_hz``, or the profile's default (Hz)."""
+        if self.rate_hz is not None:
+            return float(self.rate_hz)
+        return 1.0 / self.firmware.dt_s if self.profile == "paper" else PX4_DEFAULT_RATE_HZ

@@ -6,8 +6,10 @@ the machine's cores, for Monte Carlo speed. Both go through the same compiled
 per-scenario loop with the same seeded inputs, so a scenario gives the same
 trace, bit for bit, alone or inside any batch.
 
-Only the passive controller (``pftc``: the LADRC firmware on its own
-measurement) runs here; the active controller closes the loop through the
+The sensing profile (``config.sim.profile``: ``paper`` or ``px4``, and
+``config.sim.rate_hz``) travels in the simulation parameters; a batch may mix
+profiles (it runs one kernel call per profile). Only the passive controller
+(``pftc``: the LADRC firmware on its own measurement) runs here; the active controller closes the loop through the
 companion's diagnoser, which lives above this package
 (:mod:`aftc_companion`), and plugs in through :class:`sitl_shim.vehicle.Vehicle`'s
 external-pitch hook.
@@ -31,7 +33,7 @@ from sitl_shim import kernel as K
 from aftc_companion.core.faults import FaultSpec
 from sitl_shim.metrics import ScenarioMetrics, compute_metrics
 from sitl_shim.params import SimulationParams
-from sitl_shim.vehicle import build_vehicle_arrays, draw_noise, fault_table, schedule_table
+from sitl_shim.vehicle import build_vehicle_arrays, draw_noise, fault_table, noise_width, schedule_table, sensor_width, trace_names
 
 __all__ = [
     "ReferenceStep",
@@ -97,16 +99,42 @@ class ScenarioConfig(BaseModel):
         """Number of firmware steps in the run."""
         return int(round(self.duration_s / self.sim.firmware.dt_s))
 
+    @property
+    def profile(self) -> str:
+        """The sensing profile of the run (``sim.profile``)."""
+        return self.sim.profile
+
+    @property
+    def rate_hz(self) -> float:
+        """Rate of the published samples (``sim.stream_rate_hz``, Hz)."""
+        return self.sim.stream_rate_hz
+
 
 @dataclass(frozen=True)
 class Trace:
-    """Per-step record of a run: ``data[k, j]`` is channel ``names[j]`` at step k."""
+    """Per-step record of a run: ``data[k, j]`` is channel ``names[j]`` at step k.
+
+    The paper profile's names are :data:`sitl_shim.kernel.TRACE_NAMES`; a px4 trace appends
+    :data:`sitl_shim.kernel.TRACE_NAMES_PX4`'s (give ``names``, or
+    :func:`sitl_shim.vehicle.trace_names` of the parameters).
+    """
 
     data: np.ndarray
     names: tuple[str, ...] = K.TRACE_NAMES
 
+    def __post_init__(self) -> None:
+        if self.data.ndim != 2 or self.data.shape[1] != len(self.names):
+            raise ValueError(f"a trace of {len(self.names)} channels needs (steps, {len(self.names)}) data, got {self.data.shape}")
+
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[:, self.names.index(name)]
+
+    @property
+    def published(self) -> np.ndarray:
+        """Boolean mask of the steps that published a sample (all of them in the paper profile)."""
+        if "published" in self.names:
+            return self["published"] != 0.0
+        return np.ones(self.data.shape[0], dtype=bool)
 
     def save(self, path: str | Path) -> None:
         """Write as CSV (header of channel names) or, for a ``.npz`` path, as NumPy arrays."""
@@ -138,6 +166,8 @@ class ScenarioResult:
         """The ``aftc simulate --json`` document."""
         return {
             "controller": self.config.controller,
+            "profile": self.config.sim.profile,
+            "rate_hz": self.config.sim.stream_rate_hz,
             "seed": self.config.seed,
             "duration_s": self.config.duration_s,
             "faults": [f.to_json() for f in sorted(self.config.faults, key=lambda f: f.t_s)],
@@ -174,7 +204,9 @@ def _require_pftc(configs: Sequence[ScenarioConfig]) -> None:
 def run_batch(configs: Sequence[ScenarioConfig]) -> list[ScenarioResult]:
     """Run N passive-controller scenarios together; same results as one by one.
 
-    All scenarios must share one step count (duration and dt).
+    All scenarios must share one step count (duration and dt). Scenarios of different
+    profiles run as separate kernel calls (their arrays differ in width); the results come
+    back in the order of ``configs``.
     """
     configs = list(configs)
     if not configs:
@@ -183,13 +215,27 @@ def run_batch(configs: Sequence[ScenarioConfig]) -> list[ScenarioResult]:
     n_steps = configs[0].n_steps
     if any(c.n_steps != n_steps for c in configs):
         raise ValueError("run_batch: every scenario must have the same number of steps")
+    results: list[ScenarioResult | None] = [None] * len(configs)
+    for profile in dict.fromkeys(c.sim.profile for c in configs):
+        index = [i for i, c in enumerate(configs) if c.sim.profile == profile]
+        for i, res in zip(index, _run_group([configs[i] for i in index], n_steps), strict=True):
+            results[i] = res
+    return results  # type: ignore[return-value]
+
+
+def _run_group(configs: list[ScenarioConfig], n_steps: int) -> list[ScenarioResult]:
+    """Run scenarios of one profile in one kernel call."""
     n = len(configs)
+    sim0 = configs[0].sim
+    names = trace_names(sim0)
+    width = noise_width(sim0)
+    px4 = sim0.profile == "px4"
     n_faults = max(1, max(len(c.faults) for c in configs))
     n_refs_max = max(1, max(len(c.reference) for c in configs))
     n_gusts_max = max(1, max(len(c.gusts) for c in configs))
     x = np.empty((n, K.N_X))
     fw = np.empty((n, K.N_FW))
-    sens = np.empty((n, K.N_S))
+    sens = np.empty((n, sensor_width(sim0)))
     p = np.empty((n, K.N_PARAMS))
     faults = np.empty((n, n_faults, 3))
     fault_state = np.full((n, n_faults), np.nan)
@@ -197,7 +243,8 @@ def run_batch(configs: Sequence[ScenarioConfig]) -> list[ScenarioResult]:
     gusts = np.empty((n, n_gusts_max, 2))
     n_refs = np.empty(n, dtype=np.int64)
     n_gusts = np.empty(n, dtype=np.int64)
-    noise = np.empty((n, n_steps, K.N_NOISE), dtype=np.float32)
+    noise = np.empty((n, n_steps, width), dtype=np.float32)
+    published = np.zeros((n, n_steps if px4 else 1), dtype=np.uint8)
     factors = []
     noise_rngs = []
     for i, c in enumerate(configs):
@@ -210,19 +257,17 @@ def run_batch(configs: Sequence[ScenarioConfig]) -> list[ScenarioResult]:
         gusts[i] = schedule_table([(g.t_s, g.moment_nm) for g in c.gusts], rows=n_gusts_max)
         n_refs[i] = len(c.reference)
         n_gusts[i] = len(c.gusts)
+        if arr.schedule is not None:
+            published[i] = arr.schedule.flags(0, n_steps)
     # the draws release the GIL: fill the per-scenario noise on every core
     with ThreadPoolExecutor(max_workers=min(n, os.cpu_count() or 1)) as pool:
-        list(pool.map(lambda i: draw_noise(noise_rngs[i], n_steps, out=noise[i]), range(n)))
-    trace = np.empty((n, n_steps, K.N_TRACE))
+        list(pool.map(lambda i: draw_noise(noise_rngs[i], n_steps, out=noise[i], width=width), range(n)))
+    trace = np.empty((n, n_steps, len(names)))
     if n == 1:
-        K.run_one(x[0], fw[0], sens[0], p[0], faults[0], fault_state[0], refs[0], n_refs[0], gusts[0], n_gusts[0], noise[0], trace[0])
+        K.run_one(x[0], fw[0], sens[0], p[0], faults[0], fault_state[0], refs[0], n_refs[0], gusts[0], n_gusts[0], noise[0], published[0], trace[0])
     else:
-        K.run_batch_kernel(x, fw, sens, p, faults, fault_state, refs, n_refs, gusts, n_gusts, noise, trace)
-    results = []
-    for i, c in enumerate(configs):
-        tr = Trace(trace[i])
-        results.append(ScenarioResult(config=c, trace=tr, factors=factors[i]))
-    return results
+        K.run_batch_kernel(x, fw, sens, p, faults, fault_state, refs, n_refs, gusts, n_gusts, noise, published, trace)
+    return [ScenarioResult(config=c, trace=Trace(trace[i], names), factors=factors[i]) for i, c in enumerate(configs)]
 
 
 def run_scenario(config: ScenarioConfig) -> ScenarioResult:

@@ -12,7 +12,14 @@ into two streams: the first draws the model perturbation (Sec. 4: 10 %
 uncertainty) and the gyro turn-on bias, the second the per-step sensor noise.
 Noise is always drawn in blocks of :data:`NOISE_BLOCK_STEPS` steps, whatever
 the caller, so the stepwise vehicle, a single scenario and a member of a batch
-see the same numbers for the same seed, bit for bit.
+see the same numbers for the same seed, bit for bit. The px4 profile draws its
+further turn-on values (accelerometer bias, the estimator's residual biases) after
+those, a wider noise row (:data:`sitl_shim.kernel.N_NOISE_PX4`) and, from a third
+stream, its publication schedule (:mod:`sitl_shim.publication`).
+
+Profiles. In the paper profile every step publishes a sample; in the px4 profile
+only the steps of the schedule do (:attr:`Vehicle.published`), and the trace has
+the px4 columns appended (:func:`trace_names`).
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from aftc_companion.core.samples import ImuSample
 from sitl_shim import kernel as K
 from aftc_companion.core.faults import FaultSpec
 from sitl_shim.params import SimulationParams
+from sitl_shim.publication import PublicationSchedule
 
 __all__ = [
     "NOISE_BLOCK_STEPS",
@@ -40,6 +48,9 @@ __all__ = [
     "draw_noise",
     "Vehicle",
     "sample_from_row",
+    "trace_names",
+    "noise_width",
+    "sensor_width",
 ]
 
 NOISE_BLOCK_STEPS = 1000
@@ -112,8 +123,74 @@ def _nominal_params(sim: SimulationParams) -> np.ndarray:
     p[K.P_N_GYRO_WALK] = imu.gyro_bias_walk_rad_s_sqrt_s * math.sqrt(fwp.dt_s)
     p[K.P_N_ACC] = imu.accel_noise_m_s2
     p[K.P_N_ALT] = imu.altitude_noise_m
+    if sim.profile == "px4":
+        _pack_px4(p, sim)
     p.flags.writeable = False
     return p
+
+
+def _pack_px4(p: np.ndarray, sim: SimulationParams) -> None:
+    """The px4 profile's entries of the parameter vector (discretised at the firmware step)."""
+    x = sim.px4
+    dt = sim.firmware.dt_s
+    p[K.P_PROFILE] = 1.0
+    nyquist_hz = 0.5 / dt
+    p[K.P_X_GYRO_WN] = x.gyro_noise_density_rad_s_sqrt_hz * math.sqrt(nyquist_hz)  # sd of a raw sample
+    p[K.P_X_ACC_WN] = x.accel_noise_density_m_s2_sqrt_hz * math.sqrt(nyquist_hz)
+    p[K.P_N_GYRO_WALK] = x.gyro_bias_walk_rad_s_sqrt_s * math.sqrt(dt)
+    a1, a2, unit_sd = _resonance_coefficients(x.vibration_freq_hz, x.vibration_damping, dt)
+    p[K.P_X_VIB_A1], p[K.P_X_VIB_A2] = a1, a2
+    p[K.P_X_GYRO_VIB] = x.gyro_vibration_rad_s / unit_sd
+    p[K.P_X_ACC_VIB_XY] = x.accel_vibration_xy_m_s2 / unit_sd
+    p[K.P_X_ACC_VIB_Z] = x.accel_vibration_z_m_s2 / unit_sd
+    p[K.P_X_TURB_PHI], p[K.P_X_TURB_G] = _first_order_coefficients(x.turbulence_moment_nm, x.turbulence_time_constant_s, dt)
+    p[K.P_X_AID_PHI], p[K.P_X_AID_G] = _first_order_coefficients(x.aiding_accel_noise_m_s2, x.aiding_time_constant_s, dt)
+    p[K.P_X_W_ACC] = x.accel_weight
+    p[K.P_X_W_MAG] = x.heading_weight
+    p[K.P_X_W_BIAS] = x.gyro_bias_weight
+    p[K.P_X_BIAS_MAX] = x.gyro_bias_max_rad_s
+    p[K.P_X_SPIN_MAX] = x.bias_spin_rate_max_rad_s
+    p[K.P_X_HEAD_NOISE] = x.heading_noise_rad
+    p[K.P_X_LATENCY] = x.attitude_latency_s
+    p[K.P_N_ALT] = x.altitude_noise_m
+    # samples are a period apart: a correction stays fresh one period longer than in the paper profile
+    p[K.P_EXT_TIMEOUT] = sim.firmware.external_pitch_timeout_s + 1.0 / sim.stream_rate_hz
+
+
+def _first_order_coefficients(sd: float, tau_s: float, dt_s: float) -> tuple[float, float]:
+    """(phi, input gain) of x_k = phi x_{k-1} + gain n_k with stationary sd ``sd`` and correlation time ``tau_s``."""
+    phi = math.exp(-dt_s / tau_s)
+    return phi, sd * math.sqrt(1.0 - phi * phi)
+
+
+def _resonance_coefficients(freq_hz: float, damping: float, dt_s: float) -> tuple[float, float, float]:
+    """(a1, a2, sd per unit input) of the AR(2) resonance x_k = a1 x_{k-1} + a2 x_{k-2} + n_k.
+
+    The poles are those of a second-order resonance at ``freq_hz`` with ``damping``, sampled
+    at ``dt_s``; the stationary variance of an AR(2) driven by unit white noise is
+    (1 - a2) / ((1 + a2) ((1 - a2)^2 - a1^2)).
+    """
+    w = 2.0 * math.pi * freq_hz
+    r = math.exp(-damping * w * dt_s)
+    a1 = 2.0 * r * math.cos(w * math.sqrt(1.0 - damping * damping) * dt_s)
+    a2 = -r * r
+    var = (1.0 - a2) / ((1.0 + a2) * ((1.0 - a2) ** 2 - a1 * a1))
+    return a1, a2, math.sqrt(var)
+
+
+def trace_names(sim: SimulationParams) -> tuple[str, ...]:
+    """Channel names of a trace of ``sim``'s profile (the px4 profile appends its columns)."""
+    return K.TRACE_NAMES_PX4 if sim.profile == "px4" else K.TRACE_NAMES
+
+
+def noise_width(sim: SimulationParams) -> int:
+    """Standard-normal draws per step of ``sim``'s profile."""
+    return K.N_NOISE_PX4 if sim.profile == "px4" else K.N_NOISE
+
+
+def sensor_width(sim: SimulationParams) -> int:
+    """Length of the kernel's sensor state of ``sim``'s profile."""
+    return K.N_S_PX4 if sim.profile == "px4" else K.N_S
 
 
 def fault_table(faults: Sequence[FaultSpec], dt_s: float, rows: int | None = None) -> np.ndarray:
@@ -145,19 +222,19 @@ def schedule_table(steps: Sequence[tuple[float, float]], rows: int | None = None
     return table
 
 
-def draw_noise(rng: np.random.Generator, n_steps: int, out: np.ndarray | None = None) -> np.ndarray:
-    """Standard-normal sensor noise, (n_steps, N_NOISE) float32, drawn in whole blocks.
+def draw_noise(rng: np.random.Generator, n_steps: int, out: np.ndarray | None = None, width: int = K.N_NOISE) -> np.ndarray:
+    """Standard-normal sensor noise, (n_steps, width) float32, drawn in whole blocks.
 
     float32 halves the cost of the draw; the kernel scales each draw by its
     float64 standard deviation. With ``out`` (float32, C-contiguous, shape
-    (n_steps, N_NOISE)) the draw lands there directly when ``n_steps`` is a
-    whole number of blocks.
+    (n_steps, width)) the draw lands there directly when ``n_steps`` is a
+    whole number of blocks. ``width`` is :func:`noise_width` of the profile.
     """
     blocks = -(-n_steps // NOISE_BLOCK_STEPS)
     if out is not None and blocks * NOISE_BLOCK_STEPS == n_steps:
         rng.standard_normal(out=out, dtype=np.float32)
         return out
-    noise = rng.standard_normal((blocks * NOISE_BLOCK_STEPS, K.N_NOISE), dtype=np.float32)[:n_steps]
+    noise = rng.standard_normal((blocks * NOISE_BLOCK_STEPS, width), dtype=np.float32)[:n_steps]
     if out is not None:
         out[:] = noise
         return out
@@ -174,17 +251,23 @@ class VehicleArrays:
     p: np.ndarray
     factors: np.ndarray
     noise_rng: np.random.Generator
+    schedule: PublicationSchedule | None = None  # px4 profile: the steps that publish
 
 
 def build_vehicle_arrays(sim: SimulationParams, seed: int) -> VehicleArrays:
-    """Seeded initial state: perturbed plant, hover rotor speeds, firmware at rest."""
+    """Seeded initial state: perturbed plant, hover rotor speeds, firmware at rest.
+
+    In the px4 profile also the estimator at the true (level) attitude with its residual
+    biases, the sensor biases, and the publication schedule.
+    """
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
-    param_ss, noise_ss = np.random.SeedSequence(seed).spawn(2)
+    px4 = sim.profile == "px4"
+    param_ss, noise_ss, *schedule_ss = np.random.SeedSequence(seed).spawn(3 if px4 else 2)
     prng = np.random.default_rng(param_ss)
     u = sim.uncertainty
     factors = prng.uniform(1.0 - u, 1.0 + u, size=len(_PERTURBED))
-    gyro_bias = prng.normal(0.0, 1.0, size=3) * sim.imu.gyro_bias_rad_s
+    gyro_bias = prng.normal(0.0, 1.0, size=3) * (sim.px4.gyro_bias_rad_s if px4 else sim.imu.gyro_bias_rad_s)
     p = pack_params(sim, factors)
     x = np.zeros(K.N_X)
     w_hover = math.sqrt(p[K.P_MASS_N] * p[K.P_G] / (4.0 * p[K.P_KF_N]))  # nominal hover, as the mixer commands
@@ -192,13 +275,31 @@ def build_vehicle_arrays(sim: SimulationParams, seed: int) -> VehicleArrays:
     fw = np.zeros(K.N_FW)
     fw[K.FW_WCMD : K.FW_WCMD + 4] = w_hover
     fw[K.FW_EXT_STAMP] = np.nan
-    sens = np.zeros(K.N_S)
+    sens = np.zeros(sensor_width(sim))
     sens[K.S_GYRO_BIAS : K.S_GYRO_BIAS + 3] = gyro_bias
-    return VehicleArrays(x=x, fw=fw, sens=sens, p=p, factors=factors, noise_rng=np.random.default_rng(noise_ss))
+    schedule = None
+    if px4:
+        x4 = sim.px4
+        accel_bias = prng.normal(0.0, 1.0, size=3) * x4.accel_bias_m_s2
+        gyro_residual = prng.normal(0.0, 1.0, size=3) * x4.gyro_bias_residual_rad_s
+        accel_residual = prng.normal(0.0, 1.0, size=3) * x4.accel_bias_residual_m_s2
+        sens[K.S_EST] = 1.0  # the true initial attitude: level, yaw 0
+        sens[K.S_EST + 4 : K.S_EST + 7] = -(gyro_bias + gyro_residual)  # learnt on the ground; PX4 keeps the correction
+        sens[K.S_ACC_BIAS : K.S_ACC_BIAS + 3] = accel_bias
+        sens[K.S_ACC_BIAS_EST : K.S_ACC_BIAS_EST + 3] = accel_bias + accel_residual
+        sens[K.S_VPREV : K.S_VPREV + 3] = x[K.X_VEL : K.X_VEL + 3]
+        sens[K.S_PUB + K.PUB_ACC + 2] = -p[K.P_G]  # before the first sample: at rest
+        fw[K.FW_PUB_TIME] = np.nan
+        schedule = PublicationSchedule(sim.stream_rate_hz, sim.firmware.dt_s, x4, np.random.default_rng(schedule_ss[0]))
+    return VehicleArrays(x=x, fw=fw, sens=sens, p=p, factors=factors, noise_rng=np.random.default_rng(noise_ss), schedule=schedule)
 
 
 def sample_from_row(row: np.ndarray) -> ImuSample:
-    """:class:`ImuSample` of a trace row (after the sense phase of its step)."""
+    """:class:`ImuSample` of a trace row (after the sense phase of its step).
+
+    A px4 row (its width tells) gives the published sample it holds, with ``u_pitch_nm``
+    NaN: PX4 1.14 and later stream no applied control.
+    """
     return ImuSample(
         time_s=float(row[K.T_TIME]),
         pitch_rad=float(row[K.T_PITCH_MEAS]),
@@ -211,17 +312,19 @@ def sample_from_row(row: np.ndarray) -> ImuSample:
         accel_y_m_s2=float(row[K.T_ACC_Y]),
         accel_z_m_s2=float(row[K.T_ACC_Z]),
         reference_pitch_rad=float(row[K.T_REF]),
-        u_pitch_nm=float(row[K.T_U_APPLIED]),
+        u_pitch_nm=math.nan if row.shape[0] == K.N_TRACE_PX4 else float(row[K.T_U_APPLIED]),
     )
 
 
 class Vehicle:
     """A simulated vehicle advanced one firmware step at a time.
 
-    Each step is ``sample = vehicle.sense()`` (the IMU and attitude outputs of
+    Each step is ``row = vehicle.sense()`` (the IMU and attitude outputs of
     step k) followed by ``vehicle.actuate(external_pitch_rad)`` (hook,
     firmware, integration to step k+1). :meth:`step` does both. Faults can be
-    injected and cleared while running.
+    injected and cleared while running. In the px4 profile only some steps
+    publish a sample (:attr:`published`, then :meth:`sample`); the plant and
+    the firmware still step at 1 kHz.
 
     Parameters
     ----------
@@ -246,8 +349,12 @@ class Vehicle:
         self._x, self._fw, self._sens, self._p = arrays.x, arrays.fw, arrays.sens, arrays.p
         self.factors = arrays.factors
         self._noise_rng = arrays.noise_rng
-        self._noise = np.empty((0, K.N_NOISE), dtype=np.float32)
+        self._noise_width = noise_width(self.sim)
+        self._noise = np.empty((0, self._noise_width), dtype=np.float32)
         self._noise_base = 0
+        self._px4 = self.sim.profile == "px4"
+        self._schedule = arrays.schedule
+        self._pub_flags = np.empty(0, dtype=np.uint8)  # px4: publication flags of the current noise block
         self._refs = schedule_table(reference)
         self._n_refs = len(reference)
         self._gusts = schedule_table(gusts)
@@ -257,7 +364,7 @@ class Vehicle:
         self._fault_table = np.zeros((MAX_FAULTS, 3))
         self._fault_state = np.full(MAX_FAULTS, np.nan)
         self._work = np.empty((5, K.N_X))
-        self._row = np.zeros(K.N_TRACE)
+        self._row = np.zeros(len(trace_names(self.sim)))
         self._k = 0
         self._sensed = False
         for f in faults:
@@ -267,6 +374,28 @@ class Vehicle:
     def dt_s(self) -> float:
         """Firmware step (s)."""
         return float(self._p[K.P_DT])
+
+    @property
+    def profile(self) -> str:
+        """The sensing profile, ``paper`` or ``px4``."""
+        return self.sim.profile
+
+    @property
+    def rate_hz(self) -> float:
+        """Nominal rate of the published samples (Hz): every step in the paper profile."""
+        return self.sim.stream_rate_hz
+
+    @property
+    def trace_names(self) -> tuple[str, ...]:
+        """Channel names of the rows :meth:`sense` and :meth:`actuate` return."""
+        return trace_names(self.sim)
+
+    @property
+    def published(self) -> bool:
+        """True when the step just sensed publishes a sample (always in the paper profile)."""
+        if not self._sensed:
+            raise RuntimeError("published needs sense() first")
+        return not self._px4 or self._row[K.T_PUBLISHED] != 0.0
 
     @property
     def step_index(self) -> int:
@@ -308,19 +437,26 @@ class Vehicle:
         self._refs = schedule_table(reference)
         self._n_refs = len(reference)
 
-    def _noise_row(self, k: int) -> np.ndarray:
+    def _noise_index(self, k: int) -> int:
         i = k - self._noise_base
         if i >= self._noise.shape[0]:
             self._noise_base += self._noise.shape[0]
-            self._noise = draw_noise(self._noise_rng, NOISE_BLOCK_STEPS)
+            self._noise = draw_noise(self._noise_rng, NOISE_BLOCK_STEPS, width=self._noise_width)
+            if self._schedule is not None:
+                self._pub_flags = self._schedule.flags(self._noise_base, self._noise_base + NOISE_BLOCK_STEPS)
             i = k - self._noise_base
-        return self._noise[i]
+        return i
 
     def sense(self) -> np.ndarray:
-        """Sample step k's sensors; returns the trace row (read-only view, see ``TRACE_NAMES``)."""
+        """Sample step k's sensors; returns the trace row (read-only view, see :attr:`trace_names`)."""
         if self._sensed:
             raise RuntimeError("sense() called twice without actuate()")
-        K.vehicle_sense(self._k, self._x, self._fw, self._sens, self._fault_table, self._fault_state, self._p, self._refs, self._n_refs, self._noise_row(self._k), self._row)
+        i = self._noise_index(self._k)
+        args = (self._k, self._x, self._fw, self._sens, self._fault_table, self._fault_state, self._p, self._refs, self._n_refs, self._noise[i])
+        if self._px4:
+            K.px4_sense(*args, self._pub_flags[i] != 0, self._row)
+        else:
+            K.vehicle_sense(*args, self._row)
         self._sensed = True
         view = self._row.view()
         view.flags.writeable = False
@@ -331,7 +467,8 @@ class Vehicle:
 
         ``external_pitch_rad`` is the companion's pitch for the sample stamped
         ``external_stamp_s`` (default: this step's time); the firmware keeps
-        the last one and uses it while the freshness rule holds.
+        the last one and uses it while the freshness rule holds (in the px4
+        profile one publication period longer: docs/firmware.md).
         """
         if not self._sensed:
             raise RuntimeError("actuate() called before sense()")
@@ -350,9 +487,17 @@ class Vehicle:
         return view
 
     def sample(self) -> ImuSample:
-        """The companion's view of the step just sensed (call after :meth:`sense`)."""
+        """The sample the step just sensed publishes, as the companion sees it (after :meth:`sense`).
+
+        Paper profile: every step's. px4 profile: only on a step that publishes
+        (:attr:`published`); ``time_s`` is the IMU sample time, the angles the estimate's,
+        gyro and accelerometer the IMU sample integrated since the previous one, and
+        ``u_pitch_nm`` NaN (not streamed).
+        """
         if not self._sensed:
             raise RuntimeError("sample() needs sense() first")
+        if not self.published:
+            raise RuntimeError(f"step {self._k} publishes no sample (px4 profile at {self.rate_hz:g} Hz); check Vehicle.published")
         return sample_from_row(self._row)
 
     def step(self, external_pitch_rad: float | None = None) -> np.ndarray:

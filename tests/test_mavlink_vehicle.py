@@ -35,6 +35,7 @@ from sitl_shim.mavlink import (
 from sitl_shim.mavlink.cli import build_parser
 from sitl_shim.mavlink.summary import vehicle_summary
 from sitl_shim.metrics import compute_metrics, fault_effect_settling
+from sitl_shim.params import SimulationParams
 from sitl_shim.scenario import DEFAULT_REFERENCE, ScenarioConfig, run_scenario
 from sitl_shim.vehicle import Vehicle
 
@@ -242,6 +243,177 @@ def test_lockstep_in_process_matches_the_twin_bit_for_bit(lockstep_in_process):
     assert acks == []  # the companion's command was answered on the onboard link only
 
 
+# --- the px4 profile (in process) ---------------------------------------------------------
+
+PX4_STEPS = 1000  # one simulated second
+PX4_RATE_HZ = 250.0
+PX4_SIM = SimulationParams(profile="px4", rate_hz=PX4_RATE_HZ)
+PX4_SCRIPTED = "outlier:20@0.3"
+SAMPLE_TYPES = ("HIGHRES_IMU", "ATTITUDE_TARGET", "ACTUATOR_CONTROL_TARGET", "ATTITUDE")
+
+
+def _px4_twin(sim, n_steps, faults, offset_rad):
+    """The px4 profile's in-process twin: corrections for the published samples only, as a companion sends them."""
+    veh = Vehicle(sim, seed=SEED, reference=REFERENCE, faults=faults)
+    rows = []
+    for _ in range(n_steps):
+        veh.sense()
+        if veh.published:
+            qs = quantize_sample(veh.sample())
+            rows.append(veh.actuate(correction_roundtrip(qs.pitch_rad + offset_rad, qs.roll_rad, qs.yaw_rad), qs.time_s).copy())
+        else:
+            rows.append(veh.actuate().copy())
+    return np.array(rows)
+
+
+@pytest.fixture(scope="module")
+def px4_lockstep_in_process():
+    """A px4 lockstep flight at 250 Hz on memory links. Before the companion's first HEARTBEAT the GCS asks for
+    faster and slower streams and for messages the profile lacks; the companion logs what it receives and answers
+    every sample it assembles with its pitch + 1 mrad."""
+    veh = Vehicle(PX4_SIM, seed=SEED, reference=REFERENCE, faults=[parse_fault(PX4_SCRIPTED)])
+    h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=PX4_STEPS * DT_S, record_trace=True, lockstep_timeout_ms=LONG_TIMEOUT_MS))
+    set_iv, get_iv, request = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mavlink.MAV_CMD_REQUEST_MESSAGE
+    before = [
+        command_long(set_iv, mavlink.MAVLINK_MSG_ID_ATTITUDE, 1000),  # 1 kHz asked: capped at the 250 Hz the estimate is published at
+        command_long(set_iv, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 20_000),  # 50 Hz
+        command_long(set_iv, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, 1),  # capped at the setpoint's 100 Hz
+        command_long(set_iv, mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET, 1000),  # not streamed by PX4 1.14+: DENIED
+        command_long(request, mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET),  # DENIED
+    ]
+    received: list = []
+
+    async def companion():
+        asm = codec.SampleAssembler(system_id=1, component_id=1)
+        await h.companion.send(_heartbeat())
+        while True:
+            msgs = await h.companion.recv()
+            received.extend(msgs)
+            for m in msgs:
+                smp = asm.add(m)
+                if smp is not None:
+                    h.companion.queue(codec.correction_message(codec.time_usec_of(smp), smp.pitch_rad + CORRECTION_OFFSET_RAD, smp.roll_rad, smp.yaw_rad))
+            await h.companion.flush()
+
+    async def scenario():
+        async with h.mv:
+            run = asyncio.ensure_future(h.mv.run())
+            acks = []
+            for cmd in before:
+                await h.gcs.send(cmd)
+                acks.append((await h.gcs_until(lambda m: m.get_type() == "COMMAND_ACK")).result)
+            await h.gcs.send(command_long(get_iv, mavlink.MAVLINK_MSG_ID_ATTITUDE))
+            interval = await h.gcs_until(lambda m: m.get_type() == "MESSAGE_INTERVAL")
+            comp = asyncio.ensure_future(companion())
+            gcs = asyncio.ensure_future(h.drain_gcs())
+            stats = await run
+            comp.cancel()
+            gcs.cancel()
+            return stats, acks, interval
+
+    stats, acks, interval = _run(scenario())
+    return {"h": h, "stats": stats, "acks": acks, "interval": interval, "onboard": received}
+
+
+def _counts(log):
+    return {t: sum(1 for m in log if m.get_type() == t) for t in (*SAMPLE_TYPES, "ACTUATOR_OUTPUT_STATUS")}
+
+
+def test_px4_streams_like_px4_with_rates_capped_at_the_topics(px4_lockstep_in_process):
+    run = px4_lockstep_in_process
+    assert run["acks"] == [mavlink.MAV_RESULT_ACCEPTED] * 3 + [mavlink.MAV_RESULT_DENIED] * 2
+    assert (run["interval"].message_id, run["interval"].interval_us) == (mavlink.MAVLINK_MSG_ID_ATTITUDE, 4000)  # as capped
+    # onboard by default: every sample (250 Hz), the setpoint at 100 Hz, no ACTUATOR_CONTROL_TARGET
+    assert _counts(run["onboard"]) == {"HIGHRES_IMU": 250, "ATTITUDE_TARGET": 100, "ACTUATOR_CONTROL_TARGET": 0, "ATTITUDE": 250, "ACTUATOR_OUTPUT_STATUS": 50}
+    assert _counts(run["h"].gcs_log) == {"HIGHRES_IMU": 50, "ATTITUDE_TARGET": 100, "ACTUATOR_CONTROL_TARGET": 0, "ATTITUDE": 250, "ACTUATOR_OUTPUT_STATUS": 10}
+
+
+def test_px4_attitude_is_the_last_sample_message_of_its_step_and_stamped_at_publication(px4_lockstep_in_process):
+    samples = [m for m in px4_lockstep_in_process["onboard"] if m.get_type() in SAMPLE_TYPES]
+    step_ms = [m.time_usec // 1000 if m.get_type() == "HIGHRES_IMU" else m.time_boot_ms for m in samples]
+    latency_us = round(PX4_SIM.px4.attitude_latency_s * 1e6)
+    done: set[int] = set()
+    for m, key in zip(samples, step_ms):
+        assert key not in done, f"{m.get_type()} after the ATTITUDE of its step ({key} ms)"
+        if m.get_type() == "ATTITUDE":
+            done.add(key)
+    imu = [m for m in samples if m.get_type() == "HIGHRES_IMU"]
+    att = [m for m in samples if m.get_type() == "ATTITUDE"]
+    assert [m.time_usec for m in imu] == [k * 4000 for k in range(250)]  # the IMU sample time
+    assert [m.time_boot_ms for m in att] == [(m.time_usec + latency_us) // 1000 for m in imu]  # the estimate's publication time
+    pitch = np.array([m.pitch for m in att])
+    assert np.all(np.diff(pitch[:70]) != 0.0)  # no exact repeats before the outlier
+
+
+def test_px4_lockstep_waits_for_published_samples_only_and_matches_its_twin(px4_lockstep_in_process):
+    run = px4_lockstep_in_process
+    stats = run["stats"]
+    assert (stats.steps, stats.corrections_used, stats.lockstep_timeouts, stats.corrections_stale) == (PX4_STEPS, 250, 0, 0)
+    # a correction is flown until the next sample is due and a little beyond: on every step here
+    assert stats.steps_on_correction == PX4_STEPS
+    twin = _px4_twin(PX4_SIM, PX4_STEPS, [parse_fault(PX4_SCRIPTED)], CORRECTION_OFFSET_RAD)
+    trace = run["h"].mv.trace()
+    assert trace.names == K.TRACE_NAMES_PX4
+    np.testing.assert_array_equal(trace.data, twin)
+
+
+def test_px4_summary_records_the_profile_and_rate(px4_lockstep_in_process):
+    h = px4_lockstep_in_process["h"]
+    doc = vehicle_summary(h.mv, REFERENCE)
+    assert (doc["profile"], doc["rate_hz"]) == ("px4", PX4_RATE_HZ)
+    assert json.loads(json.dumps(doc, allow_nan=False)) == doc
+    data = h.mv.trace().data
+    twin = run_scenario(ScenarioConfig(seed=SEED, duration_s=PX4_STEPS * DT_S, sim=PX4_SIM)).trace.data
+    effect = fault_effect_settling(data[:, K.T_PITCH_TRUE], twin[:, K.T_PITCH_TRUE], data[:, K.T_REF], 0.3, DT_S, max(abs(r) for _, r in REFERENCE))
+    assert doc["metrics"]["fault_effect_settling_s"] == effect
+    assert vehicle_summary(MavlinkVehicle(Vehicle(), {}), REFERENCE)["profile"] == "paper"
+
+
+def test_px4_at_a_rate_that_does_not_divide_the_steps():
+    """At 225 Hz the samples are 4 or 5 ms apart, 225 of them in a simulated second."""
+    n = PX4_STEPS
+    veh = Vehicle(SimulationParams(profile="px4", rate_hz=225.0), seed=SEED, reference=REFERENCE)
+    h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=n * DT_S, lockstep_timeout_ms=LONG_TIMEOUT_MS))
+
+    async def scenario():
+        comp = asyncio.ensure_future(_echo_companion(h))
+        gcs = asyncio.ensure_future(h.drain_gcs())
+        async with h.mv:
+            stats = await h.mv.run()
+        comp.cancel()
+        gcs.cancel()
+        return stats
+
+    stats = _run(scenario())
+    assert (stats.steps, stats.corrections_used, stats.lockstep_timeouts) == (n, 225, 0)
+    onboard = h.companion.stats.by_type
+    assert [onboard.get(t, 0) for t in SAMPLE_TYPES] == [225, 100, 0, 225]
+    imu_us = [m.time_usec for m in h.gcs_log if m.get_type() == "HIGHRES_IMU"]
+    assert len(imu_us) == 50 and set(np.diff(imu_us)) <= {18_000, 22_000}  # 50 Hz on the GCS link: the samples nearest the 20 ms grid, 4 or 5 apart
+
+
+def test_extended_sys_state_says_on_ground_until_the_flight_starts(px4_lockstep_in_process):
+    h = Harness(Vehicle(PX4_SIM, seed=SEED), MavlinkVehicleConfig(lockstep=True))  # never starts: no companion
+
+    async def scenario():
+        async with h.mv:
+            run = asyncio.ensure_future(h.mv.run())
+            await h.gcs.send(command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE))
+            state = await h.gcs_until(lambda m: m.get_type() == "EXTENDED_SYS_STATE")
+            run.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await run
+            return state
+
+    assert _run(scenario()).landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND  # waiting for the companion: not flying yet
+    # in lockstep the companion learns that the vehicle is armed and in the air before the first sample
+    onboard = px4_lockstep_in_process["onboard"]
+    first_sample = next(i for i, m in enumerate(onboard) if m.get_type() == "ATTITUDE")
+    phase = [m for m in onboard[:first_sample] if m.get_type() == "EXTENDED_SYS_STATE"]
+    heartbeat = [m for m in onboard[:first_sample] if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+    assert phase[-1].landed_state == mavlink.MAV_LANDED_STATE_IN_AIR and heartbeat[-1].base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+
 # --- the summary JSON (in process) ---------------------------------------------------
 
 def test_summary_lists_every_fault_with_its_source_and_clear(lockstep_in_process):
@@ -349,10 +521,10 @@ REAL_TIME_STEPS = 200
 STALL_S = 0.1  # longer than max_lag_ms (50 ms): a backlog to skip
 
 
-def _real_time_flight(plan=lambda k, s, clock: ("echo",)):
+def _real_time_flight(plan=lambda k, s, clock: ("echo",), sim=None):
     """A real-time flight of REAL_TIME_STEPS on a virtual clock with an echoing companion."""
     clock = VirtualClock()
-    h = Harness(Vehicle(seed=SEED, reference=REFERENCE), MavlinkVehicleConfig(duration_s=REAL_TIME_STEPS * DT_S, record_trace=True), clock)
+    h = Harness(Vehicle(sim, seed=SEED, reference=REFERENCE), MavlinkVehicleConfig(duration_s=REAL_TIME_STEPS * DT_S, record_trace=True), clock)
 
     async def scenario():
         ticking = asyncio.ensure_future(clock.run())
@@ -380,6 +552,18 @@ def test_real_time_flies_on_corrections_carried_over_as_offsets():
     assert not used[0] and used[1:].all()
     offset = rows[used, K.T_PITCH_FEEDBACK] - rows[used, K.T_PITCH_MEAS]
     np.testing.assert_allclose(offset, CORRECTION_OFFSET_RAD, atol=1e-6)  # float32 wire precision
+
+
+def test_px4_real_time_carries_each_correction_over_to_the_newest_sample():
+    """px4 profile in real time: a correction arrives a step after its sample and is flown, as an offset on the newest
+    sample carried forward by the estimate, until the next one; the firmware never falls back in a healthy stream."""
+    h, stats, _ = _real_time_flight(sim=SimulationParams(profile="px4", rate_hz=100.0))
+    n = REAL_TIME_STEPS
+    assert (stats.steps, stats.corrections_used, stats.overruns) == (n, n - 1, 0)  # every step after the first correction brings the newest
+    rows = h.mv.trace().data
+    used = rows[:, K.T_EXT_USED] == 1.0
+    assert not used[0] and used[1:].all()
+    np.testing.assert_allclose(rows[used, K.T_PITCH_FEEDBACK] - rows[used, K.T_PITCH_EST], CORRECTION_OFFSET_RAD, atol=1e-6)  # float32 wire precision
 
 
 def test_real_time_skips_a_backlog_as_one_overrun():
@@ -414,8 +598,13 @@ def test_stop_event_ends_an_open_ended_run_paced_by_the_clock():
     assert stats.overruns == 0
     assert stop_after_ms < stats.steps <= stop_after_ms + 2  # it stops within the batch that sent the ATTITUDE
     assert stats.steps == pytest.approx(clock.now_s / DT_S, abs=2)  # one step per millisecond of the (virtual) wall clock
-    # HEARTBEAT and SYS_STATUS at 1 Hz of wall time: at 0 s and 1 s
-    assert [sum(1 for m in h.gcs_log if m.get_type() == t) for t in ("HEARTBEAT", "SYS_STATUS")] == [2, 2]
+    # HEARTBEAT, SYS_STATUS and EXTENDED_SYS_STATE at 1 Hz of wall time: at 0 s and 1 s; HEARTBEAT and
+    # EXTENDED_SYS_STATE also once when the flight starts, ahead of its first sample
+    assert [sum(1 for m in h.gcs_log if m.get_type() == t) for t in ("HEARTBEAT", "SYS_STATUS", "EXTENDED_SYS_STATE")] == [3, 2, 3]
+    phase = [m for m in h.gcs_log if m.get_type() == "EXTENDED_SYS_STATE"]
+    assert phase[-1].landed_state == mavlink.MAV_LANDED_STATE_IN_AIR and phase[-1].vtol_state == mavlink.MAV_VTOL_STATE_UNDEFINED
+    armed = [bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED) for m in h.gcs_log if m.get_type() == "HEARTBEAT"]
+    assert armed[-1]
 
 
 def test_commands_params_ping_and_timesync_in_process():
@@ -513,6 +702,9 @@ def test_vehicle_refuses_steps_below_a_millisecond():
         (["--gcs-port", "0"], "argument --gcs-port"),
         (["--lockstep-timeout-ms", "x"], "argument --lockstep-timeout-ms"),
         (["--lockstep", "--speed", "2"], "argument --speed"),
+        (["--profile", "ardupilot"], "argument --profile"),
+        (["--profile", "px4", "--rate-hz", "20"], "argument --rate-hz"),
+        (["--rate-hz", "250"], "argument --rate-hz"),  # the paper profile streams every 1 kHz step
     ],
 )
 def test_bad_arguments_give_one_line_and_exit_2(argv, needle, capsys):
@@ -711,21 +903,29 @@ def test_malformed_bytes_are_counted_not_fatal(lockstep_run):
     assert lockstep_run["summary"]["stats"]["bad_frames"] >= 2
 
 
-@pytest.fixture
-def realtime_vehicle(tmp_path):
+@contextlib.contextmanager
+def _realtime_process(tmp_path, *args, wait_on="gcs"):
+    """A real-time vehicle process at twice real speed, once its first HEARTBEAT arrives on ``wait_on``:
+    (process, GCS peer, onboard peer, summary path); everything closed on the way out."""
     gcs, onboard = UdpPeer(255, 190), UdpPeer(1, 191)
     summary = tmp_path / "vehicle_summary.json"
     proc = SitlProcess(
-        tmp_path, "--speed", 2, "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", onboard.port, "--onboard-local-port", 0, "--log-level", "warning",
-        "--summary-json", summary,
+        tmp_path, *args, "--speed", 2, "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", onboard.port, "--onboard-local-port", 0,
+        "--log-level", "warning", "--summary-json", summary,
     )
     try:
-        gcs.wait_type("HEARTBEAT", 10.0)
-        yield proc, gcs, summary
+        (gcs if wait_on == "gcs" else onboard).wait_type("HEARTBEAT", 10.0)
+        yield proc, gcs, onboard, summary
     finally:
         proc.close()
         gcs.close()
         onboard.close()
+
+
+@pytest.fixture
+def realtime_vehicle(tmp_path):
+    with _realtime_process(tmp_path) as (proc, gcs, _, summary):
+        yield proc, gcs, summary
 
 
 def test_real_time_process_answers_commands_and_stops_on_sigterm(realtime_vehicle):
@@ -746,3 +946,32 @@ def test_real_time_process_answers_commands_and_stops_on_sigterm(realtime_vehicl
     assert proc.stop() == 0
     doc = json.loads(summary.read_text(encoding="utf-8"))  # written at exit on SIGTERM too
     assert doc["stats"]["steps"] > t0 + 1000 and doc["faults"] == [] and doc["metrics"] is None  # flown past the last ATTITUDE seen; no --trace, no metrics
+
+
+@pytest.fixture
+def px4_realtime_vehicle(tmp_path):
+    with _realtime_process(tmp_path, "--profile", "px4", wait_on="onboard") as (proc, _, onboard, summary):
+        yield proc, onboard, summary
+
+
+def test_px4_process_streams_like_px4_on_the_onboard_link(px4_realtime_vehicle):
+    """``aftc sitl --profile px4`` over UDP: 250 ATTITUDE and HIGHRES_IMU and 100 ATTITUDE_TARGET per simulated
+    second, no ACTUATOR_CONTROL_TARGET, the flight phase in EXTENDED_SYS_STATE."""
+    proc, onboard, summary = px4_realtime_vehicle
+    first = onboard.wait_type("ATTITUDE")
+    t0 = (first.time_boot_ms // 1000 + 1) * 1000
+    onboard.wait_for(lambda m: m.get_type() == "ATTITUDE" and m.time_boot_ms >= t0 + 1000, 10.0)
+    onboard.wait_type("EXTENDED_SYS_STATE", 5.0)
+    assert proc.stop() == 0
+    log = onboard.log
+
+    def count(type_name, stamp):
+        return sum(1 for m in log if m.get_type() == type_name and t0 <= stamp(m) < t0 + 1000)
+
+    assert count("ATTITUDE", lambda m: m.time_boot_ms) == 250
+    assert count("HIGHRES_IMU", lambda m: m.time_usec // 1000) == 250
+    assert count("ATTITUDE_TARGET", lambda m: m.time_boot_ms) == 100
+    assert not any(m.get_type() == "ACTUATOR_CONTROL_TARGET" for m in log)
+    assert any(m.get_type() == "EXTENDED_SYS_STATE" and m.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR for m in log)
+    doc = json.loads(summary.read_text(encoding="utf-8"))
+    assert (doc["profile"], doc["rate_hz"]) == ("px4", 250.0)

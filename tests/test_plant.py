@@ -19,7 +19,7 @@ def _integrate(x0, wcmd, p, dt_s, duration_s, gust_nm=0.0):
     x = x0.copy()
     work = np.empty((5, K.N_X))
     for _ in range(int(round(duration_s / dt_s))):
-        K.rk4_step(x, wcmd, gust_nm, p, dt_s, work)
+        K.rk4_step(x, wcmd, gust_nm, 0.0, p, dt_s, work)
     return x
 
 
@@ -50,7 +50,7 @@ def test_rotor_step_matches_the_analytic_second_order_response():
     worst = 0.0
     for k in range(1, 101):
         # rotors in the same pair change together: no net moment, pure climb
-        K.rk4_step(x, wcmd + step, 0.0, p, DT_S, work)
+        K.rk4_step(x, wcmd + step, 0.0, 0.0, p, DT_S, work)
         t = k * DT_S
         exact = w0 + step * (1.0 - math.exp(-zeta * wn * t) * (math.cos(wd * t) + zeta / math.sqrt(1 - zeta**2) * math.sin(wd * t)))
         worst = max(worst, abs(x[K.X_W] - exact))
@@ -75,16 +75,20 @@ def test_one_ms_step_agrees_with_a_ten_times_finer_step():
 
 
 def test_pitch_moment_sign_and_gust():
-    """More thrust on the front rotors (1, 2) pitches the nose up; a gust adds to U3."""
+    """More thrust on the front rotors (1, 2) pitches the nose up; a gust adds to U3, a roll moment to U2."""
     p = pack_params(SimulationParams(), NOMINAL)
     x0, wcmd = _hover_state(p)
     dx = np.empty(K.N_X)
     x = x0.copy()
     x[K.X_W : K.X_W + 2] += 10.0
-    K.plant_rhs(x, wcmd, 0.0, p, dx)
+    K.plant_rhs(x, wcmd, 0.0, 0.0, p, dx)
     assert dx[K.X_RATE + 1] > 0.0
-    K.plant_rhs(x0, wcmd, 0.01, p, dx)
+    K.plant_rhs(x0, wcmd, 0.01, 0.0, p, dx)
     assert dx[K.X_RATE + 1] == pytest.approx(0.01 / PlantParams().inertia_y_kgm2)
+    assert dx[K.X_RATE] == 0.0
+    K.plant_rhs(x0, wcmd, 0.0, 0.01, p, dx)  # the px4 profile's turbulence also rolls
+    assert dx[K.X_RATE] == pytest.approx(0.01 / PlantParams().inertia_x_kgm2)
+    assert dx[K.X_RATE + 1] == 0.0
 
 
 def test_perturbation_is_drawn_from_the_seed_within_bounds():
@@ -108,3 +112,18 @@ def test_accelerometer_reads_minus_g_in_hover():
     assert out[K.T_ACC_Z] == pytest.approx(-p[K.P_G])
     assert out[K.T_ACC_X] == pytest.approx(0.0, abs=1e-12)
     assert out[K.T_GYRO_Y] == 0.0
+
+
+def test_px4_imu_reads_minus_g_and_the_estimate_stays_level_in_hover_without_noise():
+    """The px4 profile's IMU and estimator on a hovering body: -g on z, a level estimate, published at once."""
+    sim = SimulationParams(profile="px4", px4=SimulationParams().px4.scaled(0.0), uncertainty=0.0)
+    arr = build_vehicle_arrays(sim, 0)
+    out = np.zeros(K.N_TRACE_PX4)
+    noise = np.zeros(K.N_NOISE_PX4, dtype=np.float32)
+    for k in range(3):
+        K.px4_sense(k, arr.x, arr.fw, arr.sens, np.zeros((1, 3)), np.full(1, np.nan), arr.p, np.zeros((1, 2)), 0, noise, k == 0, out)
+        assert out[K.T_ACC_RAW + 2] == pytest.approx(-arr.p[K.P_G])
+        assert out[K.T_ACC_Z] == pytest.approx(-arr.p[K.P_G])  # the published sample of step 0, held
+        assert out[K.T_PUBLISHED] == (1.0 if k == 0 else 0.0)
+        assert (out[K.T_ROLL_EST], out[K.T_PITCH_EST], out[K.T_YAW_EST]) == (0.0, 0.0, 0.0)
+        assert out[K.T_ATT_TIME] == pytest.approx(sim.px4.attitude_latency_s)

@@ -41,8 +41,11 @@ def add_sitl_arguments(parser: argparse.ArgumentParser) -> None:
     links.add_argument("--gcs-local-port", type=bounded(0, 65535, "gcs-local-port", int), default=18570, metavar="PORT", help="GCS link local port, 0 = ephemeral (default 18570)")
     links.add_argument("--onboard-port", type=bounded(1, 65535, "onboard-port", int), default=14540, metavar="PORT", help="onboard (companion) link destination port (default 14540)")
     links.add_argument("--onboard-local-port", type=bounded(0, 65535, "onboard-local-port", int), default=14580, metavar="PORT", help="onboard link local port, 0 = ephemeral (default 14580)")
-    links.add_argument("--onboard-rate", type=bounded(0.001, 1e6, "onboard-rate"), default=1000.0, metavar="HZ", help="IMU/attitude streams on the onboard link, Hz of simulated time (default 1000 = every step)")
+    links.add_argument("--onboard-rate", type=bounded(0.001, 1e6, "onboard-rate"), default=None, metavar="HZ", help="IMU/attitude streams on the onboard link, Hz of simulated time, capped at the published rate (default: every sample)")
     links.add_argument("--gcs-rate", type=bounded(0.001, 1e6, "gcs-rate"), default=50.0, metavar="HZ", help="IMU/attitude streams on the GCS link (default 50)")
+    sensing = parser.add_argument_group("sensing")
+    sensing.add_argument("--profile", choices=("paper", "px4"), default="paper", help="paper: the reproduction's 1 kHz pitch sensor; px4: a PX4-like attitude estimate streamed at --rate-hz, no ACTUATOR_CONTROL_TARGET (default paper)")
+    sensing.add_argument("--rate-hz", type=bounded(1.0, 1e6, "rate-hz"), default=None, metavar="HZ", help="attitude and IMU rate of the px4 profile, 50 to 1000 (default 250; the paper profile streams every 1 kHz step)")
     run = parser.add_argument_group("clock")
     run.add_argument("--lockstep", action="store_true", help="wait for the companion's ODOMETRY of every step (starts on its first HEARTBEAT)")
     run.add_argument("--lockstep-timeout-ms", type=bounded(1, 60000, "lockstep-timeout-ms"), default=200.0, metavar="MS", help="lockstep: longest wait per step before flying on the own measurement (default 200)")
@@ -83,7 +86,7 @@ def run_sitl(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from sitl_shim.mavlink.config import MavlinkVehicleConfig
-    from sitl_shim.params import ImuParams, SimulationParams
+    from sitl_shim.params import ImuParams, Px4SensingParams, SimulationParams
     from sitl_shim.scenario import DEFAULT_REFERENCE
     from sitl_shim.vehicle import Vehicle
 
@@ -100,10 +103,16 @@ def run_sitl(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         err = exc.errors()[0]
         return _usage_error(prog, f"{'.'.join(map(str, err['loc']))}: {err['msg']}")
-    imu = ImuParams()
+    imu, px4 = ImuParams(), Px4SensingParams()
     if args.noise_scale != 1.0:
         imu = ImuParams(**{k: v * args.noise_scale for k, v in imu.model_dump().items()})
-    sim = SimulationParams(imu=imu)
+        px4 = px4.scaled(args.noise_scale)
+    profile = getattr(args, "profile", "paper")
+    try:
+        sim = SimulationParams(imu=imu, px4=px4, profile=profile, rate_hz=getattr(args, "rate_hz", None))
+    except ValidationError as exc:
+        message = exc.errors()[0]["msg"].removeprefix("Value error, ").removeprefix("rate_hz: ")
+        return _usage_error(prog, f"argument --rate-hz: {message.replace('profile=' + repr('px4'), '--profile px4')}")
     reference = tuple((r.t_s, r.pitch_rad) for r in DEFAULT_REFERENCE) if args.reference is None else args.reference
     try:
         vehicle = Vehicle(sim=sim, seed=args.seed, reference=reference, faults=args.fault, gusts=args.gust)
@@ -148,6 +157,7 @@ async def _serve(args: argparse.Namespace, vehicle: Vehicle, config: MavlinkVehi
         config.system_id, *gcs.local_address, args.host, args.gcs_port, *onboard.local_address, args.host, args.onboard_port,
         "lockstep" if config.lockstep else f"real time x{config.speed:g}",
     )
+    log.info("sitl: %s profile, samples at %g Hz", vehicle.sim.profile, vehicle.sim.stream_rate_hz)
     async with MavlinkVehicle(vehicle, {LinkRole.GCS: gcs, LinkRole.ONBOARD: onboard}, config) as mv:
         stats = await mv.run(stop)
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -4,8 +4,9 @@
 COMMAND_INT (REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES, SET/GET_MESSAGE_INTERVAL,
 INJECT_FAILURE; every other command UNSUPPORTED), PARAM_REQUEST_LIST/READ/SET (a read-only
 set of two parameters), TIMESYNC requests and PING requests (``docs/mavlink.md``, "Other
-protocol"). :func:`heartbeat_message`, :func:`sys_status_message` and
-:func:`autopilot_version_message` build the identity messages from plain values.
+protocol"). :func:`heartbeat_message`, :func:`sys_status_message`,
+:func:`extended_sys_state_message` and :func:`autopilot_version_message` build the identity
+and flight-phase messages from plain values.
 """
 
 from __future__ import annotations
@@ -15,12 +16,12 @@ import struct
 from collections.abc import Callable
 
 from aftc_companion import __version__
-from aftc_companion.io.mavlink_codec import SAMPLE_MESSAGE_IDS, mavlink
+from aftc_companion.io.mavlink_codec import mavlink
 from sitl_shim.mavlink.config import MavlinkVehicleConfig, param_int
 from sitl_shim.mavlink.failures import FaultInjector, fault_from_failure
 from sitl_shim.mavlink.streams import LinkState, Publisher
 
-__all__ = ["CommandHandler", "heartbeat_message", "sys_status_message", "autopilot_version_message"]
+__all__ = ["CommandHandler", "heartbeat_message", "sys_status_message", "extended_sys_state_message", "autopilot_version_message", "STATUS_MESSAGE_IDS"]
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +44,8 @@ _PX4_MAIN_MODE_STABILIZED = 7  # PX4 custom_mode: main mode in bits 16-23
 _UID = 0x4146544300000000  # "AFTC" in the high bytes; the system id in the low byte
 _PARAM_MESSAGE_IDS = (mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST, mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ, mavlink.MAVLINK_MSG_ID_PARAM_SET)
 _COMMAND_MESSAGE_IDS = (mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT)
+#: The messages that say what the vehicle is and does, built on request by the vehicle's ``status_message``.
+STATUS_MESSAGE_IDS = (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)
 
 
 def heartbeat_message(flying: bool) -> mavlink.MAVLink_heartbeat_message:
@@ -52,6 +55,16 @@ def heartbeat_message(flying: bool) -> mavlink.MAVLink_heartbeat_message:
         base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     state = mavlink.MAV_STATE_ACTIVE if flying else mavlink.MAV_STATE_STANDBY
     return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, _PX4_MAIN_MODE_STABILIZED << 16, state, 3)
+
+
+def extended_sys_state_message(flying: bool) -> mavlink.MAVLink_extended_sys_state_message:
+    """EXTENDED_SYS_STATE: a multirotor (VTOL state undefined), in the air while ``flying``, on the ground before.
+
+    The simulated flight starts airborne; "flying" is from its first step on, as the armed
+    flag of HEARTBEAT.
+    """
+    landed = mavlink.MAV_LANDED_STATE_IN_AIR if flying else mavlink.MAV_LANDED_STATE_ON_GROUND
+    return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
 
 
 def sys_status_message(load_permille: int, bad_frames: int, lockstep_timeouts: int) -> mavlink.MAVLink_sys_status_message:
@@ -83,7 +96,7 @@ class CommandHandler:
     config : the vehicle's identity (system and component id).
     publisher : the links' streams (message intervals, the newest sample).
     faults : where MAV_CMD_INJECT_FAILURE's accepted actions go.
-    status_message : the current HEARTBEAT or SYS_STATUS, by message id.
+    status_message : the current HEARTBEAT, SYS_STATUS or EXTENDED_SYS_STATE, by message id.
     clock : monotonic wall clock in seconds (TIMESYNC answers time since :attr:`boot_wall_s`).
     """
 
@@ -160,9 +173,9 @@ class CommandHandler:
         mid = param_int(msg_id)
         if mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             replies.append(autopilot_version_message(self.config.system_id))
-        elif mid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS):
+        elif mid in STATUS_MESSAGE_IDS:
             replies.append(self._status_message(mid))
-        elif mid in SAMPLE_MESSAGE_IDS:
+        elif mid in self.publisher.sample_ids:
             msg = self.publisher.current_sample_message(mid)
             if msg is None:
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED

@@ -34,11 +34,21 @@ class MavlinkVehicleConfig(BaseModel):
     system_id: int = Field(1, ge=1, le=255, description="MAVLink system id of the vehicle.")
     component_id: int = Field(mavlink.MAV_COMP_ID_AUTOPILOT1, ge=1, le=255, description="Component id of the autopilot (1, as QGroundControl and MAVSDK require).")
     companion_component_id: int = Field(COMPANION_COMPONENT_ID, ge=1, le=255, description="Component whose HEARTBEAT starts lockstep and whose ODOMETRY is the correction (191, MAV_COMP_ID_ONBOARD_COMPUTER).")
-    onboard_rate_hz: float = Field(1000.0, gt=0, le=1e6, description="Onboard link: HIGHRES_IMU, ATTITUDE, ATTITUDE_TARGET, ACTUATOR_CONTROL_TARGET per second of simulated time; capped at the step rate.")
-    gcs_rate_hz: float = Field(50.0, gt=0, le=1e6, description="GCS link: the same four messages (Hz of simulated time).")
+    onboard_rate_hz: float | None = Field(
+        None,
+        gt=0,
+        le=1e6,
+        description=(
+            "Onboard link: the sample messages per second of simulated time (HIGHRES_IMU, ATTITUDE, "
+            "ATTITUDE_TARGET and, in the paper profile, ACTUATOR_CONTROL_TARGET); capped at the rate "
+            "their topic is published at (the step rate; in the px4 profile rate_hz, and the setpoint "
+            "rate for ATTITUDE_TARGET). None: every sample (and the setpoint at its own rate)."
+        ),
+    )
+    gcs_rate_hz: float = Field(50.0, gt=0, le=1e6, description="GCS link: the same messages (Hz of simulated time), capped the same way.")
     onboard_actuator_output_rate_hz: float = Field(50.0, gt=0, le=1e6, description="Onboard link: ACTUATOR_OUTPUT_STATUS (Hz of simulated time).")
     gcs_actuator_output_rate_hz: float = Field(10.0, gt=0, le=1e6, description="GCS link: ACTUATOR_OUTPUT_STATUS (Hz of simulated time).")
-    heartbeat_rate_hz: float = Field(1.0, gt=0, le=100, description="HEARTBEAT and SYS_STATUS on every link (Hz of wall time).")
+    heartbeat_rate_hz: float = Field(1.0, gt=0, le=100, description="HEARTBEAT, SYS_STATUS and EXTENDED_SYS_STATE on every link (Hz of wall time).")
     lockstep: bool = Field(False, description="Wait for the companion's correction of every step instead of pacing by the wall clock.")
     lockstep_timeout_ms: float = Field(200.0, gt=0, le=60_000, description="Lockstep: longest wait for one step's correction before actuating on the own measurement (ms of wall time).")
     speed: float = Field(1.0, gt=0, le=1000, description="Real-time mode: simulated seconds per wall second.")

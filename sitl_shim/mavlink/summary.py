@@ -1,6 +1,7 @@
 """The vehicle's summary JSON (``--summary-json``): what one run did, for whoever started it.
 
-``{stats, faults, metrics}`` (``docs/mavlink.md``, "Summary JSON"): the run's counters,
+``{profile, rate_hz, stats, faults, metrics}`` (``docs/mavlink.md``, "Summary JSON"): the
+sensing profile and its sample rate, the run's counters,
 every fault it went through (scripted and commanded), and, when it recorded its trace,
 the closed-loop metrics of the flown steps (:func:`sitl_shim.metrics.compute_metrics`)
 with the fault-effect settling against a twin flight of the same seed, reference, gusts
@@ -32,7 +33,8 @@ def vehicle_summary(mv: MavlinkVehicle, reference: Sequence[tuple[float, float]]
     metrics = None
     if mv.config.record_trace and mv.stats.steps > 0:
         metrics = flight_metrics(mv.trace(), mv.vehicle, reference, gusts, [f.spec.t_s for f in faults])
-    return {"stats": mv.stats.to_json(), "faults": [f.to_json() for f in faults], "metrics": metrics}
+    sim = mv.vehicle.sim
+    return {"profile": sim.profile, "rate_hz": sim.stream_rate_hz, "stats": mv.stats.to_json(), "faults": [f.to_json() for f in faults], "metrics": metrics}
 
 
 def flight_metrics(trace: Trace, vehicle: Vehicle, reference: Sequence[tuple[float, float]], gusts: Sequence[tuple[float, float]], fault_onsets_s: Sequence[float]) -> dict:

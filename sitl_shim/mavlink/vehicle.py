@@ -25,7 +25,8 @@ The step loop, in short:
 - lockstep: after publishing step k the vehicle waits for the ODOMETRY whose
   ``time_usec`` is step k's, up to ``lockstep_timeout_ms``, then actuates
   (with its own measurement on a timeout). It starts only once the
-  companion's first HEARTBEAT has arrived;
+  companion's first HEARTBEAT has arrived. In the px4 profile it waits only
+  on the steps that publish a sample; the others actuate at once;
 - every message received on one link is forwarded unchanged to the others,
   except those addressed to this autopilot alone.
 """
@@ -45,7 +46,7 @@ from aftc_companion.core.samples import ImuSample
 from aftc_companion.io.link import Link, LinkClosed, MavlinkEndpoint
 from aftc_companion.io.mavlink_codec import Correction, decode_correction, mavlink
 from sitl_shim import kernel as K
-from sitl_shim.mavlink.commands import CommandHandler, heartbeat_message, sys_status_message
+from sitl_shim.mavlink.commands import STATUS_MESSAGE_IDS, CommandHandler, extended_sys_state_message, heartbeat_message, sys_status_message
 from sitl_shim.mavlink.config import LinkRole, MavlinkVehicleConfig, SitlStats
 from sitl_shim.mavlink.failures import FaultInjector, InjectedFault
 from sitl_shim.mavlink.streams import LinkState, Publisher
@@ -90,7 +91,7 @@ class MavlinkVehicle:
         self._dt_us = round(dt_us)
         self.stats = SitlStats()
         self._rows: list[np.ndarray] = []
-        self._publisher = Publisher(links, self.config, self._dt_us)
+        self._publisher = Publisher(links, self.config, self._dt_us, vehicle.sim)
         self._faults = FaultInjector(vehicle)
         self._commands = CommandHandler(self.config, self._publisher, self._faults, self._status_message, clock)
         self._companion_seen = asyncio.Event()
@@ -98,6 +99,7 @@ class MavlinkVehicle:
         self._answer: asyncio.Future | None = None
         self._latest: Correction | None = None
         self._measured: dict[int, float] = {}  # real time: measured pitch by sample time (us)
+        self._newest: tuple[int, float] | None = None  # real time: the newest published sample's time (us) and pitch
         self._flying = False
         self._t_first = self._cpu_first = 0.0
         self._timeout_logged_at = -math.inf
@@ -121,8 +123,9 @@ class MavlinkVehicle:
 
     def trace(self) -> Trace:
         """The recorded trace (``record_trace=True``)."""
-        data = np.array(self._rows) if self._rows else np.empty((0, K.N_TRACE))
-        return Trace(data)
+        names = self.vehicle.trace_names
+        data = np.array(self._rows) if self._rows else np.empty((0, len(names)))
+        return Trace(data, names)
 
     @property
     def faults(self) -> tuple[InjectedFault, ...]:
@@ -171,6 +174,11 @@ class MavlinkVehicle:
         self._flying = True
         self._t_first = self._clock()
         self._cpu_first = time.process_time()
+        # the flight phase changes now: say so at once, ahead of the first sample, not at the next
+        # 1 Hz tick, so that a companion waiting for armed and airborne sees every sample's phase
+        # the same way whatever the wall clock did (lockstep stays deterministic)
+        for mid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE):
+            self._publisher.broadcast(self._status_message(mid))
 
     async def _simulate(self) -> None:
         if self.config.lockstep:
@@ -187,7 +195,10 @@ class MavlinkVehicle:
         await self._publisher.flush()
 
     async def _lockstep_step(self) -> None:
-        _, t_us = self._sense_and_publish()
+        sample, t_us = self._sense_and_publish()
+        if sample is None:  # px4: this step publishes nothing, there is nothing to answer
+            self._actuate(t_us, None)
+            return
         loop = asyncio.get_running_loop()
         self._expect_usec = t_us
         self._answer = loop.create_future()
@@ -223,42 +234,52 @@ class MavlinkVehicle:
                 if self._done():
                     break
                 sample, t_us = self._sense_and_publish()
-                self._measured[t_us] = float(np.float32(sample.pitch_rad))  # as the companion saw it
-                self._actuate(t_us, self._offset_correction(t_us, sample.pitch_rad))
+                if sample is not None:
+                    self._newest = (t_us, sample.pitch_rad)
+                    self._measured[t_us] = float(np.float32(sample.pitch_rad))  # as the companion saw it
+                self._actuate(t_us, self._offset_correction(t_us, *self._newest) if self._newest is not None else None)
             await self._publisher.flush()
             next_wall = anchor_wall + (self.vehicle.step_index - anchor_k) * dt / cfg.speed
             await self._sleep(max(0.0, next_wall - self._clock()))
 
-    def _offset_correction(self, t_us: int, pitch_now_rad: float) -> Correction | None:
-        """Real time: the newest usable correction, carried over to this step as an offset.
+    def _offset_correction(self, t_us: int, newest_us: int, newest_pitch_rad: float) -> Correction | None:
+        """Real time: the newest usable correction, carried over to the newest sample as an offset.
 
         A correction refers to a sample the companion has seen, usually a step or
-        two ago. Within ``correction_max_age_ms`` its offset (corrected minus
-        measured pitch of that sample) is applied to the newest measurement.
+        two ago. Within ``correction_max_age_ms`` (against this step, ``t_us``) its
+        offset (corrected minus measured pitch of that sample) is applied to the
+        newest published sample (``newest_us``, ``newest_pitch_rad``: this step's
+        in the paper profile, where every step publishes).
         """
         c = self._latest
-        if c is None or c.time_usec > t_us or (t_us - c.time_usec) * 1e-3 > self.config.correction_max_age_ms:
+        if c is None or c.time_usec > newest_us or (t_us - c.time_usec) * 1e-3 > self.config.correction_max_age_ms:
             return None
         while self._measured and next(iter(self._measured)) < t_us - 1000 * (self.config.correction_max_age_ms + 1):
             self._measured.pop(next(iter(self._measured)))
-        if c.time_usec == t_us or not c.usable:
+        if c.time_usec == newest_us or not c.usable:
             return c
         then = self._measured.get(c.time_usec)
         if then is None:
             return None
-        return dataclasses.replace(c, time_usec=t_us, pitch_rad=pitch_now_rad + (c.pitch_rad - then))
+        return dataclasses.replace(c, time_usec=newest_us, pitch_rad=newest_pitch_rad + (c.pitch_rad - then))
 
-    def _sense_and_publish(self) -> tuple[ImuSample, int]:
+    def _sense_and_publish(self) -> tuple[ImuSample | None, int]:
+        """Sense step k and queue what it publishes; (the sample, or None on a px4 step without one; the step's time in us)."""
         veh = self.vehicle
         pub = self._publisher
         for severity, text in self._faults.begin_step():
             pub.statustext(severity, text)
         self.stats.faults_injected = self._faults.injected
         row = veh.sense()
-        sample = veh.sample()
         for severity, text in self._faults.announcements(veh.step_index):
             pub.statustext(severity, text)
-        t_us = pub.publish_sample(sample, float(row[K.T_ALT_MEAS]))
+        if not pub.px4:
+            sample = veh.sample()
+            return sample, pub.publish_sample(sample, float(row[K.T_ALT_MEAS]))
+        sample = veh.sample() if veh.published else None
+        t_us = round(float(row[K.T_TIME]) * 1e6)
+        attitude_time_s = float(row[K.T_ATT_TIME]) if sample is not None else None
+        pub.publish_step(t_us, float(row[K.T_REF]), sample, float(row[K.T_ALT_MEAS]), attitude_time_s)
         return sample, t_us
 
     def _actuate(self, t_us: int, corr: Correction | None) -> None:
@@ -280,9 +301,11 @@ class MavlinkVehicle:
     # --- wall-clock streams ---------------------------------------------------------
 
     def _status_message(self, mid: int) -> mavlink.MAVLink_message:
-        """The current HEARTBEAT or SYS_STATUS."""
+        """The current HEARTBEAT, SYS_STATUS or EXTENDED_SYS_STATE."""
         if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             return heartbeat_message(self._flying)
+        if mid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            return extended_sys_state_message(self._flying)
         load = 0
         if self._flying:
             wall = self._clock() - self._t_first
@@ -290,7 +313,7 @@ class MavlinkVehicle:
         return sys_status_message(load, self._publisher.bad_frames, self.stats.lockstep_timeouts)
 
     async def _wall_streams(self) -> None:
-        builders = {mid: (lambda mid=mid: self._status_message(mid)) for mid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS)}
+        builders = {mid: (lambda mid=mid: self._status_message(mid)) for mid in STATUS_MESSAGE_IDS}
         while True:
             wake = self._publisher.queue_wall_streams(self._clock(), builders)
             await self._publisher.flush()
