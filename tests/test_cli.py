@@ -58,6 +58,9 @@ def test_reference_and_gust_options(capsys):
         (["--seed", "-3"], "--seed"),
         (["--controller", "mpc"], "--controller"),
         (["--method", "svm"], "--method"),
+        (["--profile", "ardupilot"], "--profile"),
+        (["--profile", "px4", "--rate-hz", "20"], "--rate-hz"),
+        (["--rate-hz", "250"], "--rate-hz"),  # the paper profile is 1 kHz only
         (["--bogus"], "--bogus"),
     ],
 )
@@ -78,3 +81,11 @@ def test_simulate_aftc_fills_detections(capsys):
     assert {"t_s", "kind", "size_est"} <= set(det)
     assert det["kind"] == "hard_over" and det["t_s"] >= 1.5
     assert doc["metrics"]["steady_state_error_deg"] < 0.3
+
+
+def test_simulate_px4_profile_json(capsys):
+    assert main(["simulate", "--controller", "aftc", "--profile", "px4", "--rate-hz", "100", "--fault", "slow_varying:0.92@1.5", "--json", "-"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert (doc["profile"], doc["rate_hz"]) == ("px4", 100.0)
+    (det,) = doc["detections"]
+    assert det["kind"] == "slow_varying" and 1.5 <= det["t_s"] <= 1.53 and abs(det["size_est"] - 0.92) < 0.01

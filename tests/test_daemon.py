@@ -289,19 +289,22 @@ def test_heartbeat_identity(flight):
 
 def test_streams_are_requested_from_the_autopilot(flight):
     reqs = [m for m in flight["sent"] if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]
-    assert sorted(int(m.param1) for m in reqs[:4]) == sorted(codec.SAMPLE_MESSAGE_IDS)
-    assert all((m.target_system, m.target_component, m.param2) == (1, 1, 1000.0) for m in reqs)
+    samples = [m for m in reqs if int(m.param1) in codec.SAMPLE_MESSAGE_IDS]
+    assert sorted(int(m.param1) for m in samples[:4]) == sorted(codec.SAMPLE_MESSAGE_IDS)
+    assert all((m.target_system, m.target_component, m.param2) == (1, 1, 1000.0) for m in samples)
+
 
 
 def test_statustext_on_the_confirmed_fault(flight):
     (det,) = flight["detections"]
     assert det.kind is FaultKind.HARD_OVER and 1.5 <= det.t_s < 1.6
     texts = [m for m in flight["sent"] if m.get_type() == "STATUSTEXT"]
-    assert [(m.severity, m.text) for m in texts] == [(mavlink.MAV_SEVERITY_WARNING, detection_text(det))]
-    assert re.fullmatch(r"AFTC: hard_over \d\.\d\d deg @1\.5\d\ds", texts[0].text) and len(texts[0].text) <= 50
+    # how the stream is diagnosed, once, then the detection
+    assert [(m.severity, m.text) for m in texts] == [(mavlink.MAV_SEVERITY_NOTICE, "AFTC: nominal diagnosis at 1000 Hz"), (mavlink.MAV_SEVERITY_WARNING, detection_text(det))]
+    assert re.fullmatch(r"AFTC: hard_over \d\.\d\d deg @1\.5\d\ds", texts[1].text) and len(texts[1].text) <= 50
     # forwarded by the vehicle to its ground station, as the companion's own frame
     fwd = [m for m in flight["gcs"] if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191]
-    assert [m.text for m in fwd] == [texts[0].text]
+    assert [m.text for m in fwd] == [m.text for m in texts]
 
 
 def test_named_values_at_their_rate_in_sample_time(flight):
@@ -335,11 +338,11 @@ def test_tlog_is_readable_by_pymavlink(flight, monkeypatch):
             counts[key] = counts.get(key, 0) + 1
             stamps.append(m._timestamp)
             if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191:
-                assert m.text.startswith("AFTC: hard_over")
+                assert m.text.startswith(("AFTC: hard_over", "AFTC: nominal diagnosis"))
     finally:
         conn.close()
     n = flight["n"]
-    assert counts[("ODOMETRY", 191)] == n and counts[("ATTITUDE", 1)] == n and counts[("STATUSTEXT", 191)] == 1
+    assert counts[("ODOMETRY", 191)] == n and counts[("ATTITUDE", 1)] == n and counts[("STATUSTEXT", 191)] == 2
     assert counts[("HEARTBEAT", 191)] >= 1 and counts[("COMMAND_LONG", 191)] >= 5
     assert stamps == sorted(stamps) and stamps[0] > 1.6e9  # wall-clock seconds since the epoch
 
@@ -402,8 +405,57 @@ def test_a_re_read_detection_is_announced_and_the_summary_holds_the_revision(wit
             return comp.summary(), texts
 
     summary, texts = _run(scenario())
+    assert texts[0] == "AFTC: nominal diagnosis at 1000 Hz"
+    texts = texts[1:]
     assert [t.split(" @")[0].split(" ")[:2] for t in texts] == [["AFTC:", "slow_varying"], ["AFTC:", "now"]]
     assert texts[1].startswith("AFTC: now hard_over 1.") and texts[1].endswith("@1.800s")
     (record,) = summary["detections"]
     assert (record["kind"], record["kind_at_decision"]) == ("hard_over", "slow_varying")
     assert record["size_final"] == pytest.approx(1.275, rel=0.1)
+
+
+def test_a_px4_like_vehicle_is_diagnosed_model_free_at_its_rate(witness_models):
+    """The shim in its PX4 profile (250 Hz, no ACTUATOR_CONTROL_TARGET): the daemon says
+    model-free at 250 Hz, waits for armed and airborne, and finds the hard-over."""
+
+    async def scenario():
+        veh_onboard, comp_end = memory_pair()
+        from sitl_shim.params import SimulationParams
+
+        veh = Vehicle(SimulationParams(profile="px4"), seed=SEED, reference=REFERENCE, faults=[parse_fault(FAULT)])
+        mv = MavlinkVehicle(veh, {LinkRole.ONBOARD: veh_onboard}, MavlinkVehicleConfig(lockstep=True, duration_s=FLIGHT_S, lockstep_timeout_ms=5000))
+        link = RecordingLink(comp_end)
+        stop = asyncio.Event()
+        async with Companion(_settings(), link, models=witness_models) as comp, mv:
+            task = asyncio.ensure_future(comp.run(stop))
+            vstats = await mv.run()
+            stop.set()
+            stats = await task
+        return stats, vstats, _parse_all(link.sent), comp
+
+    stats, vstats, sent, comp = _run(scenario())
+    assert stats.samples == round(FLIGHT_S * 250) and "ACTUATOR_CONTROL_TARGET" not in stats.sample_messages
+    assert comp.diagnoser.mode == "model-free" and comp.diagnoser.rate_hz == pytest.approx(250, rel=0.02)
+    texts = [m.text for m in sent if m.get_type() == "STATUSTEXT"]
+    assert texts[0] == "AFTC: model-free diagnosis at 250 Hz"
+    (det,) = comp.detections
+    assert det.kind is FaultKind.HARD_OVER and 1.5 <= det.t_s <= 1.55 and det.size_est == pytest.approx(2.0, rel=0.05)
+
+
+def test_the_landed_state_is_asked_for_when_the_autopilot_does_not_stream_it(witness_models):
+    async def scenario():
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        async with Companion(_settings(stream_retry_s=0.1), fa.companion_link, models=witness_models) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            await fa.autopilot.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, mavlink.MAV_STATE_STANDBY, 3))
+            reqs = []
+            while len([m for m in reqs if int(m.param1) == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE]) < 3:
+                reqs.append(await fa.answer(lambda m: m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL))
+            stop.set()
+            await task
+            return reqs
+
+    reqs = _run(scenario())
+    phase = [m for m in reqs if int(m.param1) == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE]
+    assert len(phase) == 3 and all(m.param2 == 500_000.0 for m in phase)  # 2 Hz, three tries

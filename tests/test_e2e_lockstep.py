@@ -45,7 +45,8 @@ def e2e(tmp_path_factory):
     gcs = UdpPeer(255, 190)
     port = free_udp_port()
     trace, summary, tlog, vehicle_summary = tmp / "trace.npz", tmp / "summary.json", tmp / "companion.tlog", tmp / "vehicle_summary.json"
-    daemon = DaemonProcess(tmp, "--connection", f"udpin://{LOCALHOST}:{port}", "--summary-json", summary, "--tlog", tlog, "--log-format", "json", "--log-level", "info")
+    # the in-process run has no flight phase: the daemon diagnoses from the first sample too
+    daemon = DaemonProcess(tmp, "--connection", f"udpin://{LOCALHOST}:{port}", "--summary-json", summary, "--tlog", tlog, "--log-format", "json", "--log-level", "info", "--flight-phase", "ignore")
     vehicle = SitlProcess(
         tmp, "--lockstep", "--lockstep-timeout-ms", LOCKSTEP_TIMEOUT_MS, "--duration", DURATION_S, "--seed", SEED, "--fault", FAULT, "--trace", trace,
         "--summary-json", vehicle_summary, "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", port, "--onboard-local-port", 0, "--log-level", "warning",
@@ -116,8 +117,10 @@ def test_daemon_stats_and_final_log_line(e2e):
 
 def test_the_ground_station_sees_the_daemon_statustext(e2e):
     texts = [m for m in e2e["gcs"] if m.get_type() == "STATUSTEXT" and (m.get_srcSystem(), m.get_srcComponent()) == (1, 191)]
-    assert len(texts) == 1 and texts[0].severity == mavlink.MAV_SEVERITY_WARNING
-    assert re.fullmatch(r"AFTC: hard_over \d\.\d\d deg @1\.5\d\ds", texts[0].text)
+    mode, detection = texts
+    assert (mode.severity, mode.text) == (mavlink.MAV_SEVERITY_NOTICE, "AFTC: nominal diagnosis at 1000 Hz")
+    assert detection.severity == mavlink.MAV_SEVERITY_WARNING
+    assert re.fullmatch(r"AFTC: hard_over \d\.\d\d deg @1\.5\d\ds", detection.text)
     assert any(m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191 and m.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER for m in e2e["gcs"])
 
 
@@ -133,4 +136,4 @@ def test_tlog_holds_both_directions(e2e, monkeypatch):
             counts[key] = counts.get(key, 0) + 1
     finally:
         conn.close()
-    assert counts[("ODOMETRY", 191)] == STEPS and counts[("HIGHRES_IMU", 1)] == STEPS and counts[("STATUSTEXT", 191)] == 1
+    assert counts[("ODOMETRY", 191)] == STEPS and counts[("HIGHRES_IMU", 1)] == STEPS and counts[("STATUSTEXT", 191)] == 2  # the mode, the detection

@@ -49,3 +49,20 @@ def test_one_run_holdout_suite_reports_every_class():
     assert {"false_alarm_pct", "withdrawn"} <= set(doc["rows"][0])
     assert all({"accuracy_pct", "early_pct", "time_delay_s", "time_delay_p90_s", "identification_error_pct"} <= set(r) for r in doc["rows"][1:])
     assert "Held-out scenarios" in out.getvalue()
+
+
+def test_the_px4_profile_holdout_runs_beside_the_paper_profile():
+    out = io.StringIO()
+    doc = run_holdout_suite(runs=2, workers=1, out=out, profile="px4", rate_hz=100.0)
+    assert [(r["profile"], r["rate_hz"]) for r in doc["rows"]] == [("px4", 100.0)] * 5 + [("paper", 1000.0)] * 5
+    px4 = {r["fault"]: r for r in doc["rows"] if r["profile"] == "px4"}
+    assert px4["normal"]["false_alarm_pct"] == 0.0
+    assert all(px4[k]["accuracy_pct"] == 100.0 and px4[k]["hybrid_accuracy_pct"] == 100.0 for k in ("hard_over", "slow_varying", "stuck", "outlier"))
+    assert all(px4[k]["time_delay_s"] <= 0.03 for k in ("hard_over", "slow_varying", "stuck", "outlier"))
+    assert "px4 100 Hz" in out.getvalue() and "paper 1000 Hz" in out.getvalue()
+
+
+def test_a_profile_changes_the_sensing_only():
+    a, b = holdout_config("hard_over", 5), holdout_config("hard_over", 5, "px4", 250.0)
+    assert (a.seed, a.faults, a.reference, a.gusts) == (b.seed, b.faults, b.reference, b.gusts)
+    assert (a.sim.profile, b.sim.profile, b.sim.stream_rate_hz) == ("paper", "px4", 250.0)

@@ -109,7 +109,7 @@ async def _watch_daemon_report(port: int) -> dict:
 
         async def daemon_text():
             async for st in telemetry.subscribe_status_text():
-                if st.text.startswith("AFTC:"):
+                if st.text.startswith("AFTC:") and "diagnosis" not in st.text:
                     return st
 
         watcher = asyncio.ensure_future(watch_attitude())

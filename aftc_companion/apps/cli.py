@@ -48,6 +48,11 @@ def _parse_methods(text: str):
     return methods
 
 
+def _add_profile_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--profile", choices=("paper", "px4"), default="paper", help="sensing profile: paper (the reproduction's 1 kHz white-noise pitch, default) or px4 (an attitude estimate streamed as PX4 does, no applied control)")
+    parser.add_argument("--rate-hz", type=bounded(50.0, 1000.0, "rate-hz"), default=None, metavar="HZ", help="rate of the attitude and IMU streams (px4 profile: 50-1000, default 250)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="aftc", description="Sensor-fault-tolerant attitude companion for quadrotors.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
@@ -63,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--uncertainty", type=bounded(0.0, 0.49, "uncertainty"), default=None, metavar="FRACTION", help="model parameter uncertainty (default 0.10, paper Sec. 4)")
     sim.add_argument("--noise-scale", type=bounded(0.0, 100.0, "noise-scale"), default=1.0, metavar="X", help="scale every IMU noise figure (default 1; 0 = noise-free)")
     sim.add_argument("--method", choices=("ours", "paper", "contrast"), default="ours", help="with --controller aftc: ours (default), the paper's method, or the paper's sliding-window contrast")
+    _add_profile_arguments(sim)
     sim.add_argument("--json", metavar="PATH", help="write the result document (- for stdout)")
     sim.add_argument("--trace", metavar="PATH", help="write the per-step trace (.csv, or .npz)")
 
@@ -73,6 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--workers", type=bounded(1, 64, "workers", int), default=None, metavar="N", help="worker processes (default: all cores)")
     ev.add_argument("--methods", type=arg_type(_parse_methods, "methods"), default=None, metavar="M,M", help="subset of paper,contrast,ours (default: all three for paper, ours for holdout)")
     ev.add_argument("--json", metavar="PATH", help="write rows and summary as JSON")
+    _add_profile_arguments(ev)
 
     tr = sub.add_parser("train", help="train the shipped models", description="Train the default models (seeded) into a directory.")
     tr.add_argument("--out", default=None, metavar="DIR", help="output directory (default: the repository's models/)")
@@ -106,12 +113,12 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.suite == "holdout":
         from aftc_companion.research.holdout import run_holdout_suite
 
-        doc = run_holdout_suite(runs=args.runs, workers=args.workers, methods=args.methods or ("ours",))
+        doc = run_holdout_suite(runs=args.runs, workers=args.workers, methods=args.methods or ("ours",), profile=args.profile, rate_hz=args.rate_hz)
     else:
         from aftc_companion.core.diagnosis import METHODS
         from aftc_companion.research.evaluate import run_paper_suite
 
-        doc = run_paper_suite(runs=args.runs, settle_runs=args.settle_runs, workers=args.workers, methods=args.methods or METHODS)
+        doc = run_paper_suite(runs=args.runs, settle_runs=args.settle_runs, workers=args.workers, methods=args.methods or (METHODS if args.profile == "paper" else ("ours",)), profile=args.profile, rate_hz=args.rate_hz)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(doc, fh, indent=2, default=str)

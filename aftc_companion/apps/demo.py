@@ -57,6 +57,8 @@ def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gcs-local-port", type=bounded(0, 65535, "gcs-local-port", int), default=18570, metavar="PORT", help="the vehicle's GCS link local port (default 18570)")
     parser.add_argument("--onboard-port", type=bounded(1, 65535, "onboard-port", int), default=14540, metavar="PORT", help="the daemon's port (default 14540)")
     parser.add_argument("--onboard-local-port", type=bounded(0, 65535, "onboard-local-port", int), default=14580, metavar="PORT", help="the vehicle's onboard link local port (default 14580)")
+    parser.add_argument("--profile", choices=("paper", "px4"), default="paper", help="the vehicle's sensing: paper (1 kHz, default) or px4 (an attitude estimate streamed as PX4 does: 250 Hz, no ACTUATOR_CONTROL_TARGET)")
+    parser.add_argument("--rate-hz", type=bounded(50.0, 1000.0, "rate-hz"), default=None, metavar="HZ", help="px4 profile: the attitude and IMU stream rate (default 250)")
     parser.add_argument("--workdir", metavar="DIR", default=None, help="keep the trace, summaries and tlog here (default: a temporary directory, removed)")
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's log lines")
 
@@ -72,6 +74,7 @@ def run_demo(args: argparse.Namespace) -> int:
     workdir.mkdir(parents=True, exist_ok=True)
     vehicle_args = ["--duration", f"{args.duration:g}", "--seed", str(args.seed), "--log-level", "warning"]
     vehicle_args += ["--lockstep", "--lockstep-timeout-ms", "5000"] if args.fast else []
+    vehicle_args += ["--profile", args.profile] + (["--rate-hz", f"{args.rate_hz:g}"] if args.rate_hz is not None else [])
     for f in faults:
         vehicle_args += ["--fault", _fault_arg(f.kind.label, f.display_size(), f.t_s)]
     if args.reference is not None:

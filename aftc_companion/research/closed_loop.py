@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from sitl_shim import kernel as K
 from sitl_shim.scenario import ScenarioConfig, ScenarioResult, Trace
 from sitl_shim.vehicle import Vehicle
 
@@ -21,14 +20,25 @@ from aftc_companion.core.samples import correction_roundtrip, quantize_sample
 __all__ = ["run_aftc"]
 
 
-def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: DiagnoserConfig | None = None) -> ScenarioResult:
-    """Run ``config`` with the diagnoser closing the loop (controller 'aftc')."""
+def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: DiagnoserConfig | None = None, *, airborne_at_s: float | None = None) -> ScenarioResult:
+    """Run ``config`` with the diagnoser closing the loop (controller 'aftc').
+
+    Every published sample (every step in the paper profile; at ``config.rate_hz`` in the px4
+    profile) goes to the diagnoser and its answer to the firmware. ``airborne_at_s`` tells the
+    diagnoser the vehicle is armed and airborne from that time (the daemon learns it from the
+    autopilot); None tells it nothing, and it diagnoses from the first sample, as the paper.
+    """
     veh = Vehicle(config.sim, seed=config.seed, reference=[(r.t_s, r.pitch_rad) for r in config.reference], faults=config.faults, gusts=[(g.t_s, g.moment_nm) for g in config.gusts])
     diag = Diagnoser(models, diagnoser_config)
+    if airborne_at_s is not None:
+        diag.set_flight_phase(True, True, airborne_at_s)
     n = config.n_steps
-    rows = np.empty((n, K.N_TRACE))
+    rows = np.empty((n, len(veh.trace_names)))
     for k in range(n):
         veh.sense()
+        if not veh.published:
+            rows[k] = veh.actuate()
+            continue
         s = quantize_sample(veh.sample())
         out = diag.update(s)
         if out.theta_aftc_rad is None:
@@ -36,7 +46,7 @@ def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: 
         else:
             rows[k] = veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)
     cfg = config if config.controller == "aftc" else config.model_copy(update={"controller": "aftc"})
-    trace = Trace(rows)
+    trace = Trace(rows, veh.trace_names)
     result = ScenarioResult(config=cfg, trace=trace, detections=[d.to_json() for d in diag.detections], factors=veh.factors)
     result.diagnoser = diag  # type: ignore[attr-defined]
     return result

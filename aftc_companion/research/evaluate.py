@@ -160,10 +160,14 @@ class Outcome:
 def _run_case(args) -> Outcome:
     from aftc_companion.research.closed_loop import run_aftc
 
-    method, case, seed, fault_texts = args
+    from aftc_companion.research.simulate import airborne_at, simulation_params
+
+    method, case, seed, fault_texts, profile, rate_hz = args
     faults = tuple(parse_fault(f) for f in fault_texts)
     cfg = ScenarioConfig(controller="aftc", seed=seed, faults=faults)
-    res = run_aftc(cfg, worker_models()[Method(method)], DiagnoserConfig.for_method(method))
+    if profile != "paper":
+        cfg = cfg.model_copy(update={"sim": simulation_params(profile=profile, rate_hz=rate_hz)})
+    res = run_aftc(cfg, worker_models()[Method(method)], DiagnoserConfig.for_method(method), airborne_at_s=airborne_at(cfg))
     t_f = min((f.t_s for f in faults), default=math.inf)
     dets = res.detections
     early = any(d["t_s"] < t_f for d in dets)
@@ -249,13 +253,16 @@ def _sec(x: float | None) -> str:
     return "  -   " if x is None else f"{x:6.3f}"
 
 
-def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None = None, models_dir=None, methods: Sequence[str] = METHODS, out=sys.stdout) -> dict:
-    """Run the whole suite; print the tables; return the JSON document."""
+def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None = None, models_dir=None, methods: Sequence[str] = METHODS, out=sys.stdout, profile: str = "paper", rate_hz: float | None = None) -> dict:
+    """Run the whole suite; print the tables; return the JSON document.
+
+    ``profile`` px4 flies the same cases with the PX4-like sensing (Table 3, offline on the
+    paper's 1 kHz windows, is then left out)."""
     t_start = time.perf_counter()
     workers = workers or os.cpu_count() or 1
     cases, settle = _cases(runs, settle_runs)
-    jobs = [(m, c, s, f) for m in methods for (c, s, f) in cases]
-    jobs += [(m, c, s, f) for m in methods if m != "contrast" for (c, s, f) in settle]
+    jobs = [(m, c, s, f, profile, rate_hz) for m in methods for (c, s, f) in cases]
+    jobs += [(m, c, s, f, profile, rate_hz) for m in methods if m != "contrast" for (c, s, f) in settle]
     outcomes = _run_all(jobs, workers, models_dir)
     by = {}
     for o in outcomes:
@@ -264,17 +271,20 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
     rows = []
     p = lambda *a: print(*a, file=out)  # noqa: E731
 
-    # Table 3
-    p("Table 3  offline classification accuracy (%), windows from the onset for 0.2 s")
-    p(f"  {'fault':14s}{'size':>7s} {'paper':>8s} | " + " ".join(f"{m:>9s}" for m in ("paper-RF", "ours-RF")))
-    models = {m: load_models(m, models_dir) for m in (Method.PAPER, Method.OURS)}
-    off = {m.value: _offline_accuracy(m.feature_set, models[m], min(runs, 20)) for m in models}
-    for kind, sizes in (("hard_over", HARD_OVER_SIZES), ("slow_varying", GAIN_SIZES)):
-        for size in (*sizes, "hybrid"):
-            pv = PAPER["table3"][kind][size]
-            p(f"  {kind:14s}{str(size):>7s} {pv:8.2f} | {off['paper'][kind][size]:9.2f} {off['ours'][kind][size]:9.2f}")
-            for m in ("paper", "ours"):
-                rows.append({"table": "3", "method": f"{m}-offline", "fault": kind, "size": size, "accuracy_pct": off[m][kind][size], "time_delay_s": None, "paper_accuracy_pct": pv, "paper_time_delay_s": None})
+    if profile != "paper":
+        p(f"profile {profile} at {rate_hz or 250:g} Hz: Table 3 (offline, on the paper's 1 kHz windows) left out")
+    else:
+        # Table 3
+        p("Table 3  offline classification accuracy (%), windows from the onset for 0.2 s")
+        p(f"  {'fault':14s}{'size':>7s} {'paper':>8s} | " + " ".join(f"{m:>9s}" for m in ("paper-RF", "ours-RF")))
+        models = {m: load_models(m, models_dir) for m in (Method.PAPER, Method.OURS)}
+        off = {m.value: _offline_accuracy(m.feature_set, models[m], min(runs, 20)) for m in models}
+        for kind, sizes in (("hard_over", HARD_OVER_SIZES), ("slow_varying", GAIN_SIZES)):
+            for size in (*sizes, "hybrid"):
+                pv = PAPER["table3"][kind][size]
+                p(f"  {kind:14s}{str(size):>7s} {pv:8.2f} | {off['paper'][kind][size]:9.2f} {off['ours'][kind][size]:9.2f}")
+                for m in ("paper", "ours"):
+                    rows.append({"table": "3", "method": f"{m}-offline", "fault": kind, "size": size, "accuracy_pct": off[m][kind][size], "time_delay_s": None, "paper_accuracy_pct": pv, "paper_time_delay_s": None})
 
     def stats(method, case):
         os_ = by.get((method, case), [])
@@ -388,4 +398,4 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
             p(f"  {m:9s} {name:12s} paper {pv:>8s} | effect {('never' if math.isinf(effm) else f'{effm:6.3f}'):>7s}   strict {('never' if math.isinf(strict) else f'{strict:6.3f}'):>7s}   sse {sse:6.3f}")
     elapsed = time.perf_counter() - t_start
     p(f"\nsuite: {len(jobs)} closed-loop runs on {workers} workers in {elapsed:.0f} s")
-    return {"runs": runs, "settle_runs": settle_runs, "methods": list(methods), "elapsed_s": elapsed, "rows": rows, "summary": summary}
+    return {"runs": runs, "settle_runs": settle_runs, "methods": list(methods), "profile": profile, "rate_hz": rate_hz, "elapsed_s": elapsed, "rows": rows, "summary": summary}

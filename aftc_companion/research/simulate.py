@@ -14,20 +14,39 @@ from aftc_companion.core.forest import ModelArtifactError
 from aftc_companion.io.argparsing import EXIT_USAGE
 from aftc_companion.io.models import load_models
 from aftc_companion.research.closed_loop import run_aftc
-from sitl_shim.params import ImuParams, SimulationParams
+from sitl_shim.params import ImuParams, Px4SensingParams, SimulationParams
 from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, ScenarioConfig, run_scenario
 
-__all__ = ["run_simulate"]
+__all__ = ["run_simulate", "simulation_params", "airborne_at"]
+
+
+def simulation_params(noise_scale: float = 1.0, uncertainty: float | None = None, profile: str = "paper", rate_hz: float | None = None) -> SimulationParams:
+    """The simulation parameters of the command-line options (every noise figure scaled)."""
+    imu = ImuParams()
+    kwargs: dict = {"profile": profile, "rate_hz": rate_hz}
+    if noise_scale != 1.0:
+        imu = ImuParams(**{k: v * noise_scale for k, v in imu.model_dump().items()})
+        kwargs["px4"] = Px4SensingParams().scaled(noise_scale)
+    kwargs["imu"] = imu
+    if uncertainty is not None:
+        kwargs["uncertainty"] = uncertainty
+    return SimulationParams(**kwargs)
+
+
+def airborne_at(config: ScenarioConfig) -> float | None:
+    """When the diagnoser in the loop learns the vehicle is airborne: at its start in the px4
+    profile, where the simulated PX4 says so as a real one does (the daemon waits for it);
+    never in the paper profile, whose reproduction diagnoses from the first sample."""
+    return 0.0 if config.sim.profile == "px4" else None
 
 
 def run_simulate(args: argparse.Namespace) -> int:
     """Run ``aftc simulate`` from its parsed options; returns the exit code."""
-    imu = ImuParams()
-    if args.noise_scale != 1.0:
-        imu = ImuParams(**{k: v * args.noise_scale for k, v in imu.model_dump().items()})
-    sim_kwargs = {"imu": imu}
-    if args.uncertainty is not None:
-        sim_kwargs["uncertainty"] = args.uncertainty
+    try:
+        sim = simulation_params(args.noise_scale, args.uncertainty, args.profile, args.rate_hz)
+    except ValueError as exc:  # pydantic's ValidationError is a ValueError
+        print(f"aftc simulate: error: argument --rate-hz: {exc.errors()[0]['msg'] if hasattr(exc, 'errors') else exc}", file=sys.stderr)
+        return EXIT_USAGE
     reference = DEFAULT_REFERENCE if args.reference is None else tuple(ReferenceStep(t_s=t, pitch_rad=r) for t, r in args.reference)
     config = ScenarioConfig(
         controller=args.controller,
@@ -36,7 +55,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         reference=reference,
         faults=tuple(args.fault),
         gusts=tuple(GustStep(t_s=t, moment_nm=nm) for t, nm in args.gust),
-        sim=SimulationParams(**sim_kwargs),
+        sim=sim,
     )
     if config.controller == "aftc":
         dcfg = DiagnoserConfig.for_method(args.method)
@@ -45,7 +64,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         except ModelArtifactError as exc:
             print(f"aftc simulate: error: models: {exc}", file=sys.stderr)
             return EXIT_USAGE
-        result = run_aftc(config, models, dcfg)
+        result = run_aftc(config, models, dcfg, airborne_at_s=airborne_at(config))
     else:
         result = run_scenario(config)
     doc = result.to_json()

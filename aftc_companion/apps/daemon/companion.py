@@ -341,6 +341,8 @@ class Companion:
                 log.error("numerical failure in the diagnosis (%s): the sample passed uncorrected, the diagnosis restarted", d.first_failure, extra={"aftc": {"event": "numerical_failure", "error": d.first_failure}})
                 self._statustext(mavlink.MAV_SEVERITY_ERROR, "AFTC: numerical failure, diagnosis restarted")
             self._failures_reported = d.numerical_failures
+        if not d.rate_judged and status.mode != "off":
+            return  # the engine may still hand over once the rate is known: one report, then
         phase_reasons = ("disarmed", "landed", "settling after takeoff")
         key = (status.mode, None if status.reason in phase_reasons else status.reason)
         if key == self._mode_reported:

@@ -110,6 +110,11 @@ class Diagnoser:
         return (*self._record, *own)
 
     @property
+    def rate_judged(self) -> bool:
+        """True once enough samples came to judge the stream's rate (and so the engine)."""
+        return self._samples >= _RATE_JUDGED_AFTER
+
+    @property
     def rate_hz(self) -> float | None:
         """The stream's rate from the median of its recent periods (None before two samples)."""
         if not self._periods:
