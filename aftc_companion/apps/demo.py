@@ -155,8 +155,11 @@ def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> bool
     vs, ds = vehicle["stats"], daemon["stats"]
     detections = list(daemon["detections"])
     print(f"vehicle:   {sitl_summary_line(vs)}", file=out)
-    print(f"companion: {ds['samples']} samples, {ds['corrections_sent']} corrections (quality -1: {ds['corrections_failed']}), "
-          f"{ds['decisions']} decisions, latency max {ds['max_latency_ms']:.2f} ms mean {ds['mean_latency_ms']:.3f} ms", file=out)
+    mode = ds.get("mode", "nominal")
+    rate = f" at {ds['rate_hz']:.0f} Hz" if ds.get("rate_hz") else ""
+    decisions = f", {ds['decisions']} forest decisions" if mode == "nominal" else ""
+    print(f"companion: {ds['samples']} samples, {mode} diagnosis{rate}, {ds['corrections_sent']} corrections (quality -1: {ds['corrections_failed']})"
+          f"{decisions}, latency max {ds['max_latency_ms']:.2f} ms mean {ds['mean_latency_ms']:.3f} ms", file=out)
     steps = vs["steps"]
     print(f"firmware:  flew {vs['steps_on_correction']} of {steps} steps on the companion's pitch ({100 * vs['steps_on_correction'] / max(1, steps):.1f} %); "
           f"corrections used {vs['corrections_used']}; lockstep timeouts {vs['lockstep_timeouts']}", file=out)

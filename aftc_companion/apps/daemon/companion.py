@@ -155,6 +155,9 @@ class Companion:
         s.invalid_samples = self._invalid_before_restarts + self.diagnoser.invalid_samples
         s.unjoined = dict(self._assembler.unjoined)
         s.late_samples = self._assembler.late
+        s.mode, s.rate_hz = self.diagnoser.mode, self.diagnoser.rate_hz
+        s.refused = dict(self.diagnoser.refused)
+        s.numerical_failures = self.diagnoser.numerical_failures
         link_stats = getattr(self.endpoint.link, "stats", None)
         s.link_dropped_in = getattr(link_stats, "dropped_in", 0)
         s.mean_latency_ms = 1e3 * self._latency_sum_s / s.samples if s.samples else 0.0

@@ -24,6 +24,10 @@ class CompanionStats:
     invalid_samples: int = 0  # refused by the diagnoser (non-finite, time not increasing)
     unjoined: dict[str, int] = field(default_factory=dict)  # samples made without a recent value of this stream
     late_samples: int = 0  # attitudes not newer than the last sample (dropped)
+    mode: str = "off"  # how the stream was diagnosed at the end: nominal, model-free, off
+    rate_hz: float | None = None  # the stream's rate, from its time stamps
+    refused: dict[str, int] = field(default_factory=dict)  # samples the diagnoser refused, by reason
+    numerical_failures: int = 0
     corrections_sent: int = 0  # ODOMETRY quality 100
     corrections_failed: int = 0  # ODOMETRY quality -1
     decisions: int = 0  # classifier decisions run

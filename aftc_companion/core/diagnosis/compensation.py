@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 from aftc_companion.core.fault_kind import FaultKind
 
-__all__ = ["Correction", "CompensationChain"]
+__all__ = ["Correction", "CompensationChain", "compensated_fault"]
 
 
 @dataclass(frozen=True)
@@ -85,3 +85,13 @@ class CompensationChain:
             if c.kind in (FaultKind.HARD_OVER, FaultKind.SLOW_VARYING):
                 return c
         return None
+
+
+def compensated_fault(stuck: bool, active: Correction | None) -> tuple[FaultKind, float | None]:
+    """The fault being compensated and its size in display units: stuck (the witness stands
+    in), the newest bias or gain, or normal."""
+    if stuck:
+        return FaultKind.STUCK, None
+    if active is not None:
+        return active.kind, active.display()
+    return FaultKind.NORMAL, None

@@ -31,6 +31,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from aftc_companion.core.diagnosis.compensation import compensated_fault
 from aftc_companion.core.diagnosis.config import DiagnoserConfig
 from aftc_companion.core.diagnosis.methods import WINDOW
 from aftc_companion.core.diagnosis.model_free import ModelFreeDiagnosis
@@ -235,13 +236,7 @@ class Diagnoser:
         theta, events, gated = engine.update(s, decide)
         if not math.isfinite(theta):
             raise FloatingPointError(f"the model-free witness gave {theta!r}")
-        active = engine.active
-        if engine.stuck:
-            kind, size = FaultKind.STUCK, None
-        elif active is not None:
-            kind, size = active.kind, active.display()
-        else:
-            kind, size = FaultKind.NORMAL, None
+        kind, size = compensated_fault(engine.stuck, engine.active)
         status = FaultStatus(s.time_s, kind, size, 1.0, None, gated, engine.compensating)
         return DiagnoserOutput(theta, status, tuple(events))
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from aftc_companion.core.diagnosis.compensation import compensated_fault
 from aftc_companion.core.diagnosis.config import DiagnoserConfig
 from aftc_companion.core.diagnosis.methods import WINDOW, method_for
 from aftc_companion.core.diagnosis.state import DiagnosisState
@@ -138,12 +139,6 @@ class NominalDiagnosis:
 
     def _snapshot(self, t: float, probs, gated: bool) -> FaultStatus:
         st = self._state
-        active = st.chain.active
-        if st.stuck:
-            kind, size = FaultKind.STUCK, None
-        elif active is not None:
-            kind, size = active.kind, active.display()
-        else:
-            kind, size = FaultKind.NORMAL, None
+        kind, size = compensated_fault(st.stuck, st.chain.active)
         conf = float(probs[int(kind)]) if probs is not None else self._status.confidence
         return FaultStatus(t, kind, size, conf, probs, gated, bool(st.chain) or st.stuck)
