@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import struct
 import subprocess
 import sys
@@ -23,7 +24,8 @@ from aftc_companion.core.faults import parse_fault
 from aftc_companion.io.flightlog import FlightLogError, inject_faults, read_flight_log
 from aftc_companion.io.mavlink_codec import mavlink
 
-LOGS_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "real-flight"
+#: the logs beside the clone (``../shared``), or where $AFTC_REAL_LOGS says
+LOGS_DIR = Path(os.environ.get("AFTC_REAL_LOGS") or Path(__file__).resolve().parents[2] / "shared" / "data" / "real-flight")
 #: a healthy stretch of each log (armed, airborne, settled), where the faults are injected (s, log clock)
 HEALTHY_T_S = {"rflymad_hil_motor_fault_a.ulg": 12.0, "rflymad_hil_motor_fault_b.ulg": 12.0, "px4_cubeorange_hop.ulg": 2.9}
 MOTOR_FAULT_T_S = 19.1  # RflyMAD's commanded motor fault (README of the logs)
