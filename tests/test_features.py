@@ -19,7 +19,9 @@ from aftc_companion.core.features import (
     FeatureConfig,
     feature_names,
     node_paths,
+    reconstruction_operator,
     wavelet_packet_features,
+    wavelet_packet_features_one,
 )
 from aftc_companion.core.features import _node_signals  # white-box check of reconstruction
 
@@ -119,6 +121,36 @@ def test_fast_matches_reference_other_configs(
     fast = wavelet_packet_features(windows, cfg)
     assert fast.shape == (5, cfg.n_features) == (5, 9 * 2**level)
     np.testing.assert_allclose(fast, _reference_batch(windows, cfg), rtol=RTOL, atol=ATOL)
+
+
+@pytest.mark.parametrize(
+    ("wavelet", "mode", "level", "window_s"),
+    [("db2", "symmetric", 3, 0.2), ("db4", "periodization", 4, 0.201), ("sym5", "zero", 3, 0.157)],
+)
+def test_the_online_path_matches_the_reference(rng: np.random.Generator, wavelet: str, mode: str, level: int, window_s: float) -> None:
+    """One window through the banded reconstruction operator and the compiled statistics."""
+    cfg = FeatureConfig(window_s=window_s, wavelet=wavelet, mode=mode, level=level)
+    windows = [rng.standard_normal(cfg.window_samples) * rng.uniform(1e-4, 10.0) for _ in range(8)]
+    windows += [np.zeros(cfg.window_samples), np.full(cfg.window_samples, 2.5), np.where(np.arange(cfg.window_samples) > 50, 1.0, 0.0)]
+    for i, w in enumerate(windows):
+        one = wavelet_packet_features_one(w, cfg)
+        # noisy windows to the oracle's tolerance; where a window has stretches of exact zeros the
+        # margin (peak over the squared mean square root) is ill-conditioned: the round-off left
+        # where the filters cancel enters its square roots, up to 1.5e-6 relative here
+        rtol = RTOL if i < 8 else 1e-5
+        np.testing.assert_allclose(one, reference_features(w, cfg), rtol=rtol, atol=ATOL)
+        np.testing.assert_allclose(one, wavelet_packet_features(w, cfg), rtol=rtol, atol=ATOL)
+    with pytest.raises(ValueError, match="non-finite"):
+        wavelet_packet_features_one(np.full(cfg.window_samples, np.nan), cfg)
+    with pytest.raises(ValueError, match="overflowed"):
+        wavelet_packet_features_one(np.full(cfg.window_samples, 1e200), cfg)
+
+
+def test_the_reconstruction_operator_is_the_node_signals(rng: np.random.Generator) -> None:
+    x = rng.standard_normal(WINDOW)
+    op = reconstruction_operator()
+    np.testing.assert_allclose((op @ x).reshape(8, WINDOW), _node_signals(x[np.newaxis], DEFAULT_CONFIG)[:, 0, :], rtol=0, atol=1e-13)
+    assert not op.flags.writeable
 
 
 def test_node_signals_match_single_node_wavelet_packet(rng: np.random.Generator) -> None:

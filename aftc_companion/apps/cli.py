@@ -85,11 +85,14 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", default=None, metavar="DIR", help="output directory (default: the repository's models/)")
     tr.add_argument("--seed", type=bounded(0, 2**31 - 1, "seed", int), default=0, metavar="N", help="training seed (default 0)")
 
-    bench = sub.add_parser("bench", help="speed benchmarks (prints what it measured)", description="Benchmarks; each prints what it measured.")
-    bench.add_argument("suite", choices=("sim", "daemon"), nargs="?", default="sim", help="sim: scenario runner speed (default); daemon: vehicle and daemon processes over UDP in real time")
-    bench.add_argument("--batch", type=bounded(1, 4096, "batch", int), default=256, metavar="N", help="batch size for the aggregate run (default 256)")
-    bench.add_argument("--repeat", type=bounded(1, 1000, "repeat", int), default=20, metavar="N", help="repetitions of the single-scenario run (default 20)")
-    bench.add_argument("--duration", type=bounded(1.0, 3600.0, "duration"), default=60.0, metavar="S", help="daemon: seconds of real-time flight (default 60)")
+    bench = sub.add_parser("bench", help="speed and size, each beside a baseline (prints what it measured)", description="Benchmarks: decision, Diagnoser.update, the daemon over UDP, the simulator, models, the paper suite's pool, the CLI; each figure beside its baseline and goal (docs/evaluation.md).")
+    bench.add_argument("suite", choices=("all", "decision", "diagnoser", "daemon", "sim", "models", "suite", "cli"), nargs="?", default="all", help="one section (default all)")
+    bench.add_argument("--quick", action="store_true", help="shorter runs (CI): fails only on errors, never on timings")
+    bench.add_argument("--json", metavar="PATH", help="write every figure as JSON")
+    bench.add_argument("--profile", action="store_true", help="with diagnoser: a pyinstrument profile of the 1 kHz per-sample path")
+    bench.add_argument("--batch", type=bounded(1, 4096, "batch", int), default=256, metavar="N", help="sim: batch size (default 256)")
+    bench.add_argument("--repeat", type=bounded(1, 1000, "repeat", int), default=20, metavar="N", help="sim: repetitions of the single run (default 20)")
+    bench.add_argument("--duration", type=bounded(1.0, 3600.0, "duration"), default=None, metavar="S", help="daemon: seconds of real-time flight per rate (default 60; --quick 5)")
 
     from sitl_shim.mavlink.cli import add_sitl_arguments
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from aftc_companion.core.method import FeatureSet
-from aftc_companion.core.features import DEFAULT_CONFIG, FEATURE_NAMES, FeatureConfig, wavelet_packet_features
+from aftc_companion.core.features import DEFAULT_CONFIG, FEATURE_NAMES, FeatureConfig, wavelet_packet_features, wavelet_packet_features_one
 from aftc_companion.core.witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_one
 
 __all__ = ["FeatureSet", "feature_names", "compute_features", "compute_features_one", "HISTORY_SAMPLES"]
@@ -49,8 +49,9 @@ def compute_features(
 
 
 def compute_features_one(feature_set: FeatureSet, el_window: np.ndarray, y_history=None, nu_history=None, config: FeatureConfig = DEFAULT_CONFIG) -> np.ndarray:
-    """One feature row (1, n): the online path, with the compiled witness features."""
-    wpt = wavelet_packet_features(el_window, config)
+    """One feature row (1, n): the online path (:func:`wavelet_packet_features_one` and the
+    compiled witness features)."""
+    wpt = wavelet_packet_features_one(el_window, config)
     if FeatureSet(feature_set) is FeatureSet.PAPER:
         return wpt[None, :]
     if y_history is None or nu_history is None:

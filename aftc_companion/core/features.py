@@ -111,9 +111,11 @@ Entry points
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 import pywt
+from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 __all__ = [
@@ -125,7 +127,9 @@ __all__ = [
     "FeatureConfig",
     "feature_names",
     "node_paths",
+    "reconstruction_operator",
     "wavelet_packet_features",
+    "wavelet_packet_features_one",
 ]
 
 #: The 9 statistics of Eq. 16, in feature order.
@@ -457,6 +461,140 @@ def _stats(r: np.ndarray, window_peak: np.ndarray) -> np.ndarray:
         ),
         axis=-1,
     )
+
+
+# ---------------------------------------------------------------------------
+# Online path: one window, a precomputed operator and one compiled pass
+# ---------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=8)
+def reconstruction_operator(config: FeatureConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """The node signals as one linear map: ``(operator @ x).reshape(2**L, N)`` equals
+    :func:`_node_signals` of the window x (decomposition, the other nodes at zero,
+    reconstruction and pywt's trimming are all linear in x, boundary extension included).
+
+    Built once per configuration from the unit windows, shape ``(2**L * N, N)``, C order,
+    read-only.
+    """
+    n = config.window_samples
+    nodes = _node_signals(np.eye(n), config)  # (2**L, n unit windows, N)
+    op = np.ascontiguousarray(nodes.transpose(0, 2, 1).reshape(-1, n))
+    op.flags.writeable = False
+    return op
+
+
+@functools.lru_cache(maxsize=8)
+def _banded_operator(config: FeatureConfig = DEFAULT_CONFIG) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`reconstruction_operator` as bands: each row's nonzero span (the filters are
+    short: 38 of 200 columns for db2 at level 3) from its first column. Returns (first
+    column per row, coefficients (rows, width)); about 0.5 MB, against 2.6 MB dense."""
+    op = reconstruction_operator(config)
+    nz = op != 0.0
+    first = np.where(nz.any(axis=1), nz.argmax(axis=1), 0)
+    last = np.where(nz.any(axis=1), op.shape[1] - 1 - nz[:, ::-1].argmax(axis=1), 0)
+    width = int((last - first).max()) + 1
+    first = np.minimum(first, op.shape[1] - width)  # keep every band inside the window
+    coef = np.zeros((op.shape[0], width))
+    for i in range(op.shape[0]):
+        coef[i] = op[i, first[i] : first[i] + width]
+    for a in (first, coef):
+        a.flags.writeable = False
+    return first.astype(np.int64), coef
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _banded_apply(first, coef, x, out):  # pragma: no cover - compiled
+    """out[i] = sum_k coef[i, k] x[first[i] + k]: the node signals of one window."""
+    rows, width = coef.shape
+    for i in range(rows):
+        s = 0.0
+        f = first[i]
+        for k in range(width):
+            s += coef[i, k] * x[f + k]
+        out[i] = s
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _stats_one(r, window_peak, zero_rtol, eps, out):  # pragma: no cover - compiled
+    """The 9 Eq. 16 statistics of each node signal r[j] into out[j*9:(j+1)*9], one pass per
+    node, with the degenerate-value rules of :func:`_stats`."""
+    n_nodes, n = r.shape
+    tiny = zero_rtol * window_peak
+    for j in range(n_nodes):
+        peak = 0.0
+        for i in range(n):
+            a = abs(r[j, i])
+            if a <= tiny:
+                # round-off where the filters cancel exactly (pywt's cascade gives 0 there;
+                # the composed operator leaves ~1e-17, which a square root would magnify)
+                r[j, i] = 0.0
+            elif a > peak:
+                peak = a
+        flush = peak <= zero_rtol * window_peak
+        s_abs = 0.0
+        s_sqrt = 0.0
+        s_sq = 0.0
+        s = 0.0
+        if not flush:
+            for i in range(n):
+                v = r[j, i]
+                a = abs(v)
+                s_abs += a
+                s_sqrt += math.sqrt(a)
+                s_sq += v * v
+                s += v
+        else:
+            peak = 0.0
+        abs_mean = s_abs / n
+        mean_sqrt_abs = s_sqrt / n
+        mean_square = s_sq / n
+        mean = s / n
+        m2 = 0.0
+        m3 = 0.0
+        m4 = 0.0
+        max_dev = 0.0
+        if not flush:
+            for i in range(n):
+                dv = r[j, i] - mean
+                d2 = dv * dv
+                m2 += d2
+                m3 += d2 * dv
+                m4 += d2 * d2
+                if abs(dv) > max_dev:
+                    max_dev = abs(dv)
+        m2 /= n
+        m3 /= n
+        m4 /= n
+        rms = math.sqrt(mean_square)
+        abs_m = abs(mean)
+        degenerate = (m2 <= (eps * abs_m) ** 2) or (max_dev < 10.0 * eps * abs_m)
+        o = out[j * 9 : (j + 1) * 9]
+        o[0] = rms / abs_mean if abs_mean > 0 else 0.0  # shape
+        den = mean_sqrt_abs * mean_sqrt_abs
+        o[1] = peak / den if den > 0 else 0.0  # margin
+        o[2] = peak / abs_mean if abs_mean > 0 else 0.0  # pulse
+        o[3] = peak / rms if rms > 0 else 0.0  # crest
+        o[4] = abs_mean
+        o[5] = math.sqrt(m2)  # std (ddof=0)
+        o[6] = m3 / m2**1.5 if not degenerate else 0.0  # skew
+        o[7] = m4 / (m2 * m2) - 3.0 if not degenerate else 0.0  # kurtosis (Fisher)
+        o[8] = mean_square
+
+
+def wavelet_packet_features_one(window: np.ndarray, config: FeatureConfig = DEFAULT_CONFIG, out: np.ndarray | None = None) -> np.ndarray:
+    """:func:`wavelet_packet_features` of one window, the online path: the node signals by
+    :func:`reconstruction_operator` (applied as its bands) and the statistics in one compiled
+    pass. Equal to the batch path to rounding (the sums run in another order), so the
+    forest, which rounds its inputs to float32, reads the same features. About 20 us.
+    """
+    x = _as_windows(window, config.window_samples, allow_2d=False)
+    first, coef = _banded_operator(config)
+    r = np.empty(coef.shape[0])
+    _banded_apply(first, coef, x, r)
+    out = np.empty(config.n_features) if out is None else out
+    _stats_one(r.reshape(config.n_nodes, config.window_samples), float(np.max(np.abs(x))), NODE_ZERO_RTOL, _EPS, out)
+    return _check_finite_output(out)
 
 
 def wavelet_packet_features(

@@ -14,6 +14,7 @@ Frames and units follow PX4 (FRD body, NED world, radians, seconds).
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -95,20 +96,26 @@ class ImuSample:
     def is_valid(self) -> bool:
         """True when the fields always present are finite and the optional ones are finite or
         NaN (not streamed); an infinity anywhere is invalid."""
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if math.isfinite(v):
-                continue
-            if f.name in REQUIRED_FIELDS or not math.isnan(v):
-                return False
-        return True
+        return self.refusal() is None
+
+    def refusal(self) -> str | None:
+        """Why the sample is no measurement, or None: ``not finite`` (a required field not
+        finite, or an infinity anywhere), or ``<field> beyond its physical bound``
+        (:data:`PLAUSIBLE_LIMITS`). One pass over the fields."""
+        for name, required, limit in _FIELD_KINDS:
+            v = getattr(self, name)
+            if v - v == 0.0:  # finite (inf - inf and nan - nan are nan)
+                if abs(v) > limit:
+                    return f"{name} beyond its physical bound"
+            elif required or v == v:  # a required field, or an infinity
+                return "not finite"
+        return None
 
     def implausible(self) -> str | None:
         """The first field beyond its physical bound (:data:`PLAUSIBLE_LIMITS`), or None."""
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if math.isfinite(v) and abs(v) > PLAUSIBLE_LIMITS[f.name]:
-                return f.name
+        for name, limit in _LIMITS:
+            if abs(getattr(self, name)) > limit:  # False for NaN
+                return name
         return None
 
     @property
@@ -127,6 +134,11 @@ class ImuSample:
         return math.isfinite(self.accel_x_m_s2) and math.isfinite(self.accel_y_m_s2) and math.isfinite(self.accel_z_m_s2)
 
 
+_F32_FORMATS: dict[int, struct.Struct] = {}
+_FIELD_KINDS = tuple((f.name, f.name in REQUIRED_FIELDS, PLAUSIBLE_LIMITS[f.name]) for f in fields(ImuSample))
+_LIMITS = tuple((f.name, PLAUSIBLE_LIMITS[f.name]) for f in fields(ImuSample))
+
+
 def quantize_sample(s: ImuSample) -> ImuSample:
     """The sample as MAVLink carries it: float32 values, time in whole microseconds.
 
@@ -134,12 +146,19 @@ def quantize_sample(s: ImuSample) -> ImuSample:
     moment through its normalised float32 field.
     """
     t_us = round(s.time_s * 1e6)
-    v = np.array(
-        (s.pitch_rad, s.roll_rad, s.yaw_rad, s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s, s.accel_x_m_s2, s.accel_y_m_s2, s.accel_z_m_s2, s.u_pitch_nm / PITCH_MOMENT_SCALE_NM),
-        dtype=np.float32,
-    ).tolist()
+    v = _float32((s.pitch_rad, s.roll_rad, s.yaw_rad, s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s, s.accel_x_m_s2, s.accel_y_m_s2, s.accel_z_m_s2, s.u_pitch_nm / PITCH_MOMENT_SCALE_NM))
     reference = quaternion_to_euler(pitch_to_quaternion(s.reference_pitch_rad))[1] if math.isfinite(s.reference_pitch_rad) else math.nan
     return ImuSample(t_us * 1e-6, *v[:9], reference, v[9] * PITCH_MOMENT_SCALE_NM)
+
+
+def _float32(values: tuple[float, ...]) -> tuple[float, ...]:
+    """Each value rounded to float32 (round to nearest even), as MAVLink carries it; a
+    finite value beyond float32's range becomes an infinity, as numpy makes it."""
+    fmt = _F32_FORMATS.get(len(values)) or _F32_FORMATS.setdefault(len(values), struct.Struct(f"<{len(values)}f"))
+    try:
+        return fmt.unpack(fmt.pack(*values))
+    except OverflowError:
+        return tuple(np.array(values, dtype=np.float32).tolist())
 
 
 def pitch_to_quaternion(pitch_rad: float, roll_rad: float = 0.0, yaw_rad: float = 0.0) -> tuple[float, float, float, float]:
@@ -153,12 +172,13 @@ def pitch_to_quaternion(pitch_rad: float, roll_rad: float = 0.0, yaw_rad: float 
         cr * sp * cy + sr * cp * sy,
         cr * cp * sy - sr * sp * cy,
     )
-    return tuple(np.array(q, dtype=np.float32).tolist())  # type: ignore[return-value]
+    return _float32(q)  # type: ignore[return-value]
 
 
 def quaternion_to_euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
     """(w, x, y, z) to ZYX Euler angles (roll, pitch, yaw) in radians, in float64."""
-    w, x, y, z = (float(v) for v in q)
+    w, x, y, z = q
+    w, x, y, z = float(w), float(x), float(y), float(z)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not (n > 0 and math.isfinite(n)):
         raise ValueError("quaternion must be finite and non-zero")

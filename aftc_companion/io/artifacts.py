@@ -142,6 +142,9 @@ def _atomic_write(path: Path, data: bytes) -> None:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; a model is package data, readable by all
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

@@ -1,79 +1,221 @@
-"""Benchmarks behind ``aftc bench``: each prints what it measured, nothing is asserted.
+"""``aftc bench``: the record of speed and size, each figure beside a baseline measured in the same run.
 
-``daemon``: the simulated vehicle in real time (1 kHz HIGHRES_IMU, ATTITUDE,
-ATTITUDE_TARGET, ACTUATOR_CONTROL_TARGET on the onboard link) and the
-companion daemon as separate processes over UDP loopback, for ``--duration``
-seconds: sample messages sent by the vehicle (4 per step, exact by the
-vehicle's contract of rates in simulated time) against those the daemon
-received, samples processed, decisions made against the schedule, corrections
-sent and used by the vehicle's firmware, latency, and the CPU of each process
-(``os.wait4`` resource usage over the process's life, and each one's own
-figure over the flight).
+Sections (``aftc bench [SECTION] [--quick] [--json PATH] [--profile]``; all by default):
 
-``sim``: the scenario runner. The goals it reports against (issue 2): one 3 s
-scenario at least 30 x faster than real time; a batch of 256 at least 2000 x
-faster than real time in aggregate. Wall time includes everything a caller
-pays to get the traces (seeding, noise generation, the compiled loop); the
-metrics, computed on first access, are timed on a line of their own, and the
-one-off JIT compilation is timed and printed separately.
+``decision``
+    One decision of ours (the feature vector of a window, Eq. 16 and the witness features,
+    then the forest's probabilities), against the naive path on the same windows: pywt's
+    ``WaveletPacket`` and ``scipy.stats`` per node, scikit-learn's ``predict_proba`` per row of a
+    forest with the shipped model's hyperparameters. Between two decisions 1 MB of other memory
+    is touched, as a daemon's other work does, so neither runs from a warm cache.
+``diagnoser``
+    ``Diagnoser.update`` per sample, at 1 kHz (the paper profile, nominal engine) and at 250 Hz
+    (the px4 profile, model-free): mean, p99, p99.9, max, and the share over one period.
+``daemon``
+    The simulated vehicle and the daemon as processes over UDP loopback in real time, at 1 kHz
+    and at 250 Hz: the daemon's share of one core while serving, its peak resident memory, and
+    the round trip of a sample from the vehicle through the daemon back to the vehicle (p50,
+    p99, max), as the vehicle measured it (its summary JSON).
+``sim``
+    The scenario runner: one 3 s run and a batch of 256, as multiples of real time.
+``models``
+    Each method's model load time and file sizes.
+``suite``
+    The paper suite's worker pool: wall time per closed-loop run on a sample of its jobs, and
+    the whole suite's time projected from it.
+``cli``
+    ``aftc --help``.
+
+Each figure is printed with the goal it is held to (issue 10's table); nothing is asserted:
+``--quick`` (shorter runs, for CI) fails only on errors. ``--profile`` adds a pyinstrument
+profile of the per-sample path.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import statistics
+import subprocess
+import sys
 import time
+from collections.abc import Callable
+from pathlib import Path
 
-__all__ = ["run_bench", "bench_sim", "bench_daemon"]
+import numpy as np
 
-SINGLE_GOAL_X = 30.0
-BATCH_GOAL_X = 2000.0
+__all__ = ["run_bench", "bench_sim", "bench_daemon", "SECTIONS", "GOALS"]
+
+SECTIONS = ("decision", "diagnoser", "daemon", "sim", "models", "suite", "cli")
+
+#: Issue 10's goals on this 2-core machine: (figure, comparison, goal).
+GOALS = {
+    "decision_p99_ms": ("<=", 0.5),
+    "decision_speedup_median": (">=", 50.0),
+    "update_1khz_p999_ms": ("<=", 1.0),
+    "daemon_1khz_cpu_pct": ("<=", 25.0),
+    "daemon_250hz_cpu_pct": ("<=", 8.0),
+    "daemon_rss_mb": ("<=", 200.0),
+    "help_s": ("<=", 0.5),
+    "latency_1khz_p99_ms": ("<=", 2.0),
+    "latency_1khz_max_ms": ("<=", 20.0),
+    "paper_suite_projected_s": ("<=", 600.0),
+    "sim_single_x": (">=", 30.0),
+    "sim_batch_x": (">=", 2000.0),
+}
+_FLUSH = np.ones(1024 * 1024 // 8)  # 1 MB of other memory
 
 
-def bench_sim(batch: int = 256, repeat: int = 20) -> dict:
-    """Measure scenario-runner speed; returns the numbers it printed."""
+def _stats_ms(seconds: list[float] | np.ndarray) -> dict:
+    ms = np.asarray(seconds) * 1e3
+    return {"mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "p999_ms": float(np.percentile(ms, 99.9)), "max_ms": float(ms.max()), "n": int(ms.size)}
+
+
+def _timed(fn: Callable[[int], object], n: int, *, flush: bool) -> list[float]:
+    ts = []
+    for i in range(n):
+        if flush:
+            _FLUSH[::8] += 1.0
+        t0 = time.perf_counter()
+        fn(i)
+        ts.append(time.perf_counter() - t0)
+    return ts
+
+
+def _say(text: str = "") -> None:
+    print(text, flush=True)
+
+
+def _verdict(key: str, value: float | None) -> str:
+    if value is None or key not in GOALS:
+        return ""
+    op, goal = GOALS[key]
+    ok = value <= goal if op == "<=" else value >= goal
+    return f"   [goal {op} {goal:g}: {'met' if ok else 'NOT met'}]"
+
+
+# --- decision ---------------------------------------------------------------------------
+
+
+def _windows(n: int) -> tuple[list, list, list]:
+    """Real decision inputs: e_l windows and witness histories of a flight with faults."""
     from aftc_companion.core.faults import parse_fault
-    from sitl_shim.scenario import GustStep, ScenarioConfig, run_batch, run_scenario
+    from aftc_companion.core.tracker import TrackerConfig, TrackerOutput
+    from aftc_companion.research.training import track_trace
+    from sitl_shim.scenario import ScenarioConfig, run_scenario
 
-    base = ScenarioConfig(faults=(parse_fault("hard_over:2@1.5"),), gusts=(GustStep(t_s=1.5, moment_nm=0.01),))
-    t0 = time.perf_counter()
-    run_scenario(base)
-    run_batch([base.model_copy(update={"seed": 1}), base.model_copy(update={"seed": 2})])
-    warm_s = time.perf_counter() - t0
+    cfg = ScenarioConfig(seed=7, duration_s=4.0, faults=(parse_fault("hard_over:2@2"), parse_fault("slow_varying:0.95@3")))
+    data = run_scenario(cfg).trace.data
+    tracked = track_trace(data, TrackerConfig(innovation_gate_rad=0.025))
+    el, nu = tracked[:, TrackerOutput.EL], tracked[:, TrackerOutput.NU]
+    from sitl_shim import kernel as K
 
-    single = []
-    for i in range(repeat):
-        cfg = base.model_copy(update={"seed": 100 + i})
-        t = time.perf_counter()
-        run_scenario(cfg)
-        single.append(time.perf_counter() - t)
-    single_med = statistics.median(single)
-    single_x = base.duration_s / single_med
+    y = data[:, K.T_PITCH_MEAS]
+    ends = np.linspace(1000, data.shape[0] - 1, n).astype(int)
+    return [el[k - 199 : k + 1].copy() for k in ends], [y[k - 999 : k + 1].copy() for k in ends], [nu[k - 999 : k + 1].copy() for k in ends]
 
-    configs = [base.model_copy(update={"seed": 1000 + i}) for i in range(batch)]
-    runs, with_metrics = [], []
-    for _ in range(5):
-        t = time.perf_counter()
-        results = run_batch(configs)
-        t1 = time.perf_counter()
-        for r in results:
-            r.metrics  # noqa: B018 - computed on first access
-        runs.append(t1 - t)
-        with_metrics.append(time.perf_counter() - t)
-    batch_s = min(runs)
-    batch_x = batch * base.duration_s / batch_s
-    batch_med_x = batch * base.duration_s / statistics.median(runs)
-    metrics_x = batch * base.duration_s / min(with_metrics)
 
-    print(f"machine: {os.cpu_count()} cores; JIT compile + first runs: {warm_s:.2f} s (cached after the first call per install)")
-    print(f"single 3 s scenario: median {single_med * 1e3:.2f} ms over {repeat} runs -> {single_x:,.0f} x real time (goal >= {SINGLE_GOAL_X:g} x): {'PASS' if single_x >= SINGLE_GOAL_X else 'FAIL'}")
-    print(
-        f"batch of {batch} x 3 s: best of 5 {batch_s * 1e3:.1f} ms -> {batch_x:,.0f} x real time in aggregate "
-        f"(median of 5: {batch_med_x:,.0f} x; goal >= {BATCH_GOAL_X:g} x): {'PASS' if batch_x >= BATCH_GOAL_X else 'FAIL'}"
-    )
-    print(f"  the same batch and every scenario's metrics: best of 5 {min(with_metrics) * 1e3:.1f} ms -> {metrics_x:,.0f} x real time")
-    return {"single_median_s": single_med, "single_x": single_x, "batch_s": batch_s, "batch_x": batch_x, "warmup_s": warm_s}
+def bench_decision(quick: bool = False) -> dict:
+    """One decision of ours against the naive path (see the module docstring)."""
+    from sklearn.ensemble import RandomForestClassifier
+
+    from aftc_companion.core.feature_sets import FeatureSet, compute_features_one
+    from aftc_companion.core.witness import WITNESS_FEATURE_NAMES, witness_features_one
+    from aftc_companion.io.models import load_models
+    from aftc_companion.research.baselines import reference_features
+
+    n = 200 if quick else 1000
+    el, y, nu = _windows(n)
+    models = load_models("ours")
+    clf_rt = models.classifier
+    man = models.manifests["classifier"]
+
+    def ours(i: int) -> None:
+        x = compute_features_one(FeatureSet.WITNESS, el[i], y[i], nu[i])
+        clf_rt.predict_proba(x)
+
+    for i in range(20):
+        ours(i)
+    t_ours = _timed(ours, n, flush=True)
+    rows = np.stack([compute_features_one(FeatureSet.WITNESS, el[i], y[i], nu[i])[0] for i in range(n)])
+    # a scikit-learn forest of the shipped model's hyperparameters, on rows like the real ones
+    rng = np.random.default_rng(0)
+    X = np.concatenate([rows, rows[rng.integers(n, size=3000)] * rng.lognormal(0, 0.3, (3000, rows.shape[1]))])
+    labels = rng.integers(0, 5, X.shape[0])
+    leaf = int(man.training.get("min_samples_leaf", 1))
+    sk = RandomForestClassifier(n_estimators=man.n_estimators, max_features=man.max_features, min_samples_leaf=leaf, n_jobs=1, random_state=0).fit(X, labels)
+    out = np.empty(len(WITNESS_FEATURE_NAMES))
+
+    def naive(i: int) -> None:
+        f = reference_features(el[i])
+        witness_features_one(y[i], nu[i], out)
+        sk.predict_proba(np.concatenate([f, out])[None, :])
+
+    m = 30 if quick else 150
+    t_naive = _timed(naive, m, flush=True)
+    o, b = _stats_ms(t_ours), _stats_ms(t_naive)
+    speed = b["median_ms"] / o["median_ms"]
+    _say(f"decision (features + {man.n_estimators}-tree forest), {n} windows of a flight with faults, 1 MB touched between two:")
+    _say(f"  ours   median {o['median_ms']:.3f} ms  p99 {o['p99_ms']:.3f} ms  max {o['max_ms']:.3f} ms" + _verdict("decision_p99_ms", o["p99_ms"]))
+    _say(f"  naive  median {b['median_ms']:.3f} ms  p99 {b['p99_ms']:.3f} ms  (pywt WaveletPacket + scipy.stats per node, scikit-learn predict_proba per row)")
+    _say(f"  ratio  {speed:.0f} x faster at the median, {b['p99_ms'] / o['p99_ms']:.0f} x at p99" + _verdict("decision_speedup_median", speed))
+    return {"ours": o, "naive": b, "speedup_median": speed, "speedup_p99": b["p99_ms"] / o["p99_ms"], "n_trees": man.n_estimators}
+
+
+# --- diagnoser ----------------------------------------------------------------------------
+
+
+def _flight_samples(profile: str, n_s: float) -> list:
+    from aftc_companion.core.faults import parse_fault
+    from aftc_companion.core.samples import quantize_sample
+    from sitl_shim.params import SimulationParams
+    from sitl_shim.vehicle import Vehicle
+
+    veh = Vehicle(SimulationParams(profile=profile), seed=3, reference=[(0.0, 0.17), (2.0, 0.14)], faults=[parse_fault(f"hard_over:2@{n_s * 0.6:g}")])
+    out = []
+    for _ in range(round(n_s * 1000)):
+        veh.sense()
+        if veh.published:
+            out.append(quantize_sample(veh.sample()))
+        veh.actuate()
+    return out
+
+
+def bench_diagnoser(quick: bool = False, profile_run: bool = False) -> dict:
+    """``Diagnoser.update`` per sample at 1 kHz (nominal) and 250 Hz (model-free)."""
+    from aftc_companion.core.diagnosis import Diagnoser, DiagnoserConfig
+    from aftc_companion.io.models import load_models
+
+    models = load_models("ours")
+    doc = {}
+    for profile, rate in (("paper", 1000.0), ("px4", 250.0)):
+        samples = _flight_samples(profile, 4.0 if quick else 12.0)
+        warm = Diagnoser(models, DiagnoserConfig())
+        for s in samples[:400]:
+            warm.update(s)
+        d = Diagnoser(models, DiagnoserConfig())
+        if profile_run and profile == "paper":
+            from pyinstrument import Profiler
+
+            prof = Profiler(interval=0.0002)
+            prof.start()
+        ts = _timed(lambda i: d.update(samples[i]), len(samples), flush=False)
+        if profile_run and profile == "paper":
+            prof.stop()
+            _say(prof.output_text(unicode=False, color=False)[:6000])
+        st = _stats_ms(ts[int(len(ts) * 0.1) :])
+        period_ms = 1e3 / rate
+        over = float(np.mean(np.asarray(ts) * 1e3 > period_ms)) * 100
+        key = "update_1khz_p999_ms" if rate == 1000.0 else None
+        _say(f"Diagnoser.update at {rate:g} Hz ({d.mode}, {len(samples)} samples): mean {st['mean_ms']:.3f} ms  p99 {st['p99_ms']:.3f}  p99.9 {st['p999_ms']:.3f}  max {st['max_ms']:.3f}  "
+             f"over one period ({period_ms:g} ms) {over:.2f} %" + (_verdict(key, st["p999_ms"]) if key else ""))
+        doc[f"{rate:g}hz"] = {**st, "mode": d.mode, "over_period_pct": over, "period_ms": period_ms}
+    return doc
+
+
+# --- daemon -------------------------------------------------------------------------------
 
 
 def _free_udp_port() -> int:
@@ -84,22 +226,24 @@ def _free_udp_port() -> int:
         return sock.getsockname()[1]
 
 
-def bench_daemon(duration_s: float = 60.0) -> dict:
+def bench_daemon(duration_s: float = 60.0, profile: str = "paper", rate_hz: float | None = None) -> dict:
     """Vehicle and daemon processes over UDP in real time; returns the numbers it printed.
 
     Both processes' figures come from their summary JSON files (``docs/mavlink.md``,
-    ``docs/daemon.md``), the CPU over each process's life from ``os.wait4``.
+    ``docs/daemon.md``), the CPU and peak memory over each process's life from ``os.wait4``.
     """
     import signal
     import tempfile
-    from pathlib import Path
 
     from aftc_companion.io.processes import read_summary, sitl_summary_line, start_pair
 
     load_before = os.getloadavg()
+    vehicle_args = ["--duration", f"{duration_s:g}", "--log-level", "warning", "--profile", profile]
+    if rate_hz is not None:
+        vehicle_args += ["--rate-hz", f"{rate_hz:g}"]
     with tempfile.TemporaryDirectory(prefix="aftc-bench-") as tmp:
         pair = start_pair(
-            Path(tmp), vehicle_args=["--duration", f"{duration_s:g}", "--log-level", "warning"], daemon_args=["--log-level", "info"],  # "companion ready" is an info line
+            Path(tmp), vehicle_args=vehicle_args, daemon_args=["--log-level", "info", "--stream-rate-hz", "1000"],  # "companion ready" is an info line
             onboard_port=_free_udp_port(), onboard_local_port=0, gcs_port=_free_udp_port(), gcs_local_port=0, trace=False,
         )
         try:
@@ -112,37 +256,148 @@ def bench_daemon(duration_s: float = 60.0) -> dict:
         finally:
             pair.close()
     load_after = os.getloadavg()
-    steps, used, flown, overruns = vehicle["steps"], vehicle["corrections_used"], vehicle["steps_on_correction"], vehicle["overruns"]
-    vcpu = vehicle["cpu_fraction"]
+    steps, flown = vehicle["steps"], vehicle["steps_on_correction"]
+    cpu = 100 * st["cpu_time_s"] / max(1e-9, st["wall_time_s"])
+    rss_mb = pair.daemon.rusage.ru_maxrss / 1024 if pair.daemon.rusage is not None else math.nan
     received = st["sample_messages"]
-    print(f"machine: {os.cpu_count()} cores, load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
-    print(f"vehicle: {sitl_summary_line(vehicle)}")
-    print(f"sample messages: sent {4 * steps} (4 x {steps} steps), received by the daemon {sum(received.values())} "
-          + ", ".join(f"{k} {v}" for k, v in sorted(received.items()))
-          + f"; datagrams {st['datagrams']}, dropped in the daemon's queue {st['link_dropped_in']}, bad frames {st['bad_frames']}")
-    print(f"samples processed: {st['samples']} (late {st['late_samples']}, joined without: {st['unjoined']}, invalid {st['invalid_samples']})")
-    print(f"decisions: {st['decisions']} made, {st['decisions_expected']} on the schedule ({100 * st['decisions'] / max(1, st['decisions_expected']):.1f} %; "
-          f"the difference is the hold-off after a detection)")
-    print(f"corrections: sent {st['corrections_sent']} (quality -1: {st['corrections_failed']}); used by the vehicle {used}, "
-          f"steps flown on a fresh correction {flown} of {steps} ({100 * flown / max(1, steps):.1f} %); vehicle overruns {overruns}")
-    print(f"daemon latency per sample (datagram in -> correction queued): max {st['max_latency_ms']:.2f} ms, mean {st['mean_latency_ms']:.3f} ms, "
-          f"over 1 ms {st['samples_over_1ms']} ({100 * st['samples_over_1ms'] / max(1, st['samples']):.1f} %)")
-    d_life = pair.daemon.cpu_s
-    print(f"cpu: vehicle {pair.vehicle.cpu_s:.1f} s over its life ({100 * pair.vehicle.cpu_s / vehicle_life_s:.0f} % of a core; "
-          f"{'?' if vcpu is None else f'{100 * vcpu:.0f}'} % while flying); daemon {d_life:.1f} s over its life "
-          f"({100 * st['cpu_time_s'] / max(1e-9, st['wall_time_s']):.0f} % of a core while serving, {st['cpu_time_s']:.1f} s in {st['wall_time_s']:.1f} s)")
+    rate = st.get("rate_hz") or 0.0
+    tag = "1khz" if profile == "paper" else f"{rate_hz or 250:g}hz"
+    _say(f"daemon over UDP, {profile} profile ({rate:.0f} Hz, {st.get('mode')}), {duration_s:g} s real time; load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
+    _say(f"  vehicle: {sitl_summary_line(vehicle)}")
+    _say(f"  received {sum(received.values())} sample messages ({', '.join(f'{k} {v}' for k, v in sorted(received.items()))}); samples {st['samples']}, "
+         f"dropped in the daemon's queue {st['link_dropped_in']}, bad frames {st['bad_frames']}")
+    _say(f"  corrections sent {st['corrections_sent']} (quality -1: {st['corrections_failed']}); steps flown on a fresh correction {flown} of {steps} ({100 * flown / max(1, steps):.1f} %)")
+    _say(f"  daemon cpu {cpu:.1f} % of one core while serving ({st['cpu_time_s']:.1f} s in {st['wall_time_s']:.1f} s)" + _verdict(f"daemon_{tag}_cpu_pct", cpu))
+    _say(f"  daemon peak resident memory {rss_mb:.0f} MB" + _verdict("daemon_rss_mb", rss_mb))
+    p50, p99, mx = vehicle.get("latency_p50_ms"), vehicle.get("latency_p99_ms"), vehicle.get("latency_max_ms")
+    if p50 is not None:
+        _say(f"  round trip vehicle -> daemon -> vehicle: p50 {p50:.3f} ms  p99 {p99:.3f} ms  max {mx:.3f} ms over {vehicle['latency_samples']} samples"
+             + _verdict(f"latency_{tag}_p99_ms", p99) + _verdict(f"latency_{tag}_max_ms", mx))
+    _say(f"  vehicle cpu {pair.vehicle.cpu_s:.1f} s over its life ({100 * pair.vehicle.cpu_s / vehicle_life_s:.0f} % of a core)")
     return {
-        "steps": steps, "messages_sent": 4 * steps, "messages_received": sum(received.values()), "samples": st["samples"],
-        "decisions": st["decisions"], "decisions_expected": st["decisions_expected"], "corrections_sent": st["corrections_sent"],
-        "corrections_used": used, "steps_flown": flown, "overruns": overruns, "vehicle_cpu_s": pair.vehicle.cpu_s,
-        "vehicle_cpu_fraction_flying": vcpu, "daemon_cpu_s": d_life,
-        "daemon_cpu_fraction": st["cpu_time_s"] / max(1e-9, st["wall_time_s"]), "max_latency_ms": st["max_latency_ms"],
+        "profile": profile, "rate_hz": rate, "mode": st.get("mode"), "steps": steps, "samples": st["samples"], "messages_received": sum(received.values()),
+        "corrections_sent": st["corrections_sent"], "steps_flown": flown, "overruns": vehicle["overruns"],
+        "cpu_pct": cpu, "rss_mb": rss_mb, "latency_p50_ms": p50, "latency_p99_ms": p99, "latency_max_ms": mx,
+        "vehicle_cpu_s": pair.vehicle.cpu_s, "daemon_cpu_s": pair.daemon.cpu_s,
     }
 
 
+# --- simulator ----------------------------------------------------------------------------
+
+
+def bench_sim(batch: int = 256, repeat: int = 20) -> dict:
+    """Scenario-runner speed; returns the numbers it printed."""
+    from aftc_companion.core.faults import parse_fault
+    from sitl_shim.scenario import GustStep, ScenarioConfig, run_batch, run_scenario
+
+    base = ScenarioConfig(faults=(parse_fault("hard_over:2@1.5"),), gusts=(GustStep(t_s=1.5, moment_nm=0.01),))
+    t0 = time.perf_counter()
+    run_scenario(base)
+    run_batch([base.model_copy(update={"seed": 1}), base.model_copy(update={"seed": 2})])
+    warm_s = time.perf_counter() - t0
+    single = []
+    for i in range(repeat):
+        cfg = base.model_copy(update={"seed": 100 + i})
+        t = time.perf_counter()
+        run_scenario(cfg)
+        single.append(time.perf_counter() - t)
+    single_med = statistics.median(single)
+    single_x = base.duration_s / single_med
+    configs = [base.model_copy(update={"seed": 1000 + i}) for i in range(batch)]
+    runs = []
+    for _ in range(5):
+        t = time.perf_counter()
+        run_batch(configs)
+        runs.append(time.perf_counter() - t)
+    batch_x = batch * base.duration_s / min(runs)
+    batch_med_x = batch * base.duration_s / statistics.median(runs)
+    _say(f"simulator: JIT compile + first runs {warm_s:.2f} s (cached after the first call per install)")
+    _say(f"  one 3 s scenario: median {single_med * 1e3:.2f} ms over {repeat} runs -> {single_x:,.0f} x real time" + _verdict("sim_single_x", single_x))
+    _say(f"  batch of {batch} x 3 s: best of 5 {min(runs) * 1e3:.1f} ms -> {batch_x:,.0f} x real time (median of 5: {batch_med_x:,.0f} x)" + _verdict("sim_batch_x", batch_x))
+    return {"single_median_s": single_med, "single_x": single_x, "batch_s": min(runs), "batch_x": batch_x, "batch_median_x": batch_med_x, "warmup_s": warm_s}
+
+
+# --- models, suite, cli -------------------------------------------------------------------
+
+
+def bench_models() -> dict:
+    from aftc_companion.core.method import Method
+    from aftc_companion.io.models import default_models_dir, load_models, model_names
+
+    directory = default_models_dir()
+    doc = {}
+    for method in (Method.OURS, Method.PAPER):
+        t = time.perf_counter()
+        models = load_models(method)
+        load_s = time.perf_counter() - t
+        files = {}
+        for name in model_names(method).values():
+            gz = directory / f"{name}.onnx.gz"
+            files[name] = {"stored_bytes": gz.stat().st_size if gz.exists() else (directory / f"{name}.onnx").stat().st_size, "onnx_bytes": next(m.onnx_bytes for m in models.manifests.values() if m.name == name)}
+        doc[method.value] = {"load_s": load_s, "files": files}
+        _say(f"models of {method.value}: loaded in {load_s:.2f} s; " + ", ".join(f"{n} {f['stored_bytes'] / 1e6:.2f} MB stored ({f['onnx_bytes'] / 1e6:.1f} MB ONNX)" for n, f in files.items()))
+    return doc
+
+
+def bench_suite(quick: bool = False) -> dict:
+    """The paper suite's worker pool: wall time per closed-loop run, on a sample of its jobs."""
+    from aftc_companion.core.diagnosis import METHODS
+    from aftc_companion.research.evaluate import _cases, _run_case
+    from aftc_companion.research.jobs import run_jobs
+
+    runs, settle_runs = 100, 20
+    cases, settle = _cases(runs, settle_runs)
+    full = [(m, c, s, f, "paper", None) for m in METHODS for (c, s, f) in cases]
+    full += [(m, c, s, f, "paper", None) for m in METHODS if m != "contrast" for (c, s, f) in settle]
+    rng = np.random.default_rng(0)
+    k = 24 if quick else 96
+    sample = [full[i] for i in rng.choice(len(full), size=k, replace=False)]
+    workers = os.cpu_count() or 1
+    t = time.perf_counter()
+    run_jobs(_run_case, sample, workers, None)
+    wall = time.perf_counter() - t
+    per = wall / k
+    projected = per * len(full)
+    _say(f"paper suite's pool: {k} of its {len(full)} closed-loop runs on {workers} workers in {wall:.1f} s ({per:.3f} s of wall per run, models loaded per worker included); "
+         f"the whole suite about {projected / 60:.1f} min" + _verdict("paper_suite_projected_s", projected))
+    return {"sample_runs": k, "suite_runs": len(full), "workers": workers, "wall_s": wall, "per_run_s": per, "projected_s": projected}
+
+
+def bench_cli() -> dict:
+    ts = []
+    for _ in range(5):
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "aftc_companion.apps.cli", "--help"], capture_output=True, check=True)
+        ts.append(time.perf_counter() - t)
+    med = statistics.median(ts)
+    _say(f"aftc --help: median {med:.2f} s over 5 (python start included)" + _verdict("help_s", med))
+    return {"help_s": med}
+
+
 def run_bench(args: argparse.Namespace) -> int:
-    if args.suite == "sim":
-        bench_sim(batch=args.batch, repeat=args.repeat)
-    elif args.suite == "daemon":
-        bench_daemon(duration_s=getattr(args, "duration", 60.0))
+    """``aftc bench`` from its parsed options; returns the exit code (0 unless a section errs)."""
+    quick = bool(getattr(args, "quick", False))
+    section = getattr(args, "suite", None) or "all"
+    wanted = SECTIONS if section == "all" else (section,)
+    duration = getattr(args, "duration", None) or (5.0 if quick else 60.0)
+    _say(f"aftc bench ({'quick' if quick else 'full'}) on {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
+    doc: dict = {"quick": quick, "cores": os.cpu_count(), "load_average": os.getloadavg()[0]}
+    for name in wanted:
+        _say()
+        if name == "decision":
+            doc["decision"] = bench_decision(quick)
+        elif name == "diagnoser":
+            doc["diagnoser"] = bench_diagnoser(quick, getattr(args, "profile", False))
+        elif name == "daemon":
+            doc["daemon"] = {"1khz": bench_daemon(duration, "paper"), "250hz": bench_daemon(duration, "px4", 250.0)}
+        elif name == "sim":
+            doc["sim"] = bench_sim(batch=getattr(args, "batch", 256), repeat=getattr(args, "repeat", 20) if not quick else 5)
+        elif name == "models":
+            doc["models"] = bench_models()
+        elif name == "suite":
+            doc["suite"] = bench_suite(quick)
+        elif name == "cli":
+            doc["cli"] = bench_cli()
+    if getattr(args, "json", None):
+        Path(args.json).write_text(json.dumps(doc, indent=2, default=float) + "\n", encoding="utf-8")
     return 0

@@ -272,10 +272,10 @@ def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int
 # --- fitting and export ------------------------------------------------------------
 
 
-def fit_classifier(ds: Dataset, n_estimators: int = 500, max_features: int = 8, seed: int = 0, n_jobs: int = 2):
+def fit_classifier(ds: Dataset, n_estimators: int = 500, max_features: int = 8, seed: int = 0, n_jobs: int = 2, min_samples_leaf: int = 1):
     from sklearn.ensemble import RandomForestClassifier
 
-    clf = RandomForestClassifier(n_estimators=n_estimators, max_features=max_features, oob_score=True, random_state=seed, n_jobs=n_jobs)
+    clf = RandomForestClassifier(n_estimators=n_estimators, max_features=max_features, min_samples_leaf=min_samples_leaf, oob_score=True, random_state=seed, n_jobs=n_jobs)
     clf.fit(ds.X, ds.y)
     return clf
 
@@ -288,31 +288,44 @@ def fit_regressor(ds: Dataset, n_estimators: int, max_features: int, seed: int =
     return reg
 
 
-def train_default_models(directory: str | Path, seed: int = 0, log=print) -> dict:
-    """Train and save every model the diagnoser ships with; returns a summary."""
+#: The shipped models and their hyperparameters: (name, kind, n_estimators, max_features,
+#: min_samples_leaf). The paper's are Table 2's. Ours: 100 trees with leaves of at least 3
+#: rows (measured on its 37 397 rows: OOB error 1.79 % against 1.68 % for 500 fully grown
+#: trees, a 10.7 MB model against 71 MB, a decision's forest p99 0.43 ms against 1.8 ms).
+MODEL_SPECS: tuple[tuple[str, str, int, int, int], ...] = (
+    ("paper_classifier", "classifier", 500, 8, 1),
+    ("paper_hard_over", "regressor", 136, 12, 1),
+    ("paper_slow_varying", "regressor", 92, 12, 1),
+    ("witness_classifier", "classifier", 100, 8, 3),
+)
+
+
+def train_default_models(directory: str | Path, seed: int = 0, log=print, only: Sequence[str] | None = None) -> dict:
+    """Train and save every model the diagnoser ships with (or those named in ``only``);
+    returns a summary."""
     from aftc_companion.research.forest_compiler import save_forest
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     summary = {}
-    t = time.perf_counter()
-    paper = paper_datasets(seed)
-    log(f"paper datasets: {', '.join(f'{k} {len(v)} rows' for k, v in paper.items())} ({time.perf_counter() - t:.1f} s)")
-    specs = [
-        ("paper_classifier", paper["classifier"], "classifier", 500, 8),
-        ("paper_hard_over", paper["hard_over"], "regressor", 136, 12),
-        ("paper_slow_varying", paper["slow_varying"], "regressor", 92, 12),
-    ]
-    t = time.perf_counter()
-    wit = witness_dataset(seed=seed)
-    log(f"witness dataset: {len(wit)} rows, classes {np.bincount(wit.y).tolist()} ({time.perf_counter() - t:.1f} s)")
-    specs.append(("witness_classifier", wit, "classifier", 500, 8))
-    for name, ds, task, n, m in specs:
+    specs = [s for s in MODEL_SPECS if only is None or s[0] in only]
+    data: dict[str, Dataset] = {}
+    if any(name.startswith("paper_") for name, *_ in specs):
         t = time.perf_counter()
-        model = fit_classifier(ds, n, m, seed) if task == "classifier" else fit_regressor(ds, n, m, seed)
+        paper = paper_datasets(seed)
+        data |= {"paper_classifier": paper["classifier"], "paper_hard_over": paper["hard_over"], "paper_slow_varying": paper["slow_varying"]}
+        log(f"paper datasets: {', '.join(f'{k} {len(v)} rows' for k, v in paper.items())} ({time.perf_counter() - t:.1f} s)")
+    if any(name == "witness_classifier" for name, *_ in specs):
+        t = time.perf_counter()
+        data["witness_classifier"] = wit = witness_dataset(seed=seed)
+        log(f"witness dataset: {len(wit)} rows, classes {np.bincount(wit.y).tolist()} ({time.perf_counter() - t:.1f} s)")
+    for name, task, n, m, leaf in specs:
+        ds = data[name]
+        t = time.perf_counter()
+        model = fit_classifier(ds, n, m, seed, min_samples_leaf=leaf) if task == "classifier" else fit_regressor(ds, n, m, seed)
         oob = float(1.0 - model.oob_score_) if task == "classifier" else float(np.mean((model.oob_prediction_ - ds.y) ** 2))
-        training = {"seed": seed, "rows": len(ds), "n_estimators": n, "max_features": m, "oob_error" if task == "classifier" else "oob_mse": oob, **ds.meta}
+        training = {"seed": seed, "rows": len(ds), "n_estimators": n, "max_features": m, "min_samples_leaf": leaf, "sample_rate_hz": 1000.0, "oob_error" if task == "classifier" else "oob_mse": oob, **ds.meta}
         save_forest(directory, name, model, feature_names=list(ds.feature_names), classes=[int(c) for c in model.classes_] if task == "classifier" else None, training=training, compress=True)
         summary[name] = training
-        log(f"{name}: {task}, {n} trees, m={m}, rows {len(ds)}, OOB {'error' if task == 'classifier' else 'MSE'} {oob:.4g} ({time.perf_counter() - t:.1f} s)")
+        log(f"{name}: {task}, {n} trees, m={m}, min leaf {leaf}, rows {len(ds)}, OOB {'error' if task == 'classifier' else 'MSE'} {oob:.4g} ({time.perf_counter() - t:.1f} s)")
     return summary

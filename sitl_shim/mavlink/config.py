@@ -87,6 +87,11 @@ class SitlStats:
     faults_injected: int = 0  # through MAV_CMD_INJECT_FAILURE (scripted faults are not counted here)
     bad_frames: int = 0
     handler_errors: int = 0
+    #: wall time from a published sample to its correction arriving back (ms), over the run
+    latency_p50_ms: float | None = None
+    latency_p99_ms: float | None = None
+    latency_max_ms: float | None = None
+    latency_samples: int = 0  # corrections whose round trip was timed
 
     @property
     def real_time_factor(self) -> float:

@@ -56,6 +56,8 @@ from sitl_shim.vehicle import Vehicle
 __all__ = ["MavlinkVehicle"]
 
 log = logging.getLogger(__name__)
+#: Published samples whose send time is kept while awaiting their correction.
+_LATENCY_PENDING_MAX = 4096
 
 
 class MavlinkVehicle:
@@ -98,6 +100,8 @@ class MavlinkVehicle:
         self._expect_usec: int | None = None
         self._answer: asyncio.Future | None = None
         self._latest: Correction | None = None
+        self._sent_wall: dict[int, float] = {}  # wall time each published sample left, by its time (us)
+        self._latencies: list[float] = []  # round trips timed (s)
         self._measured: dict[int, float] = {}  # real time: measured pitch by sample time (us)
         self._newest: tuple[int, float] | None = None  # real time: the newest published sample's time (us) and pitch
         self._flying = False
@@ -159,6 +163,10 @@ class MavlinkVehicle:
             s.cpu_time_s = time.process_time() - self._cpu_first
         s.sim_time_s = s.steps * self.vehicle.dt_s
         s.bad_frames = self._publisher.bad_frames
+        if self._latencies:
+            lat = np.asarray(self._latencies) * 1e3
+            s.latency_p50_ms, s.latency_p99_ms, s.latency_max_ms = (float(v) for v in np.percentile(lat, [50, 99, 100]))
+            s.latency_samples = lat.size
 
     # --- the step loop ----------------------------------------------------------
 
@@ -275,11 +283,15 @@ class MavlinkVehicle:
             pub.statustext(severity, text)
         if not pub.px4:
             sample = veh.sample()
-            return sample, pub.publish_sample(sample, float(row[K.T_ALT_MEAS]))
+            t_us = pub.publish_sample(sample, float(row[K.T_ALT_MEAS]))
+            self._sent_wall[t_us] = self._clock()
+            return sample, t_us
         sample = veh.sample() if veh.published else None
         t_us = round(float(row[K.T_TIME]) * 1e6)
         attitude_time_s = float(row[K.T_ATT_TIME]) if sample is not None else None
         pub.publish_step(t_us, float(row[K.T_REF]), sample, float(row[K.T_ALT_MEAS]), attitude_time_s)
+        if sample is not None:
+            self._sent_wall[t_us] = self._clock()
         return sample, t_us
 
     def _actuate(self, t_us: int, corr: Correction | None) -> None:
@@ -365,6 +377,11 @@ class MavlinkVehicle:
             self.stats.corrections_rejected += 1
             log.debug("bad correction: %s", exc)
             return
+        sent = self._sent_wall.pop(corr.time_usec, None)
+        if sent is not None:  # the round trip of that sample: published, diagnosed, answered
+            self._latencies.append(self._clock() - sent)
+        while len(self._sent_wall) > _LATENCY_PENDING_MAX:  # samples never answered
+            self._sent_wall.pop(next(iter(self._sent_wall)))
         if self.config.lockstep:
             if self._answer is not None and corr.time_usec == self._expect_usec and not self._answer.done():
                 self._answer.set_result(corr)

@@ -51,6 +51,8 @@ MODE_OFF = "off"
 _RATE_WINDOW = 64
 #: Samples after which the rate is judged (well before the nominal engine's first decision).
 _RATE_JUDGED_AFTER = 32
+#: The rate is judged again every this many samples (a median of 64 periods costs ~50 us).
+_RATE_EVERY = 256
 
 
 class Diagnoser:
@@ -120,7 +122,7 @@ class Diagnoser:
         """The stream's rate from the median of its recent periods (None before two samples)."""
         if not self._periods:
             return None
-        return 1.0 / float(np.median(self._periods))
+        return 1.0 / float(np.median(np.fromiter(self._periods, float, len(self._periods))))
 
     def set_flight_phase(self, armed: bool | None, airborne: bool | None, t_s: float) -> None:
         """What the autopilot says of the flight (None: it does not say). With a phase given,
@@ -154,7 +156,10 @@ class Diagnoser:
             out = self._step(sample, decide)
         except (ArithmeticError, ValueError, FloatingPointError) as exc:  # a numerical failure, never the caller's problem
             return self._failed(sample, exc)
-        self._status = replace(out.status, mode=self._mode, diagnosing=decide, reason=reason)
+        st = out.status
+        if (st.mode, st.diagnosing, st.reason) != (self._mode, decide, reason):
+            st = replace(st, mode=self._mode, diagnosing=decide, reason=reason)
+        self._status = st
         theta = out.theta_aftc_rad
         if theta is not None and not (math.isfinite(theta) and abs(theta) <= math.pi / 2):
             return self._failed(sample, FloatingPointError(f"the engine answered a pitch of {theta!r} rad"))
@@ -162,10 +167,9 @@ class Diagnoser:
 
     # --- internals -------------------------------------------------------------
     def _refusal(self, s: ImuSample) -> str | None:
-        if not s.is_valid():
-            return "not finite"
-        if (name := s.implausible()) is not None:
-            return f"{name} beyond its physical bound"
+        why = s.refusal()
+        if why is not None:
+            return why
         if s.time_s <= self._last_t:
             return "time not increasing"
         if isinstance(self._engine, NominalDiagnosis) and not (s.has_control and s.has_reference):
@@ -202,7 +206,8 @@ class Diagnoser:
 
     def _watch_rate(self) -> None:
         cfg = self.config
-        if self._samples < _RATE_JUDGED_AFTER or not self._periods:
+        n = self._samples
+        if n < _RATE_JUDGED_AFTER or (n - _RATE_JUDGED_AFTER) % _RATE_EVERY or not self._periods:
             return
         rate = self.rate_hz
         if rate is None:

@@ -113,7 +113,7 @@ class NominalDiagnosis:
             events += handled
         elif decide:
             probs = self._classify()
-            dst = st.decider.update(probs, t, change_statistic=change, sprt=on_grid)
+            dst = st.decider.update(probs, t, n_trees=self.models.classifier.n_estimators, change_statistic=change, sprt=on_grid)
             if dst.changed and dst.kind is not FaultKind.NORMAL:
                 # 4. a confirmed fault: identified and compensated by the method
                 events += self._method.confirm(st, dst.kind, k, t, self._features)
