@@ -485,34 +485,57 @@ def reconstruction_operator(config: FeatureConfig = DEFAULT_CONFIG) -> np.ndarra
 
 
 @functools.lru_cache(maxsize=8)
-def _banded_operator(config: FeatureConfig = DEFAULT_CONFIG) -> tuple[np.ndarray, np.ndarray]:
+def _banded_operator(config: FeatureConfig = DEFAULT_CONFIG) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`reconstruction_operator` as bands: each row's nonzero span (the filters are
-    short: 38 of 200 columns for db2 at level 3) from its first column. Returns (first
-    column per row, coefficients (rows, width)); about 0.5 MB, against 2.6 MB dense."""
+    short: 38 of 200 columns for db2 at level 3) from its first column, and each band's
+    coefficients stored once (a filter bank of 2**L phases repeats its rows away from the
+    window's edges: 320 distinct bands of 1600 rows for db2 at level 3, bit for bit).
+
+    Returns (first column per row, band index per row, distinct bands (k, width)); about
+    100 kB, which stays in cache between decisions, against 2.6 MB dense.
+    """
     op = reconstruction_operator(config)
     nz = op != 0.0
     first = np.where(nz.any(axis=1), nz.argmax(axis=1), 0)
     last = np.where(nz.any(axis=1), op.shape[1] - 1 - nz[:, ::-1].argmax(axis=1), 0)
     width = int((last - first).max()) + 1
     first = np.minimum(first, op.shape[1] - width)  # keep every band inside the window
-    coef = np.zeros((op.shape[0], width))
-    for i in range(op.shape[0]):
-        coef[i] = op[i, first[i] : first[i] + width]
-    for a in (first, coef):
+    bands = np.stack([op[i, first[i] : first[i] + width] for i in range(op.shape[0])])
+    coef, index = np.unique(bands, axis=0, return_inverse=True)
+    out = (first.astype(np.int64), index.reshape(-1).astype(np.int64), np.ascontiguousarray(coef))
+    for a in out:
         a.flags.writeable = False
-    return first.astype(np.int64), coef
+    return out
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _banded_apply(first, coef, x, out):  # pragma: no cover - compiled
-    """out[i] = sum_k coef[i, k] x[first[i] + k]: the node signals of one window."""
-    rows, width = coef.shape
+def _banded_apply(first, index, coef, x, out):  # pragma: no cover - compiled
+    """out[i] = sum_k coef[index[i], k] x[first[i] + k]: the node signals of one window."""
+    rows = first.size
+    width = coef.shape[1]
     for i in range(rows):
         s = 0.0
         f = first[i]
+        c = index[i]
         for k in range(width):
-            s += coef[i, k] * x[f + k]
+            s += coef[c, k] * x[f + k]
         out[i] = s
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _features_one(first, index, coef, x, n_nodes, zero_rtol, eps, out):  # pragma: no cover - compiled
+    """The whole online feature row of one window: False if the window is not finite."""
+    peak = 0.0
+    for v in x:
+        if not math.isfinite(v):
+            return False
+        a = abs(v)
+        if a > peak:
+            peak = a
+    r = np.empty(first.size)
+    _banded_apply(first, index, coef, x, r)
+    _stats_one(r.reshape(n_nodes, x.size), peak, zero_rtol, eps, out)
+    return True
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -585,15 +608,16 @@ def _stats_one(r, window_peak, zero_rtol, eps, out):  # pragma: no cover - compi
 def wavelet_packet_features_one(window: np.ndarray, config: FeatureConfig = DEFAULT_CONFIG, out: np.ndarray | None = None) -> np.ndarray:
     """:func:`wavelet_packet_features` of one window, the online path: the node signals by
     :func:`reconstruction_operator` (applied as its bands) and the statistics in one compiled
-    pass. Equal to the batch path to rounding (the sums run in another order), so the
+    call. Equal to the batch path to rounding (the sums run in another order), so the
     forest, which rounds its inputs to float32, reads the same features. About 20 us.
     """
-    x = _as_windows(window, config.window_samples, allow_2d=False)
-    first, coef = _banded_operator(config)
-    r = np.empty(coef.shape[0])
-    _banded_apply(first, coef, x, r)
+    x = window if type(window) is np.ndarray and window.dtype == np.float64 and window.ndim == 1 and window.flags.c_contiguous else None
+    if x is None or x.size != config.window_samples:
+        x = _as_windows(window, config.window_samples, allow_2d=False)
+    first, index, coef = _banded_operator(config)
     out = np.empty(config.n_features) if out is None else out
-    _stats_one(r.reshape(config.n_nodes, config.window_samples), float(np.max(np.abs(x))), NODE_ZERO_RTOL, _EPS, out)
+    if not _features_one(first, index, coef, x, config.n_nodes, NODE_ZERO_RTOL, _EPS, out):
+        _as_windows(x, config.window_samples, allow_2d=False)  # raises with the details
     return _check_finite_output(out)
 
 
