@@ -264,7 +264,7 @@ def test_the_command_line_builds_its_parser_without_the_heavy_libraries():
     """``aftc --help`` and argument errors do not pay for the forests, the simulator's kernels
     or the training libraries."""
     loaded = _modules_loaded_by("from aftc_companion.apps import cli\ncli.build_parser()")
-    heavy = ("onnxruntime", "onnx", "sklearn", "skl2onnx", "numba", "pywt", "sitl_shim.vehicle", "aftc_companion.core.diagnosis")
+    heavy = ("onnxruntime", "onnx", "sklearn", "skl2onnx", "numba", "pywt", "numpy", "pymavlink", "sitl_shim.vehicle", "aftc_companion.core.diagnosis")
     assert [m for m in loaded if m in heavy] == []
 
 

@@ -14,14 +14,24 @@ to a MAVLink link (:mod:`aftc_companion.io.link`) through the codec
   the ``.tlog`` writer is :mod:`aftc_companion.io.tlog`;
 - :mod:`.cli` ``aftc run`` and ``python -m aftc_companion.apps.daemon``.
 
-Importing this package loads the settings and the reports only (the command line builds its
-parser from them); :class:`~.companion.Companion`, and with it the diagnoser and its forests,
-is imported from :mod:`.companion`.
+Importing this package loads the settings only (the command line builds its parser from
+them; ``aftc --help`` needs neither numpy nor the MAVLink dialect); the names of
+:mod:`.reports` load on first use, and :class:`~.companion.Companion`, and with it the
+diagnoser and its forests, is imported from :mod:`.companion`.
 """
 
 from aftc_companion.apps.daemon.cli import add_run_arguments, main, run_daemon
-from aftc_companion.apps.daemon.reports import CORRECTION_QUALITY_FAILED, ON_FAULT_COMMANDS, STATUSTEXT_SEVERITY, detection_text, fault_command, statustext_messages
 from aftc_companion.apps.daemon.settings import CompanionSettings, SettingsError, load_settings
+
+_REPORTS = ("CORRECTION_QUALITY_FAILED", "ON_FAULT_COMMANDS", "STATUSTEXT_SEVERITY", "detection_text", "fault_command", "statustext_messages")
+
+
+def __getattr__(name: str):
+    if name in _REPORTS:
+        from aftc_companion.apps.daemon import reports
+
+        return getattr(reports, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "CORRECTION_QUALITY_FAILED",

@@ -16,8 +16,12 @@ from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from aftc_companion.core.method import Method
-from aftc_companion.io.link import parse_url
-from aftc_companion.io.mavlink_codec import COMPANION_COMPONENT_ID, mavlink
+from aftc_companion.io.urls import parse_url
+
+#: MAV_COMP_ID_ONBOARD_COMPUTER and MAV_COMP_ID_AUTOPILOT1 of common.xml, as numbers: the
+#: settings (and so ``aftc --help``) load without the MAVLink dialect (a test holds them equal).
+COMPANION_COMPONENT_ID = 191
+AUTOPILOT_COMPONENT_ID = 1
 
 __all__ = ["CompanionSettings", "SettingsError", "load_settings"]
 
@@ -41,7 +45,7 @@ class CompanionSettings(BaseSettings):
     connection: str = Field("udpin://127.0.0.1:14540", description="MAVLink URL of the autopilot link: udpin://HOST:PORT, udpout://HOST:PORT or serial:///dev/ttyX:BAUD. Default: PX4's onboard (API) port.")
     system_id: int = Field(1, ge=1, le=255, description="MAVLink system id: the autopilot's, which the companion shares.")
     component_id: int = Field(COMPANION_COMPONENT_ID, ge=1, le=255, description="Component id the daemon speaks as (191, MAV_COMP_ID_ONBOARD_COMPUTER).")
-    autopilot_component_id: int = Field(mavlink.MAV_COMP_ID_AUTOPILOT1, ge=1, le=255, description="Component whose samples are accepted and to which commands go (1, MAV_COMP_ID_AUTOPILOT1).")
+    autopilot_component_id: int = Field(AUTOPILOT_COMPONENT_ID, ge=1, le=255, description="Component whose samples are accepted and to which commands go (1, MAV_COMP_ID_AUTOPILOT1).")
     method: Method = Field(Method.OURS, description="Diagnosis method: ours (witness features), paper (the paper's), or contrast (the paper's sliding-window contrast).")
     models_dir: Path | None = Field(None, description="Directory of the trained models (default: the shipped models/).")
     stream_rate_hz: float = Field(1000.0, gt=0, le=10_000, description="Rate requested for HIGHRES_IMU, ATTITUDE, ATTITUDE_TARGET, ACTUATOR_CONTROL_TARGET (Hz); 1000 = every firmware step.")
