@@ -172,6 +172,56 @@ def test_memory_pair_bounded_queue_counts_drops():
     assert _run(main()).dropped_in == 1
 
 
+def test_a_receiver_gets_each_udp_datagram_in_the_transports_callback():
+    """Push mode: what was queued first, then every datagram as it arrives, no recv(); the
+    receiver's own failure is counted, never fatal; close is told once."""
+
+    async def main():
+        server = await UdpLink.open_udpin(LOCALHOST, 0)
+        client = await UdpLink.open_udpout(LOCALHOST, server.local_address[1])
+        client.send_nowait(b"queued")
+        while server.stats.datagrams_in < 1:
+            await asyncio.sleep(0.001)
+        got, closes = [], []
+
+        def receive(data: bytes) -> None:
+            got.append(data)
+            if data == b"bad":
+                raise RuntimeError("a receiver's bug")
+            server.send_nowait(b"re: " + data)  # answered inside the callback
+
+        server.set_receiver(receive, lambda: closes.append(1))
+        assert got == [b"queued"]
+        for d in (b"one", b"bad", b"two"):
+            client.send_nowait(d)
+        replies = [await asyncio.wait_for(client.recv(), 5.0) for _ in range(3)]
+        server.close()
+        server.close()
+        client.close()
+        return got, replies, closes, server.stats
+
+    got, replies, closes, stats = _run(main())
+    assert got == [b"queued", b"one", b"bad", b"two"]
+    assert replies == [b"re: queued", b"re: one", b"re: two"]
+    assert closes == [1] and stats.errors == 1 and stats.datagrams_in == 4
+
+
+def test_a_memory_receiver_runs_from_the_loop_not_inside_send():
+    async def main():
+        a, b = memory_pair()
+        got = []
+        b.set_receiver(got.append)
+        a.send_nowait(b"x")
+        inside = list(got)  # a socket's callback never runs inside the sender's call
+        await asyncio.sleep(0)
+        b.set_receiver(None)
+        a.send_nowait(b"y")  # back to the queue
+        return inside, got, await b.recv()
+
+    inside, got, queued = _run(main())
+    assert inside == [] and got == [b"x"] and queued == b"y"
+
+
 def test_endpoint_bundles_frames_up_to_the_datagram_limit():
     async def main():
         a, b = memory_pair()

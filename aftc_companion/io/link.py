@@ -29,11 +29,13 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
-import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 from pymavlink.dialects.v20 import common as mavlink
+
+from aftc_companion.io.urls import LinkAddress, parse_url
 
 __all__ = [
     "Link",
@@ -70,13 +72,26 @@ class LinkClosed(LinkError):
 
 @runtime_checkable
 class Link(Protocol):
-    """A datagram transport: what :class:`MavlinkEndpoint` needs of a link."""
+    """A datagram transport: what :class:`MavlinkEndpoint` needs of a link.
+
+    Datagrams come in one of two ways: pulled by ``await recv()`` from a bounded queue, or,
+    after :meth:`set_receiver`, pushed to a callback from the transport's own callback, with
+    no queue, future or task switch between the socket and the handler (the daemon's way: an
+    answer leaves within the datagram's callback).
+    """
+
+    def send_nowait(self, data: bytes) -> None:
+        """Send one datagram (a chunk of bytes for a stream link) now; never blocks for long."""
 
     async def send(self, data: bytes) -> None:
-        """Send one datagram (a chunk of bytes for a stream link); never blocks for long."""
+        """:meth:`send_nowait`, for callers in a coroutine."""
 
     async def recv(self) -> bytes:
         """The next datagram received; raises :class:`LinkClosed` once closed."""
+
+    def set_receiver(self, on_datagram: Callable[[bytes], None] | None, on_close: Callable[[], None] | None = None) -> None:
+        """Push every datagram to ``on_datagram`` as it arrives (what is queued goes first);
+        ``on_close`` is called once when the link closes. None returns to :meth:`recv`."""
 
     def close(self) -> None:
         """Release the transport; idempotent."""
@@ -93,63 +108,6 @@ class LinkStats:
     dropped_in: int = 0  # reader too slow: the receive queue was full
     dropped_out: int = 0  # nowhere to send yet (udpin before anyone spoke) or peer gone
     errors: int = 0  # socket errors reported by the OS (e.g. ICMP port unreachable)
-
-
-# --- URLs -----------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class LinkAddress:
-    """A parsed MAVLink URL."""
-
-    scheme: Literal["udpin", "udpout", "serial"]
-    host: str = ""
-    port: int = 0
-    device: str = ""
-    baud: int = 0
-
-    @property
-    def url(self) -> str:
-        """Canonical URL of this address."""
-        if self.scheme == "serial":
-            return f"serial://{self.device}:{self.baud}"
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"{self.scheme}://{host}:{self.port}"
-
-
-_UDP_RE = re.compile(r"^(udpin|udpout|udp)://(\[[0-9A-Fa-f:.]+\]|[^:/\[\]\s]*):(\d{1,5})$")
-_SERIAL_RE = re.compile(r"^serial://(/?[^\s:]+):(\d+)$")
-_URL_FORMS = "udpin://HOST:PORT, udpout://HOST:PORT, udp://HOST:PORT or serial:///dev/DEVICE:BAUD"
-
-
-def parse_url(url: str) -> LinkAddress:
-    """Parse a MAVLink connection URL; ValueError naming the URL when it is malformed."""
-    if not isinstance(url, str):
-        raise ValueError(f"MAVLink URL must be a string, got {url!r}")
-    text = url.strip()
-    m = _UDP_RE.match(text)
-    if m:
-        scheme, host, port_s = m.groups()
-        scheme = "udpin" if scheme == "udp" else scheme
-        host = host[1:-1] if host.startswith("[") else host
-        port = int(port_s)
-        if scheme == "udpin":
-            host = host or "0.0.0.0"
-            if port > 65535:
-                raise ValueError(f"MAVLink URL {url!r}: port must be within [0, 65535]")
-        else:
-            if not host:
-                raise ValueError(f"MAVLink URL {url!r}: udpout needs a host to send to")
-            if not 1 <= port <= 65535:
-                raise ValueError(f"MAVLink URL {url!r}: port must be within [1, 65535]")
-        return LinkAddress(scheme=scheme, host=host, port=port)
-    m = _SERIAL_RE.match(text)
-    if m:
-        device, baud_s = m.groups()
-        baud = int(baud_s)
-        if baud <= 0:
-            raise ValueError(f"MAVLink URL {url!r}: baud rate must be positive")
-        return LinkAddress(scheme="serial", device=device, baud=baud)
-    raise ValueError(f"MAVLink URL {url!r} is not one of {_URL_FORMS}")
 
 
 async def open_link(url: str | LinkAddress, *, local_host: str | None = None, local_port: int | None = None) -> Link:
@@ -169,29 +127,61 @@ async def open_link(url: str | LinkAddress, *, local_host: str | None = None, lo
 # --- a receive queue shared by the implementations ----------------------------
 
 class _Inbox:
-    """Bounded FIFO of datagrams with one awaiting reader; close wakes it."""
+    """Bounded FIFO of datagrams with one awaiting reader, or a receiver callback that gets
+    each datagram at once; close wakes the reader (or tells the receiver)."""
 
     def __init__(self, stats: LinkStats, maxlen: int) -> None:
         self._items: collections.deque[bytes] = collections.deque()
         self._maxlen = maxlen
         self._stats = stats
         self._waiter: asyncio.Future | None = None
+        self._receiver: Callable[[bytes], None] | None = None
+        self._on_close: Callable[[], None] | None = None
         self.closed = False
+
+    def set_receiver(self, on_datagram: Callable[[bytes], None] | None, on_close: Callable[[], None] | None = None) -> None:
+        self._receiver, self._on_close = on_datagram, (on_close if on_datagram is not None else None)
+        if on_datagram is not None:
+            while self._items:
+                self._deliver(self._items.popleft())
+            if self.closed:
+                self._closed_now()
 
     def put(self, data: bytes) -> None:
         if self.closed:
             return
+        st = self._stats
+        if self._receiver is not None:
+            st.datagrams_in += 1
+            st.bytes_in += len(data)
+            self._deliver(data)
+            return
         if len(self._items) >= self._maxlen:
-            self._stats.dropped_in += 1
+            st.dropped_in += 1
             return
         self._items.append(data)
-        self._stats.datagrams_in += 1
-        self._stats.bytes_in += len(data)
+        st.datagrams_in += 1
+        st.bytes_in += len(data)
         self._wake()
 
+    def _deliver(self, data: bytes) -> None:
+        try:
+            self._receiver(data)  # type: ignore[misc]
+        except Exception:  # the receiver's bug must not end the transport
+            self._stats.errors += 1
+            log.exception("link receiver failed on a datagram of %d bytes", len(data))
+
     def close(self) -> None:
+        if self.closed:
+            return
         self.closed = True
         self._wake()
+        self._closed_now()
+
+    def _closed_now(self) -> None:
+        cb, self._on_close = self._on_close, None
+        if cb is not None:
+            cb()
 
     def _wake(self) -> None:
         w = self._waiter
@@ -283,16 +273,23 @@ class UdpLink:
             self._peer = addr[:2]
         self._inbox.put(data)
 
-    async def send(self, data: bytes) -> None:
-        if self._transport is None or self._transport.is_closing() or self._peer is None:
+    def send_nowait(self, data: bytes) -> None:
+        t = self._transport
+        if t is None or self._peer is None or t.is_closing():
             self.stats.dropped_out += 1
             return
-        self._transport.sendto(data, self._peer)
+        t.sendto(data, self._peer)
         self.stats.datagrams_out += 1
         self.stats.bytes_out += len(data)
 
+    async def send(self, data: bytes) -> None:
+        self.send_nowait(data)
+
     async def recv(self) -> bytes:
         return await self._inbox.get()
+
+    def set_receiver(self, on_datagram: Callable[[bytes], None] | None, on_close: Callable[[], None] | None = None) -> None:
+        self._inbox.set_receiver(on_datagram, on_close)
 
     def close(self) -> None:
         if self._transport is not None:
@@ -336,7 +333,7 @@ class SerialLink:
         if data:
             self._inbox.put(bytes(data))
 
-    async def send(self, data: bytes) -> None:
+    def send_nowait(self, data: bytes) -> None:
         if self._inbox.closed:
             self.stats.dropped_out += 1
             return
@@ -349,8 +346,14 @@ class SerialLink:
         self.stats.datagrams_out += 1
         self.stats.bytes_out += len(data)
 
+    async def send(self, data: bytes) -> None:
+        self.send_nowait(data)
+
     async def recv(self) -> bytes:
         return await self._inbox.get()
+
+    def set_receiver(self, on_datagram: Callable[[bytes], None] | None, on_close: Callable[[], None] | None = None) -> None:
+        self._inbox.set_receiver(on_datagram, on_close)
 
     def close(self) -> None:
         if not self._inbox.closed:
@@ -369,17 +372,26 @@ class MemoryLink:
         self._inbox = _Inbox(self.stats, queue_datagrams)
         self._peer: MemoryLink | None = None
 
-    async def send(self, data: bytes) -> None:
+    def send_nowait(self, data: bytes) -> None:
         peer = self._peer
         if self._inbox.closed or peer is None or peer._inbox.closed:
             self.stats.dropped_out += 1
             return
         self.stats.datagrams_out += 1
         self.stats.bytes_out += len(data)
-        peer._inbox.put(bytes(data))
+        if peer._inbox._receiver is None:
+            peer._inbox.put(bytes(data))
+        else:  # a receiver runs from the event loop, as a socket's would: never inside this call
+            asyncio.get_running_loop().call_soon(peer._inbox.put, bytes(data))
+
+    async def send(self, data: bytes) -> None:
+        self.send_nowait(data)
 
     async def recv(self) -> bytes:
         return await self._inbox.get()
+
+    def set_receiver(self, on_datagram: Callable[[bytes], None] | None, on_close: Callable[[], None] | None = None) -> None:
+        self._inbox.set_receiver(on_datagram, on_close)
 
     def close(self) -> None:
         self._inbox.close()
@@ -456,24 +468,29 @@ class MavlinkEndpoint:
         """True when frames wait for :meth:`flush`."""
         return bool(self._out)
 
-    async def flush(self) -> None:
-        """Send the queued frames, bundled into as few datagrams as fit."""
+    def flush_nowait(self) -> None:
+        """Send the queued frames now, bundled into as few datagrams as fit."""
         if not self._out:
             return
         frames, self._out = self._out, []
-        if not self.datagrams:
-            await self.link.send(b"".join(frames))
+        send = self.link.send_nowait
+        if not self.datagrams or len(frames) == 1:
+            send(frames[0] if len(frames) == 1 else b"".join(frames))
             return
         chunk: list[bytes] = []
         size = 0
         for f in frames:
             if chunk and size + len(f) > self.max_datagram:
-                await self.link.send(b"".join(chunk))
+                send(b"".join(chunk))
                 chunk, size = [], 0
             chunk.append(f)
             size += len(f)
         if chunk:
-            await self.link.send(b"".join(chunk))
+            send(b"".join(chunk))
+
+    async def flush(self) -> None:
+        """:meth:`flush_nowait`, for callers in a coroutine."""
+        self.flush_nowait()
 
     async def send(self, *msgs: mavlink.MAVLink_message) -> None:
         """Pack and send ``msgs`` now (with anything already queued)."""

@@ -128,6 +128,7 @@ def run_sitl(args: argparse.Namespace) -> int:
 async def _serve(args: argparse.Namespace, vehicle: Vehicle, config: MavlinkVehicleConfig, reference: Sequence[tuple[float, float]], prog: str) -> int:
     import asyncio
     import contextlib
+    import gc
     import signal
 
     from aftc_companion.io.link import LinkError, UdpLink
@@ -159,6 +160,10 @@ async def _serve(args: argparse.Namespace, vehicle: Vehicle, config: MavlinkVehi
     )
     log.info("sitl: %s profile, samples at %g Hz", vehicle.sim.profile, vehicle.sim.stream_rate_hz)
     async with MavlinkVehicle(vehicle, {LinkRole.GCS: gcs, LinkRole.ONBOARD: onboard}, config) as mv:
+        # a firmware has no garbage collector: what lives for the whole flight stays out of
+        # Python's, whose full passes would pause the vehicle (and show in the round trips)
+        gc.collect()
+        gc.freeze()
         stats = await mv.run(stop)
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):

@@ -280,11 +280,15 @@ class Publisher:
         """Queue a STATUSTEXT (at most 50 characters) on every link."""
         self.broadcast(mavlink.MAVLink_statustext_message(severity, text.encode("ascii", "replace")[:50], 0, 0))
 
-    async def flush(self) -> None:
+    def flush_nowait(self) -> None:
         """Send what is queued, link by link."""
         for ls in self.links:
             if ls.endpoint.pending:
-                await ls.endpoint.flush()
+                ls.endpoint.flush_nowait()
+
+    async def flush(self) -> None:
+        """:meth:`flush_nowait`, for callers in a coroutine."""
+        self.flush_nowait()
 
     # --- MAV_CMD_SET_MESSAGE_INTERVAL / MAV_CMD_GET_MESSAGE_INTERVAL --------------------
 

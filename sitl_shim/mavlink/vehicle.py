@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import logging
 import math
 import time
@@ -43,7 +44,7 @@ from collections.abc import Awaitable, Callable, Mapping
 import numpy as np
 
 from aftc_companion.core.samples import ImuSample
-from aftc_companion.io.link import Link, LinkClosed, MavlinkEndpoint
+from aftc_companion.io.link import Link, MavlinkEndpoint
 from aftc_companion.io.mavlink_codec import Correction, decode_correction, mavlink
 from sitl_shim import kernel as K
 from sitl_shim.mavlink.commands import STATUS_MESSAGE_IDS, CommandHandler, extended_sys_state_message, heartbeat_message, sys_status_message
@@ -100,6 +101,8 @@ class MavlinkVehicle:
         self._expect_usec: int | None = None
         self._answer: asyncio.Future | None = None
         self._latest: Correction | None = None
+        self._unsent: list[int] = []  # samples queued, not yet sent
+        self._rx_wall = 0.0  # arrival of the datagram being handled
         self._sent_wall: dict[int, float] = {}  # wall time each published sample left, by its time (us)
         self._latencies: list[float] = []  # round trips timed (s)
         self._measured: dict[int, float] = {}  # real time: measured pitch by sample time (us)
@@ -145,14 +148,17 @@ class MavlinkVehicle:
         self._commands.boot_wall_s = self._clock()
         try:
             async with asyncio.TaskGroup() as tg:
-                tasks = [tg.create_task(self._receive(ls)) for ls in self._publisher.links]
-                tasks.append(tg.create_task(self._wall_streams()))
+                for ls in self._publisher.links:  # datagrams handled as they arrive, in the transport's callback
+                    ls.endpoint.link.set_receiver(functools.partial(self._on_datagram, ls))
+                tasks = [tg.create_task(self._wall_streams())]
                 sim = tg.create_task(self._simulate())
                 stopper = tg.create_task(stop.wait())
                 await asyncio.wait((sim, stopper), return_when=asyncio.FIRST_COMPLETED)
                 for t in (*tasks, sim, stopper):
                     t.cancel()
         finally:
+            for ls in self._publisher.links:
+                ls.endpoint.link.set_receiver(None)
             self._finish_stats()
         return self.stats
 
@@ -210,7 +216,7 @@ class MavlinkVehicle:
         loop = asyncio.get_running_loop()
         self._expect_usec = t_us
         self._answer = loop.create_future()
-        await self._publisher.flush()
+        self._send_samples()
         corr: Correction | None = None
         try:
             async with asyncio.timeout(self.config.lockstep_timeout_ms * 1e-3):
@@ -246,7 +252,7 @@ class MavlinkVehicle:
                     self._newest = (t_us, sample.pitch_rad)
                     self._measured[t_us] = float(np.float32(sample.pitch_rad))  # as the companion saw it
                 self._actuate(t_us, self._offset_correction(t_us, *self._newest) if self._newest is not None else None)
-            await self._publisher.flush()
+            self._send_samples()
             next_wall = anchor_wall + (self.vehicle.step_index - anchor_k) * dt / cfg.speed
             await self._sleep(max(0.0, next_wall - self._clock()))
 
@@ -284,14 +290,14 @@ class MavlinkVehicle:
         if not pub.px4:
             sample = veh.sample()
             t_us = pub.publish_sample(sample, float(row[K.T_ALT_MEAS]))
-            self._sent_wall[t_us] = self._clock()
+            self._unsent.append(t_us)
             return sample, t_us
         sample = veh.sample() if veh.published else None
         t_us = round(float(row[K.T_TIME]) * 1e6)
         attitude_time_s = float(row[K.T_ATT_TIME]) if sample is not None else None
         pub.publish_step(t_us, float(row[K.T_REF]), sample, float(row[K.T_ALT_MEAS]), attitude_time_s)
         if sample is not None:
-            self._sent_wall[t_us] = self._clock()
+            self._unsent.append(t_us)
         return sample, t_us
 
     def _actuate(self, t_us: int, corr: Correction | None) -> None:
@@ -333,19 +339,24 @@ class MavlinkVehicle:
 
     # --- receiving -------------------------------------------------------------------
 
-    async def _receive(self, ls: LinkState) -> None:
-        while True:
+    def _send_samples(self) -> None:
+        """Send what is queued; the samples among it start their round trip now."""
+        self._publisher.flush_nowait()
+        if self._unsent:
+            now = self._clock()
+            for t_us in self._unsent:
+                self._sent_wall[t_us] = now
+            self._unsent.clear()
+
+    def _on_datagram(self, ls: LinkState, data: bytes) -> None:
+        self._rx_wall = self._clock()  # the round trip of a correction ends here, at its arrival
+        for m in ls.endpoint.parse(data):
             try:
-                msgs = await ls.endpoint.recv()
-            except LinkClosed:
-                return
-            for m in msgs:
-                try:
-                    self._handle(ls, m)
-                except Exception:  # a message that trips a handler must not end the loop
-                    self.stats.handler_errors += 1
-                    log.exception("error handling %s", m.get_type())
-            await self._publisher.flush()
+                self._handle(ls, m)
+            except Exception:  # a message that trips a handler must not end the service
+                self.stats.handler_errors += 1
+                log.exception("error handling %s", m.get_type())
+        self._publisher.flush_nowait()
 
     def _handle(self, ls: LinkState, m: mavlink.MAVLink_message) -> None:
         cfg = self.config
@@ -378,8 +389,8 @@ class MavlinkVehicle:
             log.debug("bad correction: %s", exc)
             return
         sent = self._sent_wall.pop(corr.time_usec, None)
-        if sent is not None:  # the round trip of that sample: published, diagnosed, answered
-            self._latencies.append(self._clock() - sent)
+        if sent is not None:  # the round trip of that sample: sent, diagnosed, answered, arrived
+            self._latencies.append(self._rx_wall - sent)
         while len(self._sent_wall) > _LATENCY_PENDING_MAX:  # samples never answered
             self._sent_wall.pop(next(iter(self._sent_wall)))
         if self.config.lockstep:
