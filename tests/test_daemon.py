@@ -64,6 +64,13 @@ def test_settings_precedence_file_then_environment_then_command_line(tmp_path, m
         s.system_id = 2  # frozen
 
 
+def test_settings_component_ids_are_the_dialects():
+    from aftc_companion.apps.daemon import settings
+
+    assert settings.COMPANION_COMPONENT_ID == mavlink.MAV_COMP_ID_ONBOARD_COMPUTER == codec.COMPANION_COMPONENT_ID
+    assert settings.AUTOPILOT_COMPONENT_ID == mavlink.MAV_COMP_ID_AUTOPILOT1
+
+
 @pytest.mark.parametrize(
     ("argv", "env", "toml", "needle"),
     [
@@ -222,12 +229,18 @@ class RecordingLink:
         self.stats = link.stats
         self.sent: list[bytes] = []
 
-    async def send(self, data: bytes) -> None:
+    def send_nowait(self, data: bytes) -> None:
         self.sent.append(bytes(data))
-        await self.link.send(data)
+        self.link.send_nowait(data)
+
+    async def send(self, data: bytes) -> None:
+        self.send_nowait(data)
 
     async def recv(self) -> bytes:
         return await self.link.recv()
+
+    def set_receiver(self, on_datagram, on_close=None) -> None:
+        self.link.set_receiver(on_datagram, on_close)
 
     def close(self) -> None:
         self.link.close()

@@ -213,3 +213,33 @@ def test_a_re_read_detection_is_a_new_event_and_the_confirmed_one_is_unchanged(o
     with pytest.raises(dataclasses.FrozenInstanceError):
         confirmed.kind = FaultKind.HARD_OVER  # type: ignore[misc]
 
+
+
+def test_a_decision_runs_after_the_answer_and_acts_from_the_next_sample(ours):
+    """The daemon answers a sample, then runs its decision (run_pending); offline the next
+    update runs it first. Both see the samples up to the decision point only, so the answers,
+    the events and the detections are the same, sample for sample."""
+    samples = []
+    veh = Vehicle(seed=4, reference=[(0.0, 10 * DEG)], faults=[parse_fault("hard_over:2@0.6")])
+    for _ in range(900):
+        veh.sense()
+        samples.append(quantize_sample(veh.sample()))
+        veh.actuate(None)
+    eager, lazy = Diagnoser(ours), Diagnoser(ours)
+    eager_events, lazy_events = [], []
+    pending, decided = 0, 0
+    for s in samples:
+        a, b = eager.update(s), lazy.update(s)
+        assert a.theta_aftc_rad == b.theta_aftc_rad
+        eager_events += a.events
+        lazy_events += b.events
+        if eager.decision_pending:
+            pending += 1
+            assert a.status.probabilities is None  # the answer leaves before the forest runs
+            eager_events += eager.run_pending()
+            assert not eager.decision_pending and eager.run_pending() == ()
+            decided += eager.status.probabilities is not None
+    lazy_events += lazy.run_pending()
+    assert pending > 50 and decided == pending
+    assert eager_events == lazy_events and eager.detections == lazy.detections
+    assert [d.kind for d in eager.detections] == [FaultKind.HARD_OVER]

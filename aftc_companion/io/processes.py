@@ -262,3 +262,32 @@ def sitl_summary_line(stats: Mapping) -> str:
         f"stale {stats['corrections_stale']}), lockstep timeouts {stats['lockstep_timeouts']}, overruns {stats['overruns']}, "
         f"faults injected {stats['faults_injected']}, bad frames {stats['bad_frames']}"
     )
+
+
+def memory_mb() -> dict[str, float]:
+    """This process's memory in MB: ``rss`` (resident now), ``anon`` (its private part, the
+    rest being pages of shared libraries and files), ``peak`` (highest resident so far).
+    NaN where the OS does not tell (``/proc`` is Linux)."""
+    import resource
+
+    out = {"rss": math.nan, "anon": math.nan, "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith(("VmRSS:", "RssAnon:")):
+                    out["rss" if line.startswith("VmRSS") else "anon"] = int(line.split()[1]) / 1024
+    return out
+
+
+def release_freed_memory() -> None:
+    """Give the heap's freed pages back to the OS (glibc ``malloc_trim``; elsewhere nothing).
+
+    Loading a forest into onnxruntime allocates about twice what the session keeps; without
+    this the difference stays resident for the life of the process."""
+    import ctypes
+    import ctypes.util
+
+    with contextlib.suppress(OSError, AttributeError, TypeError):
+        name = ctypes.util.find_library("c")
+        if name is not None:
+            ctypes.CDLL(name).malloc_trim(0)

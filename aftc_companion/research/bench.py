@@ -257,8 +257,9 @@ def bench_daemon(duration_s: float = 60.0, profile: str = "paper", rate_hz: floa
             pair.close()
     load_after = os.getloadavg()
     steps, flown = vehicle["steps"], vehicle["steps_on_correction"]
-    cpu = 100 * st["cpu_time_s"] / max(1e-9, st["wall_time_s"])
-    rss_mb = pair.daemon.rusage.ru_maxrss / 1024 if pair.daemon.rusage is not None else math.nan
+    cpu = 100 * st["stream_cpu_s"] / st["stream_wall_s"] if st.get("stream_wall_s") else math.nan
+    peak_mb = pair.daemon.rusage.ru_maxrss / 1024 if pair.daemon.rusage is not None else math.nan
+    rss_mb = st.get("rss_mb") or math.nan
     received = st["sample_messages"]
     rate = st.get("rate_hz") or 0.0
     tag = "1khz" if profile == "paper" else f"{rate_hz or 250:g}hz"
@@ -267,8 +268,10 @@ def bench_daemon(duration_s: float = 60.0, profile: str = "paper", rate_hz: floa
     _say(f"  received {sum(received.values())} sample messages ({', '.join(f'{k} {v}' for k, v in sorted(received.items()))}); samples {st['samples']}, "
          f"dropped in the daemon's queue {st['link_dropped_in']}, bad frames {st['bad_frames']}")
     _say(f"  corrections sent {st['corrections_sent']} (quality -1: {st['corrections_failed']}); steps flown on a fresh correction {flown} of {steps} ({100 * flown / max(1, steps):.1f} %)")
-    _say(f"  daemon cpu {cpu:.1f} % of one core while serving ({st['cpu_time_s']:.1f} s in {st['wall_time_s']:.1f} s)" + _verdict(f"daemon_{tag}_cpu_pct", cpu))
-    _say(f"  daemon peak resident memory {rss_mb:.0f} MB" + _verdict("daemon_rss_mb", rss_mb))
+    _say(f"  daemon cpu {cpu:.1f} % of one core while samples flowed ({st['stream_cpu_s']:.2f} s in {st['stream_wall_s']:.2f} s; "
+         f"{st['cpu_time_s']:.1f} s over its {st['wall_time_s']:.1f} s of serving)" + _verdict(f"daemon_{tag}_cpu_pct", cpu))
+    _say(f"  daemon resident memory at the end {rss_mb:.0f} MB (private {st.get('rss_anon_mb') or math.nan:.0f} MB, the rest shared libraries' pages); "
+         f"peak over its life {peak_mb:.0f} MB (loading the forest)" + _verdict("daemon_rss_mb", rss_mb))
     p50, p99, mx = vehicle.get("latency_p50_ms"), vehicle.get("latency_p99_ms"), vehicle.get("latency_max_ms")
     if p50 is not None:
         _say(f"  round trip vehicle -> daemon -> vehicle: p50 {p50:.3f} ms  p99 {p99:.3f} ms  max {mx:.3f} ms over {vehicle['latency_samples']} samples"
@@ -277,7 +280,7 @@ def bench_daemon(duration_s: float = 60.0, profile: str = "paper", rate_hz: floa
     return {
         "profile": profile, "rate_hz": rate, "mode": st.get("mode"), "steps": steps, "samples": st["samples"], "messages_received": sum(received.values()),
         "corrections_sent": st["corrections_sent"], "steps_flown": flown, "overruns": vehicle["overruns"],
-        "cpu_pct": cpu, "rss_mb": rss_mb, "latency_p50_ms": p50, "latency_p99_ms": p99, "latency_max_ms": mx,
+        "cpu_pct": cpu, "rss_mb": rss_mb, "rss_anon_mb": st.get("rss_anon_mb"), "peak_rss_mb": peak_mb, "latency_p50_ms": p50, "latency_p99_ms": p99, "latency_max_ms": mx,
         "vehicle_cpu_s": pair.vehicle.cpu_s, "daemon_cpu_s": pair.daemon.cpu_s,
     }
 

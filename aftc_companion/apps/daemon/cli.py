@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import signal
 import sys
 from collections.abc import Sequence
@@ -73,6 +74,7 @@ def run_daemon(args: argparse.Namespace) -> int:
 async def _serve(settings: CompanionSettings, models, prog: str) -> int:
     from aftc_companion.apps.daemon.companion import Companion
     from aftc_companion.io.link import LinkError, open_link
+    from aftc_companion.io.processes import release_freed_memory
 
     try:
         link = await open_link(settings.connection)
@@ -86,6 +88,12 @@ async def _serve(settings: CompanionSettings, models, prog: str) -> int:
             loop.add_signal_handler(sig, stop.set)
     try:
         async with Companion(settings, link, models=models) as companion:
+            # everything built so far (modules, models, compiled kernels) lives as long as the
+            # process: kept out of the cyclic collector, whose full passes over it took ~30 ms
+            # and delayed the samples behind them
+            gc.collect()
+            gc.freeze()
+            release_freed_memory()
             await companion.run(stop)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):

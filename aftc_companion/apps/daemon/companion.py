@@ -31,10 +31,10 @@ from aftc_companion.apps.daemon.stats import CompanionStats
 from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, DiagnoserConfig, DiagnoserModels, FaultStatus, Revision
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.samples import ImuSample
-from aftc_companion.io.link import Link, LinkClosed, MavlinkEndpoint
+from aftc_companion.io.link import Link, MavlinkEndpoint
 from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, mavlink, time_usec_of
 from aftc_companion.io.models import load_models
-from aftc_companion.io.processes import write_json_atomic
+from aftc_companion.io.processes import memory_mb, write_json_atomic
 from aftc_companion.io.tlog import TlogWriter
 
 __all__ = ["Companion", "STREAM_MESSAGE_IDS"]
@@ -97,6 +97,7 @@ class Companion:
         self._fault_command = fault_command(settings.on_fault_command, self._autopilot)
         self._ran = False
         self._t0 = self._cpu0 = 0.0
+        self._stream0 = (0.0, 0.0)
 
     # --- lifecycle -------------------------------------------------------------------
 
@@ -131,17 +132,22 @@ class Companion:
             self.settings.system_id, self.settings.component_id, self.settings.autopilot_component_id, self.settings.method, self.settings.connection,
             extra={"aftc": {"event": "ready", "connection": self.settings.connection, "method": self.settings.method}},
         )
+        closed = asyncio.Event()
         try:
+            # every datagram is handled in the transport's callback: no queue, no task switch
+            self.endpoint.link.set_receiver(self._on_datagram, closed.set)
             async with asyncio.TaskGroup() as tg:
-                receiver = tg.create_task(self._receive())
                 tasks = [tg.create_task(self._heartbeats()), tg.create_task(self._stream_requests())]
-                waiters = [receiver, tg.create_task(stop.wait())]
+                waiters = [tg.create_task(closed.wait()), tg.create_task(stop.wait())]
                 if self.settings.duration_s is not None:
                     waiters.append(tg.create_task(asyncio.sleep(self.settings.duration_s)))
                 await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
                 for t in (*tasks, *waiters):
                     t.cancel()
         finally:
+            self.endpoint.link.set_receiver(None)
+            if closed.is_set():
+                log.warning("link closed")
             self._finish()
         return self.stats
 
@@ -161,6 +167,8 @@ class Companion:
         link_stats = getattr(self.endpoint.link, "stats", None)
         s.link_dropped_in = getattr(link_stats, "dropped_in", 0)
         s.mean_latency_ms = 1e3 * self._latency_sum_s / s.samples if s.samples else 0.0
+        mem = memory_mb()
+        s.rss_mb, s.rss_anon_mb, s.peak_rss_mb = (v if math.isfinite(v) else None for v in (mem["rss"], mem["anon"], mem["peak"]))
         hop = self.diagnoser.config.hop_samples
         valid = s.samples - s.invalid_samples
         s.decisions_expected = max(0, (valid - WINDOW) // hop + 1) if valid >= WINDOW else 0
@@ -189,9 +197,9 @@ class Companion:
             self._tlog.write(frame)
         self.endpoint.queue_raw(frame)
 
-    async def _flush(self) -> None:
+    def _flush(self) -> None:
         if self.endpoint.pending:
-            await self.endpoint.flush()
+            self.endpoint.flush_nowait()
 
     def _heartbeat(self) -> mavlink.MAVLink_heartbeat_message:
         if self.stats.samples == 0:
@@ -209,7 +217,7 @@ class Companion:
         while True:
             self._queue(self._heartbeat())
             self.stats.heartbeats += 1
-            await self._flush()
+            self._flush()
             await asyncio.sleep(period)
 
     async def _stream_requests(self) -> None:
@@ -233,31 +241,36 @@ class Companion:
                     self._queue(mavlink.MAVLink_command_long_message(*self._autopilot, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), interval_us, 0, 0, 0, 0, 0))
                 self.stats.stream_requests += 1
                 log.debug("requesting streams at %g Hz (silent: %s)", self.settings.stream_rate_hz, silent)
-            await self._flush()
+            self._flush()
             await asyncio.sleep(retry)
 
     # --- receiving ----------------------------------------------------------------------
 
-    async def _receive(self) -> None:
-        while True:
-            try:
-                data = await self.endpoint.link.recv()
-            except LinkClosed:
-                log.warning("link closed")
-                return
-            t_rx = self._clock()
-            self.stats.datagrams += 1
+    def _on_datagram(self, data: bytes) -> None:
+        t_rx = self._clock()
+        self.stats.datagrams += 1
+        if not self._heard.is_set():
             self._heard.set()
-            for m in self.endpoint.parse(data):
-                try:
-                    answered = self._handle(m, t_rx)
-                except Exception:  # malformed content must never end the loop
-                    self.stats.handler_errors += 1
-                    log.exception("error handling %s", m.get_type())
-                    continue
-                if answered:  # a datagram may carry several steps: each answer leaves at once
-                    await self._flush()
-            await self._flush()
+        for m in self.endpoint.parse(data):
+            try:
+                answered = self._handle(m, t_rx)
+            except Exception:  # malformed content must never end the service
+                self.stats.handler_errors += 1
+                log.exception("error handling %s", m.get_type())
+                continue
+            if answered:  # a datagram may carry several steps: each answer leaves at once,
+                self._flush()
+                self._decide()  # and the sample's decision runs after it
+        self._flush()
+
+    def _decide(self) -> None:
+        d = self.diagnoser
+        if not d.decision_pending:
+            return
+        events = d.run_pending()
+        if d.status.probabilities is not None:
+            self.stats.decisions += 1
+        self._report_events(events)
 
     def _handle(self, m: mavlink.MAVLink_message, t_rx: float) -> bool:
         """Handle one message; True when it completed a sample (an answer is queued)."""
@@ -304,12 +317,16 @@ class Companion:
     def _on_sample(self, s: ImuSample, t_rx: float) -> None:
         st = self.stats
         st.samples += 1
+        if st.samples & 63 == 1:  # CPU checkpoints of the stream, cheap enough to keep on
+            if st.samples == 1:
+                self._stream0 = (t_rx, time.process_time())
+            else:
+                st.stream_wall_s = t_rx - self._stream0[0]
+                st.stream_cpu_s = time.process_time() - self._stream0[1]
         if self._assembler.restarts != self._restarts_seen:
             self._restart_diagnosis(s)
         out = self.diagnoser.update(s)
         self._last_sample_t = s.time_s
-        if out.status.probabilities is not None:
-            st.decisions += 1
         self._report_mode(out.status)
         t_us = time_usec_of(s)
         theta = out.theta_aftc_rad
@@ -325,15 +342,18 @@ class Companion:
         st.max_latency_ms = max(st.max_latency_ms, 1e3 * latency)
         if latency > 1e-3:
             st.samples_over_1ms += 1
-        for event in out.events:
-            if isinstance(event, Detection):
-                self._report(event)
-            else:
-                self._report_revision(event)
+        self._report_events(out.events)
         if self._named_interval_us and t_us >= self._next_named_us:
             self._named_values(t_us, out.status)
             nxt = self._next_named_us + self._named_interval_us
             self._next_named_us = nxt if nxt > t_us else t_us + self._named_interval_us
+
+    def _report_events(self, events) -> None:
+        for event in events:
+            if isinstance(event, Detection):
+                self._report(event)
+            else:
+                self._report_revision(event)
 
     def _report_mode(self, status: FaultStatus) -> None:
         """How the stream is diagnosed, once per change (not the flight phase: it is routine),

@@ -45,15 +45,25 @@ class CompanionStats:
     link_dropped_in: int = 0
     wall_time_s: float = 0.0
     cpu_time_s: float = 0.0
+    stream_wall_s: float = 0.0  # from the first sample to the last (sampled every 64 samples)
+    stream_cpu_s: float = 0.0  # the process's CPU time over stream_wall_s: the cost of serving
+    rss_mb: float | None = None  # resident memory at the end of the service (None: unknown)
+    rss_anon_mb: float | None = None  # its private part (the rest: shared libraries' pages)
+    peak_rss_mb: float | None = None  # the highest resident memory of the process
+
+    @property
+    def stream_cpu_pct(self) -> float:
+        """CPU share of one core while samples flowed (NaN before two checkpoints)."""
+        return 100 * self.stream_cpu_s / self.stream_wall_s if self.stream_wall_s > 0 else math.nan
 
     def to_json(self) -> dict:
         return asdict(self)
 
     def summary_line(self) -> str:
-        cpu = 100 * self.cpu_time_s / self.wall_time_s if self.wall_time_s > 0 else math.nan
+        cpu = self.stream_cpu_pct
         return (
             f"companion: {self.samples} samples in {self.wall_time_s:.3f} s, corrections {self.corrections_sent} "
             f"(failed {self.corrections_failed}), decisions {self.decisions}/{self.decisions_expected} expected, "
             f"detections {self.detections}, spoofed {self.spoofed}, invalid {self.invalid_samples}, bad frames {self.bad_frames}, "
-            f"latency max {self.max_latency_ms:.3f} ms mean {self.mean_latency_ms:.3f} ms, cpu {cpu:.0f} %"
+            f"latency max {self.max_latency_ms:.3f} ms mean {self.mean_latency_ms:.3f} ms, cpu {cpu:.0f} % while samples flowed"
         )

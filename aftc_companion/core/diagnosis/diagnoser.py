@@ -21,6 +21,11 @@ be taken), holds decisions until the vehicle is armed, airborne and settled when
 the flight phase, and never raises on input: a numerical failure inside an engine is caught,
 counted, reported once in the status, the engine starts afresh and the sample passes
 uncorrected.
+
+A nominal engine's decision (features, forest, SPRT; about 0.1-1.5 ms) runs after the
+sample's answer: :meth:`Diagnoser.update` answers, :meth:`Diagnoser.run_pending` decides (the
+daemon calls it once the correction has left), and the next ``update`` decides first if
+nobody called it; see :mod:`.nominal`.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ from aftc_companion.core.diagnosis.config import DiagnoserConfig
 from aftc_companion.core.diagnosis.methods import WINDOW
 from aftc_companion.core.diagnosis.model_free import ModelFreeDiagnosis
 from aftc_companion.core.diagnosis.nominal import DiagnoserModels, NominalDiagnosis
-from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, FaultStatus
+from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.feature_sets import feature_names
 from aftc_companion.core.method import Method
@@ -113,6 +118,28 @@ class Diagnoser:
         return (*self._record, *own)
 
     @property
+    def decision_pending(self) -> bool:
+        """The newest sample's decision has not run yet (:meth:`run_pending` runs it)."""
+        engine = self._engine
+        return isinstance(engine, NominalDiagnosis) and engine.decision_pending
+
+    def run_pending(self) -> tuple[DiagnosisEvent, ...]:
+        """Take the newest sample's pending decision, if any, and return its events; never
+        raises (a numerical failure restarts the engine, as in :meth:`update`). Afterwards
+        :attr:`status` holds the decision's probabilities (None when none ran)."""
+        engine = self._engine
+        if not (isinstance(engine, NominalDiagnosis) and engine.decision_pending):
+            return ()
+        t = self._status.t_s
+        try:
+            events = engine.run_pending()
+        except (ArithmeticError, ValueError, FloatingPointError) as exc:
+            self._failed(t, exc)
+            return ()
+        self._adopt(engine.status, self._status.diagnosing, self._status.reason)
+        return events
+
+    @property
     def rate_judged(self) -> bool:
         """True once enough samples came to judge the stream's rate (and so the engine)."""
         return self._samples >= _RATE_JUDGED_AFTER
@@ -155,17 +182,20 @@ class Diagnoser:
         try:
             out = self._step(sample, decide)
         except (ArithmeticError, ValueError, FloatingPointError) as exc:  # a numerical failure, never the caller's problem
-            return self._failed(sample, exc)
-        st = out.status
-        if (st.mode, st.diagnosing, st.reason) != (self._mode, decide, reason):
-            st = replace(st, mode=self._mode, diagnosing=decide, reason=reason)
-        self._status = st
+            return self._failed(sample.time_s, exc)
+        self._adopt(out.status, decide, reason)
         theta = out.theta_aftc_rad
         if theta is not None and not (math.isfinite(theta) and abs(theta) <= math.pi / 2):
-            return self._failed(sample, FloatingPointError(f"the engine answered a pitch of {theta!r} rad"))
+            return self._failed(sample.time_s, FloatingPointError(f"the engine answered a pitch of {theta!r} rad"))
         return DiagnoserOutput(theta, self._status, out.events)
 
     # --- internals -------------------------------------------------------------
+    def _adopt(self, st: FaultStatus, decide: bool, reason: str | None) -> None:
+        """The engine's status, with the facade's mode, decision gate and reason."""
+        if (st.mode, st.diagnosing, st.reason) != (self._mode, decide, reason):
+            st = replace(st, mode=self._mode, diagnosing=decide, reason=reason)
+        self._status = st
+
     def _refusal(self, s: ImuSample) -> str | None:
         why = s.refusal()
         if why is not None:
@@ -245,7 +275,7 @@ class Diagnoser:
         status = FaultStatus(s.time_s, kind, size, 1.0, None, gated, engine.compensating)
         return DiagnoserOutput(theta, status, tuple(events))
 
-    def _failed(self, s: ImuSample, exc: Exception) -> DiagnoserOutput:
+    def _failed(self, t_s: float, exc: Exception) -> DiagnoserOutput:
         self.numerical_failures += 1
         if self.first_failure is None:
             self.first_failure = f"{type(exc).__name__}: {exc}"
@@ -254,5 +284,5 @@ class Diagnoser:
         self._record.extend(self._engine.detections)
         self._start(mode)
         reason = f"numerical failure ({self.first_failure}); diagnosis restarted"
-        self._status = replace(self._status, t_s=s.time_s, diagnosing=False, reason=reason)
+        self._status = replace(self._status, t_s=t_s, diagnosing=False, reason=reason)
         return DiagnoserOutput(None, self._status)

@@ -13,6 +13,13 @@ in this order:
 4. a confirmed fault is identified and added to the compensation chain by the method
    (:mod:`.methods`: the paper's, or ours).
 
+Steps 3 and 4 come after the sample's answer: :meth:`NominalDiagnosis.update` returns
+theta_AFTC of the sample with the compensation known so far and leaves the decision of that
+sample pending; :meth:`NominalDiagnosis.run_pending` takes it (the daemon calls it once the
+answer has left, so that no sample waits behind features and forest), and the next
+``update`` takes it first if nobody did. Either way the decision of sample k sees exactly
+the samples up to k and acts from sample k + 1 on: the same numbers offline and online.
+
 It needs the applied pitch control and the setpoint of every sample, at the rate the nominal
 model and the forests were built for (1 kHz); :class:`~aftc_companion.core.diagnosis.Diagnoser`
 picks it, or the model-free diagnosis, per stream.
@@ -73,6 +80,7 @@ class NominalDiagnosis:
         self._state = DiagnosisState(self.config)
         self._method.reset()
         self._features: np.ndarray | None = None
+        self._pending: tuple[int, float, float | None, bool, bool] | None = None
         self._status = FaultStatus(0.0, FaultKind.NORMAL, None, 1.0, None, False, False)
 
     # --- public ----------------------------------------------------------------
@@ -85,9 +93,16 @@ class NominalDiagnosis:
         """Every detection since the start or the last reset, with its revisions applied."""
         return tuple(self._state.detections)
 
+    @property
+    def decision_pending(self) -> bool:
+        """The newest sample is a decision point whose decision has not run yet."""
+        return self._pending is not None
+
     def update(self, sample: ImuSample, decide: bool = True) -> DiagnoserOutput:
         """Process one valid sample (finite, with control and setpoint, later than the last:
-        the caller checks); ``decide`` False runs the tracker but takes no decision."""
+        the caller checks); ``decide`` False runs the tracker but takes no decision. A pending
+        decision of the previous sample runs first; its events come with this output."""
+        events: list[DiagnosisEvent] = list(self.run_pending()) if self._pending is not None else []
         t = sample.time_s
         st = self._state
         sig = st.signals
@@ -102,24 +117,38 @@ class NominalDiagnosis:
         rate = sample.gyro_y_rad_s * math.cos(sample.roll_rad) - sample.gyro_z_rad_s * math.sin(sample.roll_rad)
         sig.push(out[TrackerOutput.EL], y_in, out[TrackerOutput.NU], out[TrackerOutput.CF], rate, sample.pitch_rad)
         st.k += 1
-        events: list[DiagnosisEvent] = list(self._method.after_sample(st, sample.pitch_rad, float(out[TrackerOutput.CF]), t))
+        events += self._method.after_sample(st, sample.pitch_rad, float(out[TrackerOutput.CF]), t)
         # 3. decisions: the hop grid, plus the samples where the method's change test crosses
         change, rising = self._method.change_statistic(st)
         on_grid = k >= WINDOW - 1 and (k - (WINDOW - 1)) % self.config.hop_samples == 0
-        decide = decide and (on_grid or rising) and k >= st.holdoff_until
+        theta = self._method.theta(st, out, y_in, k)
+        gated = bool(out[TrackerOutput.GATED])
+        if decide and (on_grid or rising) and k >= st.holdoff_until:
+            self._pending = (k, t, change, on_grid, gated)
+        self._status = self._snapshot(t, None, gated)
+        return DiagnoserOutput(theta, self._status, tuple(events))
+
+    def run_pending(self) -> tuple[DiagnosisEvent, ...]:
+        """Take the pending decision of the newest sample, if any (steps 3 and 4 of the module
+        docstring); returns its events. :attr:`status` then carries its probabilities."""
+        if self._pending is None:
+            return ()
+        k, t, change, on_grid, gated = self._pending
+        self._pending = None
+        st = self._state
+        events: list[DiagnosisEvent] = []
         probs = None
-        handled = self._method.decide_while_stuck(st, k, t) if decide and st.stuck else None
+        handled = self._method.decide_while_stuck(st, k, t) if st.stuck else None
         if handled is not None:
             events += handled
-        elif decide:
+        else:
             probs = self._classify()
             dst = st.decider.update(probs, t, n_trees=self.models.classifier.n_estimators, change_statistic=change, sprt=on_grid)
             if dst.changed and dst.kind is not FaultKind.NORMAL:
                 # 4. a confirmed fault: identified and compensated by the method
                 events += self._method.confirm(st, dst.kind, k, t, self._features)
-        theta = self._method.theta(st, out, y_in, k)
-        self._status = self._snapshot(t, probs, bool(out[TrackerOutput.GATED]))
-        return DiagnoserOutput(theta, self._status, tuple(events))
+        self._status = self._snapshot(t, probs, gated)
+        return tuple(events)
 
     # --- internals -------------------------------------------------------------
     def _classify(self) -> np.ndarray:
