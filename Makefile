@@ -28,8 +28,7 @@ test: $(BIN)/.mavproxy
 	$(BIN)/python -m pytest -q
 
 bench: $(BIN)/.installed
-	$(BIN)/aftc bench sim
-	$(BIN)/aftc bench daemon
+	$(BIN)/aftc bench
 
 evaluate: $(BIN)/.installed
 	$(BIN)/aftc evaluate --suite paper

@@ -10,10 +10,15 @@ Sections (``aftc bench [SECTION] [--quick] [--json PATH] [--profile]``; all by d
     is touched, as a daemon's other work does, so neither runs from a warm cache.
 ``diagnoser``
     ``Diagnoser.update`` per sample, at 1 kHz (the paper profile, nominal engine) and at 250 Hz
-    (the px4 profile, model-free): mean, p99, p99.9, max, and the share over one period.
+    (the px4 profile, model-free): mean, p99, p99.9, max, back to back (a warm cache) and paced
+    in real time as the daemon meets the samples (it sleeps between them; on this VM a sleep
+    of a millisecond costs the caches, and the paced figures are 2-4 times the warm ones),
+    with the decision after each answer, and the share of periods that answer and decision
+    overrun.
 ``daemon``
     The simulated vehicle and the daemon as processes over UDP loopback in real time, at 1 kHz
-    and at 250 Hz: the daemon's share of one core while serving, its peak resident memory, and
+    and at 250 Hz: the daemon's share of one core while samples flowed, its resident memory at
+    the end (and its private part) beside the peak, and
     the round trip of a sample from the vehicle through the daemon back to the vehicle (p50,
     p99, max), as the vehicle measured it (its summary JSON).
 ``sim``
@@ -21,8 +26,9 @@ Sections (``aftc bench [SECTION] [--quick] [--json PATH] [--profile]``; all by d
 ``models``
     Each method's model load time and file sizes.
 ``suite``
-    The paper suite's worker pool: wall time per closed-loop run on a sample of its jobs, and
-    the whole suite's time projected from it.
+    ``aftc evaluate --suite paper`` as a process, timed whole (the goal's figure); with
+    ``--quick`` its worker pool on a sample of its jobs instead, and an upper estimate from it
+    (the pool's start and the models' load weigh on a small sample).
 ``cli``
     ``aftc --help``.
 
@@ -61,7 +67,7 @@ GOALS = {
     "help_s": ("<=", 0.5),
     "latency_1khz_p99_ms": ("<=", 2.0),
     "latency_1khz_max_ms": ("<=", 20.0),
-    "paper_suite_projected_s": ("<=", 600.0),
+    "paper_suite_s": ("<=", 600.0),
     "sim_single_x": (">=", 30.0),
     "sim_batch_x": (">=", 2000.0),
 }
@@ -183,8 +189,32 @@ def _flight_samples(profile: str, n_s: float) -> list:
     return out
 
 
+def _paced(d, samples: list, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Feed ``samples`` one per period in real time, as a daemon meets them (the process sleeps
+    between samples, and its caches go cold): the cost of each ``update`` (the answer) and of
+    the decision that follows it (``run_pending``, zero where none was due)."""
+    t_update, t_decide = np.zeros(len(samples)), np.zeros(len(samples))
+    clock = time.perf_counter
+    nxt = clock()
+    for i, s in enumerate(samples):
+        nxt += period_s
+        t0 = clock()
+        d.update(s)
+        t1 = clock()
+        if d.decision_pending:
+            d.run_pending()
+            t_decide[i] = clock() - t1
+        t_update[i] = t1 - t0
+        rest = nxt - clock()
+        if rest > 0:
+            time.sleep(rest)
+    return t_update, t_decide
+
+
 def bench_diagnoser(quick: bool = False, profile_run: bool = False) -> dict:
-    """``Diagnoser.update`` per sample at 1 kHz (nominal) and 250 Hz (model-free)."""
+    """``Diagnoser.update`` per sample at 1 kHz (nominal) and 250 Hz (model-free): back to back
+    (a warm cache), and paced in real time with the decision after each answer (the daemon's
+    way, caches cold)."""
     from aftc_companion.core.diagnosis import Diagnoser, DiagnoserConfig
     from aftc_companion.io.models import load_models
 
@@ -205,13 +235,24 @@ def bench_diagnoser(quick: bool = False, profile_run: bool = False) -> dict:
         if profile_run and profile == "paper":
             prof.stop()
             _say(prof.output_text(unicode=False, color=False)[:6000])
-        st = _stats_ms(ts[int(len(ts) * 0.1) :])
         period_ms = 1e3 / rate
-        over = float(np.mean(np.asarray(ts) * 1e3 > period_ms)) * 100
+        skip = int(len(ts) * 0.1)
+        st = _stats_ms(ts[skip:])
+        t_up, t_dec = _paced(Diagnoser(models, DiagnoserConfig()), samples, period_ms * 1e-3)
+        paced = _stats_ms(t_up[skip:])
+        both = (t_up + t_dec)[skip:] * 1e3
+        dec = t_dec[skip:][t_dec[skip:] > 0]
+        dec_st = _stats_ms(dec) if dec.size else None
+        over = float(np.mean(both > period_ms)) * 100
         key = "update_1khz_p999_ms" if rate == 1000.0 else None
-        _say(f"Diagnoser.update at {rate:g} Hz ({d.mode}, {len(samples)} samples): mean {st['mean_ms']:.3f} ms  p99 {st['p99_ms']:.3f}  p99.9 {st['p999_ms']:.3f}  max {st['max_ms']:.3f}  "
-             f"over one period ({period_ms:g} ms) {over:.2f} %" + (_verdict(key, st["p999_ms"]) if key else ""))
-        doc[f"{rate:g}hz"] = {**st, "mode": d.mode, "over_period_pct": over, "period_ms": period_ms}
+        mode = d.mode
+        _say(f"Diagnoser.update at {rate:g} Hz ({mode}, {len(samples)} samples), back to back: mean {st['mean_ms']:.3f} ms  p99 {st['p99_ms']:.3f}  p99.9 {st['p999_ms']:.3f}  max {st['max_ms']:.3f}")
+        _say(f"  paced in real time (the daemon's way): update mean {paced['mean_ms']:.3f} ms  p99 {paced['p99_ms']:.3f}  p99.9 {paced['p999_ms']:.3f}  max {paced['max_ms']:.3f}"
+             + (_verdict(key, paced["p999_ms"]) if key else ""))
+        if dec_st is not None:
+            _say(f"  the decision after the answer: {dec.size} of them, median {dec_st['median_ms']:.3f} ms  p99 {dec_st['p99_ms']:.3f}  max {dec_st['max_ms']:.3f}; "
+                 f"answer + decision over one period ({period_ms:g} ms) in {over:.2f} % of the periods")
+        doc[f"{rate:g}hz"] = {"back_to_back": st, "paced": paced, "decision": dec_st, "mode": mode, "over_period_pct": over, "period_ms": period_ms}
     return doc
 
 
@@ -343,7 +384,11 @@ def bench_models() -> dict:
 
 
 def bench_suite(quick: bool = False) -> dict:
-    """The paper suite's worker pool: wall time per closed-loop run, on a sample of its jobs."""
+    """The paper suite: the whole ``aftc evaluate --suite paper`` as a process, timed (full), or
+    its worker pool on a sample of its jobs (quick: an estimate, which the pool's start and the
+    models' load per worker inflate)."""
+    if not quick:
+        return _bench_whole_suite()
     from aftc_companion.core.diagnosis import METHODS
     from aftc_companion.research.evaluate import _cases, _run_case
     from aftc_companion.research.jobs import run_jobs
@@ -361,9 +406,25 @@ def bench_suite(quick: bool = False) -> dict:
     wall = time.perf_counter() - t
     per = wall / k
     projected = per * len(full)
-    _say(f"paper suite's pool: {k} of its {len(full)} closed-loop runs on {workers} workers in {wall:.1f} s ({per:.3f} s of wall per run, models loaded per worker included); "
-         f"the whole suite about {projected / 60:.1f} min" + _verdict("paper_suite_projected_s", projected))
+    _say(f"paper suite's pool: {k} of its {len(full)} closed-loop runs on {workers} workers in {wall:.1f} s ({per:.3f} s of wall per run, the pool's start and models loaded per worker included); "
+         f"the whole suite at most about {projected / 60:.1f} min (an estimate: the full bench times the suite itself)")
     return {"sample_runs": k, "suite_runs": len(full), "workers": workers, "wall_s": wall, "per_run_s": per, "projected_s": projected}
+
+
+def _bench_whole_suite() -> dict:
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="aftc-bench-") as tmp:
+        out = Path(tmp) / "paper.json"
+        load0 = os.getloadavg()[0]
+        t = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "aftc_companion.apps.cli", "evaluate", "--suite", "paper", "--json", str(out)], capture_output=True, text=True)
+        wall = time.perf_counter() - t
+        if proc.returncode != 0:
+            raise RuntimeError(f"aftc evaluate --suite paper exited {proc.returncode}: {proc.stderr.strip().splitlines()[-1:]}")
+        line = next((ln for ln in reversed(proc.stdout.splitlines()) if ln.startswith("suite:")), "")
+    _say(f"aftc evaluate --suite paper as a process: {wall:.0f} s ({wall / 60:.1f} min) wall, load average {load0:.2f} before; {line}" + _verdict("paper_suite_s", wall))
+    return {"wall_s": wall, "load_average_before": load0, "summary": line}
 
 
 def bench_cli() -> dict:
