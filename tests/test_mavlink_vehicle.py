@@ -178,6 +178,8 @@ async def _echo_companion(h: Harness, plan=lambda k, s: ("echo",)):
             for action in plan(k, s):
                 if action == "echo":
                     h.companion.queue(codec.correction_message(codec.time_usec_of(s), s.pitch_rad + CORRECTION_OFFSET_RAD, s.roll_rad, s.yaw_rad))
+                elif isinstance(action, tuple) and action[0] == "raw":
+                    h.companion.queue_raw(action[1])
                 elif action == "failed":
                     h.companion.queue(codec.correction_message(codec.time_usec_of(s), s.pitch_rad, quality=-1))
                 else:
@@ -552,6 +554,35 @@ def test_real_time_flies_on_corrections_carried_over_as_offsets():
     assert not used[0] and used[1:].all()
     offset = rows[used, K.T_PITCH_FEEDBACK] - rows[used, K.T_PITCH_MEAS]
     np.testing.assert_allclose(offset, CORRECTION_OFFSET_RAD, atol=1e-6)  # float32 wire precision
+
+
+def test_the_firmware_refuses_forged_and_implausible_corrections_and_flies_on():
+    """What the firmware takes: the companion's ODOMETRY for a sample it published lately, near
+    its own measurement of it. A correction stamped 2^62 (which once froze out every later one),
+    one 30 deg off, one for a sample never sent and one from another component are refused and
+    counted; the firmware keeps flying on the companion's good corrections."""
+    foreign = mavlink.MAVLink(None, 1, 200)
+
+    def plan(k, s, clock):
+        t_us, off = codec.time_usec_of(s), math.radians(30.0)
+        if k == 50:
+            return [codec.correction_message(2**62, s.pitch_rad), "echo"]
+        if k == 60:
+            return [codec.correction_message(t_us, s.pitch_rad + off, s.roll_rad, s.yaw_rad)]
+        if k == 70:
+            return [codec.correction_message(t_us + 500_000, s.pitch_rad), "echo"]
+        if k == 80:
+            return [("raw", codec.correction_message(t_us, s.pitch_rad + off).pack(foreign)), "echo"]
+        return ["echo"]
+
+    h, stats, _ = _real_time_flight(plan)
+    n = REAL_TIME_STEPS
+    assert (stats.corrections_unknown, stats.corrections_implausible, stats.corrections_foreign) == (2, 1, 1)
+    assert stats.corrections_used == n - 1 and stats.steps_on_correction == n - 1  # the step after 60 flew on 59's offset
+    rows = h.mv.trace().data
+    used = rows[:, K.T_EXT_USED] == 1.0
+    offset = rows[used, K.T_PITCH_FEEDBACK] - rows[used, K.T_PITCH_MEAS]
+    np.testing.assert_allclose(offset, CORRECTION_OFFSET_RAD, atol=1e-6)  # nothing forged was ever flown
 
 
 def test_px4_real_time_carries_each_correction_over_to_the_newest_sample():

@@ -259,7 +259,8 @@ def sitl_summary_line(stats: Mapping) -> str:
         f"sitl: {stats['steps']} steps ({stats['sim_time_s']:.3f} s simulated) in {stats['wall_time_s']:.3f} s, "
         f"real-time factor {rtf:.2f}, cpu {100 * cpu:.0f} %, "
         f"corrections used {stats['corrections_used']} (flown {stats['steps_on_correction']}, rejected {stats['corrections_rejected']}, "
-        f"stale {stats['corrections_stale']}), lockstep timeouts {stats['lockstep_timeouts']}, overruns {stats['overruns']}, "
+        f"stale {stats['corrections_stale']}, refused: foreign {stats.get('corrections_foreign', 0)}, unknown sample {stats.get('corrections_unknown', 0)}, "
+        f"implausible {stats.get('corrections_implausible', 0)}), lockstep timeouts {stats['lockstep_timeouts']}, overruns {stats['overruns']}, "
         f"faults injected {stats['faults_injected']}, bad frames {stats['bad_frames']}"
     )
 

@@ -65,6 +65,19 @@ class MavlinkVehicleConfig(BaseModel):
             "companion stall beats falling back to the faulty measurement."
         ),
     )
+    correction_max_offset_deg: float = Field(
+        15.0,
+        gt=0,
+        le=180,
+        description=(
+            "The firmware takes a correction only within this distance of its own measurement of "
+            "the sample it refers to (deg); a farther one is refused (counted in "
+            "corrections_implausible) and the firmware flies on its own measurement. It bounds what "
+            "a faulty or forged correction can do to the attitude; the largest sensor fault the "
+            "diagnosis is built for is 5 deg of hard-over, and a stuck sensor drifts from the true "
+            "pitch by the maneuver's amplitude."
+        ),
+    )
     duration_s: float | None = Field(None, gt=0, le=1e6, description="Simulated seconds to run; None runs until stopped.")
     record_trace: bool = Field(False, description="Keep every step's trace row (about 264 bytes per step) for :meth:`MavlinkVehicle.trace`.")
     forwarding: bool = Field(True, description="Re-send every message received on one link on the others, as PX4 does with forwarding on.")
@@ -81,6 +94,9 @@ class SitlStats:
     corrections_used: int = 0  # handed to the firmware through actuate()
     corrections_rejected: int = 0  # undecodable, or quality -1 (failed)
     corrections_stale: int = 0  # lockstep: arrived for a step already done
+    corrections_foreign: int = 0  # ODOMETRY from another source than the configured companion
+    corrections_unknown: int = 0  # for a sample this vehicle did not publish within correction_max_age_ms
+    corrections_implausible: int = 0  # farther than correction_max_offset_deg from the own measurement
     steps_on_correction: int = 0  # steps whose firmware flew on the correction (freshness rule)
     lockstep_timeouts: int = 0
     overruns: int = 0  # real time: backlogs skipped

@@ -105,7 +105,9 @@ class MavlinkVehicle:
         self._rx_wall = 0.0  # arrival of the datagram being handled
         self._sent_wall: dict[int, float] = {}  # wall time each published sample left, by its time (us)
         self._latencies: list[float] = []  # round trips timed (s)
-        self._measured: dict[int, float] = {}  # real time: measured pitch by sample time (us)
+        self._measured: dict[int, float] = {}  # measured pitch by sample time (us), as the companion saw it, over correction_max_age_ms
+        self._max_offset_rad = math.radians(self.config.correction_max_offset_deg)
+        self._refusal_logged_at = -math.inf
         self._newest: tuple[int, float] | None = None  # real time: the newest published sample's time (us) and pitch
         self._flying = False
         self._t_first = self._cpu_first = 0.0
@@ -250,7 +252,6 @@ class MavlinkVehicle:
                 sample, t_us = self._sense_and_publish()
                 if sample is not None:
                     self._newest = (t_us, sample.pitch_rad)
-                    self._measured[t_us] = float(np.float32(sample.pitch_rad))  # as the companion saw it
                 self._actuate(t_us, self._offset_correction(t_us, *self._newest) if self._newest is not None else None)
             self._send_samples()
             next_wall = anchor_wall + (self.vehicle.step_index - anchor_k) * dt / cfg.speed
@@ -268,8 +269,6 @@ class MavlinkVehicle:
         c = self._latest
         if c is None or c.time_usec > newest_us or (t_us - c.time_usec) * 1e-3 > self.config.correction_max_age_ms:
             return None
-        while self._measured and next(iter(self._measured)) < t_us - 1000 * (self.config.correction_max_age_ms + 1):
-            self._measured.pop(next(iter(self._measured)))
         if c.time_usec == newest_us or not c.usable:
             return c
         then = self._measured.get(c.time_usec)
@@ -290,15 +289,25 @@ class MavlinkVehicle:
         if not pub.px4:
             sample = veh.sample()
             t_us = pub.publish_sample(sample, float(row[K.T_ALT_MEAS]))
-            self._unsent.append(t_us)
+            self._published(t_us, sample)
             return sample, t_us
         sample = veh.sample() if veh.published else None
         t_us = round(float(row[K.T_TIME]) * 1e6)
         attitude_time_s = float(row[K.T_ATT_TIME]) if sample is not None else None
         pub.publish_step(t_us, float(row[K.T_REF]), sample, float(row[K.T_ALT_MEAS]), attitude_time_s)
         if sample is not None:
-            self._unsent.append(t_us)
+            self._published(t_us, sample)
         return sample, t_us
+
+    def _published(self, t_us: int, sample: ImuSample) -> None:
+        """A sample went out: its round trip starts with the next send, and a correction may refer
+        to it for ``correction_max_age_ms`` (its pitch kept as the companion sees it, float32)."""
+        self._unsent.append(t_us)
+        measured = self._measured
+        measured[t_us] = float(np.float32(sample.pitch_rad))
+        oldest = t_us - 1000 * (self.config.correction_max_age_ms + 1)
+        while measured and next(iter(measured)) < oldest:
+            measured.pop(next(iter(measured)))
 
     def _actuate(self, t_us: int, corr: Correction | None) -> None:
         veh = self.vehicle
@@ -378,8 +387,17 @@ class MavlinkVehicle:
         elif mid == mavlink.MAVLINK_MSG_ID_ODOMETRY:
             if is_companion:
                 self._on_correction(m)
+            else:
+                self._refuse("corrections_foreign", f"ODOMETRY from {src[0]}/{src[1]}, not the companion {cfg.system_id}/{cfg.companion_component_id}")
         else:
             self._commands.handle(ls, m, src, target)
+
+    def _refuse(self, counter: str, why: str) -> None:
+        setattr(self.stats, counter, getattr(self.stats, counter) + 1)
+        now = self._clock()
+        if now - self._refusal_logged_at >= 1.0:  # at most one line a second, the counters hold the rest
+            log.warning("correction refused (%s): %s", counter.removeprefix("corrections_"), why)
+            self._refusal_logged_at = now
 
     def _on_correction(self, m: mavlink.MAVLink_odometry_message) -> None:
         try:
@@ -387,6 +405,15 @@ class MavlinkVehicle:
         except ValueError as exc:
             self.stats.corrections_rejected += 1
             log.debug("bad correction: %s", exc)
+            return
+        # the firmware's own check: a correction for a sample it published lately, near its own
+        # measurement of that sample, or none (it then flies on its measurement)
+        measured = self._measured.get(corr.time_usec)
+        if measured is None:
+            self._refuse("corrections_unknown", f"correction for t={corr.time_usec} us, no sample of the last {self.config.correction_max_age_ms:g} ms")
+            return
+        if corr.usable and not abs(corr.pitch_rad - measured) <= self._max_offset_rad:
+            self._refuse("corrections_implausible", f"correction {math.degrees(corr.pitch_rad):.2f} deg against a measured {math.degrees(measured):.2f} deg (at most {self.config.correction_max_offset_deg:g} deg apart)")
             return
         sent = self._sent_wall.pop(corr.time_usec, None)
         if sent is not None:  # the round trip of that sample: sent, diagnosed, answered, arrived
