@@ -384,9 +384,11 @@ def test_an_autopilot_restart_resets_the_diagnosis(witness_models):
             return await task, got, texts
 
     stats, got, texts = _run(scenario())
-    assert [c.quality for c in got] == [100] * 6
+    # the new clock's first two samples are off the time line until the third confirms it:
+    # answered as failed (fly on your own), then diagnosed afresh
+    assert [c.quality for c in got] == [100] * 3 + [-1, -1, 100]
     assert [c.time_usec for c in got[3:]] == [codec.time_usec_of(s) for s in again]
-    assert stats.invalid_samples == 0
+    assert stats.invalid_samples == 0 and (stats.restarts, stats.off_timeline_samples) == (1, 2)
     (text,) = [m for m in texts if "restarted" in m.text]
     assert text.severity == mavlink.MAV_SEVERITY_INFO
 
@@ -425,6 +427,48 @@ def test_a_re_read_detection_is_announced_and_the_summary_holds_the_revision(wit
     (record,) = summary["detections"]
     assert (record["kind"], record["kind_at_decision"]) == ("hard_over", "slow_varying")
     assert record["size_final"] == pytest.approx(1.275, rel=0.1)
+
+
+def test_a_correction_beyond_the_envelope_is_answered_as_failed(witness_models):
+    """A 2 deg hard-over compensated: with correction_max_offset_deg 1 the compensated pitch is
+    too far from the measurement to send; every such answer says failed (quality -1), is counted,
+    and the answers before the fault still carry the measurement at quality 100."""
+    samples = _samples(1700, faults=(parse_fault("hard_over:2@1.5"),))
+
+    async def scenario():
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        async with Companion(_settings(correction_max_offset_deg=1.0), fa.companion_link, models=witness_models) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            got = []
+            for s in samples:
+                await fa.autopilot.send(*codec.sample_messages(s))
+                got.append(codec.decode_correction(await fa.answer()))
+            stop.set()
+            return await task, got
+
+    stats, got = _run(scenario())
+    before = got[: 1500]
+    assert all(c.quality == 100 for c in before)
+    assert stats.detections >= 1 and stats.corrections_implausible > 100
+    assert stats.corrections_failed == stats.corrections_implausible
+    assert sum(c.quality == -1 for c in got) == stats.corrections_implausible
+    for c, s in zip(got, samples):  # nothing sent to fly on is more than 1 deg from the measurement
+        if c.quality >= 0:
+            assert abs(c.pitch_rad - quantize_sample(s).pitch_rad) <= math.radians(1.0) + 1e-6
+
+
+def test_correction_quality_says_how_sure_the_diagnosis_is():
+    from aftc_companion.apps.daemon.companion import correction_quality
+    from aftc_companion.core.diagnosis import FaultStatus
+
+    status = FaultStatus(1.0, FaultKind.HARD_OVER, 2.0, 0.8, None, False, True)
+    assert correction_quality(status, changed=False) == 100  # the measurement itself
+    assert correction_quality(status, changed=True) == 80
+    assert correction_quality(dataclasses.replace(status, confidence=1.0), changed=True) == 100
+    assert correction_quality(dataclasses.replace(status, confidence=0.001), changed=True) == 1
+    gated = FaultStatus(1.0, FaultKind.NORMAL, None, 1.0, None, True, False)
+    assert correction_quality(gated, changed=True) == 50
 
 
 def test_a_px4_like_vehicle_is_diagnosed_model_free_at_its_rate(witness_models):

@@ -220,8 +220,8 @@ def test_a_decision_runs_after_the_answer_and_acts_from_the_next_sample(ours):
     update runs it first. Both see the samples up to the decision point only, so the answers,
     the events and the detections are the same, sample for sample."""
     samples = []
-    veh = Vehicle(seed=4, reference=[(0.0, 10 * DEG)], faults=[parse_fault("hard_over:2@0.6")])
-    for _ in range(900):
+    veh = Vehicle(seed=4, reference=[(0.0, 10 * DEG)], faults=[parse_fault("hard_over:2@1.3")])
+    for _ in range(1700):
         veh.sense()
         samples.append(quantize_sample(veh.sample()))
         veh.actuate(None)
@@ -243,3 +243,66 @@ def test_a_decision_runs_after_the_answer_and_acts_from_the_next_sample(ours):
     assert pending > 50 and decided == pending
     assert eager_events == lazy_events and eager.detections == lazy.detections
     assert [d.kind for d in eager.detections] == [FaultKind.HARD_OVER]
+
+
+@pytest.mark.parametrize("start_s", [1.3, 3.7, 6.6])
+def test_a_diagnoser_started_in_flight_observes_before_it_acts(ours, start_s):
+    """A daemon started late (or restarted) on a healthy vehicle at 10 deg: the tracker starts on
+    the first sample, the witness settles on its fast crossover, and no decision is taken in the
+    first second of samples. No false detection, and the pitch it answers never leaves the
+    measurement by more than noise (a tracker started at 0 rad once answered 10 deg off)."""
+    veh = Vehicle(seed=6, reference=[(0.0, 10 * DEG)])
+    d = Diagnoser(ours)
+    worst = 0.0
+    for _ in range(8000):
+        veh.sense()
+        s = quantize_sample(veh.sample())
+        if s.time_s >= start_s:
+            out = d.update(s)
+            d.run_pending()
+            worst = max(worst, abs(out.theta_aftc_rad - s.pitch_rad))
+        veh.actuate(None)
+    assert d.detections == () and worst < 0.5 * DEG
+
+
+def test_a_fault_after_a_late_start_is_still_found(ours):
+    veh = Vehicle(seed=6, reference=[(0.0, 10 * DEG)], faults=[parse_fault("hard_over:2@5.5")])
+    d = Diagnoser(ours)
+    for _ in range(6500):
+        veh.sense()
+        s = quantize_sample(veh.sample())
+        if s.time_s >= 4.0:
+            d.update(s)
+            d.run_pending()
+        veh.actuate(None)
+    (det,) = d.detections
+    assert det.kind is FaultKind.HARD_OVER and 5.5 <= det.t_s <= 5.54 and det.onset_t_s == pytest.approx(5.5, abs=0.002)
+
+
+def test_holes_in_the_stream_are_bridged_and_never_confirm_a_fault(ours):
+    """Bursts of 1-20 lost samples, one every 0.5 s on average (seed 1 once cascaded into 13
+    false detections): the engine steps over each hole on the witness's pitch, takes no
+    decision until it has left the window, and counts it."""
+    import numpy as np
+
+    rng = np.random.default_rng(1)
+    veh = Vehicle(seed=1)
+    d = Diagnoser(ours)
+    k, lost, holes = 0, 0, 0
+    while k < 8000:
+        veh.sense()
+        s = quantize_sample(veh.sample())
+        veh.actuate(None)
+        k += 1
+        if k > 1000 and rng.random() < 0.002:
+            n = int(rng.integers(1, 21))
+            for _ in range(n):
+                veh.sense()
+                veh.actuate(None)
+            k, lost, holes = k + n, lost + n + 1, holes + 1  # the sample sensed, and n more
+            continue
+        out = d.update(s)
+        d.run_pending()
+        assert abs(out.theta_aftc_rad - s.pitch_rad) < 0.5 * DEG
+    assert holes > 5 and d.gaps == (holes, lost)
+    assert d.detections == ()

@@ -204,13 +204,40 @@ def test_u_pitch_travels_through_the_normalised_control():
 
 
 def test_assembler_starts_afresh_when_the_autopilot_restarts():
-    steps = list(_vehicle_steps(3))
+    steps = list(_vehicle_steps(4))
     asm = codec.SampleAssembler(system_id=1, component_id=1)
     late = dataclasses.replace(steps[0][0], time_s=5.0)  # a step at 5 s, then the clock begins again
     assert [asm.add(m) for m in _wire(codec.sample_messages(late, 0.0))][-1] is not None
-    got = [asm.add(m) for m in _wire(codec.sample_messages(*steps[0]))]
-    assert got[-1] == quantize_sample(steps[0][0])
-    assert (asm.restarts, asm.late) == (1, 0)
+    # the new clock is taken once three samples in a row agree on it
+    got = [[asm.add(m) for m in _wire(codec.sample_messages(*step))][-1] for step in steps[:3]]
+    assert got[:2] == [None, None] and got[2] == quantize_sample(steps[2][0])
+    assert (asm.restarts, asm.off_timeline, asm.late) == (1, 2, 0)
     # a small step back is a late attitude, not a restart
-    assert all(asm.add(m) is None for m in _wire(codec.sample_messages(*steps[0])))
+    assert all(asm.add(m) is None for m in _wire(codec.sample_messages(*steps[1])))
     assert (asm.restarts, asm.late) == (1, 1)
+
+
+def _attitude(t_s: float, pitch: float = 0.1):
+    return _wire([codec.attitude_message(ImuSample(t_s, pitch, 0.0, 0.0, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan, math.nan))])[0]
+
+
+def test_one_sample_off_the_time_line_is_an_outlier_not_a_restart():
+    """A forged or corrupted stamp, 100 s ahead or 50 s back, between the stream's own samples:
+    dropped and counted, the time line goes on, nothing restarts."""
+    asm = codec.SampleAssembler()
+    taken = [asm.add(_attitude(60.0 + 0.001 * k)) for k in range(5)]
+    assert all(s is not None for s in taken)
+    for forged in (160.0, 10.0, 160.0, 160.001):  # interleaved with real samples: never three in a row
+        assert asm.add(_attitude(forged)) is None
+        assert asm.add(_attitude(60.0 + 0.001 * (5 + asm.samples))) is not None
+    assert (asm.restarts, asm.jumps, asm.off_timeline, asm.late) == (0, 0, 4, 0)
+
+
+def test_a_gap_of_more_than_a_second_is_taken_after_three_consistent_samples():
+    asm = codec.SampleAssembler()
+    assert asm.add(_attitude(1.0)) is not None
+    got = [asm.add(_attitude(t)) for t in (4.0, 4.001, 4.002, 4.003)]
+    assert [g is not None for g in got] == [False, False, True, True]
+    assert (asm.jumps, asm.restarts, asm.off_timeline) == (1, 0, 2)
+
+

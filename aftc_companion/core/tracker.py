@@ -87,6 +87,8 @@ class TrackerConfig(BaseModel):
         ),
     )
     innovation_gate_max_samples: int = Field(60, ge=0, le=10000, description="Longest run of gated samples before the gate lets the measurement through again.")
+    cf_warmup_gain_rad_s: float = Field(25.0, ge=0, le=1000, description="Witness crossover over the first cf_warmup_s (rad/s): the witness starts on one noisy sample and settles on the stream's average within a few tenths of a second, not the slow crossover's seconds.")
+    cf_warmup_s: float = Field(0.2, ge=0, le=60, description="How long the start's fast witness crossover lasts (s of samples).")
 
     def kernel_params(self) -> np.ndarray:
         b1, b2, b3 = leso_gains(self.omega_o_rad_s)
@@ -102,6 +104,12 @@ class TrackerConfig(BaseModel):
         p[_P_CFI] = self.cf_bias_gain
         p[_P_GATE] = self.innovation_gate_rad
         p[_P_GATE_MAX] = self.innovation_gate_max_samples
+        return p
+
+    def warmup_kernel_params(self) -> np.ndarray:
+        """The kernel parameters of the start (the witness's fast crossover)."""
+        p = self.kernel_params()
+        p[_P_CFK] = self.cf_warmup_gain_rad_s
         return p
 
 
@@ -168,18 +176,22 @@ def _track_loop(s, p, y, u, r, roll, gy, gz, out):  # pragma: no cover - compile
 def track_arrays(config: TrackerConfig, pitch_rad, u_applied_nm, reference_rad, roll_rad, gyro_y_rad_s, gyro_z_rad_s) -> np.ndarray:
     """Run a fresh tracker over whole arrays (offline, e.g. training); returns (n, N_OUT).
 
-    Same arithmetic, sample by sample, as :class:`ResidualTracker` started on a
-    level vehicle (its default start).
+    Same arithmetic, sample by sample, as :class:`ResidualTracker` started on the first
+    sample (its default start, :meth:`ResidualTracker.start`).
     """
     arrays = [np.ascontiguousarray(a, dtype=np.float64) for a in (pitch_rad, u_applied_nm, reference_rad, roll_rad, gyro_y_rad_s, gyro_z_rad_s)]
     n = arrays[0].shape[0]
     if any(a.shape != (n,) for a in arrays):
         raise ValueError("track_arrays: all inputs must be 1-D arrays of one length")
     tr = ResidualTracker(config)
-    tr.reset(0.0)
-    tr.state[_S_RATE] = arrays[4][0] * math.cos(arrays[3][0]) - arrays[5][0] * math.sin(arrays[3][0])
     out = np.empty((n, N_OUT))
-    _track_loop(tr.state, tr._p, *arrays, out)
+    if n == 0:
+        return out
+    tr.start(arrays[0][0], arrays[4][0] * math.cos(arrays[3][0]) - arrays[5][0] * math.sin(arrays[3][0]))
+    m = min(n, tr._warm_n)
+    _track_loop(tr.state, tr._p_warm, *(a[:m] for a in arrays), out[:m])
+    if m < n:
+        _track_loop(tr.state, tr._p, *(a[m:] for a in arrays), out[m:])
     return out
 
 
@@ -202,6 +214,9 @@ class ResidualTracker:
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = TrackerConfig() if config is None else config
         self._p = self.config.kernel_params()
+        self._p_warm = self.config.warmup_kernel_params()
+        self._warm_n = round(self.config.cf_warmup_s / self.config.dt_s)
+        self._n = 0  # samples since the start
         self.state = np.zeros(N_STATE)
         self.out = np.zeros(N_OUT)
         self._started = False
@@ -215,13 +230,37 @@ class ResidualTracker:
         self.state[_S_TH] = pitch_rad
         self.state[_S_CF] = pitch_rad
         self._started = True
+        self._n = self._warm_n  # a reset is no start: the witness keeps its slow crossover
+
+    def resettle(self) -> None:
+        """The witness on its fast crossover again for ``cf_warmup_s`` (after a hole in the
+        stream, over which it could only carry the last gyro rate on)."""
+        self._n = 0
+
+    @property
+    def settle_samples(self) -> int:
+        """Samples the fast crossover of :meth:`start` and :meth:`resettle` lasts."""
+        return self._warm_n
+
+    def start(self, pitch_rad: float, rate_rad_s: float) -> None:
+        """Start on a vehicle in flight: both models at rest on the measured pitch, moving at the
+        measured Euler pitch rate, and the witness on its fast crossover for ``cf_warmup_s``
+        (no transient to settle, whatever the attitude when the tracker starts)."""
+        self.reset(pitch_rad)
+        for i in (_S_ZS + 1, _S_ZN + 1, _S_TD + 1, _S_TH + 1):
+            self.state[i] = rate_rad_s
+        self.state[_S_RATE] = rate_rad_s
+        self._n = 0
 
     def update(self, pitch_rad: float, u_applied_nm: float, reference_rad: float, roll_rad: float, gyro_y_rad_s: float, gyro_z_rad_s: float) -> np.ndarray:
         """Feed one sample; returns the output vector (a view, overwritten next call)."""
         if not self._started:
-            self.reset(0.0)
-            self.state[_S_RATE] = gyro_y_rad_s * math.cos(roll_rad) - gyro_z_rad_s * math.sin(roll_rad)
-        tracker_step(self.state, self._p, pitch_rad, u_applied_nm, reference_rad, roll_rad, gyro_y_rad_s, gyro_z_rad_s, self.out)
+            self.start(pitch_rad, gyro_y_rad_s * math.cos(roll_rad) - gyro_z_rad_s * math.sin(roll_rad))
+        p = self._p
+        if self._n < self._warm_n:
+            p = self._p_warm
+            self._n += 1
+        tracker_step(self.state, p, pitch_rad, u_applied_nm, reference_rad, roll_rad, gyro_y_rad_s, gyro_z_rad_s, self.out)
         return self.out
 
     # --- witness control ---------------------------------------------------

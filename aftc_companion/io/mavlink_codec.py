@@ -313,15 +313,21 @@ class SampleAssembler:
     topic 50-480 us after the gyro) or at one rate. The simulated vehicle sends ATTITUDE
     after the other messages of its step, so a lockstep run joins exactly its own step.
 
-    An attitude not newer than the last is counted in ``late`` and dropped; one more than
-    ``restart_jump_s`` older means the autopilot restarted (its boot clock began again):
-    the assembler starts afresh and counts it in ``restarts``.
+    Time is checked against the stream's own time line: a sample not newer than the last is
+    counted in ``late`` and dropped; one more than ``restart_jump_s`` older (the autopilot's
+    boot clock began again) or newer (a gap) than the last is off the time line, and is taken
+    only once ``confirm_samples`` consecutive such samples agree with each other (each within
+    ``restart_jump_s`` after the one before, with no sample of the old time line between
+    them): then the assembler goes on from the new time and counts a ``restarts`` (back) or a
+    ``jumps`` (ahead). Until then they are dropped and counted in ``off_timeline``: one forged
+    or corrupted time stamp is an outlier, never a restart.
 
     Parameters
     ----------
     system_id, component_id : accept only messages from this source (None: any).
     imu_max_age_s, target_max_age_s, control_max_age_s : how old a joined value may be (s).
-    restart_jump_s : how far back the attitude time must jump to count as a restart (s).
+    restart_jump_s : how far the sample time must jump, back or ahead, to leave the time line (s).
+    confirm_samples : consecutive samples that make a new time line (a restart or a jump).
     """
 
     def __init__(
@@ -333,6 +339,7 @@ class SampleAssembler:
         target_max_age_s: float = 0.25,
         control_max_age_s: float = 0.02,
         restart_jump_s: float = 1.0,
+        confirm_samples: int = 3,
     ) -> None:
         for name, v in (("imu_max_age_s", imu_max_age_s), ("target_max_age_s", target_max_age_s), ("control_max_age_s", control_max_age_s), ("restart_jump_s", restart_jump_s)):
             if not (math.isfinite(v) and v > 0):
@@ -344,10 +351,18 @@ class SampleAssembler:
             mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: target_max_age_s,
             mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET: control_max_age_s,
         }
+        if not (isinstance(confirm_samples, int) and confirm_samples >= 1):
+            raise ValueError(f"confirm_samples must be a whole number >= 1, got {confirm_samples!r}")
         self.restart_jump_s = restart_jump_s
+        self.confirm_samples = confirm_samples
         self.samples = 0
         self.late = 0
         self.restarts = 0
+        self.jumps = 0
+        self.off_timeline = 0
+        #: the time (us) of the attitude just dropped as off the time line (its sender may await
+        #: an answer for it), else None
+        self.dropped_time_usec: int | None = None
         #: samples that lacked a stream (message name -> count), by the stream joined
         self.unjoined: dict[str, int] = {"HIGHRES_IMU": 0, "ATTITUDE_TARGET": 0, "ACTUATOR_CONTROL_TARGET": 0}
         self._reset()
@@ -355,6 +370,7 @@ class SampleAssembler:
     def _reset(self) -> None:
         self._latest: dict[int, tuple[float, mavlink.MAVLink_message]] = {}
         self._last_t = -math.inf
+        self._chain: tuple[float, int] | None = None  # off the time line: the newest time, how many in a row
 
     def add(self, msg: mavlink.MAVLink_message) -> ImuSample | None:
         """Take one message; returns the sample an ATTITUDE completes, or None."""
@@ -370,11 +386,6 @@ class SampleAssembler:
             self._latest[mid] = (t, msg)
             return None
         t_att = msg.time_boot_ms * 1e-3
-        if t_att < self._last_t - self.restart_jump_s:
-            # the autopilot's boot clock began again; the parts kept from before the restart
-            # lie in the new clock's future and are never joined
-            self._last_t = -math.inf
-            self.restarts += 1
         imu = self._joined(mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, t_att)
         t_s = t_att
         gyro = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
@@ -383,8 +394,8 @@ class SampleAssembler:
             # gyro, which the estimator integrated (PX4's ATTITUDE rates are filtered)
             t_s = int(imu[1].time_usec) * 1e-6
             gyro = (float(imu[1].xgyro), float(imu[1].ygyro), float(imu[1].zgyro))
-        if t_s <= self._last_t:
-            self.late += 1
+        self.dropped_time_usec = None
+        if not self._on_timeline(t_s):
             return None
         self._last_t = t_s
         target = self._joined(mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, t_att)
@@ -417,6 +428,31 @@ class SampleAssembler:
             reference_pitch_rad=reference,
             u_pitch_nm=float(control[1].controls[1]) * PITCH_MOMENT_SCALE_NM if control is not None else nan,
         )
+
+    def _on_timeline(self, t_s: float) -> bool:
+        """Whether a sample at ``t_s`` is taken (see the class docstring); counts what is not."""
+        last, jump = self._last_t, self.restart_jump_s
+        if last < t_s <= last + jump or last == -math.inf:
+            self._chain = None  # the old time line goes on: whatever was off it was an outlier
+            return True
+        if last - jump <= t_s <= last:
+            self.late += 1
+            return False
+        chain = self._chain
+        n = chain[1] + 1 if chain is not None and chain[0] < t_s <= chain[0] + jump else 1
+        if n < self.confirm_samples:
+            self._chain = (t_s, n)
+            self.off_timeline += 1
+            self.dropped_time_usec = round(t_s * 1e6) if 0.0 <= t_s < 1.8e13 else None
+            return False
+        # a new time line: the autopilot's boot clock began again, or the stream resumed after a
+        # gap; the parts kept from before lie outside the new time's joining window
+        self._chain = None
+        if t_s < last:
+            self.restarts += 1
+        else:
+            self.jumps += 1
+        return True
 
     def _joined(self, mid: int, t_att: float) -> tuple[float, mavlink.MAVLink_message] | None:
         """The newest message of a stream if it is recent enough for an attitude at ``t_att``."""

@@ -82,8 +82,9 @@ class Companion:
         self._last_sample_t = 0.0
         self._mode_reported: tuple[str, str | None] | None = None
         self._failures_reported = 0
-        self._restarts_seen = 0
+        self._timelines_seen = (0, 0)  # the assembler's restarts and jumps the diagnosis has seen
         self._invalid_before_restarts = 0
+        self._gaps_before_restarts = (0, 0)
         self.stats = CompanionStats()
         self.detections: list[Detection] = []
         self._tlog: TlogWriter | None = None
@@ -95,6 +96,7 @@ class Companion:
         self._chunk_id = 0
         self._latency_sum_s = 0.0
         self._fault_command = fault_command(settings.on_fault_command, self._autopilot)
+        self._max_offset_rad = math.radians(settings.correction_max_offset_deg)
         self._ran = False
         self._t0 = self._cpu0 = 0.0
         self._stream0 = (0.0, 0.0)
@@ -161,9 +163,13 @@ class Companion:
         s.invalid_samples = self._invalid_before_restarts + self.diagnoser.invalid_samples
         s.unjoined = dict(self._assembler.unjoined)
         s.late_samples = self._assembler.late
+        s.off_timeline_samples = self._assembler.off_timeline
+        s.restarts, s.time_jumps = self._assembler.restarts, self._assembler.jumps
         s.mode, s.rate_hz = self.diagnoser.mode, self.diagnoser.rate_hz
         s.refused = dict(self.diagnoser.refused)
         s.numerical_failures = self.diagnoser.numerical_failures
+        gaps = self.diagnoser.gaps
+        s.gaps, s.samples_missing = self._gaps_before_restarts[0] + gaps[0], self._gaps_before_restarts[1] + gaps[1]
         link_stats = getattr(self.endpoint.link, "stats", None)
         s.link_dropped_in = getattr(link_stats, "dropped_in", 0)
         s.mean_latency_ms = 1e3 * self._latency_sum_s / s.samples if s.samples else 0.0
@@ -293,6 +299,12 @@ class Companion:
             if sample is not None:
                 self._on_sample(sample, t_rx)
                 return True
+            dropped = self._assembler.dropped_time_usec
+            if dropped is not None and self.settings.send_correction:
+                # off the stream's time line (not yet a restart): answered, with nothing to fly on
+                self._queue(correction_message(dropped, _finite_or_zero(m.pitch), _finite_or_zero(m.roll), _finite_or_zero(m.yaw), CORRECTION_QUALITY_FAILED))
+                self.stats.corrections_failed += 1
+                return True
         elif mid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE):
             if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and src == self._autopilot and not self._autopilot_seen:
                 self._autopilot_seen = True
@@ -323,7 +335,7 @@ class Companion:
             else:
                 st.stream_wall_s = t_rx - self._stream0[0]
                 st.stream_cpu_s = time.process_time() - self._stream0[1]
-        if self._assembler.restarts != self._restarts_seen:
+        if (self._assembler.restarts, self._assembler.jumps) != self._timelines_seen:
             self._restart_diagnosis(s)
         out = self.diagnoser.update(s)
         self._last_sample_t = s.time_s
@@ -331,10 +343,19 @@ class Companion:
         t_us = time_usec_of(s)
         theta = out.theta_aftc_rad
         if self.settings.send_correction:
-            if theta is not None and math.isfinite(theta):
-                self._queue(correction_message(t_us, theta, s.roll_rad, s.yaw_rad, CORRECTION_QUALITY_TRUSTED))
+            plausible = theta is not None and abs(theta - s.pitch_rad) <= self._max_offset_rad  # False for NaN
+            if plausible:
+                quality = correction_quality(out.status, theta != s.pitch_rad)
+                self._queue(correction_message(t_us, theta, s.roll_rad, s.yaw_rad, quality))
                 st.corrections_sent += 1
+                if quality < CORRECTION_QUALITY_TRUSTED:
+                    st.corrections_unconfident += 1
             else:  # answered, but not with a pitch we stand behind: the vehicle flies on its own
+                if theta is not None:
+                    st.corrections_implausible += 1
+                    if st.corrections_implausible == 1 or st.corrections_implausible % 1000 == 0:
+                        log.warning("corrected pitch %.2f deg is %.2f deg from the measured one (at most %g): answered as failed (%d so far)",
+                                    math.degrees(theta), math.degrees(abs(theta - s.pitch_rad)), self.settings.correction_max_offset_deg, st.corrections_implausible)
                 self._queue(correction_message(t_us, _finite_or_zero(s.pitch_rad), _finite_or_zero(s.roll_rad), _finite_or_zero(s.yaw_rad), CORRECTION_QUALITY_FAILED))
                 st.corrections_failed += 1
         latency = self._clock() - t_rx
@@ -377,13 +398,23 @@ class Companion:
         self._statustext(mavlink.MAV_SEVERITY_NOTICE if status.mode != "off" else mavlink.MAV_SEVERITY_WARNING, text)
 
     def _restart_diagnosis(self, s: ImuSample) -> None:
-        """The autopilot restarted (its clock jumped back): start the diagnosis afresh."""
-        self._restarts_seen = self._assembler.restarts
+        """The stream's time line changed (the autopilot restarted, its clock went back; or the
+        stream resumed after a gap of more than a second): start the diagnosis afresh, which
+        then observes before it decides (DiagnoserConfig.warmup_s)."""
+        a = self._assembler
+        restarted = a.restarts != self._timelines_seen[0]
+        self._timelines_seen = (a.restarts, a.jumps)
         self._invalid_before_restarts += self.diagnoser.invalid_samples
+        gaps = self.diagnoser.gaps
+        self._gaps_before_restarts = (self._gaps_before_restarts[0] + gaps[0], self._gaps_before_restarts[1] + gaps[1])
         self.diagnoser.reset()
         self._next_named_us = 0
-        log.warning("autopilot restarted (sample time went back to %.3f s): diagnosis reset", s.time_s, extra={"aftc": {"event": "autopilot_restart", "t_s": s.time_s}})
-        self._statustext(mavlink.MAV_SEVERITY_INFO, "AFTC: autopilot restarted, diagnosis reset")
+        if restarted:
+            log.warning("autopilot restarted (sample time went back to %.3f s): diagnosis reset", s.time_s, extra={"aftc": {"event": "autopilot_restart", "t_s": s.time_s}})
+            self._statustext(mavlink.MAV_SEVERITY_INFO, "AFTC: autopilot restarted, diagnosis reset")
+        else:
+            log.warning("sample time jumped ahead to %.3f s (a gap in the stream): diagnosis reset", s.time_s, extra={"aftc": {"event": "time_jump", "t_s": s.time_s}})
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, "AFTC: gap in the samples, diagnosis reset")
 
     def _named_values(self, t_us: int, status: FaultStatus) -> None:
         t_ms = t_us // 1000
@@ -437,6 +468,19 @@ def _warm_up(models: DiagnoserModels, config) -> None:
     for k in range(WINDOW + 2 * d.config.hop_samples):
         w = 1e-4 * math.sin(0.1 * k)
         d.update(ImuSample(k * 1e-3, 0.17 + w, 0.0, 0.0, 0.0, 1e-2 * math.cos(0.1 * k), 0.0, 0.0, 0.0, -9.81, 0.17, 0.0))
+
+
+def correction_quality(status: FaultStatus, changed: bool) -> int:
+    """ODOMETRY.quality of an answer: 100 for the measurement itself (nothing changed) or a
+    compensation the forest is sure of; else the forest's probability of the compensated fault
+    in per cent (1..99), and 50 for a measurement replaced by the witness before any fault is
+    confirmed (the innovation gate). Below 100 means: a correction, not yet a certain one."""
+    if not changed:
+        return CORRECTION_QUALITY_TRUSTED
+    if status.compensating:
+        conf = status.confidence
+        return CORRECTION_QUALITY_TRUSTED if conf >= 0.995 else max(1, min(99, round(100 * conf)))
+    return 50
 
 
 def _finite_or_zero(x: float) -> float:

@@ -54,6 +54,7 @@ class CompanionSettings(BaseSettings):
     heartbeat_rate_hz: float = Field(1.0, ge=0.2, le=10, description="HEARTBEAT rate (Hz of wall time); peers count a link lost after 4-5 missed ones.")
     flight_phase: Literal["wait", "ignore"] = Field("wait", description="wait: diagnose once the autopilot says armed (HEARTBEAT) and airborne (EXTENDED_SYS_STATE), plus a settling time; ignore: diagnose from the first sample (a bench or a lockstep comparison).")
     send_correction: bool = Field(True, description="Send the ODOMETRY correction for every sample. Turn off against a real PX4, which cannot take a pitch from a companion.")
+    correction_max_offset_deg: float = Field(15.0, gt=0, le=90, description="A corrected pitch farther than this from the sample's measured pitch (deg) is not sent as a correction: the answer says failed (quality -1) and the vehicle flies on its own measurement. The largest fault the diagnosis is built for is a 5 deg hard-over; a stuck sensor is off by the maneuver's amplitude.")
     on_fault_command: Literal["none", "land", "rtl", "hold"] = Field("none", description="Command sent once per confirmed fault: none, land (MAV_CMD_NAV_LAND), rtl (MAV_CMD_NAV_RETURN_TO_LAUNCH), hold (MAV_CMD_DO_SET_MODE PX4 AUTO.LOITER).")
     tlog: Path | None = Field(None, description="Record both directions to this .tlog file (pymavlink's format).")
     log_format: Literal["text", "json"] = Field("text", description="Log lines on stderr as text or as one JSON object per line.")

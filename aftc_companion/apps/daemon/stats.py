@@ -24,12 +24,19 @@ class CompanionStats:
     invalid_samples: int = 0  # refused by the diagnoser (non-finite, time not increasing)
     unjoined: dict[str, int] = field(default_factory=dict)  # samples made without a recent value of this stream
     late_samples: int = 0  # attitudes not newer than the last sample (dropped)
+    off_timeline_samples: int = 0  # a time more than 1 s from the stream's, not (yet) confirmed by the next ones (dropped)
+    restarts: int = 0  # the autopilot's clock went back, confirmed: the diagnosis restarted
+    time_jumps: int = 0  # the stream resumed more than 1 s ahead, confirmed: the diagnosis restarted
     mode: str = "off"  # how the stream was diagnosed at the end: nominal, model-free, off
     rate_hz: float | None = None  # the stream's rate, from its time stamps
     refused: dict[str, int] = field(default_factory=dict)  # samples the diagnoser refused, by reason
     numerical_failures: int = 0
-    corrections_sent: int = 0  # ODOMETRY quality 100
-    corrections_failed: int = 0  # ODOMETRY quality -1
+    gaps: int = 0  # holes in the sample stream the diagnosis stepped over (no decision until they left its window)
+    samples_missing: int = 0  # samples missing in them (lost on the link or by the kernel)
+    corrections_sent: int = 0  # ODOMETRY with a pitch to fly on (quality 1..100)
+    corrections_unconfident: int = 0  # of them, sent below quality 100 (a fault compensated, not yet sure)
+    corrections_failed: int = 0  # ODOMETRY quality -1: no pitch the companion stands behind
+    corrections_implausible: int = 0  # of them, a corrected pitch beyond correction_max_offset_deg
     decisions: int = 0  # classifier decisions run
     decisions_expected: int = 0  # decision points of the schedule over the valid samples
     detections: int = 0
@@ -65,5 +72,6 @@ class CompanionStats:
             f"companion: {self.samples} samples in {self.wall_time_s:.3f} s, corrections {self.corrections_sent} "
             f"(failed {self.corrections_failed}), decisions {self.decisions}/{self.decisions_expected} expected, "
             f"detections {self.detections}, spoofed {self.spoofed}, invalid {self.invalid_samples}, bad frames {self.bad_frames}, "
+            f"missing {self.samples_missing} in {self.gaps} gaps, off the time line {self.off_timeline_samples}, late {self.late_samples}, "
             f"latency max {self.max_latency_ms:.3f} ms mean {self.mean_latency_ms:.3f} ms, cpu {cpu:.0f} % while samples flowed"
         )

@@ -87,6 +87,7 @@ class Diagnoser:
     def reset(self) -> None:
         """Start afresh: no history, no compensation, an empty record, the engine chosen again."""
         self._engine: NominalDiagnosis | ModelFreeDiagnosis | None = None
+        self._gaps_before = (0, 0)
         self._mode = MODE_OFF
         self._reason: str | None = "no sample yet"
         self._last_t = -math.inf
@@ -222,7 +223,18 @@ class Diagnoser:
         else:
             self._start(MODE_FREE)
 
+    @property
+    def gaps(self) -> tuple[int, int]:
+        """(holes in the stream, samples missing in them) the nominal engine stepped over since
+        the start or the last reset (see :class:`NominalDiagnosis`)."""
+        e = self._engine
+        own = (e.gaps, e.samples_missing) if isinstance(e, NominalDiagnosis) else (0, 0)
+        return (self._gaps_before[0] + own[0], self._gaps_before[1] + own[1])
+
     def _start(self, mode: str) -> None:
+        e = self._engine
+        if isinstance(e, NominalDiagnosis):
+            self._gaps_before = (self._gaps_before[0] + e.gaps, self._gaps_before[1] + e.samples_missing)
         self._mode = mode
         self._reason = None
         self._engine = NominalDiagnosis(self.models, self.config) if mode == MODE_NOMINAL else ModelFreeDiagnosis(self.config)

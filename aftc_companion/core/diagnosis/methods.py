@@ -198,7 +198,7 @@ class OursMethod:
         cfg = self.config
         sig = st.signals
         onset = self._onset(st, kind, k)
-        onset_t = onset * st.dt_s
+        onset_t = t_s - (k - onset) * st.dt_s  # on the vehicle's clock: sample k is at t_s
         st.decider.reset()
         st.holdoff_until = k + WINDOW
         if kind is FaultKind.OUTLIER:

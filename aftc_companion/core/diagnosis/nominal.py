@@ -82,6 +82,9 @@ class NominalDiagnosis:
         self._features: np.ndarray | None = None
         self._pending: tuple[int, float, float | None, bool, bool] | None = None
         self._status = FaultStatus(0.0, FaultKind.NORMAL, None, 1.0, None, False, False)
+        self._prev: tuple[ImuSample, float] | None = None  # the last sample and the pitch the tracker took from it
+        self.gaps = 0  # holes in the stream (one or more samples missing)
+        self.samples_missing = 0  # samples bridged over them
 
     # --- public ----------------------------------------------------------------
     @property
@@ -109,6 +112,12 @@ class NominalDiagnosis:
         k = st.k
         if k == 0:
             sig.y.reset(sample.pitch_rad)
+            st.holdoff_until = round(self.config.warmup_s / st.dt_s)
+        elif self._prev is not None:
+            missing = round((t - self._prev[0].time_s) / st.dt_s) - 1
+            if missing > 0:
+                self._bridge(missing)
+                k = st.k
         # 1. compensation (Eq. 26), 2. the tracker (Eq. 15) and the witness
         y_in = st.chain.apply(sample.pitch_rad)
         out = st.tracker.update(y_in, sample.u_pitch_nm, sample.reference_pitch_rad, sample.roll_rad, sample.gyro_y_rad_s, sample.gyro_z_rad_s)
@@ -117,6 +126,7 @@ class NominalDiagnosis:
         rate = sample.gyro_y_rad_s * math.cos(sample.roll_rad) - sample.gyro_z_rad_s * math.sin(sample.roll_rad)
         sig.push(out[TrackerOutput.EL], y_in, out[TrackerOutput.NU], out[TrackerOutput.CF], rate, sample.pitch_rad)
         st.k += 1
+        self._prev = (sample, y_in)
         events += self._method.after_sample(st, sample.pitch_rad, float(out[TrackerOutput.CF]), t)
         # 3. decisions: the hop grid, plus the samples where the method's change test crosses
         change, rising = self._method.change_statistic(st)
@@ -151,6 +161,29 @@ class NominalDiagnosis:
         return tuple(events)
 
     # --- internals -------------------------------------------------------------
+    def _bridge(self, missing: int) -> None:
+        """Samples missing before this one (lost on the link): the tracker and the histories step
+        over them on the last sample's inputs, the witness's pitch carried on by the last gyro rate, so that the
+        sample index stays the time base; and no decision is taken until the bridged stretch
+        has left the decision window (a fault is never confirmed from missing data)."""
+        st = self._state
+        sig = st.signals
+        prev, _ = self._prev
+        rate = prev.gyro_y_rad_s * math.cos(prev.roll_rad) - prev.gyro_z_rad_s * math.sin(prev.roll_rad)
+        self.gaps += 1
+        self.samples_missing += missing
+        y_prev = float(sig.cf[st.k - 1])  # the witness's pitch: its innovation over the hole stays ~0, no noise repeated
+        for i in range(1, missing + 1):
+            step = i * st.dt_s * rate
+            y_in = y_prev + step
+            out = st.tracker.update(y_in, prev.u_pitch_nm, prev.reference_pitch_rad, prev.roll_rad, prev.gyro_y_rad_s, prev.gyro_z_rad_s)
+            if st.stuck:
+                y_in = float(out[TrackerOutput.USED])
+            sig.push(out[TrackerOutput.EL], y_in, out[TrackerOutput.NU], out[TrackerOutput.CF], rate, y_in)
+            st.k += 1
+        st.tracker.resettle()
+        st.holdoff_until = max(st.holdoff_until, st.k + st.tracker.settle_samples + WINDOW)
+
     def _classify(self) -> np.ndarray:
         """Class probabilities of the newest window (Eq. 22), indexed by FaultKind."""
         sig = self._state.signals
