@@ -68,9 +68,33 @@ def test_report_fails_when_a_fault_the_vehicle_went_through_was_missed(faults, d
     assert not ok and needle in text, text
 
 
-def test_report_without_vehicle_metrics():
-    ok, text = _report(_vehicle_summary(metrics=False), _daemon_summary(("hard_over", 1.52)))
-    assert ok and "metrics:   n/a (the vehicle recorded no trace)" in text
+def test_report_without_vehicle_metrics_cannot_judge_the_compensation():
+    verdict, text = _report(_vehicle_summary(metrics=False), _daemon_summary(("hard_over", 1.52)))
+    assert not verdict and "metrics:   n/a (the vehicle recorded no trace)" in text
+    assert verdict.failures == ("compensation not judged: the vehicle recorded no trace",)
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        ({"steady_state_error_deg": 2.0}, "not compensated: steady-state error 2.000 deg (below 0.3 deg)"),
+        ({"lost_control_t_s": 2.1}, "control lost at 2.100 s"),
+        ({"steps_on_correction": 500}, "flew 20.0 % of the steps on the companion (at least 90 %)"),
+    ],
+)
+def test_a_detected_fault_is_no_pass_when_the_vehicle_flew_worse(change, needle):
+    """Detection alone is no success: a vehicle left off after the fault, out of control, or
+    mostly on its own measurement fails the demo, whatever the daemon said."""
+    vehicle = _vehicle_summary()
+    key = "stats" if "steps_on_correction" in change else "metrics"
+    vehicle[key] = {**vehicle[key], **change}
+    verdict, _ = _report(vehicle, _daemon_summary(("hard_over", 1.52)))
+    assert not verdict and verdict.failures == (needle,) and verdict.line.startswith("FAILED (exit 1): ")
+
+
+def test_a_false_detection_before_the_fault_fails_the_demo():
+    verdict, _ = _report(_vehicle_summary(), _daemon_summary(("slow_varying", 0.7), ("hard_over", 1.52)))
+    assert not verdict and verdict.failures == ("1 false detection before the fault",)
 
 
 class _FakeChild:
@@ -106,7 +130,7 @@ def _demo_argv(tmp_path):
 def test_demo_judges_from_the_summary_files(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(demo, "start_pair", _fake_start_pair(_vehicle_summary()))
     assert cli.main(_demo_argv(tmp_path)) == 0
-    assert "every fault detected and classified" in capsys.readouterr().out
+    assert "result:    every fault detected, identified and compensated" in capsys.readouterr().out
 
 
 def test_demo_without_a_vehicle_summary_is_a_one_line_error(tmp_path, monkeypatch, capsys):
@@ -116,15 +140,15 @@ def test_demo_without_a_vehicle_summary_is_a_one_line_error(tmp_path, monkeypatc
     assert err.count("\n") == 1 and "the vehicle wrote no summary" in err
 
 
-def test_demo_fast_detects_the_fault_and_reports(capsys, tmp_path):
+def test_demo_lockstep_detects_the_fault_and_reports(capsys, tmp_path):
     argv = [
-        "demo", "--fast", "--quiet", "--duration", str(DEMO_DURATION_S), "--fault", f"hard_over:2@{ONSET_S:g}", "--workdir", str(tmp_path),
+        "demo", "--lockstep", "--quiet", "--duration", str(DEMO_DURATION_S), "--fault", f"hard_over:2@{ONSET_S:g}", "--workdir", str(tmp_path),
         "--gcs-port", str(free_udp_port()), "--gcs-local-port", "0", "--onboard-port", str(free_udp_port()), "--onboard-local-port", "0",
     ]
     assert cli.main(argv) == 0
     out = capsys.readouterr().out
     assert re.search(r"decision hard_over at 1\.5\d\d s, \d+ ms after the onset, size", out), out
-    assert "lockstep timeouts 0" in out and "every fault detected and classified" in out
+    assert "lockstep timeouts 0" in out and "result:    every fault detected, identified and compensated" in out
     vehicle = json.loads((tmp_path / "vehicle_summary.json").read_text(encoding="utf-8"))
     assert vehicle["stats"]["steps"] == STEPS and vehicle["metrics"]["fault_effect_settling_s"] is not None
     assert f"fault effect settled {vehicle['metrics']['fault_effect_settling_s']:.3f} s" in out  # the vehicle's figure, as reported

@@ -147,7 +147,7 @@ def test_installed_simulate_detects_the_fault(installed):
 def test_installed_demo_runs(installed):
     gcs_port, onboard_port = _free_udp_ports(2)  # the local ports: 0, the system picks
     argv = [
-        str(installed["aftc"]), "demo", "--fast", "--quiet", "--duration", str(DEMO_DURATION_S), "--fault", FAULT,
+        str(installed["aftc"]), "demo", "--lockstep", "--quiet", "--duration", str(DEMO_DURATION_S), "--fault", FAULT,
         "--gcs-port", str(gcs_port), "--gcs-local-port", "0", "--onboard-port", str(onboard_port), "--onboard-local-port", "0",
     ]
     done = _run(argv, cwd=installed["cwd"], env=installed["env"], timeout_s=COMMAND_TIMEOUT_S)

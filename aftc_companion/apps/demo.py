@@ -11,9 +11,11 @@ through and its metrics (``docs/mavlink.md``), and the daemon's decisions and co
 (``docs/daemon.md``).
 
 Real time by default (about 15 s, long enough to watch on a ground station);
-``--fast`` runs lockstep as fast as the machine allows. Child processes are
-always reaped, on Ctrl-C too. Exit code 0 when every fault the vehicle went through
-was detected as its class after its onset, 1 otherwise (or when a child failed).
+``--lockstep`` (once ``--fast``) runs lockstep as fast as the machine allows. Child processes
+are always reaped, on Ctrl-C too. The verdict is computed from what happened
+(:func:`report`): exit code 0 when every fault the vehicle went through was detected as its
+class after its onset, nothing was detected before it, the vehicle ended compensated and it
+flew on the companion's pitch; 1 otherwise (or when a child failed).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import sys
 import tempfile
 import threading
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
@@ -33,7 +36,7 @@ from aftc_companion.core.faults import parse_fault
 from aftc_companion.io.argparsing import EXIT_USAGE, arg_type, bounded, parse_reference
 from aftc_companion.io.processes import LOCALHOST, ProcessPair, read_summary, sitl_summary_line, start_pair
 
-__all__ = ["add_demo_arguments", "run_demo", "report", "DEFAULT_FAULT", "DEFAULT_DURATION_S"]
+__all__ = ["add_demo_arguments", "run_demo", "report", "Verdict", "DEFAULT_FAULT", "DEFAULT_DURATION_S"]
 
 EXIT_OK = 0
 EXIT_NOT_DETECTED = 1
@@ -43,6 +46,10 @@ EXIT_INTERRUPTED = 130
 DEFAULT_FAULT = "hard_over:2@5"
 DEFAULT_DURATION_S = 15.0
 ONSET_TOLERANCE_S = 1e-9  # a decision stamped at the onset counts as after it
+#: Compensated: the vehicle's steady-state error (true against commanded pitch) below this (deg).
+COMPENSATED_SSE_DEG = 0.3
+#: Least share of the vehicle's steps flown on the companion's pitch for a pass.
+MIN_FLOWN_SHARE = 0.9
 
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,7 +57,7 @@ def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fault", action="append", default=[], type=arg_type(parse_fault, "fault"), metavar="KIND:SIZE@T", help=f"fault to inject, as aftc simulate; repeatable (default {DEFAULT_FAULT}: the paper's 2 deg hard-over)")
     parser.add_argument("--reference", type=arg_type(parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default the paper's 10@0,8@2)")
     parser.add_argument("--duration", type=bounded(0.5, 3600, "duration"), default=DEFAULT_DURATION_S, metavar="S", help=f"simulated seconds to fly (default {DEFAULT_DURATION_S:g})")
-    parser.add_argument("--fast", action="store_true", help="lockstep, as fast as the machine allows (default: real time)")
+    parser.add_argument("--lockstep", "--fast", dest="lockstep", action="store_true", help="lockstep: the vehicle waits for each correction, as fast as the machine allows (default: real time; --fast is the old name)")
     parser.add_argument("--seed", type=bounded(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")
     parser.add_argument("--method", choices=("ours", "paper", "contrast"), default="ours", help="diagnosis method of the daemon (default ours)")
     parser.add_argument("--gcs-port", type=bounded(1, 65535, "gcs-port", int), default=14550, metavar="PORT", help="where the vehicle's GCS link sends (default 14550: QGroundControl, MAVProxy)")
@@ -73,14 +80,14 @@ def run_demo(args: argparse.Namespace) -> int:
     workdir = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="aftc-demo-"))
     workdir.mkdir(parents=True, exist_ok=True)
     vehicle_args = ["--duration", f"{args.duration:g}", "--seed", str(args.seed), "--log-level", "warning"]
-    vehicle_args += ["--lockstep", "--lockstep-timeout-ms", "5000"] if args.fast else []
+    vehicle_args += ["--lockstep", "--lockstep-timeout-ms", "5000"] if args.lockstep else []
     vehicle_args += ["--profile", args.profile] + (["--rate-hz", f"{args.rate_hz:g}"] if args.rate_hz is not None else [])
     for f in faults:
         vehicle_args += ["--fault", _fault_arg(f.kind.label, f.display_size(), f.t_s)]
     if args.reference is not None:
         vehicle_args += ["--reference", ",".join(f"{math.degrees(r):.9g}@{t:g}" for t, r in args.reference)]
     daemon_args = ["--method", args.method, "--tlog", str(workdir / "companion.tlog"), "--log-level", "info"]
-    mode = "lockstep (--fast)" if args.fast else "real time"
+    mode = "lockstep" if args.lockstep else "real time"
     print(f"aftc demo: vehicle and companion over UDP, {mode}, {args.duration:g} s, faults: {', '.join(_fault_arg(f.kind.label, f.display_size(), f.t_s) for f in faults)}")
     print(f"  vehicle GCS link -> udp {LOCALHOST}:{args.gcs_port} (QGroundControl / MAVProxy --master=udpin:{LOCALHOST}:{args.gcs_port}); "
           f"onboard {LOCALHOST}:{args.onboard_local_port} -> companion {LOCALHOST}:{args.onboard_port}", flush=True)
@@ -92,7 +99,7 @@ def run_demo(args: argparse.Namespace) -> int:
             onboard_port=args.onboard_port, onboard_local_port=args.onboard_local_port,
             gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, echo=not args.quiet,
         )
-        budget = (args.duration * 20 if args.fast else args.duration * 1.5) + 30.0
+        budget = (args.duration * 20 if args.lockstep else args.duration * 1.5) + 30.0
         code = pair.vehicle.wait(budget)
         if code != 0:
             print(f"{prog}: error: the vehicle exited with code {code}: {' / '.join(pair.vehicle.lines[-3:])}", file=sys.stderr)
@@ -104,11 +111,11 @@ def run_demo(args: argparse.Namespace) -> int:
         vehicle = read_summary(pair.vehicle_summary_path, "vehicle")
         daemon = read_summary(pair.daemon_summary_path, "companion")
         print()
-        ok = report(vehicle, daemon)
+        verdict = report(vehicle, daemon)
         if args.workdir:
             print(f"files:     {pair.trace_path}, {pair.vehicle_summary_path}, {pair.daemon_summary_path}, {workdir / 'companion.tlog'}")
-        print("result:    " + ("every fault detected and classified" if ok else "FAULT NOT DETECTED (exit 1)"))
-        return EXIT_OK if ok else EXIT_NOT_DETECTED
+        print("result:    " + verdict.line)
+        return EXIT_OK if verdict else EXIT_NOT_DETECTED
     except KeyboardInterrupt:
         print(f"\n{prog}: interrupted, stopping the vehicle and the companion", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -144,14 +151,35 @@ def _fmt(v: float | None, unit: str, digits: int = 3) -> str:
     return "n/a" if v is None else f"{v:.{digits}f}{unit}"
 
 
-def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> bool:
-    """Print what happened from the vehicle's and the daemon's summary JSON; True when every fault was detected as its class.
+@dataclass(frozen=True)
+class Verdict:
+    """The demo's verdict, computed from what happened; true when nothing failed."""
+
+    failures: tuple[str, ...]
+
+    def __bool__(self) -> bool:
+        return not self.failures
+
+    @property
+    def line(self) -> str:
+        if not self.failures:
+            return "every fault detected, identified and compensated; no false detection; flown on the companion"
+        return "FAILED (exit 1): " + "; ".join(self.failures)
+
+
+def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> Verdict:
+    """Print what happened from the vehicle's and the daemon's summary JSON, and judge it.
 
     The faults judged are those the vehicle went through (its ``faults``); a run with none
     is not a success. A fault counts as detected by the first decision between its onset
-    and the next fault's; an earlier decision is reported as a false detection.
+    and the next fault's; an earlier decision is a false detection. The run passes when
+    every fault was detected as its class, nothing was detected before the first fault,
+    the vehicle ended compensated (steady-state error below
+    :data:`COMPENSATED_SSE_DEG` of the true against the commanded pitch, control never
+    lost), and at least :data:`MIN_FLOWN_SHARE` of its steps flew on the companion's pitch.
     """
     out = sys.stdout if out is None else out
+    failures: list[str] = []
     vs, ds = vehicle["stats"], daemon["stats"]
     detections = list(daemon["detections"])
     print(f"vehicle:   {sitl_summary_line(vs)}", file=out)
@@ -164,9 +192,9 @@ def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> bool
     print(f"firmware:  flew {vs['steps_on_correction']} of {steps} steps on the companion's pitch ({100 * vs['steps_on_correction'] / max(1, steps):.1f} %); "
           f"corrections used {vs['corrections_used']}; lockstep timeouts {vs['lockstep_timeouts']}", file=out)
     ordered = sorted(vehicle["faults"], key=lambda f: f["t_s"])
-    ok = bool(ordered)
     if not ordered:
         print("fault:     none went through the vehicle", file=out)
+        failures.append("no fault went through the vehicle")
     for i, f in enumerate(ordered):
         t_next = ordered[i + 1]["t_s"] if i + 1 < len(ordered) else math.inf
         hits = [d for d in detections if f["t_s"] - ONSET_TOLERANCE_S <= d["t_s"] < t_next]
@@ -174,24 +202,35 @@ def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> bool
         print(f"fault:     {_fault_arg(f['kind'], f['size'], f['t_s'])} ({f['source']})", file=out)
         if not hits:
             print("  NOT DETECTED", file=out)
-            ok = False
+            failures.append(f"{f['kind']} at {f['t_s']:g} s not detected")
             continue
         d = (right or hits)[0]
         size = "" if d.get("size_est") is None else f", size {d['size_est']:.4g}" + (f" (refined {d['size_final']:.4g})" if d.get("size_final") is not None else "")
         print(f"  decision {d['kind']} at {d['t_s']:.3f} s, {1e3 * (d['t_s'] - f['t_s']):.0f} ms after the onset{size}", file=out)
         if not right:
             print(f"  WRONG CLASS: expected {f['kind']}", file=out)
-            ok = False
+            failures.append(f"{f['kind']} at {f['t_s']:g} s read as {d['kind']}")
     first_onset = ordered[0]["t_s"] if ordered else math.inf
-    for d in detections:
-        if d["t_s"] < first_onset - ONSET_TOLERANCE_S:
-            print(f"  early (false) detection: {d['kind']} at {d['t_s']:.3f} s", file=out)
+    early = [d for d in detections if d["t_s"] < first_onset - ONSET_TOLERANCE_S]
+    for d in early:
+        print(f"  early (false) detection: {d['kind']} at {d['t_s']:.3f} s", file=out)
+    if early:
+        failures.append(f"{len(early)} false detection{'s' if len(early) > 1 else ''} before the fault")
+    flown = vs["steps_on_correction"] / steps if steps else 0.0
+    if flown < MIN_FLOWN_SHARE:
+        failures.append(f"flew {100 * flown:.1f} % of the steps on the companion (at least {100 * MIN_FLOWN_SHARE:.0f} %)")
     m = vehicle.get("metrics")
     if m is None:
         print("metrics:   n/a (the vehicle recorded no trace)", file=out)
+        failures.append("compensation not judged: the vehicle recorded no trace")
     else:
         print(f"metrics:   fault effect settled {_fmt(m['fault_effect_settling_s'], ' s')} after the onset (true pitch against the same flight without the fault, 2 % band); "
               f"strict fault settling {_fmt(m['fault_settling_time_s'], ' s')} (set by the 0.08 deg noise jitter, docs/simulate.md)", file=out)
         lost = "no" if m["lost_control_t_s"] is None else f"at {m['lost_control_t_s']:.3f} s"
         print(f"           max error {m['max_abs_error_deg']:.3f} deg, steady-state error {m['steady_state_error_deg']:.3f} deg, lost control {lost}", file=out)
-    return ok
+        sse = m["steady_state_error_deg"]
+        if sse is None or not sse < COMPENSATED_SSE_DEG:
+            failures.append(f"not compensated: steady-state error {_fmt(sse, ' deg')} (below {COMPENSATED_SSE_DEG:g} deg)")
+        if m["lost_control_t_s"] is not None:
+            failures.append(f"control lost at {m['lost_control_t_s']:.3f} s")
+    return Verdict(tuple(failures))
