@@ -163,6 +163,16 @@ def test_demo_lockstep_detects_the_fault_and_reports(capsys, tmp_path):
         (["demo", "--fault", "bogus:1@1"], "argument --fault"),
         (["demo", "--fault", "hard_over:2@20", "--duration", "10"], "argument --fault"),
         (["run", "--log-format", "xml"], "log_format"),
+        # refused before any work, by the subcommand's name (each once ran to its end first)
+        (["simulate", "--fault", "hard_over:2@10", "--duration", "3"], "aftc simulate: error: argument --fault: every fault must start before --duration (3 s)"),
+        (["sitl", "--fault", "hard_over:2@5", "--duration", "1"], "aftc sitl: error: argument --fault: every fault must start before"),
+        (["simulate", "--json", "/nonexistent-aftc-folder/x.json"], "aftc simulate: error: argument --json: no such directory"),
+        (["simulate", "--trace", "/nonexistent-aftc-folder/x.npz"], "aftc simulate: error: argument --trace: no such directory"),
+        (["evaluate", "--json", "/nonexistent-aftc-folder/e.json"], "aftc evaluate: error: argument --json: no such directory"),
+        (["bench", "cli", "--json", "/nonexistent-aftc-folder/b.json"], "aftc bench: error: argument --json: no such directory"),
+        (["run", "--send-correction", "maybe"], "aftc run: error: unrecognized arguments: maybe"),
+        (["train"], "aftc train: error: the following arguments are required: --out"),
+        (["train", "--out", "models"], "aftc train: error: argument --out: models holds the shipped models; add --overwrite-shipped"),
     ],
 )
 def test_subcommands_refuse_bad_arguments_in_one_line(argv, needle, capsys):

@@ -66,3 +66,21 @@ def test_a_profile_changes_the_sensing_only():
     a, b = holdout_config("hard_over", 5), holdout_config("hard_over", 5, "px4", 250.0)
     assert (a.seed, a.faults, a.reference, a.gusts) == (b.seed, b.faults, b.reference, b.gusts)
     assert (a.sim.profile, b.sim.profile, b.sim.stream_rate_hz) == ("paper", "px4", 250.0)
+
+
+def test_a_truncated_model_fails_the_pool_once_with_its_own_error(tmp_path):
+    """A worker pool whose models cannot load once respawned its workers forever (hundreds of
+    tracebacks, a hang): the models are loaded before the pool starts, and fail there, once."""
+    import shutil
+    import time
+
+    from aftc_companion.core.forest import ModelArtifactError
+    from aftc_companion.io.models import default_models_dir
+
+    shutil.copytree(default_models_dir(), tmp_path / "models")
+    gz = tmp_path / "models" / "witness_classifier.onnx.gz"
+    gz.write_bytes(gz.read_bytes()[:1000])
+    t0 = time.monotonic()
+    with pytest.raises(ModelArtifactError):
+        run_holdout_suite(runs=1, workers=2, models_dir=tmp_path / "models", out=io.StringIO())
+    assert time.monotonic() - t0 < 60

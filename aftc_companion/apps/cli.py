@@ -18,6 +18,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from aftc_companion.io.argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
 
@@ -82,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_profile_arguments(ev)
 
     tr = sub.add_parser("train", help="train the shipped models", description="Train the default models (seeded) into a directory.")
-    tr.add_argument("--out", default=None, metavar="DIR", help="output directory (default: the repository's models/)")
+    tr.add_argument("--out", required=True, metavar="DIR", help="output directory (the shipped models/ only with --overwrite-shipped)")
+    tr.add_argument("--overwrite-shipped", action="store_true", help="allow --out to be the shipped models/ directory (rebuilding them)")
     tr.add_argument("--seed", type=bounded(0, 2**31 - 1, "seed", int), default=0, metavar="N", help="training seed (default 0)")
 
     bench = sub.add_parser("bench", help="speed and size, each beside a baseline (prints what it measured)", description="Benchmarks: decision, Diagnoser.update, the daemon over UDP, the simulator, models, the paper suite's pool, the CLI; each figure beside its baseline and goal (docs/evaluation.md).")
@@ -129,9 +131,45 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _subparser(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
+    for action in parser._actions:  # argparse keeps the subcommands' parsers on this action
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices[name]
+    return parser
+
+
+def _check(sub: argparse.ArgumentParser, args: argparse.Namespace, extra: list[str]) -> None:
+    """Refuse, before any work, what a subcommand could only fail on at its end: an argument
+    it does not know, an output file in a missing or read-only folder, a fault after the end
+    of the flight, shipped models about to be overwritten. Errors name the subcommand."""
+    from aftc_companion.io.processes import output_path_problem
+
+    if extra:
+        sub.error(f"unrecognized arguments: {' '.join(extra)}")
+    for opt in ("json", "trace"):
+        path = getattr(args, opt, None)
+        if path and path != "-" and (problem := output_path_problem(path)):
+            sub.error(f"argument --{opt}: {problem}")
+    duration = getattr(args, "duration", None)
+    faults = getattr(args, "fault", None) or []
+    if args.command in ("simulate", "sitl") and duration is not None and any(f.t_s >= duration for f in faults):
+        sub.error(f"argument --fault: every fault must start before --duration ({duration:g} s)")
+    if args.command == "train":
+        from aftc_companion.io.models import default_models_dir
+
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            sub.error(f"argument --out: {out} is not a directory")
+        if out.resolve() == default_models_dir().resolve() and not args.overwrite_shipped:
+            sub.error(f"argument --out: {out} holds the shipped models; add --overwrite-shipped to rebuild them")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    _check(_subparser(parser, args.command), args, extra)
+    from aftc_companion.core.forest import ModelArtifactError
+
     try:
         if args.command == "simulate":
             from aftc_companion.research.simulate import run_simulate
@@ -140,10 +178,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "evaluate":
             return _evaluate(args)
         if args.command == "train":
-            from aftc_companion.io.models import default_models_dir
             from aftc_companion.research.training import train_default_models
 
-            train_default_models(args.out or default_models_dir(), seed=args.seed)
+            train_default_models(args.out, seed=args.seed)
             return 0
         if args.command == "bench":
             from aftc_companion.research.bench import run_bench
@@ -171,6 +208,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return run_demo(args)
     except BrokenPipeError:  # e.g. piped into head
         return 0
+    except ModelArtifactError as exc:  # a missing, corrupt or foreign model file: one line
+        print(f"aftc {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     parser.error(f"unknown command {args.command!r}")
     return EXIT_USAGE
 
