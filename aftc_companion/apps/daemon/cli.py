@@ -72,10 +72,21 @@ def run_daemon(args: argparse.Namespace) -> int:
 
 
 async def _serve(settings: CompanionSettings, models, prog: str) -> int:
-    from aftc_companion.apps.daemon.companion import Companion
+    from aftc_companion.apps.daemon.companion import Companion, warm_up
+    from aftc_companion.core.diagnosis import DiagnoserConfig
     from aftc_companion.io.link import LinkError, open_link
     from aftc_companion.io.processes import release_freed_memory
 
+    # compile and settle before the socket exists: a socket bound while the kernels compile
+    # fills with samples nobody reads, then drops the rest (measured: the first 130-280
+    # samples of a late start were stale answers and a gap)
+    warm_up(models, DiagnoserConfig.for_method(settings.method))
+    # everything built so far (modules, models, compiled kernels) lives as long as the
+    # process: kept out of the cyclic collector, whose full passes over it took ~30 ms
+    # and delayed the samples behind them
+    gc.collect()
+    gc.freeze()
+    release_freed_memory()
     try:
         link = await open_link(settings.connection)
     except LinkError as exc:
@@ -87,13 +98,7 @@ async def _serve(settings: CompanionSettings, models, prog: str) -> int:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(sig, stop.set)
     try:
-        async with Companion(settings, link, models=models) as companion:
-            # everything built so far (modules, models, compiled kernels) lives as long as the
-            # process: kept out of the cyclic collector, whose full passes over it took ~30 ms
-            # and delayed the samples behind them
-            gc.collect()
-            gc.freeze()
-            release_freed_memory()
+        async with Companion(settings, link, models=models, warm=False) as companion:
             await companion.run(stop)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -37,7 +37,7 @@ from aftc_companion.io.models import load_models
 from aftc_companion.io.processes import memory_mb, write_json_atomic
 from aftc_companion.io.tlog import TlogWriter
 
-__all__ = ["Companion", "STREAM_MESSAGE_IDS"]
+__all__ = ["Companion", "STREAM_MESSAGE_IDS", "warm_up"]
 
 log = logging.getLogger("aftc_companion.daemon")
 
@@ -59,6 +59,7 @@ class Companion:
     link : the link to the autopilot (UDP, serial or in memory).
     models : the diagnoser's forests; default: :func:`load_models` for ``settings.method``.
     clock : monotonic wall clock (s) for heartbeats, stream requests and latencies.
+    warm : run :func:`warm_up` now (False: the caller did, before opening the link).
     """
 
     def __init__(
@@ -68,13 +69,15 @@ class Companion:
         *,
         models: DiagnoserModels | None = None,
         clock: Callable[[], float] = time.perf_counter,
+        warm: bool = True,
     ) -> None:
         self.settings = settings
         self._clock = clock
         dcfg = DiagnoserConfig.for_method(settings.method)
         self.models = load_models(settings.method, settings.models_dir) if models is None else models
         self.diagnoser = Diagnoser(self.models, dcfg)
-        _warm_up(self.models, dcfg)
+        if warm:
+            warm_up(self.models, dcfg)
         self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id)
         self._autopilot = (settings.system_id, settings.autopilot_component_id)
         self._assembler = SampleAssembler(*self._autopilot)
@@ -85,6 +88,7 @@ class Companion:
         self._timelines_seen = (0, 0)  # the assembler's restarts and jumps the diagnosis has seen
         self._invalid_before_restarts = 0
         self._gaps_before_restarts = (0, 0)
+        self._gap_reported_at = -math.inf
         self.stats = CompanionStats()
         self.detections: list[Detection] = []
         self._tlog: TlogWriter | None = None
@@ -337,7 +341,10 @@ class Companion:
                 st.stream_cpu_s = time.process_time() - self._stream0[1]
         if (self._assembler.restarts, self._assembler.jumps) != self._timelines_seen:
             self._restart_diagnosis(s)
+        gaps = self.diagnoser.gaps
         out = self.diagnoser.update(s)
+        if self.diagnoser.gaps != gaps:
+            self._report_gap(s, self.diagnoser.gaps[1] - gaps[1])
         self._last_sample_t = s.time_s
         self._report_mode(out.status)
         t_us = time_usec_of(s)
@@ -396,6 +403,18 @@ class Companion:
         text = f"AFTC: {status.mode} diagnosis" + (f" ({status.reason})" if key[1] else (f" at {rate:.0f} Hz" if rate else ""))
         log.info("diagnosis: %s", text.removeprefix("AFTC: "), extra={"aftc": {"event": "mode", "mode": status.mode, "reason": status.reason, "rate_hz": rate}})
         self._statustext(mavlink.MAV_SEVERITY_NOTICE if status.mode != "off" else mavlink.MAV_SEVERITY_WARNING, text)
+
+    def _report_gap(self, s: ImuSample, missing: int) -> None:
+        """Samples went missing (lost on the link or by the kernel): logged, and said on the link
+        at most once every 3 s; the diagnosis takes no decision until they have left its window."""
+        now = self._clock()
+        if now - self._gap_reported_at < 3.0:
+            return
+        self._gap_reported_at = now
+        total = self.diagnoser.gaps
+        log.warning("%d samples missing before t=%.3f s (%d in %d gaps so far): no decision until they have left the window",
+                    missing, s.time_s, total[1], total[0], extra={"aftc": {"event": "gap", "t_s": s.time_s, "missing": missing}})
+        self._statustext(mavlink.MAV_SEVERITY_WARNING, f"AFTC: {missing} samples lost, deciding paused")
 
     def _restart_diagnosis(self, s: ImuSample) -> None:
         """The stream's time line changed (the autopilot restarted, its clock went back; or the
@@ -461,7 +480,7 @@ class Companion:
                         extra={"aftc": {"event": "command", "command": self._fault_command.command}})
 
 
-def _warm_up(models: DiagnoserModels, config) -> None:
+def warm_up(models: DiagnoserModels, config) -> None:
     """Run a throwaway diagnoser through two decisions: the first call compiles kernels (~0.5 s),
     which must not happen on the first real sample."""
     d = Diagnoser(models, config)
