@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import math
 import re
 
@@ -456,6 +457,46 @@ def test_a_correction_beyond_the_envelope_is_answered_as_failed(witness_models):
     for c, s in zip(got, samples):  # nothing sent to fly on is more than 1 deg from the measurement
         if c.quality >= 0:
             assert abs(c.pitch_rad - quantize_sample(s).pitch_rad) <= math.radians(1.0) + 1e-6
+
+
+def test_a_restarted_daemon_takes_back_the_compensation_of_its_flight(witness_models, tmp_path):
+    """Killed while compensating a 2 deg hard-over, restarted on the same flight: the fault has
+    no onset left to detect, so the new daemon takes the compensation back from its state file
+    and answers its very first sample compensated. A file from another flight (its last
+    sample after this one's first) is not taken back."""
+    samples = _samples(1800, faults=(parse_fault("hard_over:2@1.5"),))
+    state = tmp_path / "state.json"
+
+    async def serve(part, **kw):
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        async with Companion(_settings(state_file=str(state), **kw), fa.companion_link, models=witness_models) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            got = []
+            for s in part:
+                await fa.autopilot.send(*codec.sample_messages(s))
+                got.append(codec.decode_correction(await fa.answer()))
+            stop.set()
+            return await task, got
+
+    first, _ = _run(serve(samples[:1700]))
+    assert first.detections == 1
+    saved = json.loads(state.read_text(encoding="utf-8"))
+    assert [c["kind"] for c in saved["corrections"]] == ["hard_over"] and saved["t_s"] == pytest.approx(1.699)
+    again, got = _run(serve(samples[1750:]))  # 50 ms later on the vehicle's clock
+    assert again.restored == 1 and again.detections == 0
+    bias = saved["corrections"][0]["value"]
+    assert got[0].pitch_rad == pytest.approx(quantize_sample(samples[1750]).pitch_rad - bias, abs=1e-6)
+    # the same file for samples from before it was written: another flight, not taken back
+    other, got = _run(serve(samples[:20]))
+    assert other.restored == 0 and got[0].pitch_rad == pytest.approx(quantize_sample(samples[0]).pitch_rad, abs=1e-6)
+
+
+def test_a_corrupt_state_file_is_counted_and_ignored(witness_models, tmp_path):
+    state = tmp_path / "state.json"
+    state.write_text('{"version": 1, "system_id": 1, "t_s": 1.0, "corrections": [{"kind": "hard_over", "value": "x"}]}', encoding="utf-8")
+    comp = Companion(_settings(state_file=str(state)), FakeAutopilot().companion_link, models=witness_models)
+    assert comp.stats.state_errors == 1 and comp._saved_state is None
 
 
 def test_correction_quality_says_how_sure_the_diagnosis_is():

@@ -54,7 +54,7 @@ def run_daemon(args: argparse.Namespace) -> int:
     from aftc_companion.io.models import load_models
     from aftc_companion.io.processes import output_path_problem
 
-    for name in ("summary_json", "tlog"):  # refused now, not after the whole run
+    for name in ("summary_json", "tlog", "state_file"):  # refused now, not after the whole run
         path = getattr(settings, name)
         if path is not None and (problem := output_path_problem(path)):
             print(f"{prog}: error: {name}: {problem}", file=sys.stderr)

@@ -29,6 +29,7 @@ from aftc_companion.apps.daemon.reports import (
 from aftc_companion.apps.daemon.settings import CompanionSettings
 from aftc_companion.apps.daemon.stats import CompanionStats
 from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, DiagnoserConfig, DiagnoserModels, FaultStatus, Revision
+from aftc_companion.core.diagnosis.compensation import Correction
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.samples import ImuSample
 from aftc_companion.io.link import Link, MavlinkEndpoint
@@ -101,6 +102,7 @@ class Companion:
         self._latency_sum_s = 0.0
         self._fault_command = fault_command(settings.on_fault_command, self._autopilot)
         self._max_offset_rad = math.radians(settings.correction_max_offset_deg)
+        self._saved_state = self._read_state()
         self._ran = False
         self._t0 = self._cpu0 = 0.0
         self._stream0 = (0.0, 0.0)
@@ -184,6 +186,7 @@ class Companion:
         s.decisions_expected = max(0, (valid - WINDOW) // hop + 1) if valid >= WINDOW else 0
         if self._tlog is not None:
             self._tlog.flush()
+        self._save_state()
         if self.settings.summary_json is not None:
             try:
                 self.write_summary(self.settings.summary_json)
@@ -228,6 +231,7 @@ class Companion:
             self._queue(self._heartbeat())
             self.stats.heartbeats += 1
             self._flush()
+            self._save_state()
             await asyncio.sleep(period)
 
     async def _stream_requests(self) -> None:
@@ -339,6 +343,8 @@ class Companion:
             else:
                 st.stream_wall_s = t_rx - self._stream0[0]
                 st.stream_cpu_s = time.process_time() - self._stream0[1]
+        if st.samples == 1:
+            self._maybe_restore(s)
         if (self._assembler.restarts, self._assembler.jumps) != self._timelines_seen:
             self._restart_diagnosis(s)
         gaps = self.diagnoser.gaps
@@ -382,6 +388,65 @@ class Companion:
                 self._report(event)
             else:
                 self._report_revision(event)
+        if events:
+            self._save_state()
+
+    # --- the compensation across restarts ---------------------------------------------
+
+    def _read_state(self) -> dict | None:
+        path = self.settings.state_file
+        if path is None or not Path(path).exists():
+            return None
+        import json
+
+        try:
+            doc = json.loads(Path(path).read_text(encoding="utf-8"))
+            if doc.get("version") != 1 or doc.get("system_id") != self.settings.system_id:
+                raise ValueError("another version or vehicle")
+            t_s = float(doc["t_s"])
+            corrections = tuple(Correction(FaultKind.from_label(c["kind"]), float(c["value"])) for c in doc["corrections"])
+            if not math.isfinite(t_s):
+                raise ValueError("t_s not finite")
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            self.stats.state_errors += 1
+            log.warning("state file %s not used: %s", path, exc)
+            return None
+        return {"t_s": t_s, "corrections": corrections}
+
+    def _save_state(self) -> None:
+        path = self.settings.state_file
+        if path is None or self.stats.samples == 0:
+            return
+        doc = {
+            "version": 1,
+            "system_id": self.settings.system_id,
+            "t_s": self._last_sample_t,
+            "corrections": [{"kind": c.kind.label, "value": c.value} for c in self.diagnoser.compensation],
+        }
+        try:
+            write_json_atomic(path, doc)
+        except (OSError, ValueError) as exc:
+            self.stats.state_errors += 1
+            if self.stats.state_errors == 1:
+                log.error("cannot write the state file %s: %s", path, exc)
+
+    def _maybe_restore(self, s: ImuSample) -> None:
+        """The first sample: a compensation saved on this flight (the vehicle's clock went on,
+        by at most state_max_gap_s) is taken back, else the file is left to be overwritten."""
+        saved, self._saved_state = self._saved_state, None
+        if saved is None or not saved["corrections"]:
+            return
+        gap = s.time_s - saved["t_s"]
+        if not 0.0 < gap <= self.settings.state_max_gap_s:
+            log.info("state file from another flight or too old (%.3f s before this sample): not restored", gap)
+            return
+        self.diagnoser.restore(saved["corrections"])
+        self.stats.restored = len(saved["corrections"])
+        c = saved["corrections"][-1]
+        text = f"AFTC: restored {c.kind.label} {c.display():.3g}{' deg' if c.kind is FaultKind.HARD_OVER else ''}"
+        log.warning("restart in flight: %s (saved %.3f s before this sample)", text.removeprefix("AFTC: "), gap,
+                    extra={"aftc": {"event": "restored", "corrections": [{"kind": x.kind.label, "value": x.value} for x in saved["corrections"]]}})
+        self._statustext(mavlink.MAV_SEVERITY_WARNING, text)
 
     def _report_mode(self, status: FaultStatus) -> None:
         """How the stream is diagnosed, once per change (not the flight phase: it is routine),

@@ -56,6 +56,8 @@ class CompanionSettings(BaseSettings):
     send_correction: bool = Field(True, description="Send the ODOMETRY correction for every sample. Turn off against a real PX4, which cannot take a pitch from a companion.")
     correction_max_offset_deg: float = Field(15.0, gt=0, le=90, description="A corrected pitch farther than this from the sample's measured pitch (deg) is not sent as a correction: the answer says failed (quality -1) and the vehicle flies on its own measurement. The largest fault the diagnosis is built for is a 5 deg hard-over; a stuck sensor is off by the maneuver's amplitude.")
     on_fault_command: Literal["none", "land", "rtl", "hold"] = Field("none", description="Command sent once per confirmed fault: none, land (MAV_CMD_NAV_LAND), rtl (MAV_CMD_NAV_RETURN_TO_LAUNCH), hold (MAV_CMD_DO_SET_MODE PX4 AUTO.LOITER).")
+    state_file: Path | None = Field(None, description="Keep the compensation in force in this JSON file (written atomically every heartbeat and at each detection); a daemon restarted on the same flight (the vehicle's clock on within state_max_gap_s of the file's last sample) takes it back from its first sample. The systemd unit sets /var/lib/aftc/state.json.")
+    state_max_gap_s: float = Field(30.0, gt=0, le=3600, description="A saved compensation is taken back only if the first sample comes at most this long (s of the vehicle's clock) after the file's last one.")
     tlog: Path | None = Field(None, description="Record both directions to this .tlog file (pymavlink's format).")
     log_format: Literal["text", "json"] = Field("text", description="Log lines on stderr as text or as one JSON object per line.")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Logging level.")

@@ -31,6 +31,8 @@ class CompanionStats:
     rate_hz: float | None = None  # the stream's rate, from its time stamps
     refused: dict[str, int] = field(default_factory=dict)  # samples the diagnoser refused, by reason
     numerical_failures: int = 0
+    restored: int = 0  # corrections taken back from state_file at the start
+    state_errors: int = 0  # state_file unreadable, or not writable
     gaps: int = 0  # holes in the sample stream the diagnosis stepped over (no decision until they left its window)
     samples_missing: int = 0  # samples missing in them (lost on the link or by the kernel)
     corrections_sent: int = 0  # ODOMETRY with a pitch to fly on (quality 1..100)

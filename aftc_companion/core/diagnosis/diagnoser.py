@@ -32,11 +32,12 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
 
-from aftc_companion.core.diagnosis.compensation import compensated_fault
+from aftc_companion.core.diagnosis.compensation import Correction, compensated_fault
 from aftc_companion.core.diagnosis.config import DiagnoserConfig
 from aftc_companion.core.diagnosis.methods import WINDOW
 from aftc_companion.core.diagnosis.model_free import ModelFreeDiagnosis
@@ -88,6 +89,7 @@ class Diagnoser:
         """Start afresh: no history, no compensation, an empty record, the engine chosen again."""
         self._engine: NominalDiagnosis | ModelFreeDiagnosis | None = None
         self._gaps_before = (0, 0)
+        self._restore: list[Correction] = []
         self._mode = MODE_OFF
         self._reason: str | None = "no sample yet"
         self._last_t = -math.inf
@@ -224,6 +226,32 @@ class Diagnoser:
             self._start(MODE_FREE)
 
     @property
+    def compensation(self) -> tuple[Correction, ...]:
+        """The bias and gain corrections in force, oldest first (a stuck sensor's witness
+        substitution is not among them: it shows again in the samples themselves)."""
+        e = self._engine
+        if e is None:
+            return tuple(self._restore)
+        chain = e.chain
+        return tuple(chain[i] for i in range(len(chain)) if chain[i].kind in (FaultKind.HARD_OVER, FaultKind.SLOW_VARYING))
+
+    def restore(self, corrections: Sequence[Correction]) -> None:
+        """Apply ``corrections`` (a bias or a gain each, as :attr:`compensation` gave them) from
+        the next sample on, as if this diagnosis had confirmed them: a daemon restarted in flight
+        takes back what it was compensating (the fault has no onset left to detect). Only before
+        the first sample (or right after :meth:`reset`)."""
+        if self._engine is not None or self._samples:
+            raise RuntimeError("a compensation is restored before the first sample only")
+        for c in corrections:
+            if c.kind not in (FaultKind.HARD_OVER, FaultKind.SLOW_VARYING) or not math.isfinite(c.value):
+                raise ValueError(f"not a bias or gain correction: {c!r}")
+            if c.kind is FaultKind.SLOW_VARYING and not 0.5 <= c.value <= 2.0:
+                raise ValueError(f"gain out of range: {c.value!r}")
+            if c.kind is FaultKind.HARD_OVER and not abs(c.value) <= math.radians(30.0):
+                raise ValueError(f"bias out of range: {c.value!r} rad")
+        self._restore = list(corrections)
+
+    @property
     def gaps(self) -> tuple[int, int]:
         """(holes in the stream, samples missing in them) the nominal engine stepped over since
         the start or the last reset (see :class:`NominalDiagnosis`)."""
@@ -238,6 +266,11 @@ class Diagnoser:
         self._mode = mode
         self._reason = None
         self._engine = NominalDiagnosis(self.models, self.config) if mode == MODE_NOMINAL else ModelFreeDiagnosis(self.config)
+        if self._restore:  # the first engine of a restored diagnosis starts compensating
+            chain = self._engine.chain
+            for c in self._restore:
+                chain.append(c)
+            self._restore = []
 
     def _stand_aside(self, reason: str) -> None:
         if self._engine is not None:

@@ -97,6 +97,11 @@ class NominalDiagnosis:
         return tuple(self._state.detections)
 
     @property
+    def chain(self):
+        """The compensation chain in force (:class:`~.compensation.CompensationChain`)."""
+        return self._state.chain
+
+    @property
     def decision_pending(self) -> bool:
         """The newest sample is a decision point whose decision has not run yet."""
         return self._pending is not None
