@@ -306,3 +306,34 @@ def test_holes_in_the_stream_are_bridged_and_never_confirm_a_fault(ours):
         assert abs(out.theta_aftc_rad - s.pitch_rad) < 0.5 * DEG
     assert holes > 5 and d.gaps == (holes, lost)
     assert d.detections == ()
+
+
+def test_a_gyro_spike_is_refused_and_a_lasting_step_is_taken(ours):
+    """A forged or glitched gyro at 35 rad/s for 10 samples (once a lasting 20 deg error through
+    the witness): refused, counted, answered with nothing to fly on; the diagnosis goes on as
+    over a hole."""
+    veh = Vehicle(seed=2, reference=[(0.0, 10 * DEG)])
+    d = Diagnoser(ours)
+    worst, answers = 0.0, []
+    for k in range(4000):
+        veh.sense()
+        s = quantize_sample(veh.sample())
+        veh.actuate(None)
+        if 2000 <= k < 2010:
+            s = replace(s, gyro_y_rad_s=35.0)
+        out = d.update(s)
+        d.run_pending()
+        answers.append(out.theta_aftc_rad)
+        if out.theta_aftc_rad is not None:
+            worst = max(worst, abs(out.theta_aftc_rad - s.pitch_rad))
+    assert answers[2000:2010] == [None] * 10 and all(a is not None for a in answers[2010:])
+    assert d.refused == {"gyro step beyond its physical bound": 10} and d.gaps[1] == 10
+    assert d.detections == () and worst < 0.5 * DEG
+    # a gyro level that lasts is taken once the physical bound allows it: 10 rad/s plus
+    # 1000 rad/s^2 over the time since the last accepted sample (a 20 rad/s step: 10 ms on)
+    d2 = Diagnoser(ours)
+    veh.sense()
+    s0 = quantize_sample(veh.sample())
+    for k in range(20):
+        d2.update(replace(s0, time_s=s0.time_s + 0.001 * k, gyro_y_rad_s=0.0 if k < 2 else 20.0))
+    assert d2.refused == {"gyro step beyond its physical bound": 10}

@@ -102,6 +102,8 @@ class DiagnoserConfig(BaseModel):
     models_rate_hz: float = Field(1000.0, gt=0, le=10_000, description="Sample rate the nominal model and the shipped forests were built for (Hz): the shim's 1 kHz.")
     rate_tolerance: float = Field(0.02, gt=0, lt=0.5, description="A stream whose median period is within this share of 1/models_rate_hz counts as at the models' rate.")
     min_rate_hz: float = Field(50.0, gt=0, le=1000, description="Lowest stream rate diagnosed (Hz); below it the diagnoser says so and stands aside.")
+    max_gyro_step_rad_s: float = Field(10.0, gt=0, le=1000, description="A gyro axis may differ from the last accepted sample's by this (rad/s) plus max_angular_accel_rad_s2 times the time since; beyond it the sample is no measurement and is refused (a forged or glitched 35 rad/s gyro once left a lasting 20 deg error through the witness).")
+    max_angular_accel_rad_s2: float = Field(1000.0, gt=0, le=1e6, description="The fastest angular acceleration taken as real (rad/s^2). Measured: the RflyMAD motor failure, 3.8 rad/s in one 4 ms sample (950 rad/s^2).")
     warmup_s: float = Field(1.0, ge=0, le=60, description="No decision in the first this many seconds of samples (s): the tracker's observers and the witness settle on the live stream and the witness features' 1 s baseline fills (a daemon started or restarted in flight).")
     settle_s: float = Field(0.5, ge=0, le=60, description="With a flight phase given: diagnosis starts this long after the vehicle is armed and airborne (s).")
 

@@ -90,6 +90,7 @@ class Diagnoser:
         self._engine: NominalDiagnosis | ModelFreeDiagnosis | None = None
         self._gaps_before = (0, 0)
         self._restore: list[Correction] = []
+        self._last_gyro: tuple[float, float, float] | None = None
         self._mode = MODE_OFF
         self._reason: str | None = "no sample yet"
         self._last_t = -math.inf
@@ -174,6 +175,7 @@ class Diagnoser:
         if self._last_t > -math.inf:
             self._periods.append(sample.time_s - self._last_t)
         self._last_t = sample.time_s
+        self._last_gyro = (sample.gyro_x_rad_s, sample.gyro_y_rad_s, sample.gyro_z_rad_s)
         self._samples += 1
         if self._engine is None and self._mode == MODE_OFF:
             self._choose(sample)
@@ -205,6 +207,12 @@ class Diagnoser:
             return why
         if s.time_s <= self._last_t:
             return "time not increasing"
+        g = self._last_gyro
+        if g is not None:
+            step = max(abs(s.gyro_x_rad_s - g[0]), abs(s.gyro_y_rad_s - g[1]), abs(s.gyro_z_rad_s - g[2]))
+            cfg = self.config
+            if not step <= cfg.max_gyro_step_rad_s + cfg.max_angular_accel_rad_s2 * (s.time_s - self._last_t):
+                return "gyro step beyond its physical bound"
         if isinstance(self._engine, NominalDiagnosis) and not (s.has_control and s.has_reference):
             return "no applied control or setpoint"
         return None
