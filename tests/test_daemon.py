@@ -390,6 +390,7 @@ def test_an_autopilot_restart_resets_the_diagnosis(witness_models):
     assert [c.quality for c in got] == [100] * 3 + [-1, -1, 100]
     assert [c.time_usec for c in got[3:]] == [codec.time_usec_of(s) for s in again]
     assert stats.invalid_samples == 0 and (stats.restarts, stats.off_timeline_samples) == (1, 2)
+    assert stats.handler_errors == 0  # the messages after an attitude off the time line once tripped the handler
     (text,) = [m for m in texts if "restarted" in m.text]
     assert text.severity == mavlink.MAV_SEVERITY_INFO
 

@@ -374,6 +374,7 @@ class SampleAssembler:
 
     def add(self, msg: mavlink.MAVLink_message) -> ImuSample | None:
         """Take one message; returns the sample an ATTITUDE completes, or None."""
+        self.dropped_time_usec = None
         mid = msg.get_msgId()
         if mid not in SAMPLE_MESSAGE_IDS:
             return None
@@ -394,7 +395,6 @@ class SampleAssembler:
             # gyro, which the estimator integrated (PX4's ATTITUDE rates are filtered)
             t_s = int(imu[1].time_usec) * 1e-6
             gyro = (float(imu[1].xgyro), float(imu[1].ygyro), float(imu[1].zgyro))
-        self.dropped_time_usec = None
         if not self._on_timeline(t_s):
             return None
         self._last_t = t_s

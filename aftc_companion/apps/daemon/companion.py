@@ -307,7 +307,7 @@ class Companion:
             if sample is not None:
                 self._on_sample(sample, t_rx)
                 return True
-            dropped = self._assembler.dropped_time_usec
+            dropped = self._assembler.dropped_time_usec  # set by an ATTITUDE only
             if dropped is not None and self.settings.send_correction:
                 # off the stream's time line (not yet a restart): answered, with nothing to fly on
                 self._queue(correction_message(dropped, _finite_or_zero(m.pitch), _finite_or_zero(m.roll), _finite_or_zero(m.yaw), CORRECTION_QUALITY_FAILED))
