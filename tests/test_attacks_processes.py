@@ -113,3 +113,41 @@ def test_attacks_on_the_link_leave_the_flight_as_it_was(tmp_path):
     assert ds["off_timeline_samples"] >= sent["ahead"] and ds["restarts"] == ds["time_jumps"] == 0
     assert vs["corrections_implausible"] >= 0.5 * sent["odometry_30"] and vs["corrections_unknown"] >= sent["odometry_2_62"]
     assert ds["bad_frames"] > 0 and ds["handler_errors"] == 0
+
+
+def test_with_signing_forged_frames_within_the_bound_are_refused_unread(tmp_path):
+    """The bound leaves a forger a correction within 15 deg of the measurement; with MAVLink 2
+    signing on the onboard link the vehicle refuses it unread (unsigned), and the daemon refuses
+    forged samples the same way."""
+    key = tmp_path / "signing.key"
+    key.write_bytes(bytes(range(32)))
+    ports = {k: free_udp_port() for k in ("onboard", "onboard_local", "gcs")}
+    attacker = _Attacker(ports["gcs"])
+    pair = start_pair(
+        tmp_path, vehicle_args=["--duration", "6", "--fault", FAULT, "--log-level", "warning", "--signing-key-file", str(key)],
+        daemon_args=["--signing-key-file", str(key)], onboard_port=ports["onboard"], onboard_local_port=ports["onboard_local"],
+        gcs_port=ports["gcs"], gcs_local_port=0,
+    )
+    forged = 0
+    try:
+        t0 = time.monotonic()
+        while attacker.t_us == 0 and time.monotonic() - t0 < 10:
+            time.sleep(0.01)
+        time.sleep(1.0)
+        while time.monotonic() - t0 < 2.5:  # 5 deg off: within the bound, flown without signing
+            attacker.tx.sendto(codec.correction_message(int(attacker.t_us), attacker.pitch + math.radians(5)).pack(attacker.companion), (LOCALHOST, ports["onboard_local"]))
+            attacker.tx.sendto(attacker.forged_samples(attacker.t_us * 1e-6 + 100.0), (LOCALHOST, ports["onboard"]))
+            forged += 1
+            time.sleep(0.002)
+        assert pair.vehicle.wait(60) == 0
+        assert pair.daemon.stop() == 0
+    finally:
+        pair.close()
+        attacker.close()
+    v = read_summary(pair.vehicle_summary_path, "vehicle")
+    d = read_summary(pair.daemon_summary_path, "companion")
+    vs, ds = v["stats"], d["stats"]
+    assert vs["unsigned_refused"] >= forged and vs["corrections_implausible"] == vs["corrections_unknown"] == 0
+    assert ds["unsigned_refused"] >= 4 * forged and ds["off_timeline_samples"] == 0  # four messages a set, none read
+    assert vs["signed_ok"] > 1000 and ds["signed_ok"] > 4000
+    assert [x["kind"] for x in d["detections"]] == ["hard_over"] and v["metrics"]["steady_state_error_deg"] < 0.3

@@ -15,6 +15,7 @@ from aftc_companion.io.link import (
     LinkError,
     MavlinkEndpoint,
     SerialLink,
+    Signing,
     UdpLink,
     memory_pair,
     open_link,
@@ -290,3 +291,56 @@ def test_endpoint_rejects_bad_ids():
     a, _ = memory_pair()
     with pytest.raises(ValueError, match="system id"):
         MavlinkEndpoint(a, 0, 1)
+
+
+# --- MAVLink 2 signing ----------------------------------------------------------------
+
+def _signed_pair(accept_unsigned=False, key=bytes(range(32))):
+    a_link, b_link = memory_pair()
+    a = MavlinkEndpoint(a_link, 1, 1, signing=Signing(key))
+    b = MavlinkEndpoint(b_link, 1, 191, signing=Signing(key, accept_unsigned=accept_unsigned))
+    return a, b
+
+
+def _hb():
+    return mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)
+
+
+def test_signed_frames_pass_and_everything_else_is_refused_and_counted():
+    a, b = _signed_pair()
+    good = a.pack(_hb())
+    assert [m.get_type() for m in b.parse(good)] == ["HEARTBEAT"] and b.stats.signed_ok == 1
+    assert b.parse(good) == [] and b.stats.bad_signature == 1  # a replay: its timestamp is not newer
+    unsigned = _hb().pack(mavlink.MAVLink(None, 1, 1))
+    assert b.parse(unsigned) == [] and b.stats.unsigned_refused == 1
+    wrong_key = MavlinkEndpoint(memory_pair()[0], 1, 1, signing=Signing(bytes(32)))
+    assert b.parse(wrong_key.pack(_hb())) == [] and b.stats.bad_signature == 2
+    assert [m.get_type() for m in b.parse(a.pack(_hb()))] == ["HEARTBEAT"] and b.stats.signed_ok == 2
+
+
+def test_a_forged_frame_with_a_far_future_timestamp_does_not_lock_the_sender_out():
+    """pymavlink records a stream's timestamp before it checks the signature: one forged frame
+    stamped in the far future would make every genuine frame after it 'old'."""
+    a, b = _signed_pair()
+    frame = bytearray(a.pack(_hb()))
+    frame[-12:-6] = (2**47).to_bytes(6, "little")  # the timestamp, the signature left as it was
+    assert b.parse(bytes(frame)) == [] and b.stats.bad_signature == 1
+    assert [m.get_type() for m in b.parse(a.pack(_hb()))] == ["HEARTBEAT"]
+
+
+def test_accept_unsigned_takes_unsigned_frames_but_never_a_bad_signature():
+    a, b = _signed_pair(accept_unsigned=True)
+    assert len(b.parse(_hb().pack(mavlink.MAVLink(None, 1, 1)))) == 1 and b.stats.unsigned_accepted == 1
+    frame = bytearray(a.pack(_hb()))
+    frame[-1] ^= 0xFF
+    assert b.parse(bytes(frame)) == [] and b.stats.bad_signature == 1
+
+
+def test_a_signing_key_file_holds_32_bytes_or_64_hex_digits(tmp_path):
+    raw, hexed, bad = tmp_path / "raw.key", tmp_path / "hex.key", tmp_path / "bad.key"
+    raw.write_bytes(bytes(range(32)))
+    hexed.write_text(bytes(range(32)).hex() + "\n", encoding="ascii")
+    bad.write_text("not a key", encoding="ascii")
+    assert Signing.from_file(raw).key == Signing.from_file(hexed).key == bytes(range(32))
+    with pytest.raises(ValueError, match="neither 32 bytes nor 64 hexadecimal digits"):
+        Signing.from_file(bad)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import shutil
 import signal
 import sys
@@ -68,6 +69,7 @@ def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate-hz", type=bounded(50.0, 1000.0, "rate-hz"), default=None, metavar="HZ", help="px4 profile: the attitude and IMU stream rate (default 250)")
     parser.add_argument("--workdir", metavar="DIR", default=None, help="keep the trace, summaries and tlog here (default: a temporary directory, removed)")
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's log lines")
+    parser.add_argument("--no-signing", dest="signing", action="store_false", help="run the onboard link unsigned (default: MAVLink 2 signing with a fresh random key in the workdir)")
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -87,7 +89,16 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.reference is not None:
         vehicle_args += ["--reference", ",".join(f"{math.degrees(r):.9g}@{t:g}" for t, r in args.reference)]
     daemon_args = ["--method", args.method, "--tlog", str(workdir / "companion.tlog"), "--log-level", "info"]
+    signing = getattr(args, "signing", True)
+    if signing:  # a fresh key for this flight, readable by this user only
+        key_path = workdir / "signing.key"
+        fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(os.urandom(32))
+        vehicle_args += ["--signing-key-file", str(key_path)]
+        daemon_args += ["--signing-key-file", str(key_path)]
     mode = "lockstep" if args.lockstep else "real time"
+    mode += ", onboard link signed (MAVLink 2)" if signing else ", onboard link unsigned"
     print(f"aftc demo: vehicle and companion over UDP, {mode}, {args.duration:g} s, faults: {', '.join(_fault_arg(f.kind.label, f.display_size(), f.t_s) for f in faults)}")
     print(f"  vehicle GCS link -> udp {LOCALHOST}:{args.gcs_port} (QGroundControl / MAVProxy --master=udpin:{LOCALHOST}:{args.gcs_port}); "
           f"onboard {LOCALHOST}:{args.onboard_local_port} -> companion {LOCALHOST}:{args.onboard_port}", flush=True)
@@ -189,6 +200,9 @@ def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> Verd
     print(f"companion: {ds['samples']} samples, {mode} diagnosis{rate}, {ds['corrections_sent']} corrections (quality -1: {ds['corrections_failed']})"
           f"{decisions}, latency max {ds['max_latency_ms']:.2f} ms mean {ds['mean_latency_ms']:.3f} ms", file=out)
     steps = vs["steps"]
+    if vs.get("signed_ok") or vs.get("bad_signature") or vs.get("unsigned_refused"):
+        print(f"signing:   vehicle took {vs['signed_ok']} signed frames, refused {vs['bad_signature']} badly signed and {vs['unsigned_refused']} unsigned; "
+              f"companion took {ds.get('signed_ok', 0)}, refused {ds.get('bad_signature', 0)} and {ds.get('unsigned_refused', 0)}", file=out)
     print(f"firmware:  flew {vs['steps_on_correction']} of {steps} steps on the companion's pitch ({100 * vs['steps_on_correction'] / max(1, steps):.1f} %); "
           f"corrections used {vs['corrections_used']}; lockstep timeouts {vs['lockstep_timeouts']}", file=out)
     ordered = sorted(vehicle["faults"], key=lambda f: f["t_s"])

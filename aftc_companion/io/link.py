@@ -28,7 +28,9 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import hashlib
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -38,6 +40,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from aftc_companion.io.urls import LinkAddress, parse_url
 
 __all__ = [
+    "Signing",
+    "signing_timestamp_now",
     "Link",
     "LinkError",
     "LinkClosed",
@@ -412,9 +416,96 @@ class FrameStats:
 
     frames_in: int = 0
     frames_out: int = 0
-    bad_frames: int = 0  # bad CRC, bad length, bad prefix, truncated frame
+    bad_frames: int = 0  # bad CRC, bad length, bad prefix, truncated frame; refused signatures too
     unknown_frames: int = 0  # message ids not in common.xml (dropped, as PX4 does)
     by_type: collections.Counter = field(default_factory=collections.Counter)
+    signed_ok: int = 0  # signed frames whose signature and timestamp held (signing on)
+    bad_signature: int = 0  # signed frames refused: wrong signature, or a timestamp not newer than the stream's
+    unsigned_refused: int = 0  # unsigned frames refused (signing on, accept_unsigned off)
+    unsigned_accepted: int = 0  # unsigned frames taken (accept_unsigned on)
+
+
+#: MAVLink 2 signing's epoch: 2015-01-01 00:00 UTC (s of the Unix clock).
+SIGNING_EPOCH_S = 1420070400
+
+
+def signing_timestamp_now() -> int:
+    """The spec's signing timestamp of now: 10 us units since 2015-01-01."""
+    return int((time.time() - SIGNING_EPOCH_S) * 1e5)
+
+
+@dataclass(frozen=True)
+class Signing:
+    """MAVLink 2 message signing on one endpoint: a 32-byte secret key shared by both ends.
+
+    Outgoing frames are signed with ``link_id`` and a timestamp that never falls behind the
+    wall clock (10 us units since 2015-01-01, one more per frame). Incoming frames must carry
+    a valid signature and, per (link, system, component) stream, a timestamp newer than the
+    last one accepted; a stream first seen may be at most one minute behind this end's own
+    timestamp (the spec's rules). Unsigned frames are refused unless ``accept_unsigned``.
+    """
+
+    key: bytes
+    link_id: int = 0
+    accept_unsigned: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.key, bytes) or len(self.key) != 32:
+            raise ValueError("a MAVLink signing key is 32 bytes")
+        if not 0 <= self.link_id <= 255:
+            raise ValueError(f"link_id must be 0..255, got {self.link_id}")
+
+    @classmethod
+    def from_file(cls, path, **kw) -> Signing:
+        """The key from a file: 32 raw bytes, or 64 hexadecimal digits (whitespace ignored)."""
+        from pathlib import Path
+
+        data = Path(path).read_bytes()
+        if len(data) != 32:
+            text = data.decode("ascii", errors="replace").strip()
+            try:
+                data = bytes.fromhex(text)
+            except ValueError:
+                raise ValueError(f"signing key {path}: neither 32 bytes nor 64 hexadecimal digits") from None
+            if len(data) != 32:
+                raise ValueError(f"signing key {path}: {len(data)} bytes, a key is 32")
+        return cls(data, **kw)
+
+
+class _SigningState(mavlink.MAVLinkSigning):
+    """pymavlink's signing state, kept across parser resets (the streams' last timestamps are
+    the replay protection)."""
+
+
+def _check_signature(mav: mavlink.MAVLink, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """pymavlink's check with the signature verified first: pymavlink records a stream's
+    timestamp before it compares the signature, so one forged frame with a far-future timestamp
+    would lock the genuine sender out for good."""
+    sg = mav.signing
+    h = hashlib.sha256()
+    h.update(sg.secret_key)
+    h.update(msgbuf[:-6])
+    if h.digest()[:6] != bytes(msgbuf[-6:]):
+        return False
+    tlow, thigh = mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+    timestamp = tlow + (thigh << 32)
+    key = (msgbuf[-13], src_system, src_component)
+    last = sg.stream_timestamps.get(key)
+    if last is not None:
+        if timestamp <= last:
+            return False
+    elif timestamp + 6000 * 1000 < sg.timestamp:  # a new stream more than a minute old
+        return False
+    sg.stream_timestamps[key] = timestamp
+    sg.timestamp = max(sg.timestamp, timestamp)
+    return True
+
+
+class _MAVLink(mavlink.MAVLink):
+    def check_signature(self, msgbuf, srcSystem, srcComponent):  # noqa: N803 - pymavlink's names
+        ok = _check_signature(self, msgbuf, srcSystem, srcComponent)
+        self._signature_failed = not ok
+        return ok
 
 
 class MavlinkEndpoint:
@@ -429,7 +520,16 @@ class MavlinkEndpoint:
     is discarded; with False (serial) the parser carries it over.
     """
 
-    def __init__(self, link: Link, system_id: int, component_id: int, *, datagrams: bool = True, max_datagram: int = MAX_DATAGRAM_BYTES) -> None:
+    def __init__(
+        self,
+        link: Link,
+        system_id: int,
+        component_id: int,
+        *,
+        datagrams: bool = True,
+        max_datagram: int = MAX_DATAGRAM_BYTES,
+        signing: Signing | None = None,
+    ) -> None:
         if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
             raise ValueError(f"system id must be 1..255 and component id 0..255, got {system_id}/{component_id}")
         self.link = link
@@ -437,19 +537,44 @@ class MavlinkEndpoint:
         self.component_id = component_id
         self.datagrams = datagrams
         self.max_datagram = max_datagram
+        self.signing = signing
         self.stats = FrameStats()
-        self._tx = mavlink.MAVLink(None, system_id, component_id)
+        self._tx = _MAVLink(None, system_id, component_id)
+        self._rx_signing: mavlink.MAVLinkSigning | None = None
+        if signing is not None:
+            sg = self._tx.signing
+            sg.secret_key, sg.link_id, sg.sign_outgoing = signing.key, signing.link_id, True
+            sg.timestamp = signing_timestamp_now()
+            rs = self._rx_signing = _SigningState()
+            rs.secret_key = signing.key
+            rs.timestamp = signing_timestamp_now()
+            accept = signing.accept_unsigned
+
+            def unsigned_ok(mav: mavlink.MAVLink, msg_id: int) -> bool:
+                # pymavlink asks this for a frame whose signature failed too: never take those
+                failed = getattr(mav, "_signature_failed", False)
+                mav._signature_failed = False
+                return accept and not failed
+
+            rs.allow_unsigned_callback = unsigned_ok
         self._rx = self._new_parser()
         self._out: list[bytes] = []
 
-    @staticmethod
-    def _new_parser() -> mavlink.MAVLink:
-        mav = mavlink.MAVLink(None, 0, 0)
+    def _new_parser(self) -> mavlink.MAVLink:
+        mav = _MAVLink(None, 0, 0)
         mav.robust_parsing = True
+        if self._rx_signing is not None:
+            mav.signing = self._rx_signing
         return mav
 
     def pack(self, msg: mavlink.MAVLink_message) -> bytes:
-        """Frame ``msg`` as this endpoint, taking the next sequence number."""
+        """Frame ``msg`` as this endpoint, taking the next sequence number (signed, with
+        signing on: the timestamp kept at or ahead of the wall clock)."""
+        if self.signing is not None:
+            sg = self._tx.signing
+            now = signing_timestamp_now()
+            if sg.timestamp < now:
+                sg.timestamp = now
         buf = msg.pack(self._tx)
         self._tx.seq = (self._tx.seq + 1) % 256
         self.stats.frames_out += 1
@@ -518,6 +643,11 @@ class MavlinkEndpoint:
         if self.datagrams and self._rx.buf_len() > 0:
             self.stats.bad_frames += 1  # a frame cut off by the end of the datagram
             self._rx = self._new_parser()
+        sg = self._rx_signing
+        if sg is not None:
+            st = self.stats
+            st.signed_ok, st.bad_signature, st.unsigned_accepted = sg.goodsig_count, sg.badsig_count, sg.unsigned_count
+            st.unsigned_refused = sg.reject_count - sg.badsig_count  # every bad signature is also a reject
         self.stats.frames_in += len(out)
         for m in out:
             self.stats.by_type[m.get_type()] += 1

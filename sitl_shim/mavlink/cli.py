@@ -57,6 +57,9 @@ def add_sitl_arguments(parser: argparse.ArgumentParser) -> None:
     sc.add_argument("--fault", action="append", default=[], type=arg_type(parse_fault, "fault"), metavar="KIND:SIZE@T", help="scripted fault, as aftc simulate; repeatable")
     sc.add_argument("--gust", action="append", default=[], type=arg_type(parse_gust, "gust"), metavar="NM@T", help="pitch moment step from T on; repeatable")
     sc.add_argument("--noise-scale", type=bounded(0.0, 100.0, "noise-scale"), default=1.0, metavar="X", help="scale every IMU noise figure (default 1; 0 = noise-free)")
+    sec = parser.add_argument_group("MAVLink 2 signing (onboard link)")
+    sec.add_argument("--signing-key-file", metavar="PATH", default=None, help="sign the onboard link with the 32-byte key in this file (raw or 64 hex digits); unsigned frames are refused")
+    sec.add_argument("--accept-unsigned", action="store_true", help="with --signing-key-file: take unsigned frames too (never badly signed ones)")
     out = parser.add_argument_group("output")
     out.add_argument("--trace", metavar="PATH", help="write the per-step trace at the end (.csv, or .npz for exact values)")
     out.add_argument("--summary-json", metavar="PATH", help="write {stats, faults, metrics} at the end, atomically (docs/mavlink.md); metrics need --trace")
@@ -99,10 +102,18 @@ def run_sitl(args: argparse.Namespace) -> int:
             speed=1.0 if args.speed is None else args.speed,
             duration_s=args.duration,
             record_trace=bool(args.trace),
+            signing_key_file=getattr(args, "signing_key_file", None),
+            accept_unsigned=getattr(args, "accept_unsigned", False),
         )
-    except ValidationError as exc:
+        if config.signing_key_file is not None:
+            from aftc_companion.io.link import Signing
+
+            Signing.from_file(config.signing_key_file)
+    except ValidationError as exc:  # before ValueError: pydantic's is one
         err = exc.errors()[0]
         return _usage_error(prog, f"{'.'.join(map(str, err['loc']))}: {err['msg']}")
+    except (OSError, ValueError) as exc:
+        return _usage_error(prog, f"argument --signing-key-file: {exc}")
     imu, px4 = ImuParams(), Px4SensingParams()
     if args.noise_scale != 1.0:
         imu = ImuParams(**{k: v * args.noise_scale for k, v in imu.model_dump().items()})

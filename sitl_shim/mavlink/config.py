@@ -6,6 +6,8 @@ and :func:`param_int` reads a whole number from it.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import dataclasses
 import enum
 import math
@@ -78,6 +80,8 @@ class MavlinkVehicleConfig(BaseModel):
             "pitch by the maneuver's amplitude."
         ),
     )
+    signing_key_file: Path | None = Field(None, description="MAVLink 2 signing on the onboard link with the companion: the 32-byte key (raw, or 64 hex digits) in this file. Frames out are signed; frames in must be, unless accept_unsigned.")
+    accept_unsigned: bool = Field(False, description="With signing: take unsigned frames on the onboard link too (never a frame whose signature fails).")
     duration_s: float | None = Field(None, gt=0, le=1e6, description="Simulated seconds to run; None runs until stopped.")
     record_trace: bool = Field(False, description="Keep every step's trace row (about 264 bytes per step) for :meth:`MavlinkVehicle.trace`.")
     forwarding: bool = Field(True, description="Re-send every message received on one link on the others, as PX4 does with forwarding on.")
@@ -97,6 +101,9 @@ class SitlStats:
     corrections_foreign: int = 0  # ODOMETRY from another source than the configured companion
     corrections_unknown: int = 0  # for a sample this vehicle did not publish within correction_max_age_ms
     corrections_implausible: int = 0  # farther than correction_max_offset_deg from the own measurement
+    signed_ok: int = 0  # onboard link, signing on: frames whose signature held
+    bad_signature: int = 0  # ... refused: a wrong signature, or a replayed timestamp
+    unsigned_refused: int = 0  # ... refused: unsigned
     steps_on_correction: int = 0  # steps whose firmware flew on the correction (freshness rule)
     lockstep_timeouts: int = 0
     overruns: int = 0  # real time: backlogs skipped

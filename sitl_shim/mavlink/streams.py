@@ -34,7 +34,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from aftc_companion.core.samples import ImuSample
-from aftc_companion.io.link import Link, MavlinkEndpoint
+from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
 from aftc_companion.io.mavlink_codec import (
     actuator_control_target_message,
     actuator_output_status_message,
@@ -121,8 +121,9 @@ def interval_us(rate_hz: float) -> int:
 
 
 def _link_state(role: LinkRole, link: Link, config: MavlinkVehicleConfig, sim: SimulationParams) -> LinkState:
-    ls = LinkState(role, MavlinkEndpoint(link, config.system_id, config.component_id))
     onboard = role is LinkRole.ONBOARD
+    signing = Signing.from_file(config.signing_key_file, accept_unsigned=config.accept_unsigned) if onboard and config.signing_key_file is not None else None
+    ls = LinkState(role, MavlinkEndpoint(link, config.system_id, config.component_id, signing=signing))
     step_us = interval_us(1.0 / sim.firmware.dt_s)
     sample_us = interval_us(sim.stream_rate_hz)  # the topics' period: every step in the paper profile
     requested = config.onboard_rate_hz if onboard else config.gcs_rate_hz

@@ -171,6 +171,10 @@ class MavlinkVehicle:
             s.cpu_time_s = time.process_time() - self._cpu_first
         s.sim_time_s = s.steps * self.vehicle.dt_s
         s.bad_frames = self._publisher.bad_frames
+        for ls in self._publisher.links:
+            if ls.role is LinkRole.ONBOARD and ls.endpoint.signing is not None:
+                es = ls.endpoint.stats
+                s.signed_ok, s.bad_signature, s.unsigned_refused = es.signed_ok, es.bad_signature, es.unsigned_refused
         if self._latencies:
             lat = np.asarray(self._latencies) * 1e3
             s.latency_p50_ms, s.latency_p99_ms, s.latency_max_ms = (float(v) for v in np.percentile(lat, [50, 99, 100]))

@@ -59,6 +59,14 @@ def run_daemon(args: argparse.Namespace) -> int:
         if path is not None and (problem := output_path_problem(path)):
             print(f"{prog}: error: {name}: {problem}", file=sys.stderr)
             return EXIT_USAGE
+    if settings.signing_key_file is not None:
+        from aftc_companion.io.link import Signing
+
+        try:
+            Signing.from_file(settings.signing_key_file)
+        except (OSError, ValueError) as exc:
+            print(f"{prog}: error: signing_key_file: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     configure_logging(settings.log_format, settings.log_level)
     try:
         models = load_models(settings.method, settings.models_dir)

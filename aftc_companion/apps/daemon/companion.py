@@ -32,10 +32,11 @@ from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, Diagnose
 from aftc_companion.core.diagnosis.compensation import Correction
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.samples import ImuSample
-from aftc_companion.io.link import Link, MavlinkEndpoint
+from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
 from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, mavlink, time_usec_of
 from aftc_companion.io.models import load_models
 from aftc_companion.io.processes import memory_mb, write_json_atomic
+from aftc_companion.io.systemd import Notifier
 from aftc_companion.io.tlog import TlogWriter
 
 __all__ = ["Companion", "STREAM_MESSAGE_IDS", "warm_up"]
@@ -61,6 +62,8 @@ class Companion:
     models : the diagnoser's forests; default: :func:`load_models` for ``settings.method``.
     clock : monotonic wall clock (s) for heartbeats, stream requests and latencies.
     warm : run :func:`warm_up` now (False: the caller did, before opening the link).
+    notifier : systemd notifications (READY once serving, WATCHDOG, STOPPING); default from
+        the environment (nothing outside systemd).
     """
 
     def __init__(
@@ -71,6 +74,7 @@ class Companion:
         models: DiagnoserModels | None = None,
         clock: Callable[[], float] = time.perf_counter,
         warm: bool = True,
+        notifier: Notifier | None = None,
     ) -> None:
         self.settings = settings
         self._clock = clock
@@ -79,7 +83,8 @@ class Companion:
         self.diagnoser = Diagnoser(self.models, dcfg)
         if warm:
             warm_up(self.models, dcfg)
-        self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id)
+        signing = Signing.from_file(settings.signing_key_file, accept_unsigned=settings.accept_unsigned) if settings.signing_key_file is not None else None
+        self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id, signing=signing)
         self._autopilot = (settings.system_id, settings.autopilot_component_id)
         self._assembler = SampleAssembler(*self._autopilot)
         self._phase = FlightPhase(*self._autopilot)
@@ -103,6 +108,7 @@ class Companion:
         self._fault_command = fault_command(settings.on_fault_command, self._autopilot)
         self._max_offset_rad = math.radians(settings.correction_max_offset_deg)
         self._saved_state = self._read_state()
+        self._notifier = Notifier() if notifier is None else notifier
         self._ran = False
         self._t0 = self._cpu0 = 0.0
         self._stream0 = (0.0, 0.0)
@@ -141,11 +147,15 @@ class Companion:
             extra={"aftc": {"event": "ready", "connection": self.settings.connection, "method": self.settings.method}},
         )
         closed = asyncio.Event()
+        notifier = self._notifier
         try:
             # every datagram is handled in the transport's callback: no queue, no task switch
             self.endpoint.link.set_receiver(self._on_datagram, closed.set)
+            notifier.ready(f"serving {self.settings.connection}, method {self.settings.method}")
             async with asyncio.TaskGroup() as tg:
                 tasks = [tg.create_task(self._heartbeats()), tg.create_task(self._stream_requests())]
+                if notifier.watchdog_s is not None:
+                    tasks.append(tg.create_task(self._watchdog(notifier.watchdog_s)))
                 waiters = [tg.create_task(closed.wait()), tg.create_task(stop.wait())]
                 if self.settings.duration_s is not None:
                     waiters.append(tg.create_task(asyncio.sleep(self.settings.duration_s)))
@@ -154,10 +164,19 @@ class Companion:
                     t.cancel()
         finally:
             self.endpoint.link.set_receiver(None)
+            notifier.stopping()
             if closed.is_set():
                 log.warning("link closed")
             self._finish()
+            notifier.close()
         return self.stats
+
+    async def _watchdog(self, period_s: float) -> None:
+        """systemd's watchdog, fed three times a period from the event loop: a loop that stops
+        turning (a handler stuck) stops feeding it, and systemd restarts the service."""
+        while True:
+            self._notifier.watchdog()
+            await asyncio.sleep(period_s / 3)
 
     def _finish(self) -> None:
         s = self.stats
@@ -166,6 +185,7 @@ class Companion:
         es = self.endpoint.stats
         s.frames_in, s.frames_out = es.frames_in, es.frames_out
         s.bad_frames, s.unknown_frames = es.bad_frames, es.unknown_frames
+        s.signed_ok, s.bad_signature, s.unsigned_refused = es.signed_ok, es.bad_signature, es.unsigned_refused
         s.invalid_samples = self._invalid_before_restarts + self.diagnoser.invalid_samples
         s.unjoined = dict(self._assembler.unjoined)
         s.late_samples = self._assembler.late

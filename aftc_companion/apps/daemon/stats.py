@@ -17,6 +17,9 @@ class CompanionStats:
     frames_out: int = 0
     bad_frames: int = 0  # bad CRC, length, prefix or a frame cut off
     unknown_frames: int = 0  # ids not in common.xml
+    signed_ok: int = 0  # signing on: frames whose signature held
+    bad_signature: int = 0  # signing on: refused, a wrong signature or a replayed timestamp
+    unsigned_refused: int = 0  # signing on: refused, unsigned
     spoofed: int = 0  # sample messages from anyone but the configured autopilot
     handler_errors: int = 0
     sample_messages: dict[str, int] = field(default_factory=dict)  # accepted, by type
