@@ -500,6 +500,26 @@ def test_a_corrupt_state_file_is_counted_and_ignored(witness_models, tmp_path):
     assert comp.stats.state_errors == 1 and comp._saved_state is None
 
 
+def test_frames_lost_on_the_way_are_counted_from_the_autopilots_sequence_numbers(witness_models):
+    samples = _samples(12)
+
+    async def scenario():
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        async with Companion(_settings(), fa.companion_link, models=witness_models) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            for k, s in enumerate(samples):
+                if k == 6:
+                    fa.autopilot._tx.seq = (fa.autopilot._tx.seq + 5) % 256  # five frames the link lost
+                await fa.autopilot.send(*codec.sample_messages(s))
+                await fa.answer()
+            stop.set()
+            return await task
+
+    stats = _run(scenario())
+    assert stats.frames_lost == 5 and stats.samples == 12
+
+
 def test_correction_quality_says_how_sure_the_diagnosis_is():
     from aftc_companion.apps.daemon.companion import correction_quality
     from aftc_companion.core.diagnosis import FaultStatus

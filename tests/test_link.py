@@ -344,3 +344,25 @@ def test_a_signing_key_file_holds_32_bytes_or_64_hex_digits(tmp_path):
     assert Signing.from_file(raw).key == Signing.from_file(hexed).key == bytes(range(32))
     with pytest.raises(ValueError, match="neither 32 bytes nor 64 hexadecimal digits"):
         Signing.from_file(bad)
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/net/udp"), reason="the kernel's drop counter is Linux's /proc/net/udp")
+def test_udp_links_size_their_receive_buffer_and_read_the_kernels_drops():
+    """A reader that stalls: the kernel drops what its buffer cannot hold, and the link reads
+    how many (no counter of ours could see them)."""
+    import socket
+
+    async def scenario():
+        link = await UdpLink.open_udpin(LOCALHOST, 0)
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            assert link.stats.receive_buffer_bytes >= 212992 and link.update_kernel_drops() == 0
+            for _ in range(20000):  # ~24 MB of kernel bookkeeping: more than any buffer allowed here
+                tx.sendto(b"x" * 200, link.local_address)
+            return link.update_kernel_drops(), link.stats.kernel_drops
+        finally:
+            tx.close()
+            link.close()
+
+    drops, counted = asyncio.run(scenario())
+    assert drops > 0 and counted == drops

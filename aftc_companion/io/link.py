@@ -28,8 +28,11 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import hashlib
 import logging
+import os
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -64,6 +67,9 @@ log = logging.getLogger(__name__)
 MAX_DATAGRAM_BYTES = 1400
 #: Datagrams a link buffers for a slow reader before it drops new ones.
 DEFAULT_QUEUE_DATAGRAMS = 8192
+#: UDP receive buffer asked for (bytes): about 3 s of the 1 kHz sample stream (the default,
+#: 208 KiB, held about 0.2 s; measured: a daemon that stalled 0.3 s lost 130-280 samples).
+RECEIVE_BUFFER_BYTES = 2 * 1024 * 1024
 
 
 class LinkError(Exception):
@@ -112,6 +118,8 @@ class LinkStats:
     dropped_in: int = 0  # reader too slow: the receive queue was full
     dropped_out: int = 0  # nowhere to send yet (udpin before anyone spoke) or peer gone
     errors: int = 0  # socket errors reported by the OS (e.g. ICMP port unreachable)
+    kernel_drops: int | None = None  # UDP: datagrams the kernel dropped, its receive buffer full (Linux; None: unknown)
+    receive_buffer_bytes: int | None = None  # UDP: the socket's receive buffer, as the kernel sized it
 
 
 async def open_link(url: str | LinkAddress, *, local_host: str | None = None, local_port: int | None = None) -> Link:
@@ -259,6 +267,39 @@ class UdpLink:
         except OSError as exc:
             raise LinkError(f"cannot bind UDP {host}:{port}: {exc.strerror or exc}") from exc
         self._transport = transport  # type: ignore[assignment]
+        sock = transport.get_extra_info("socket")
+        self._inode = None
+        if sock is not None:
+            # a stall of the reader (a slow decision, the scheduler) must not cost datagrams: ask
+            # for RECEIVE_BUFFER_BYTES (Linux caps it at net.core.rmem_max and doubles it)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+            with contextlib.suppress(OSError):
+                self.stats.receive_buffer_bytes = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+            with contextlib.suppress(OSError):
+                self._inode = os.fstat(sock.fileno()).st_ino
+        self.update_kernel_drops()
+
+    def update_kernel_drops(self) -> int | None:
+        """Read the kernel's count of datagrams it dropped for this socket (its receive buffer
+        full) into ``stats.kernel_drops``: Linux's ``/proc/net/udp`` and ``udp6``, about 0.1 ms;
+        None elsewhere."""
+        inode = getattr(self, "_inode", None)
+        if inode is None:
+            return None
+        key = str(inode)
+        for table in ("/proc/net/udp", "/proc/net/udp6"):
+            try:
+                with open(table, encoding="ascii") as fh:
+                    next(fh, None)
+                    for line in fh:
+                        cols = line.split()
+                        if len(cols) >= 13 and cols[9] == key:
+                            self.stats.kernel_drops = int(cols[12])
+                            return self.stats.kernel_drops
+            except (OSError, ValueError):
+                continue
+        return None
 
     @property
     def local_address(self) -> tuple[str, int] | None:

@@ -307,7 +307,7 @@ def bench_daemon(duration_s: float = 60.0, profile: str = "paper", rate_hz: floa
     _say(f"daemon over UDP, {profile} profile ({rate:.0f} Hz, {st.get('mode')}), {duration_s:g} s real time; load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
     _say(f"  vehicle: {sitl_summary_line(vehicle)}")
     _say(f"  received {sum(received.values())} sample messages ({', '.join(f'{k} {v}' for k, v in sorted(received.items()))}); samples {st['samples']}, "
-         f"dropped in the daemon's queue {st['link_dropped_in']}, bad frames {st['bad_frames']}")
+         f"dropped in the daemon's queue {st['link_dropped_in']}, by the kernel {st.get('kernel_drops')} (receive buffer {st.get('receive_buffer_bytes')} bytes), frames lost {st.get('frames_lost')}, samples missing {st.get('samples_missing')}, bad frames {st['bad_frames']}")
     _say(f"  corrections sent {st['corrections_sent']} (quality -1: {st['corrections_failed']}); steps flown on a fresh correction {flown} of {steps} ({100 * flown / max(1, steps):.1f} %)")
     _say(f"  daemon cpu {cpu:.1f} % of one core while samples flowed ({st['stream_cpu_s']:.2f} s in {st['stream_wall_s']:.2f} s; "
          f"{st['cpu_time_s']:.1f} s over its {st['wall_time_s']:.1f} s of serving)" + _verdict(f"daemon_{tag}_cpu_pct", cpu))

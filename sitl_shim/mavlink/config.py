@@ -104,6 +104,7 @@ class SitlStats:
     signed_ok: int = 0  # onboard link, signing on: frames whose signature held
     bad_signature: int = 0  # ... refused: a wrong signature, or a replayed timestamp
     unsigned_refused: int = 0  # ... refused: unsigned
+    kernel_drops: int | None = None  # datagrams the kernel dropped on this vehicle's UDP links (Linux; None: unknown)
     steps_on_correction: int = 0  # steps whose firmware flew on the correction (freshness rule)
     lockstep_timeouts: int = 0
     overruns: int = 0  # real time: backlogs skipped

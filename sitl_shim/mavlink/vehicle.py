@@ -171,6 +171,8 @@ class MavlinkVehicle:
             s.cpu_time_s = time.process_time() - self._cpu_first
         s.sim_time_s = s.steps * self.vehicle.dt_s
         s.bad_frames = self._publisher.bad_frames
+        drops = [update() for ls in self._publisher.links if (update := getattr(ls.endpoint.link, "update_kernel_drops", None)) is not None]
+        s.kernel_drops = sum(d for d in drops if d is not None) if any(d is not None for d in drops) else None
         for ls in self._publisher.links:
             if ls.role is LinkRole.ONBOARD and ls.endpoint.signing is not None:
                 es = ls.endpoint.stats

@@ -95,6 +95,9 @@ class Companion:
         self._invalid_before_restarts = 0
         self._gaps_before_restarts = (0, 0)
         self._gap_reported_at = -math.inf
+        self._drops_reported = 0
+        self._drops_said_at = -math.inf
+        self._ap_seq: int | None = None  # the autopilot's last MAVLink sequence number
         self.stats = CompanionStats()
         self.detections: list[Detection] = []
         self._tlog: TlogWriter | None = None
@@ -198,6 +201,9 @@ class Companion:
         s.gaps, s.samples_missing = self._gaps_before_restarts[0] + gaps[0], self._gaps_before_restarts[1] + gaps[1]
         link_stats = getattr(self.endpoint.link, "stats", None)
         s.link_dropped_in = getattr(link_stats, "dropped_in", 0)
+        self._check_kernel_drops()
+        s.kernel_drops = self._kernel_drops()
+        s.receive_buffer_bytes = getattr(link_stats, "receive_buffer_bytes", None)
         s.mean_latency_ms = 1e3 * self._latency_sum_s / s.samples if s.samples else 0.0
         mem = memory_mb()
         s.rss_mb, s.rss_anon_mb, s.peak_rss_mb = (v if math.isfinite(v) else None for v in (mem["rss"], mem["anon"], mem["peak"]))
@@ -252,6 +258,7 @@ class Companion:
             self.stats.heartbeats += 1
             self._flush()
             self._save_state()
+            self._check_kernel_drops()
             await asyncio.sleep(period)
 
     async def _stream_requests(self) -> None:
@@ -313,6 +320,14 @@ class Companion:
         src = (m.get_srcSystem(), m.get_srcComponent())
         if src == (self.settings.system_id, self.settings.component_id):
             return False  # our own frame echoed back
+        if src == self._autopilot:  # frames lost on the way, from the sender's sequence numbers
+            seq = m.get_seq()
+            last = self._ap_seq
+            if last is not None:
+                skipped = (seq - last - 1) & 0xFF
+                if skipped < 128:  # more is a duplicate or a reordered frame, not a loss
+                    self.stats.frames_lost += skipped
+            self._ap_seq = seq
         mid = m.get_msgId()
         if mid in SAMPLE_MESSAGE_IDS:
             if src != self._autopilot:
@@ -488,6 +503,27 @@ class Companion:
         text = f"AFTC: {status.mode} diagnosis" + (f" ({status.reason})" if key[1] else (f" at {rate:.0f} Hz" if rate else ""))
         log.info("diagnosis: %s", text.removeprefix("AFTC: "), extra={"aftc": {"event": "mode", "mode": status.mode, "reason": status.reason, "rate_hz": rate}})
         self._statustext(mavlink.MAV_SEVERITY_NOTICE if status.mode != "off" else mavlink.MAV_SEVERITY_WARNING, text)
+
+    def _kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped for the link's socket since it was bound (None: unknown)."""
+        return getattr(getattr(self.endpoint.link, "stats", None), "kernel_drops", None)
+
+    def _check_kernel_drops(self) -> None:
+        """Once a heartbeat: the kernel's drops for our socket; new ones are said (log,
+        STATUSTEXT WARNING at most every 3 s): the samples in them are missing, the diagnosis
+        steps over them and decides nothing on them."""
+        update = getattr(self.endpoint.link, "update_kernel_drops", None)
+        if update is None or update() is None:
+            return
+        drops = self._kernel_drops()
+        if drops is not None and drops > self._drops_reported:
+            new, self._drops_reported = drops - self._drops_reported, drops
+            now = self._clock()
+            if now - self._drops_said_at >= 3.0:
+                self._drops_said_at = now
+                log.warning("the kernel dropped %d datagrams (%d so far): the daemon did not read fast enough", new, drops,
+                            extra={"aftc": {"event": "kernel_drops", "new": new, "total": drops}})
+                self._statustext(mavlink.MAV_SEVERITY_WARNING, f"AFTC: {new} datagrams dropped, behind")
 
     def _report_gap(self, s: ImuSample, missing: int) -> None:
         """Samples went missing (lost on the link or by the kernel): logged, and said on the link

@@ -55,6 +55,9 @@ class CompanionStats:
     mean_latency_ms: float = 0.0
     samples_over_1ms: int = 0
     link_dropped_in: int = 0
+    kernel_drops: int | None = None  # UDP datagrams the kernel dropped (receive buffer full) since the start; None: unknown
+    receive_buffer_bytes: int | None = None  # the UDP socket's receive buffer as the kernel sized it
+    frames_lost: int = 0  # the autopilot's frames missing from its MAVLink sequence numbers
     wall_time_s: float = 0.0
     cpu_time_s: float = 0.0
     stream_wall_s: float = 0.0  # from the first sample to the last (sampled every 64 samples)
@@ -78,5 +81,6 @@ class CompanionStats:
             f"(failed {self.corrections_failed}), decisions {self.decisions}/{self.decisions_expected} expected, "
             f"detections {self.detections}, spoofed {self.spoofed}, invalid {self.invalid_samples}, bad frames {self.bad_frames}, "
             f"missing {self.samples_missing} in {self.gaps} gaps, off the time line {self.off_timeline_samples}, late {self.late_samples}, "
+            f"kernel drops {self.kernel_drops if self.kernel_drops is not None else 'n/a'}, frames lost {self.frames_lost}, "
             f"latency max {self.max_latency_ms:.3f} ms mean {self.mean_latency_ms:.3f} ms, cpu {cpu:.0f} % while samples flowed"
         )
