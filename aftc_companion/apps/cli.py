@@ -74,8 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--trace", metavar="PATH", help="write the per-step trace (.csv, or .npz)")
 
     ev = sub.add_parser("evaluate", help="reproduce the paper's tables, ours beside theirs", description="Reproduce the paper's Tables 3-8 and Fig. 10-13 (docs/evaluation.md).")
-    ev.add_argument("--suite", choices=("paper", "holdout"), default="paper", help="paper: the paper's setup; holdout: our own random held-out scenarios")
-    ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=100, metavar="N", help="noise seeds per fault size (paper) or runs per class (holdout); default 100")
+    ev.add_argument("--suite", choices=("paper", "holdout", "harm"), default="paper", help="paper: the paper's setup; holdout: our own random held-out scenarios; harm: real-time flights as processes, perturbed, against the same flights without a companion (docs/robustness.md)")
+    ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=None, metavar="N", help="noise seeds per fault size (paper, default 100), runs per class (holdout, default 100) or flights (harm, default 210)")
     ev.add_argument("--settle-runs", type=bounded(1, 10000, "settle-runs", int), default=20, metavar="N", help="seeds per AFTC settling scenario (default 20)")
     ev.add_argument("--workers", type=bounded(1, 64, "workers", int), default=None, metavar="N", help="worker processes (default: all cores)")
     ev.add_argument("--methods", type=arg_type(_parse_methods, "methods"), default=None, metavar="M,M", help="subset of paper,contrast,ours (default: all three for paper, ours for holdout)")
@@ -115,6 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    if args.suite == "harm":
+        from aftc_companion.research.harm import run_harm_suite
+
+        doc = run_harm_suite(runs=args.runs or 210, json_rows=Path(args.json) if args.json else None)
+        return 0 if all(r["ok"] for r in doc["rows"]) else 1
+    args.runs = args.runs or 100
     if args.suite == "holdout":
         from aftc_companion.research.holdout import run_holdout_suite
 
