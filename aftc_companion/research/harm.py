@@ -69,19 +69,22 @@ def _free_port() -> int:
 def no_companion(sc: dict, flight_s: float = FLIGHT_S) -> dict:
     """The metrics of the same flight without a companion, in process."""
     from aftc_companion.core.faults import parse_fault
-    from sitl_shim.mavlink.summary import flight_metrics
+    from sitl_shim import kernel as K
+    from sitl_shim.metrics import compute_metrics
     from sitl_shim.params import SimulationParams
-    from sitl_shim.scenario import DEFAULT_REFERENCE, Trace
+    from sitl_shim.scenario import DEFAULT_REFERENCE
     from sitl_shim.vehicle import Vehicle
 
-    reference = tuple((r.t_s, r.pitch_rad) for r in DEFAULT_REFERENCE)
+    reference = [(r.t_s, r.pitch_rad) for r in DEFAULT_REFERENCE]
     faults = [parse_fault(sc["fault"])] if sc["fault"] else []
     veh = Vehicle(sim=SimulationParams(), seed=sc["seed"], reference=reference, faults=faults)
     rows = []
     for _ in range(round(flight_s / veh.dt_s)):
         veh.sense()
         rows.append(veh.actuate().copy())
-    return flight_metrics(Trace(np.array(rows), veh.trace_names), veh, reference, (), [f.t_s for f in faults])
+    d = np.array(rows)
+    # the vehicle's summary metrics (sitl_shim.mavlink.summary.flight_metrics), from the same trace
+    return compute_metrics(d[:, K.T_TIME], d[:, K.T_PITCH_TRUE], d[:, K.T_REF], d[:, K.T_REF_TD], reference, [f.t_s for f in faults], veh.dt_s).to_json()
 
 
 class _Forger:
