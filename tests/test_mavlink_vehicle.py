@@ -523,10 +523,10 @@ REAL_TIME_STEPS = 200
 STALL_S = 0.1  # longer than max_lag_ms (50 ms): a backlog to skip
 
 
-def _real_time_flight(plan=lambda k, s, clock: ("echo",), sim=None):
+def _real_time_flight(plan=lambda k, s, clock: ("echo",), sim=None, faults=()):
     """A real-time flight of REAL_TIME_STEPS on a virtual clock with an echoing companion."""
     clock = VirtualClock()
-    h = Harness(Vehicle(sim, seed=SEED, reference=REFERENCE), MavlinkVehicleConfig(duration_s=REAL_TIME_STEPS * DT_S, record_trace=True), clock)
+    h = Harness(Vehicle(sim, seed=SEED, reference=REFERENCE, faults=list(faults)), MavlinkVehicleConfig(duration_s=REAL_TIME_STEPS * DT_S, record_trace=True), clock)
 
     async def scenario():
         ticking = asyncio.ensure_future(clock.run())
@@ -583,6 +583,27 @@ def test_the_firmware_refuses_forged_and_implausible_corrections_and_flies_on():
     used = rows[:, K.T_EXT_USED] == 1.0
     offset = rows[used, K.T_PITCH_FEEDBACK] - rows[used, K.T_PITCH_MEAS]
     np.testing.assert_allclose(offset, CORRECTION_OFFSET_RAD, atol=1e-6)  # nothing forged was ever flown
+
+
+def test_an_outlier_is_not_flown_through_a_carried_over_offset():
+    """A 25 deg outlier at step 100 in real time: its own correction comes a step late, and a
+    gating answer 25 deg from the measurement is refused anyway (correction_max_offset_deg).
+    Carrying the previous sample's offset onto the outlier flew it, as without a companion; the
+    measurement jumped while the gyro did not, so the firmware does not carry it and holds its
+    last external pitch (5 ms) for that step instead."""
+    onset_k = 100
+
+    def plan(k, s, clock):
+        if k == onset_k:  # what a gating companion answers: the outlier taken out
+            return [codec.correction_message(codec.time_usec_of(s), s.pitch_rad - math.radians(25), s.roll_rad, s.yaw_rad)]
+        return ["echo"]
+
+    h, stats, _ = _real_time_flight(plan, faults=[parse_fault(f"outlier:25@{onset_k * DT_S:g}")])
+    rows = h.mv.trace().data
+    flown_error = np.degrees(np.abs(rows[:, K.T_PITCH_FEEDBACK] - rows[:, K.T_PITCH_TRUE]))
+    assert np.degrees(rows[onset_k, K.T_PITCH_MEAS] - rows[onset_k, K.T_PITCH_TRUE]) > 20  # the outlier was there
+    assert stats.corrections_not_carried == 1 and stats.corrections_implausible == 1
+    assert flown_error[onset_k - 5 : onset_k + 5].max() < 2.0  # never flown: at most noise and the 1 mrad
 
 
 def test_px4_real_time_carries_each_correction_over_to_the_newest_sample():

@@ -10,8 +10,9 @@ vehicle, seed, reference and fault flown without a companion, in process (the MA
 physics equals its in-process twin bit for bit, ``tests/test_mavlink_vehicle.py``).
 
 The goal (issue 11): the companion never more than 5 % worse, and better in every run with a
-fault the diagnoser confirmed. The runs go one after another (each flight needs the cores of
-this 2-core machine in real time): about 10 s each.
+fault the diagnoser confirmed (by the daemon that flew to the end, or by the one killed in a
+restart, whose compensation the new one restored). The runs go one after another (each
+flight needs the cores of this 2-core machine in real time): 8 s of flight, about 11 s each.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ __all__ = ["PERTURBATIONS", "harm_scenario", "no_companion", "run_harm_suite"]
 PERTURBATIONS = ("none", "restart", "late_start", "cpu_hog", "random_burst", "forged_samples", "forged_odometry")
 #: With the companion, at most this much worse than without (integrated absolute error).
 WORSE_LIMIT = 1.05
-FLIGHT_S = 6.0
+FLIGHT_S = 8.0
 
 
 def harm_scenario(i: int, seed: int = 0) -> dict:
@@ -57,7 +58,9 @@ def harm_scenario(i: int, seed: int = 0) -> dict:
             fault = f"stuck:hold@{t}"
         else:
             fault = f"outlier:{rng.choice((-1, 1)) * rng.uniform(10, 40):.1f}@{t}"
-    return {"run": i, "seed": 500_000 + 1000 * seed + i, "fault": fault, "perturbation": perturbation, "at_s": round(rng.uniform(3.6, 4.4), 3)}
+    # the perturbation comes 0.3-0.9 s after the fault (the fault confirmed and compensated by then), or at 3-4 s
+    at = (t + rng.uniform(0.3, 0.9)) if fault else rng.uniform(3.0, 4.0)
+    return {"run": i, "seed": 500_000 + 1000 * seed + i, "fault": fault, "perturbation": perturbation, "at_s": round(at, 3)}
 
 
 def _free_port() -> int:
@@ -224,12 +227,14 @@ def run_harm_suite(runs: int = 210, seed: int = 0, out: TextIO = sys.stdout, jso
             wd.mkdir()
             base = no_companion(sc)
             flown = _fly(sc, wd)
-            confirmed = [x for x in flown["detections"] if x["kind"] != "normal" and not x.get("withdrawn")]
+            confirmed = [x["kind"] for x in flown["detections"] if x["kind"] != "normal" and not x.get("withdrawn")]
+            if flown["daemon"].get("restored"):  # confirmed by the daemon that was killed, taken back by the new one
+                confirmed.append("restored")
             row = {
                 **sc,
                 "iae_with": flown["metrics"]["iae_deg_s"], "iae_without": base["iae_deg_s"],
                 "max_with": flown["metrics"]["max_abs_error_deg"], "max_without": base["max_abs_error_deg"],
-                "confirmed": [x["kind"] for x in confirmed], "sent": flown["sent"],
+                "confirmed": confirmed, "sent": flown["sent"],
                 "flown_share": flown["vehicle"]["steps_on_correction"] / max(1, flown["vehicle"]["steps"]),
                 "restored": flown["daemon"].get("restored", 0), "samples_missing": flown["daemon"].get("samples_missing", 0),
             }

@@ -80,6 +80,18 @@ class MavlinkVehicleConfig(BaseModel):
             "pitch by the maneuver's amplitude."
         ),
     )
+    correction_carry_tolerance_deg: float = Field(
+        5.0,
+        gt=0,
+        le=180,
+        description=(
+            "Real time: a correction for an older sample is carried over to the newest one only if "
+            "the measurement moved between the two as the gyro says, to within this (deg); else (an "
+            "outlier at either, a new fault) the firmware flies on its own measurement for that step "
+            "(counted in corrections_not_carried). An outlier's one-sample correction carried over "
+            "once flew the next, healthy sample 25 deg off."
+        ),
+    )
     signing_key_file: Path | None = Field(None, description="MAVLink 2 signing on the onboard link with the companion: the 32-byte key (raw, or 64 hex digits) in this file. Frames out are signed; frames in must be, unless accept_unsigned.")
     accept_unsigned: bool = Field(False, description="With signing: take unsigned frames on the onboard link too (never a frame whose signature fails).")
     duration_s: float | None = Field(None, gt=0, le=1e6, description="Simulated seconds to run; None runs until stopped.")
@@ -101,6 +113,7 @@ class SitlStats:
     corrections_foreign: int = 0  # ODOMETRY from another source than the configured companion
     corrections_unknown: int = 0  # for a sample this vehicle did not publish within correction_max_age_ms
     corrections_implausible: int = 0  # farther than correction_max_offset_deg from the own measurement
+    corrections_not_carried: int = 0  # real time: an older sample's correction not carried to the newest (the measurement jumped unlike the gyro)
     signed_ok: int = 0  # onboard link, signing on: frames whose signature held
     bad_signature: int = 0  # ... refused: a wrong signature, or a replayed timestamp
     unsigned_refused: int = 0  # ... refused: unsigned

@@ -107,6 +107,10 @@ class MavlinkVehicle:
         self._latencies: list[float] = []  # round trips timed (s)
         self._measured: dict[int, float] = {}  # measured pitch by sample time (us), as the companion saw it, over correction_max_age_ms
         self._max_offset_rad = math.radians(self.config.correction_max_offset_deg)
+        self._carry_tolerance_rad = math.radians(self.config.correction_carry_tolerance_deg)
+        self._gyro_pitch: dict[int, float] = {}  # the gyro's integrated pitch by sample time (us), beside _measured
+        self._gyro_integral = 0.0
+        self._last_rate: tuple[int, float] | None = None
         self._refusal_logged_at = -math.inf
         self._newest: tuple[int, float] | None = None  # real time: the newest published sample's time (us) and pitch
         self._flying = False
@@ -280,6 +284,12 @@ class MavlinkVehicle:
         then = self._measured.get(c.time_usec)
         if then is None:
             return None
+        g_then, g_now = self._gyro_pitch.get(c.time_usec), self._gyro_pitch.get(newest_us)
+        if g_then is not None and g_now is not None and not abs((newest_pitch_rad - then) - (g_now - g_then)) <= self._carry_tolerance_rad:
+            # the measurement moved unlike the gyro between the corrected sample and the newest
+            # (an outlier at either, or a new fault): that sample's offset does not hold here
+            self.stats.corrections_not_carried += 1
+            return None
         return dataclasses.replace(c, time_usec=newest_us, pitch_rad=newest_pitch_rad + (c.pitch_rad - then))
 
     def _sense_and_publish(self) -> tuple[ImuSample | None, int]:
@@ -309,11 +319,20 @@ class MavlinkVehicle:
         """A sample went out: its round trip starts with the next send, and a correction may refer
         to it for ``correction_max_age_ms`` (its pitch kept as the companion sees it, float32)."""
         self._unsent.append(t_us)
-        measured = self._measured
+        measured, gyro = self._measured, self._gyro_pitch
         measured[t_us] = float(np.float32(sample.pitch_rad))
+        # the pitch the firmware's gyro says it turned through, sample to sample (Euler rate)
+        if self._last_rate is not None:
+            self._gyro_integral += self._last_rate[1] * (t_us - self._last_rate[0]) * 1e-6
+        gyro[t_us] = self._gyro_integral
+        self._last_rate = (t_us, sample.gyro_y_rad_s * math.cos(sample.roll_rad) - sample.gyro_z_rad_s * math.sin(sample.roll_rad))
         oldest = t_us - 1000 * (self.config.correction_max_age_ms + 1)
-        while measured and next(iter(measured)) < oldest:
-            measured.pop(next(iter(measured)))
+        while measured:
+            first = next(iter(measured))
+            if first >= oldest:
+                break
+            del measured[first]
+            gyro.pop(first, None)
 
     def _actuate(self, t_us: int, corr: Correction | None) -> None:
         veh = self.vehicle
