@@ -4,7 +4,8 @@ Seeded real-time flights with the simulated vehicle and the daemon as processes 
 loopback, each with a fault or none and one perturbation of the companion's life: a restart
 in flight (SIGKILL, started again with its state file), a late start, a CPU hog beside it, a
 burst of random datagrams at the daemon, forged samples from the autopilot's ids, forged
-ODOMETRY from the companion's ids at the vehicle, or none. Each flight's integrated absolute
+ODOMETRY from the companion's ids at the vehicle, or none, each at its time on the vehicle's own
+clock (read from its GCS link). Each flight's integrated absolute
 error (true against commanded pitch, the vehicle's own trace) is compared with the same
 vehicle, seed, reference and fault flown without a companion, in process (the MAVLink vehicle's
 physics equals its in-process twin bit for bit, ``tests/test_mavlink_vehicle.py``).
@@ -178,14 +179,16 @@ def _fly(sc: dict, workdir: Path) -> dict:
                 raise RuntimeError(f"the daemon did not get ready: {daemon.lines[-3:]}")
         if p == "cpu_hog":
             hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-        t0 = time.monotonic()
         vehicle = ChildProcess("vehicle", vehicle_argv)
         children.append(vehicle)
 
         def wait_until(t: float) -> None:
-            while time.monotonic() - t0 < t:
+            """Until the vehicle's own clock (its samples on the GCS link) reads ``t`` (s): the
+            vehicle process takes a second or so to start flying."""
+            deadline = time.monotonic() + t + 60.0
+            while forger.t_us * 1e-6 < t and time.monotonic() < deadline and vehicle.returncode is None:
                 forger.poll()
-                time.sleep(0.005)
+                time.sleep(0.002)
 
         if p == "late_start":
             wait_until(1.0)
