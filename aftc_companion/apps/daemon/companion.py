@@ -31,6 +31,7 @@ from aftc_companion.apps.daemon.stats import CompanionStats
 from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, DiagnoserConfig, DiagnoserModels, FaultStatus, Revision
 from aftc_companion.core.diagnosis.compensation import Correction
 from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.feature_sets import HISTORY_SAMPLES
 from aftc_companion.core.samples import ImuSample
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
 from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, mavlink, time_usec_of
@@ -601,13 +602,25 @@ class Companion:
                         extra={"aftc": {"event": "command", "command": self._fault_command.command}})
 
 
-def warm_up(models: DiagnoserModels, config) -> None:
-    """Run a throwaway diagnoser through two decisions: the first call compiles kernels (~0.5 s),
-    which must not happen on the first real sample."""
+def warm_up(models: DiagnoserModels, config) -> int:
+    """Run a throwaway diagnoser past its warm-up, its witness baseline and two decisions: the
+    first call of each kernel compiles it or loads it from numba's cache (0.1-2 s), which must
+    not happen in flight (it did, when the warm-up held the decisions back: on a fresh install
+    the first decision stalled the daemon and the samples lost in the stall cascaded into false
+    detections). Returns the decisions it ran (RuntimeError if none)."""
     d = Diagnoser(models, config)
-    for k in range(WINDOW + 2 * d.config.hop_samples):
+    cfg = d.config
+    n = round(cfg.warmup_s * cfg.models_rate_hz) + HISTORY_SAMPLES + WINDOW + 2 * cfg.hop_samples
+    decisions = 0
+    for k in range(n):
         w = 1e-4 * math.sin(0.1 * k)
         d.update(ImuSample(k * 1e-3, 0.17 + w, 0.0, 0.0, 0.0, 1e-2 * math.cos(0.1 * k), 0.0, 0.0, 0.0, -9.81, 0.17, 0.0))
+        if d.decision_pending:
+            d.run_pending()
+            decisions += d.status.probabilities is not None
+    if decisions == 0:
+        raise RuntimeError("the warm-up ran no decision: the kernels would compile in flight")
+    return decisions
 
 
 def correction_quality(status: FaultStatus, changed: bool) -> int:
