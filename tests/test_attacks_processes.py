@@ -65,6 +65,17 @@ class _Attacker:
         self.tx.close()
 
 
+def _end(pair, attacker: _Attacker, timeout_s: float) -> tuple[dict, dict]:
+    """Wait for the flight's end, reap both processes, and read their summaries."""
+    try:
+        assert pair.vehicle.wait(timeout_s) == 0
+        assert pair.daemon.stop() == 0
+    finally:
+        pair.close()
+        attacker.close()
+    return read_summary(pair.vehicle_summary_path, "vehicle"), read_summary(pair.daemon_summary_path, "companion")
+
+
 def test_attacks_on_the_link_leave_the_flight_as_it_was(tmp_path):
     ports = {k: free_udp_port() for k in ("onboard", "onboard_local", "gcs")}
     attacker = _Attacker(ports["gcs"])
@@ -97,13 +108,11 @@ def test_attacks_on_the_link_leave_the_flight_as_it_was(tmp_path):
         for _ in range(2000):
             attacker.tx.sendto(rnd.randbytes(rnd.randint(1, 280)), daemon)
             sent["random"] += 1
-        assert pair.vehicle.wait(FLIGHT_S * 3 + 30) == 0
-        assert pair.daemon.stop() == 0
-    finally:
+    except BaseException:
         pair.close()
         attacker.close()
-    v = read_summary(pair.vehicle_summary_path, "vehicle")
-    d = read_summary(pair.daemon_summary_path, "companion")
+        raise
+    v, d = _end(pair, attacker, FLIGHT_S * 3 + 30)
     vs, ds, m = v["stats"], d["stats"], v["metrics"]
     # the flight: the fault detected once, compensated, nothing forged flown
     assert [x["kind"] for x in d["detections"]] == ["hard_over"]
@@ -139,13 +148,11 @@ def test_with_signing_forged_frames_within_the_bound_are_refused_unread(tmp_path
             attacker.tx.sendto(attacker.forged_samples(attacker.t_us * 1e-6 + 100.0), (LOCALHOST, ports["onboard"]))
             forged += 1
             time.sleep(0.002)
-        assert pair.vehicle.wait(60) == 0
-        assert pair.daemon.stop() == 0
-    finally:
+    except BaseException:
         pair.close()
         attacker.close()
-    v = read_summary(pair.vehicle_summary_path, "vehicle")
-    d = read_summary(pair.daemon_summary_path, "companion")
+        raise
+    v, d = _end(pair, attacker, 60)
     vs, ds = v["stats"], d["stats"]
     assert vs["unsigned_refused"] >= forged and vs["corrections_implausible"] == vs["corrections_unknown"] == 0
     assert ds["unsigned_refused"] >= 4 * forged and ds["off_timeline_samples"] == 0  # four messages a set, none read

@@ -171,6 +171,16 @@ def _random_and_mutated(daemon, vehicle, cases: int, seed: int) -> None:
     assert daemon.endpoint.stats.bad_frames > cases // 4  # the random half is nearly all refused, and counted
 
 
+def _structured(daemon, vehicle, items) -> None:
+    """One hypothesis-built datagram through the daemon (accounted for) and the vehicle."""
+    data, attitudes = _pack(items)
+    ledger = _Ledger(daemon)
+    ledger.feed(data, attitudes)
+    ledger.check()
+    vehicle._on_datagram(vehicle._publisher.links[0], data)
+    assert vehicle.stats.handler_errors == 0
+
+
 def test_random_and_mutated_bytes_are_counted_never_raised(daemon, vehicle):
     _random_and_mutated(daemon, vehicle, 5000, seed=11)
 
@@ -178,12 +188,7 @@ def test_random_and_mutated_bytes_are_counted_never_raised(daemon, vehicle):
 @settings(max_examples=5000, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck))
 @given(items=DATAGRAMS)
 def test_structured_messages_of_any_value_are_handled_or_counted(daemon, vehicle, items):
-    data, attitudes = _pack(items)
-    ledger = _Ledger(daemon)
-    ledger.feed(data, attitudes)
-    ledger.check()
-    vehicle._on_datagram(vehicle._publisher.links[0], data)
-    assert vehicle.stats.handler_errors == 0
+    _structured(daemon, vehicle, items)
 
 
 @pytest.mark.slow
@@ -195,9 +200,4 @@ def test_a_million_random_and_mutated_datagrams(daemon, vehicle):
 @settings(max_examples=SLOW_CASES // 2, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck))
 @given(items=DATAGRAMS)
 def test_a_million_structured_datagrams(daemon, vehicle, items):
-    data, attitudes = _pack(items)
-    ledger = _Ledger(daemon)
-    ledger.feed(data, attitudes)
-    ledger.check()
-    vehicle._on_datagram(vehicle._publisher.links[0], data)
-    assert vehicle.stats.handler_errors == 0
+    _structured(daemon, vehicle, items)

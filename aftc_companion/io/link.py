@@ -513,11 +513,6 @@ class Signing:
         return cls(data, **kw)
 
 
-class _SigningState(mavlink.MAVLinkSigning):
-    """pymavlink's signing state, kept across parser resets (the streams' last timestamps are
-    the replay protection)."""
-
-
 def _check_signature(mav: mavlink.MAVLink, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
     """pymavlink's check with the signature verified first: pymavlink records a stream's
     timestamp before it compares the signature, so one forged frame with a far-future timestamp
@@ -586,7 +581,9 @@ class MavlinkEndpoint:
             sg = self._tx.signing
             sg.secret_key, sg.link_id, sg.sign_outgoing = signing.key, signing.link_id, True
             sg.timestamp = signing_timestamp_now()
-            rs = self._rx_signing = _SigningState()
+            # one signing state for every parser this endpoint makes: the streams' last
+            # timestamps (the replay protection) must survive a parser reset
+            rs = self._rx_signing = mavlink.MAVLinkSigning()
             rs.secret_key = signing.key
             rs.timestamp = signing_timestamp_now()
             accept = signing.accept_unsigned
