@@ -225,10 +225,70 @@ def test_threshold_rows_catch_naive_float32_conversions(clf, clf_onnx, clf_thres
     R = clf_threshold_rows
     ref = clf.predict_proba(R)
     one_vote = 1.0 / len(clf.estimators_)
-    naive = ForestRuntime(_naive_float32_variant(clf_onnx)).predict_proba(R)
+    naive = ForestRuntime(_naive_float32_variant(clf_onnx), engine="onnxruntime").predict_proba(R)
     assert np.abs(naive - ref).max() >= 0.99 * one_vote
-    raw = ForestRuntime(_no_float32_rounding_variant(clf_onnx)).predict_proba(R)
+    raw = ForestRuntime(_no_float32_rounding_variant(clf_onnx), engine="onnxruntime").predict_proba(R)
     assert np.abs(raw - ref).max() >= 0.99 * one_vote
+    # the numba engine walks what the graph says, wrong thresholds included, and refuses a
+    # graph without the float32 input rounding it implements
+    assert np.array_equal(ForestRuntime(_naive_float32_variant(clf_onnx)).predict_proba(R), naive)
+    with pytest.raises(ModelArtifactError, match="exact graphs only"):
+        ForestRuntime(_no_float32_rounding_variant(clf_onnx))
+
+
+def test_numba_engine_equals_onnxruntime_bit_for_bit(clf_onnx, reg_onnx, clf_threshold_rows, data):
+    """The default engine walks the same trees as onnxruntime and adds the same float64
+    weights in the same order: equal outputs, not close ones, on threshold rows too."""
+    R = clf_threshold_rows
+    ort_clf = ForestRuntime(clf_onnx, engine="onnxruntime")
+    nb_clf = ForestRuntime(clf_onnx)
+    assert nb_clf.engine == "numba"
+    assert np.array_equal(nb_clf.predict_proba(R), ort_clf.predict_proba(R))
+    for i in range(0, len(R), 97):  # the single-row path (pre-bound buffers)
+        assert np.array_equal(nb_clf.predict_proba(R[i]), ort_clf.predict_proba(R[i]))
+    Xt = data["Xt"]
+    ort_reg, nb_reg = ForestRegressorRuntime(reg_onnx, engine="onnxruntime"), ForestRegressorRuntime(reg_onnx)
+    assert np.array_equal(nb_reg.predict(Xt), ort_reg.predict(Xt))
+    assert np.array_equal(nb_reg.predict(Xt[3]), ort_reg.predict(Xt[3]))
+    # two classes: onnxruntime's binary case (one weight column, the output 1 - p, p)
+    y2 = np.array([-2, 5])[data["y"] % 2]
+    two = compile_forest(RandomForestClassifier(n_estimators=9, min_samples_leaf=3, random_state=0).fit(data["X"][:300], y2[:300]))
+    assert np.array_equal(ForestRuntime(two).predict_proba(Xt), ForestRuntime(two, engine="onnxruntime").predict_proba(Xt))
+
+
+def _edit_tree(onnx_bytes: bytes, edit) -> bytes:
+    model = onnx.load_model_from_string(onnx_bytes)
+    node = next(n for n in model.graph.node if n.op_type.startswith("TreeEnsemble"))
+    edit({a.name: a for a in node.attribute})
+    return model.SerializeToString()
+
+
+def _loop_back(attrs):  # node 0's true child points at itself: a walk that never ends
+    attrs["nodes_truenodeids"].ints[0] = 0
+
+
+def _bad_feature(attrs):
+    attrs["nodes_featureids"].ints[0] = 10_000
+
+
+def _bad_mode(attrs):
+    attrs["nodes_modes"].strings[0] = b"BRANCH_GT"
+
+
+def _bad_leaf_ref(attrs):
+    attrs["class_nodeids"].ints[0] = 10_000_000
+
+
+@pytest.mark.parametrize(("edit", "match"), [
+    (_loop_back, "later node of its own tree"),
+    (_bad_feature, "outside"),
+    (_bad_mode, "unsupported tree node modes"),
+    (_bad_leaf_ref, "does not exist"),
+])
+def test_numba_engine_refuses_malformed_trees(clf_onnx, edit, match):
+    """A corrupt model cannot make the walk loop, read out of bounds or mean something else."""
+    with pytest.raises(ModelArtifactError, match=match):
+        ForestRuntime(_edit_tree(clf_onnx, edit))
 
 
 def test_production_shape_500_trees_max_features_8():
@@ -305,10 +365,10 @@ def test_single_rows_reuse_buffers_without_stale_results(clf, clf_rt, data):
     np.testing.assert_allclose(clf_rt.predict_proba(xi), clf.predict_proba(xi), atol=PROBA_ATOL)
 
 
-def test_session_is_single_threaded_sequential(clf_rt):
+def test_session_is_single_threaded_sequential(clf_onnx):
     import onnxruntime as ort
 
-    opts = clf_rt._session.get_session_options()
+    opts = ForestRuntime(clf_onnx, engine="onnxruntime")._session.get_session_options()
     assert opts.intra_op_num_threads == 1 and opts.inter_op_num_threads == 1
     assert opts.execution_mode == ort.ExecutionMode.ORT_SEQUENTIAL
     assert opts.graph_optimization_level == ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -545,6 +605,8 @@ def test_onnx_that_onnxruntime_rejects(artifact, clf_onnx):
             attr.ints[0] = 10**6  # dangling child id
     _rehash(directory, model.SerializeToString())
     with pytest.raises(ModelArtifactError, match="onnxruntime failed to load"):
+        load_artifact(directory, "diag_clf", engine="onnxruntime")
+    with pytest.raises(ModelArtifactError, match="malformed tree ensemble: a branch's true child"):
         load_artifact(directory, "diag_clf")
 
 

@@ -1,12 +1,11 @@
-"""Random-forest inference for the diagnoser: compiled ONNX forests run by onnxruntime.
+"""Random-forest inference for the diagnoser: compiled ONNX forests, walked by numba.
 
 Why ONNX
 --------
 The diagnoser evaluates a 500-tree classifier and two regressors (136 and 92 trees)
 once per 20 ms control tick on one feature row. scikit-learn's ``predict_proba``
 pays Python/joblib overhead per tree (about 29 ms per row on the 2-core target), far
-beyond budget. The same forest compiled to an ONNX ``TreeEnsembleClassifier`` and run
-by onnxruntime on one thread walks the trees in compiled code.
+beyond budget, so the forests are compiled, and stored as ONNX.
 
 Storage must not execute code when loaded, so pickle and joblib are out. An ONNX file
 is a protobuf message: parsing it only decodes data (numbers, strings, a graph of
@@ -18,12 +17,25 @@ equal scikit-learn's.
 
 This module checks that a graph is one compiled forest (one tree-ensemble node, standard
 operators, no external data, the float32 input rounding and float64 thresholds of the
-compiler) and runs it on one thread, without spinning, on pre-bound single-row buffers.
+compiler) and runs it on one thread, on pre-bound single-row buffers, with one of two
+engines (``engine=``):
+
+* ``numba`` (default): the tree-ensemble node read into flat arrays and walked in compiled
+  code (:mod:`aftc_companion.core.trees`), with the graph's semantics; its outputs equal
+  onnxruntime's bit for bit (``tests/test_forest.py``).
+* ``onnxruntime``: the same graph in an onnxruntime session (one thread, no spinning), the
+  reference the tests compare against; onnxruntime is a test dependency only.
+
+Why not onnxruntime in the daemon: its session held 126 MB for the 10.7 MB witness
+classifier (146 594 nodes), the arrays hold 6.5 MB, and a single row costs about the same
+(measured here, warm: 14.5 against 17.6 us for the witness classifier, 41 against 54 us
+for the paper's; cold, both are dominated by the cache misses of walking the trees).
 
 Measured latency (``python -m aftc_companion.research.forest_compiler``)
 ------------------------------------------------------
 2-core Xeon dev machine, 500 trees, max_features=8, 72 features, 5 classes, trained on
-4000 rows (about 1000 nodes per tree, depth about 23), one 1-D row per call, medians:
+4000 rows (about 1000 nodes per tree, depth about 23), one 1-D row per call, medians,
+onnxruntime engine:
 
 * ``ForestRuntime.predict_proba``, a different row on every call: 0.17 ms.
 * The same, with caches flushed (64 MB touched) before each call: 0.47-0.63 ms
@@ -48,18 +60,21 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 import onnx
-import onnxruntime as ort
-from onnx import TensorProto
+from onnx import TensorProto, numpy_helper
+
+from aftc_companion.core.trees import TreeArrays
 
 __all__ = [
     "ForestRegressorRuntime",
     "ForestRuntime",
     "GraphInfo",
     "METADATA_KEY",
+    "ENGINES",
     "ModelArtifactError",
     "inspect_graph",
     "parse_onnx",
     "runtime_from_onnx",
+    "tree_arrays",
 ]
 
 ML_DOMAIN = "ai.onnx.ml"
@@ -231,7 +246,14 @@ def _has_exact_structure(graph: onnx.GraphProto, tree: onnx.NodeProto, input_nam
 # --------------------------------------------------------------------------------------
 
 
-def _session_options() -> ort.SessionOptions:
+#: The engines that run a compiled forest: ``numba`` (default; :mod:`aftc_companion.core.trees`)
+#: and ``onnxruntime`` (the reference, imported only when asked for).
+ENGINES = ("numba", "onnxruntime")
+
+
+def _session_options():
+    import onnxruntime as ort
+
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     so.inter_op_num_threads = 1
@@ -241,8 +263,65 @@ def _session_options() -> ort.SessionOptions:
     return so
 
 
+def _tree_node(model: onnx.ModelProto) -> onnx.NodeProto:
+    return next(n for n in model.graph.node if n.domain == ML_DOMAIN and n.op_type in TREE_OPS.values())
+
+
+def _ints(attr: onnx.AttributeProto) -> np.ndarray:
+    # streamed: a list of the (hundreds of thousands of) ints first would double the peak
+    return np.fromiter(attr.ints, dtype=np.int64, count=len(attr.ints))
+
+
+def tree_arrays(model: onnx.ModelProto, info: GraphInfo) -> TreeArrays:
+    """The tree-ensemble node of a compiled-forest graph (``info.exact_format``) as
+    :class:`TreeArrays`; ModelArtifactError when it is not one the engine can walk."""
+    if not info.exact_format:
+        raise ModelArtifactError("the numba engine runs compile_forest's exact graphs only (float32 input rounding, float64 thresholds)")
+    node = _tree_node(model)
+    a = attr_map(node)
+    prefix = "class" if info.task == "classifier" else "target"
+    post = a["post_transform"].s.decode() if "post_transform" in a else "NONE"
+    if post != "NONE":
+        raise ModelArtifactError(f"tree ensemble post_transform {post!r} (a compiled forest has NONE)")
+    for key in ("base_values", "base_values_as_tensor"):
+        if key in a and (np.any(np.asarray(a[key].floats)) or (a[key].HasField("t") and np.any(numpy_helper.to_array(a[key].t)))):
+            raise ModelArtifactError("tree ensemble has base values (a compiled forest has none)")
+    if info.task == "regressor":
+        agg = a["aggregate_function"].s.decode() if "aggregate_function" in a else "SUM"
+        n_targets = a["n_targets"].i if "n_targets" in a else 1
+        if agg != "SUM" or n_targets != 1:
+            raise ModelArtifactError(f"regressor aggregate {agg!r} over {n_targets} targets (a compiled forest sums one)")
+    width = len(info.classes) if info.classes is not None else 1
+    try:
+        ids = _ints(a[f"{prefix}_ids"])
+        # two classes with weights in one column: onnxruntime's binary case, (1 - p, p)
+        binary = width == 2 and bool(np.all(ids == 0))
+        if width == 2 and not binary and np.unique(ids).size < 2:
+            raise ModelArtifactError("a two-class forest with weights for the second class only (onnxruntime reads it otherwise)")
+        return TreeArrays.from_attributes(
+            tree_ids=_ints(a["nodes_treeids"]),
+            node_ids=_ints(a["nodes_nodeids"]),
+            feature_ids=_ints(a["nodes_featureids"]),
+            modes=[m.decode() for m in a["nodes_modes"].strings],
+            thresholds=numpy_helper.to_array(a["nodes_values_as_tensor"].t),
+            true_ids=_ints(a["nodes_truenodeids"]),
+            false_ids=_ints(a["nodes_falsenodeids"]),
+            weight_tree_ids=_ints(a[f"{prefix}_treeids"]),
+            weight_node_ids=_ints(a[f"{prefix}_nodeids"]),
+            weight_columns=ids,
+            weights=numpy_helper.to_array(a[f"{prefix}_weights_as_tensor"].t),
+            width=1 if binary else width,
+            n_features=info.n_features,
+            binary=binary,
+        )
+    except KeyError as exc:
+        raise ModelArtifactError(f"tree ensemble lacks the attribute {exc.args[0]!r}") from None
+    except ValueError as exc:
+        raise ModelArtifactError(f"malformed tree ensemble: {exc}") from exc
+
+
 class _ForestSession:
-    """One single-threaded onnxruntime session around a compiled forest graph."""
+    """One compiled forest, run on one thread by the numba engine (or onnxruntime)."""
 
     task: ClassVar[str]
 
@@ -251,9 +330,14 @@ class _ForestSession:
         onnx_bytes: bytes,
         *,
         feature_names: Sequence[str] | None = None,
+        engine: str = "numba",
         _info: GraphInfo | None = None,
+        _model: onnx.ModelProto | None = None,
     ) -> None:
-        info = _info if _info is not None else inspect_graph(parse_onnx(bytes(onnx_bytes)))
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+        model = _model if _model is not None else (parse_onnx(bytes(onnx_bytes)) if _info is None or engine == "numba" else None)
+        info = _info if _info is not None else inspect_graph(model)
         if info.task != self.task:
             raise ModelArtifactError(
                 f"{type(self).__name__} needs a {self.task} graph, got a {info.task} graph"
@@ -262,12 +346,7 @@ class _ForestSession:
             raise ValueError(
                 f"{len(feature_names)} feature names given for a {info.n_features}-feature model"
             )
-        try:
-            self._session = ort.InferenceSession(
-                bytes(onnx_bytes), _session_options(), providers=["CPUExecutionProvider"]
-            )
-        except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
-            raise ModelArtifactError(f"onnxruntime failed to load the model: {exc}") from exc
+        self.engine = engine
         self.n_features: int = info.n_features
         self.n_estimators: int = info.n_estimators
         self.feature_names: tuple[str, ...] | None = (
@@ -277,10 +356,26 @@ class _ForestSession:
         self._input_name = info.input_name
         self._output_names = [info.output_name]
         self._width = len(info.classes) if info.classes is not None else 1
-        # Pre-bound single-row buffers: the 20 ms loop reuses them, allocating only the
-        # float64 copy that is returned.
         self._lock = threading.Lock()
         self._row_in = np.zeros((1, self.n_features), dtype=np.float64)
+        self._trees: TreeArrays | None = None
+        self._session = None
+        if engine == "numba":
+            assert model is not None
+            self._trees = tree_arrays(model, info)
+            self._row_out = np.zeros((1, self._width), dtype=np.float64)
+            self._trees.predict(self._row_in, self._row_out)  # compiled (or loaded from cache) now, not in flight
+            return
+        import onnxruntime as ort
+
+        try:
+            self._session = ort.InferenceSession(
+                bytes(onnx_bytes), _session_options(), providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
+            raise ModelArtifactError(f"onnxruntime failed to load the model: {exc}") from exc
+        # Pre-bound single-row buffers: the 20 ms loop reuses them, allocating only the
+        # float64 copy that is returned.
         self._row_out = np.zeros((1, self._width), dtype=np.float32)
         self._binding = self._session.io_binding()
         self._binding.bind_ortvalue_input(
@@ -326,6 +421,13 @@ class _ForestSession:
 
     def _run(self, X: Any) -> np.ndarray:
         a = self._validate(X)
+        if self._trees is not None:
+            if a.shape[0] == 1:
+                with self._lock:
+                    self._row_in[...] = a
+                    self._trees.predict(self._row_in, self._row_out)
+                    return self._row_out.copy()
+            return self._trees.predict(np.ascontiguousarray(a))
         if a.shape[0] == 1:
             with self._lock:
                 self._row_in[...] = a
@@ -353,9 +455,11 @@ class ForestRuntime(_ForestSession):
         onnx_bytes: bytes,
         *,
         feature_names: Sequence[str] | None = None,
+        engine: str = "numba",
         _info: GraphInfo | None = None,
+        _model: onnx.ModelProto | None = None,
     ) -> None:
-        super().__init__(onnx_bytes, feature_names=feature_names, _info=_info)
+        super().__init__(onnx_bytes, feature_names=feature_names, engine=engine, _info=_info, _model=_model)
         assert self._info.classes is not None
         self.classes: np.ndarray = np.asarray(self._info.classes, dtype=np.int64)
         self.n_classes: int = len(self.classes)
@@ -378,11 +482,12 @@ class ForestRegressorRuntime(_ForestSession):
 
 
 def runtime_from_onnx(
-    onnx_bytes: bytes, *, feature_names: Sequence[str] | None = None
+    onnx_bytes: bytes, *, feature_names: Sequence[str] | None = None, engine: str = "numba"
 ) -> ForestRuntime | ForestRegressorRuntime:
     """Build the right runtime (classifier or regressor) for compiled forest bytes."""
-    info = inspect_graph(parse_onnx(bytes(onnx_bytes)))
+    model = parse_onnx(bytes(onnx_bytes))
+    info = inspect_graph(model)
     cls = ForestRuntime if info.task == "classifier" else ForestRegressorRuntime
-    return cls(onnx_bytes, feature_names=feature_names, _info=info)
+    return cls(onnx_bytes, feature_names=feature_names, engine=engine, _info=info, _model=model)
 
 

@@ -272,6 +272,7 @@ def load_artifact(
     name: str,
     *,
     expected_feature_names: Sequence[str] | None = None,
+    engine: str = "numba",
 ) -> tuple[ForestRuntime | ForestRegressorRuntime, ModelManifest]:
     """Load and verify ``<name>.onnx`` against ``<name>.manifest.json``.
 
@@ -279,7 +280,7 @@ def load_artifact(
     parses the model); ONNX parse, a protobuf decode that cannot execute code; the
     graph's task, input width, classes, tree count and opsets against the manifest;
     optionally the feature schema against ``expected_feature_names``; then the
-    onnxruntime session. Every failure raises :class:`ModelArtifactError`.
+    runtime (``engine``: numba's tree walk, or an onnxruntime session). Every failure raises :class:`ModelArtifactError`.
     """
     onnx_path, manifest_path = _paths(directory, name)
     try:
@@ -320,7 +321,8 @@ def load_artifact(
             f"manifest expects {manifest.onnx_bytes} bytes, sha256 {manifest.onnx_sha256}"
         )
 
-    info = inspect_graph(parse_onnx(data))
+    model = parse_onnx(data)
+    info = inspect_graph(model)
     problems = []
     if info.task != manifest.task:
         problems.append(f"graph is a {info.task}, manifest says {manifest.task}")
@@ -353,7 +355,8 @@ def load_artifact(
             )
 
     cls = ForestRuntime if info.task == "classifier" else ForestRegressorRuntime
-    runtime = cls(data, feature_names=manifest.feature_names, _info=info)
+    runtime = cls(data, feature_names=manifest.feature_names, engine=engine, _info=info, _model=model)
+    del model  # the protobuf (several times the file) is not kept
     return runtime, manifest
 
 

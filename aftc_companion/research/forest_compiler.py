@@ -73,7 +73,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from aftc_companion import __version__ as _AFTC_VERSION
 from aftc_companion.io.artifacts import save_artifact
-from aftc_companion.core.forest import INPUT_NAME, METADATA_KEY, ML_DOMAIN, TREE_OPS, ForestRuntime, attr_map
+from aftc_companion.core.forest import ENGINES, INPUT_NAME, METADATA_KEY, ML_DOMAIN, TREE_OPS, ForestRuntime, attr_map
 
 if TYPE_CHECKING:
     from sklearn.ensemble import RandomForestClassifier, RandomForestRegressor
@@ -343,7 +343,7 @@ def latency_benchmark(
     X = rng.normal(size=(4000, 72))
     y = np.clip((X[:, 0] + X[:, 1] > 0).astype(int) + 2 * (X[:, 2] > 0.5) + (X[:, 3] > 1.5), 0, 4)
     clf = RandomForestClassifier(n_estimators=500, max_features=8, random_state=seed).fit(X, y)
-    rt = ForestRuntime(compile_forest(clf))
+    graph = compile_forest(clf)
     junk = np.ones(64 * 1024 * 1024 // 8)
 
     def timed(fn: Any, n: int, *, cold: bool = False) -> np.ndarray:
@@ -356,18 +356,21 @@ def latency_benchmark(
             ts.append(time.perf_counter() - t0)
         return np.asarray(ts) * 1e3
 
-    timed(rt.predict_proba, 100)
-    warm = timed(rt.predict_proba, n_calls)
-    cold = timed(rt.predict_proba, n_cold, cold=True)
-    hot = timed(lambda _r: rt.predict_proba(X[0]), n_calls)
+    out: dict[str, float] = {}
+    for engine in ENGINES:
+        rt = ForestRuntime(graph, engine=engine)
+        timed(rt.predict_proba, 100)
+        warm = timed(rt.predict_proba, n_calls)
+        cold = timed(rt.predict_proba, n_cold, cold=True)
+        hot = timed(lambda _r, rt=rt: rt.predict_proba(X[0]), n_calls)
+        out |= {
+            f"{engine}_varying_rows_ms": float(np.median(warm)),
+            f"{engine}_cold_cache_ms": float(np.median(cold)),
+            f"{engine}_cold_cache_p99_ms": float(np.percentile(cold, 99)),
+            f"{engine}_same_row_ms": float(np.median(hot)),
+        }
     sk = timed(lambda r: clf.predict_proba(r.reshape(1, -1)), n_sklearn)
-    return {
-        "onnx_varying_rows_ms": float(np.median(warm)),
-        "onnx_cold_cache_ms": float(np.median(cold)),
-        "onnx_cold_cache_p99_ms": float(np.percentile(cold, 99)),
-        "onnx_same_row_ms": float(np.median(hot)),
-        "sklearn_ms": float(np.median(sk)),
-    }
+    return out | {"sklearn_ms": float(np.median(sk))}
 
 
 if __name__ == "__main__":  # pragma: no cover
