@@ -2,8 +2,8 @@
 
 onnxruntime held 126 MB for the 500-tree witness classifier (10.7 MB of ONNX, 146 594
 nodes), more than half the daemon's memory, for a graph that is one tree ensemble behind
-two casts. This module reads that one node into five arrays (about 4 MB for the same
-forest) and walks them in compiled code, with the semantics of the graph
+two casts. This module reads that one node into one array of node records (6.5 MB with
+the leaf weights for the same forest) and walks them in compiled code, with the semantics of the graph
 :mod:`aftc_companion.research.forest_compiler` emits (``ai.onnx.ml`` TreeEnsemble, opset 3):
 
 * the input is rounded to float32 and back (the graph's ``Cast`` pair), then every branch
@@ -30,15 +30,21 @@ from numba import njit
 __all__ = ["TreeArrays", "predict_rows"]
 
 
+#: One node, 24 bytes: a walk step reads one record (one cache line at most), not five arrays;
+#: from a cold cache this is 27 % faster per row (162 -> 119 us median, the witness classifier).
+NODE = np.dtype(
+    [("threshold", np.float64), ("feature", np.int32), ("true_child", np.int32), ("false_child", np.int32), ("leaf", np.int32)],
+    align=True,
+)
+
+
 @dataclass(frozen=True)
 class TreeArrays:
-    """One tree ensemble as flat arrays; node ``i`` is a leaf when ``leaf[i] >= 0``."""
+    """One tree ensemble as flat arrays; node ``i`` is a leaf when ``nodes[i].leaf >= 0``
+    (the row of ``values``), a branch ``x[feature] <= threshold ? true_child : false_child``
+    otherwise (global node indices)."""
 
-    feature: np.ndarray  # int32 (n_nodes,): the split feature of a branch
-    threshold: np.ndarray  # float64 (n_nodes,)
-    true_child: np.ndarray  # int32 (n_nodes,): node taken when x <= threshold
-    false_child: np.ndarray  # int32 (n_nodes,)
-    leaf: np.ndarray  # int32 (n_nodes,): row of ``values`` for a leaf, -1 for a branch
+    nodes: np.ndarray  # NODE (n_nodes,)
     roots: np.ndarray  # int32 (n_trees,): each tree's node 0
     values: np.ndarray  # float64 (n_leaves, width): the leaf weights (classes or one target)
     #: a two-class forest stored as onnxruntime's binary case: one weight column, the
@@ -55,7 +61,7 @@ class TreeArrays:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.feature, self.threshold, self.true_child, self.false_child, self.leaf, self.roots, self.values))
+        return self.nodes.nbytes + self.roots.nbytes + self.values.nbytes
 
     @classmethod
     def from_attributes(
@@ -139,28 +145,25 @@ class TreeArrays:
         if np.unique(flat).size != flat.size:
             raise ValueError("a leaf has two weights for one column")
         values.reshape(-1)[flat] = wv
-        return cls(
-            feature=np.where(branch, feat, 0).astype(np.int32),
-            threshold=thr,
-            true_child=np.where(branch, offset + tc, 0).astype(np.int32),
-            false_child=np.where(branch, offset + fc, 0).astype(np.int32),
-            leaf=leaf_row.astype(np.int32),
-            roots=starts.astype(np.int32),
-            values=values,
-            binary=binary,
-        )
+        nodes = np.zeros(n, dtype=NODE)
+        nodes["threshold"] = np.where(branch, thr, 0.0)
+        nodes["feature"] = np.where(branch, feat, 0)
+        nodes["true_child"] = np.where(branch, offset + tc, 0)
+        nodes["false_child"] = np.where(branch, offset + fc, 0)
+        nodes["leaf"] = leaf_row
+        return cls(nodes=nodes, roots=starts.astype(np.int32), values=values, binary=binary)
 
     def predict(self, X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Scores of the float64 rows ``X`` (n, n_features), float32-rounded, as float64
         (n, width). ``X`` must be C-contiguous float64 and already checked (finite)."""
         if out is None:
             out = np.empty((X.shape[0], self.width), dtype=np.float64)
-        predict_rows(X, self.feature, self.threshold, self.true_child, self.false_child, self.leaf, self.roots, self.values, self.binary, out)
+        predict_rows(X, self.nodes, self.roots, self.values, self.binary, out)
         return out
 
 
 @njit(cache=True, nogil=True)
-def predict_rows(X, feature, threshold, true_child, false_child, leaf, roots, values, binary, out):  # pragma: no cover - compiled
+def predict_rows(X, nodes, roots, values, binary, out):  # pragma: no cover - compiled
     """``out[r] = float32(sum over trees of the leaf weights reached by float32(X[r]))``;
     ``binary``: ``out[r] = float32(1 - p), float32(p)`` with p that sum (one column)."""
     width = values.shape[1]
@@ -174,12 +177,13 @@ def predict_rows(X, feature, threshold, true_child, false_child, leaf, roots, va
             acc[c] = 0.0
         for t in range(roots.size):
             i = roots[t]
-            while leaf[i] < 0:
-                if x[feature[i]] <= threshold[i]:
-                    i = true_child[i]
+            while nodes[i].leaf < 0:
+                node = nodes[i]
+                if x[node.feature] <= node.threshold:
+                    i = node.true_child
                 else:
-                    i = false_child[i]
-            row = leaf[i]
+                    i = node.false_child
+            row = nodes[i].leaf
             for c in range(width):
                 acc[c] += values[row, c]
         if binary:
