@@ -8,6 +8,7 @@ Sub-commands::
     aftc sitl       the simulated vehicle as a PX4-like MAVLink vehicle (docs/mavlink.md)
     aftc demo       vehicle and daemon as processes over UDP, with a fault (docs/daemon.md)
     aftc replay     a real flight log through the daemon's assembler and diagnoser
+    aftc report     PNG figures and a Markdown page from the others' JSON and traces (docs/report.md)
 
 Bad arguments get a one-line error naming the argument and exit code 2.
 """
@@ -111,6 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
     from aftc_companion.apps.replay import add_replay_arguments
 
     add_replay_arguments(rep)
+    report = sub.add_parser("report", help="PNG figures and a Markdown page from runs' JSON and traces", description="Figures in the manner of the paper from the outputs of aftc simulate, evaluate, replay and demo, and report.md embedding them (docs/report.md).")
+    from aftc_companion.research.report import add_report_arguments
+
+    add_report_arguments(report)
     return parser
 
 
@@ -207,6 +212,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             args.prog = "aftc replay"
             return run_replay(args)
+        if args.command == "report":
+            from aftc_companion.apps.replay import replay_again
+            from aftc_companion.research.report import run_report
+
+            args.prog = "aftc report"
+            return run_report(args, replayer=replay_again)
         if args.command == "demo":
             from aftc_companion.apps.demo import run_demo
 

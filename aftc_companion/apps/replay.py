@@ -10,7 +10,7 @@ clock: seconds from its start). It prints a timeline (flight phase, the diagnosi
 detection and revision) and, with ``--json``, the document::
 
     {log, format, attitude_rate_hz, imu_rate_hz, setpoint_rate_hz, control_rate_hz,
-     duration_s, software, hardware, method, mode, injected: [{kind, size, t_s}],
+     duration_s, software, hardware, from_s, to_s, method, mode, injected: [{kind, size, t_s}],
      samples, invalid_samples, refused, numerical_failures, diagnosing_s,
      phases: [{t_s, armed, airborne}], detections: [{t_s, kind, size_est, size_final,
      kind_at_decision, onset_t_s, withdrawn}], revisions: [{t_s, kind, size_final, reason, was}]}
@@ -38,7 +38,7 @@ if TYPE_CHECKING:  # the parser is built without the diagnoser (aftc --help stay
     from aftc_companion.core.diagnosis import DiagnoserConfig
     from aftc_companion.io.flightlog import FlightLog
 
-__all__ = ["add_replay_arguments", "run_replay", "replay"]
+__all__ = ["add_replay_arguments", "run_replay", "replay", "replay_again"]
 
 EXIT_OK = 0
 
@@ -53,8 +53,11 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="print no timeline")
 
 
-def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0.0, t_to: float = math.inf, out=None) -> dict:
-    """Run a read (and possibly injected) log through the daemon's pipeline; the JSON document."""
+def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0.0, t_to: float = math.inf, out=None, on_sample=None) -> dict:
+    """Run a read (and possibly injected) log through the daemon's pipeline; the JSON document.
+
+    ``on_sample(sample, output, diagnoser)``, when given, is called after each sample's update
+    (a recorder: ``aftc report`` draws the measured pitch, the witness and the corrected pitch)."""
     from aftc_companion.core.diagnosis import Detection, Diagnoser, Revision
     from aftc_companion.io.mavlink_codec import FlightPhase, SampleAssembler
 
@@ -78,6 +81,8 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
         if s is None:
             continue
         o = diag.update(s)
+        if on_sample is not None:
+            on_sample(s, o, diag)
         st = o.status
         if last_diag and math.isfinite(last_t):
             diagnosing_s += s.time_s - last_t
@@ -95,6 +100,8 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
                 say(f"{e.t_s:9.3f}  identified {d.kind.label} size {d.size_final:.4g} ({e.reason})")
     doc = log.to_json()
     doc.update(
+        from_s=t_from,
+        to_s=None if math.isinf(t_to) else t_to,
         method=config.method.value,
         mode=diag.mode,
         samples=asm.samples,
@@ -108,6 +115,45 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
         revisions=revisions,
     )
     return doc
+
+
+def replay_again(doc: dict, base_dir: Path | None = None) -> tuple[dict, dict]:
+    """Replay once more the log a replay document names, as that replay ran (its method, its
+    injected faults, its stretch), recording every sample: ``aftc report`` draws the series.
+
+    The log is looked for at the document's ``log`` path, then beside the document
+    (``base_dir``). Returns the new document and the series, arrays of one value per sample:
+    ``time_s`` (the log's clock), ``pitch_rad`` (measured, after the injection),
+    ``witness_pitch_rad`` (the gyro witness, NaN while the diagnosis has no engine) and
+    ``corrected_pitch_rad`` (the pitch the companion would send, NaN when it sends none).
+    Raises :class:`~aftc_companion.io.flightlog.FlightLogError` (one line) for a log that is
+    missing or cannot be read."""
+    import numpy as np
+
+    from aftc_companion.core.diagnosis import DiagnoserConfig
+    from aftc_companion.io.flightlog import FlightLogError, inject_faults, read_flight_log
+    from aftc_companion.io.models import load_models
+
+    path = Path(doc["log"])
+    if not path.is_file() and base_dir is not None and (base_dir / path.name).is_file():
+        path = base_dir / path.name
+    if not path.is_file():
+        raise FlightLogError(f"{doc['log']}: the replayed log is not there (nor beside the replay document)")
+    log = read_flight_log(path)
+    inject_faults(log, [FaultSpec.from_display(f["kind"], f["size"], f["t_s"]) for f in doc.get("injected", [])])
+    rows: list[tuple[float, float, float, float]] = []
+
+    def record(sample, output, diag) -> None:
+        w = diag.witness_pitch_rad
+        c = output.theta_aftc_rad
+        rows.append((sample.time_s, sample.pitch_rad, math.nan if w is None else w, math.nan if c is None else c))
+
+    t_to = doc.get("to_s")
+    again = replay(log, DiagnoserConfig.for_method(doc.get("method", "ours")), load_models(doc.get("method", "ours")), t_from=doc.get("from_s") or 0.0, t_to=math.inf if t_to is None else t_to, on_sample=record)
+    again["injected"] = list(doc.get("injected", []))
+    arr = np.array(rows, dtype=np.float64).reshape(-1, 4)
+    series = {name: arr[:, i] for i, name in enumerate(("time_s", "pitch_rad", "witness_pitch_rad", "corrected_pitch_rad"))}
+    return again, series
 
 
 def run_replay(args: argparse.Namespace) -> int:

@@ -234,6 +234,12 @@ class Diagnoser:
             self._start(MODE_FREE)
 
     @property
+    def witness_pitch_rad(self) -> float | None:
+        """The gyro witness's pitch after the newest sample (rad; the tracker's in the nominal
+        engine, the model-free engine's own otherwise); None while no engine runs."""
+        return None if self._engine is None else self._engine.witness_pitch_rad
+
+    @property
     def compensation(self) -> tuple[Correction, ...]:
         """The bias and gain corrections in force, oldest first (a stuck sensor's witness
         substitution is not among them: it shows again in the samples themselves)."""

@@ -97,6 +97,11 @@ class NominalDiagnosis:
         return tuple(self._state.detections)
 
     @property
+    def witness_pitch_rad(self) -> float:
+        """The gyro witness's pitch after the newest sample (rad)."""
+        return self._state.tracker.witness_pitch_rad
+
+    @property
     def chain(self):
         """The compensation chain in force (:class:`~.compensation.CompensationChain`)."""
         return self._state.chain
