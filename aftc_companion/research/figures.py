@@ -130,7 +130,7 @@ def _check_trace(path: Path, data: dict[str, np.ndarray]) -> dict[str, np.ndarra
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # our handle: closed even when numpy fails
             names = tuple(z.files)
             if names not in _trace_names():
                 raise ReportInputError(f"{path}: not one of ours (a NumPy archive without the channels of an aftc trace)")

@@ -50,5 +50,5 @@ def run_report(args: argparse.Namespace, *, replayer=None) -> int:
         return EXIT_CORRUPT
     for f in figures:
         print(f"{out / f.file}  {f.caption}")
-    print(f"{out / 'report.md'}: {len(figures)} figures")
+    print(f"{out / 'report.md'}: {len(figures)} figure" + ("" if len(figures) == 1 else "s"))
     return EXIT_OK
