@@ -12,7 +12,8 @@ $(BIN)/.installed: pyproject.toml
 	touch $@
 
 # MAVProxy for the interoperability tests, without the GUI stack it pulls in
-# (opencv, vtk, matplotlib: ~700 MB) that a non-interactive run never imports.
+# (opencv, vtk: ~600 MB) that a non-interactive run never imports; matplotlib, which
+# aftc report draws with, comes with the test extra.
 $(BIN)/.mavproxy: $(BIN)/.installed
 	$(BIN)/python -m pip install --quiet --no-deps 'mavproxy==1.8.75'
 	$(BIN)/python -m pip install --quiet pyserial defusedxml pynmeagps lxml

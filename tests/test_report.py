@@ -48,9 +48,9 @@ def _png_ok(path: Path) -> None:
 
 def _page(out: Path) -> str:
     page = (out / "report.md").read_text(encoding="utf-8")
-    embedded = re.findall(r"!\[([^\]]+)\]\(([^)]+\.png)\)", page)
-    assert embedded and all(caption.strip() for caption, _ in embedded)
-    assert sorted(f for _, f in embedded) == sorted(p.name for p in out.glob("*.png"))
+    embedded = re.findall(r"!\[[^\]]+\]\(([^)]+\.png)\)\n\n\*([^*\n]+)\*\n", page)  # each image, then its one-line caption
+    assert embedded and all(caption.strip() for _, caption in embedded)
+    assert sorted(f for f, _ in embedded) == sorted(p.name for p in out.glob("*.png"))
     return page
 
 
@@ -192,6 +192,7 @@ def test_a_replay_whose_log_is_gone_is_exit_1(tmp_path, capsys):
     log.unlink()
     code, _, err = _cli(["report", rep, "--out", tmp_path / "rep"], capsys)
     assert code == 1 and "the replayed log is not there" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "rep").exists()  # refused before any figure
 
 
 def test_a_demo_workdir_is_drawn_with_its_fault_and_decision(tmp_path, capsys):

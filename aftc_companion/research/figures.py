@@ -193,7 +193,11 @@ def classify(path: str | Path) -> Input:
     if "suite" not in doc and _has(doc, "runs", "settle_runs", "methods", "rows", "summary"):
         return Input("suite", path, doc=_valid(path, "aftc evaluate --suite paper document", doc, _check_suite))
     if _has(doc, "log", "format", "detections", "phases", "samples"):
-        return Input("replay", path, doc=_valid(path, "aftc replay document", doc, _check_replay))
+        doc = _valid(path, "aftc replay document", doc, _check_replay)
+        log = Path(doc["log"])
+        if not (log.is_file() or (path.parent / log.name).is_file()):  # where replay_again looks
+            raise ReportInputError(f"{path}: {doc['log']}: the replayed log is not there (nor beside the replay document)", EXIT_CORRUPT)
+        return Input("replay", path, doc=doc)
     if _has(doc, "detections", "stats") or _has(doc, "stats", "faults", "metrics", "profile"):
         return _read_demo(path.parent)
     raise ReportInputError(f"{path}: not one of ours (a JSON object of no aftc command)")
@@ -316,7 +320,7 @@ def _mark(ax, faults: Sequence[dict], decisions: Sequence[tuple[str, dict]], *, 
             continue
         label = None if "fault" in seen else "fault onset"
         seen.add("fault")
-        ax.axvline(t, color=FAULT_COLOUR, linestyle="--", linewidth=1.2, label=label)
+        ax.axvline(t, color=FAULT_COLOUR, linestyle="--", linewidth=2.0, label=label)
         if texts and shown < max_texts:
             ax.text(t, 0.98, " " + _fault_label(f), transform=trans, color=FAULT_COLOUR, fontsize=7.5, va="top", ha="left", rotation=90)
             shown += 1
@@ -328,7 +332,7 @@ def _mark(ax, faults: Sequence[dict], decisions: Sequence[tuple[str, dict]], *, 
         key = f"decision {method}" if method else "decision"
         label = None if key in seen else (f"decision ({method})" if method else "decision")
         seen.add(key)
-        ax.axvline(t, color=colour, linestyle=":", linewidth=1.5, label=label)
+        ax.axvline(t, color=colour, linestyle=":", linewidth=1.3, label=label)
         if texts and shown < max_texts:
             ax.text(t, 0.02, " " + _detection_label(d), transform=trans, color=colour, fontsize=7.5, va="bottom", ha="right", rotation=90)
             shown += 1
@@ -636,7 +640,7 @@ def _scenario_figures(doc: dict, out_dir: Path, stem: str, say, only: Sequence[s
                 s = by.get(n)
                 if s is not None:
                     e = s["effect_settling_s"]
-                    note.append(f"{m} method {'never' if e is None else f'{e:.3f} s'}")
+                    note.append(f"{m if m == 'ours' else f'the {m} method'} {'never' if e is None else f'{e:.3f} s'}")
             paper_v = PAPER["settling"].get(n.split("_")[0])
             text = f"fault-effect settling (suite median, {_plural(doc['settle_runs'], 'seed')}): " + ", ".join(note) if note else None
             if text and paper_v is not None:
@@ -679,6 +683,8 @@ def _holdout(doc: dict, out_dir: Path, name: str) -> Figure:
         ax.grid(True, axis="y", alpha=0.3)
     _shared_legend(fig, axes, ncols=4)
     axes[0, 0].set_ylim(0, 112)
+    axes[0, 1].set_ylim(0, max(5.0, 1.15 * axes[0, 1].get_ylim()[1]))  # percent: never below 0, and 0 % reads as 0
+    axes[0, 2].set_ylim(0, axes[0, 2].get_ylim()[1])
     fig.suptitle(f"Held-out scenarios ({_plural(doc['runs'], 'run')} per class): random references, gusts, onsets and sizes", fontsize=10)
     return Figure(_save(fig, out_dir, name), f"Held-out suite per fault class ({doc['runs']} runs each): accuracy, early diagnoses, delay (median, bar to the 90th percentile); false alarms on fault-free runs: {'; '.join(alarms) or 'n/a'}.")
 
@@ -865,11 +871,11 @@ def build_report(paths: Sequence[str | Path], out_dir: str | Path, *, rerun: boo
 
 def _write_page(out: Path, inputs: Sequence[Input], sections, rerun: bool) -> None:
     lines = ["# aftc report", "", "Figures made by `aftc report` (docs/report.md) from:", ""]
-    lines += [f"- `{i.path}`: {KIND_TITLES[i.kind]}" for i in inputs]
+    lines += [f"- `{i.path}`: {KIND_TITLES[i.kind]}" + (f" (trace `{i.extra['trace_path']}`)" if "trace_path" in i.extra else "") for i in inputs]
     if not rerun and any(i.kind == "suite" for i in inputs):
         lines += ["", "Fig. 10-13 of the paper suite were left out (`--no-rerun`): its JSON holds no traces."]
     for title, figs in sections:
         lines += ["", f"## {title}", ""]
         for f in figs:
-            lines += [f"![{f.caption}]({f.file})", "", f"*{f.caption}*", ""]
+            lines += [f"![{Path(f.file).stem}]({f.file})", "", f"*{f.caption}*", ""]
     (out / "report.md").write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
