@@ -8,6 +8,7 @@ Sub-commands::
     aftc sitl       the simulated vehicle as a PX4-like MAVLink vehicle (docs/mavlink.md)
     aftc demo       vehicle and daemon as processes over UDP, with a fault (docs/daemon.md)
     aftc replay     a real flight log through the daemon's assembler and diagnoser
+    aftc optimize   the forests' hyperparameters by SSA and LSSA (docs/optimize.md)
 
 Bad arguments get a one-line error naming the argument and exit code 2.
 """
@@ -82,10 +83,17 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", metavar="PATH", help="write rows and summary as JSON")
     _add_profile_arguments(ev)
 
-    tr = sub.add_parser("train", help="train the shipped models", description="Train the default models (seeded) into a directory.")
+    tr = sub.add_parser("train", help="train the shipped models", description="Train the default models from a configuration (default the committed models/training.toml) into a directory; the same configuration and seed give the same bytes (docs/diagnosis.md).")
     tr.add_argument("--out", required=True, metavar="DIR", help="output directory (the shipped models/ only with --overwrite-shipped)")
     tr.add_argument("--overwrite-shipped", action="store_true", help="allow --out to be the shipped models/ directory (rebuilding them)")
-    tr.add_argument("--seed", type=bounded(0, 2**31 - 1, "seed", int), default=0, metavar="N", help="training seed (default 0)")
+    tr.add_argument("--config", metavar="FILE", help="training configuration (TOML; default the shipped models/training.toml)")
+    tr.add_argument("--seed", type=bounded(0, 2**31 - 1, "seed", int), default=None, metavar="N", help="training seed (default the configuration's, 0)")
+    tr.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bars on stderr (default: only on a terminal)")
+
+    opt = sub.add_parser("optimize", help="forest hyperparameters by the sparrow searches SSA and LSSA (Table 2, Fig. 8)", description="Search Table 2's forests' trees and max_features by the vanilla sparrow search and the improved one (LSSA, paper Sec. 3.2.2); print the optima beside Table 2's and compare the curves (docs/optimize.md).")
+    from aftc_companion.research.optimize_cli import add_optimize_arguments
+
+    add_optimize_arguments(opt)
 
     bench = sub.add_parser("bench", help="speed and size, each beside a baseline (prints what it measured)", description="Benchmarks: decision, Diagnoser.update, the daemon over UDP, the simulator, models, the paper suite's pool, the CLI; each figure beside its baseline and goal (docs/evaluation.md).")
     bench.add_argument("suite", choices=("all", "decision", "diagnoser", "daemon", "sim", "models", "suite", "cli"), nargs="?", default="all", help="one section (default all)")
@@ -184,10 +192,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "evaluate":
             return _evaluate(args)
         if args.command == "train":
-            from aftc_companion.research.training import train_default_models
+            from aftc_companion.research.training import load_training_config, train_default_models
 
-            train_default_models(args.out, seed=args.seed)
+            try:
+                config = load_training_config(args.config)
+            except ValueError as exc:
+                _subparser(parser, "train").error(f"argument --config: {exc}")
+            train_default_models(args.out, config, seed=args.seed, progress=args.progress)
             return 0
+        if args.command == "optimize":
+            from aftc_companion.research.optimize_cli import run_optimize_command
+
+            return run_optimize_command(args, _subparser(parser, "optimize").error)
         if args.command == "bench":
             from aftc_companion.research.bench import run_bench
 

@@ -184,8 +184,12 @@ def save_artifact(
     classes: Sequence[int] | None = None,
     training: Mapping[str, Any],
     compress: bool = False,
+    created_utc: datetime | None = None,
 ) -> Path:
     """Write ``<name>.onnx`` and ``<name>.manifest.json`` into ``directory``. Returns the manifest path.
+
+    ``created_utc`` (an aware datetime) stamps the manifest; by default the wall clock. A fixed
+    stamp makes the manifest a function of its inputs (``aftc train``'s reproducible builds).
 
     With ``compress`` the model is stored gzip-compressed as ``<name>.onnx.gz``
     (tree ensembles shrink about tenfold); the manifest's hash and size stay
@@ -248,7 +252,7 @@ def save_artifact(
             feature_schema_hash=feature_schema_hash(names),
             classes=model_classes,
             training=training_json,
-            created_utc=datetime.now(timezone.utc),
+            created_utc=datetime.now(timezone.utc) if created_utc is None else created_utc,
             onnx_sha256=hashlib.sha256(onnx_bytes).hexdigest(),
             onnx_bytes=len(onnx_bytes),
             compression="gzip" if compress else None,

@@ -323,12 +323,13 @@ def save_forest(
     classes: Sequence[int] | None = None,
     training: Mapping[str, Any],
     compress: bool = False,
+    created_utc=None,
 ) -> Path:
     """Compile a fitted forest and store it with its manifest (see :func:`~aftc_companion.io.artifacts.save_artifact`)."""
     fitted_names = getattr(estimator, "feature_names_in_", None)
     if fitted_names is not None and tuple(str(n) for n in fitted_names) != tuple(feature_names):
         raise ValueError("feature_names differ from the estimator's feature_names_in_")
-    return save_artifact(directory, name, compile_forest(estimator), feature_names=feature_names, classes=classes, training=training, compress=compress)
+    return save_artifact(directory, name, compile_forest(estimator), feature_names=feature_names, classes=classes, training=training, compress=compress, created_utc=created_utc)
 
 
 def latency_benchmark(

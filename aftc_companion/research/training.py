@@ -57,6 +57,9 @@ __all__ = [
     "witness_dataset",
     "fit_classifier",
     "fit_regressor",
+    "default_training_config",
+    "load_training_config",
+    "progress_bar",
     "train_default_models",
 ]
 
@@ -112,19 +115,35 @@ def features_at(feature_set: FeatureSet, trace_data: np.ndarray, tracked: np.nda
     return compute_features(feature_set, el_w, yh, nh)
 
 
-def _run_tracked(configs: Sequence[ScenarioConfig]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(trace data, tracker outputs) per config, batched by run length."""
+#: Scenarios per simulator call (``run_batch`` gives each the same result in any batch).
+BATCH = 64
+
+
+def progress_bar(total: int, desc: str, progress: bool | None, unit: str = "run"):
+    """A tqdm bar (counts, rate, time left) on stderr; ``progress`` None: only on a terminal."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, disable=None if progress is None else not progress, leave=True, dynamic_ncols=True)
+
+
+def _run_tracked(configs: Sequence[ScenarioConfig], bar=None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(trace data, tracker outputs) per config, batched by run length, ``BATCH`` at a time;
+    ``bar`` (a tqdm bar) counts the runs."""
     by_len: dict[int, list[int]] = {}
     for i, c in enumerate(configs):
         by_len.setdefault(c.n_steps, []).append(i)
     out: list = [None] * len(configs)
-    for idx in by_len.values():
-        for i, res in zip(idx, run_batch([configs[i] for i in idx]), strict=True):
-            out[i] = (res.trace.data, track_trace(res.trace.data))
+    for idx_all in by_len.values():
+        for k in range(0, len(idx_all), BATCH):
+            idx = idx_all[k : k + BATCH]
+            for i, res in zip(idx, run_batch([configs[i] for i in idx]), strict=True):
+                out[i] = (res.trace.data, track_trace(res.trace.data))
+            if bar is not None:
+                bar.update(len(idx))
     return out
 
 
-def _labelled_rows(feature_set, configs, *, onset_span: int, normal_ends_range: tuple[float, float] | None = None, normal_per_run: int | None = None, early_extra: int = 0, seed: int = 0):
+def _labelled_rows(feature_set, configs, *, onset_span: int, normal_ends_range: tuple[float, float] | None = None, normal_per_run: int | None = None, early_extra: int = 0, seed: int = 0, bar=None):
     """Rows and class labels: windows ending before the first onset are normal,
     up to ``onset_span`` samples after it the fault's class, later ones dropped.
     ``normal_per_run`` keeps that many normal windows of a fault-free run (seeded choice);
@@ -132,7 +151,7 @@ def _labelled_rows(feature_set, configs, *, onset_span: int, normal_ends_range: 
     onset, off the grid, since the first decisions after an onset matter most."""
     rng = np.random.default_rng(seed)
     X, y = [], []
-    for cfg, (data, tracked) in zip(configs, _run_tracked(configs), strict=True):
+    for cfg, (data, tracked) in zip(configs, _run_tracked(configs, bar), strict=True):
         ends = window_ends(data.shape[0])
         if cfg.faults:
             f = min(cfg.faults, key=lambda f: f.t_s)
@@ -170,8 +189,9 @@ PAPER_PER_CLASS = 500
 PAPER_PER_SIZE = 9
 
 
-def paper_datasets(seed: int = 0) -> dict[str, Dataset]:
-    """Training sets of Table 2: classifier, hard-over identifier, gain identifier."""
+def paper_datasets(seed: int = 0, progress: bool | None = False) -> dict[str, Dataset]:
+    """Training sets of Table 2: classifier, hard-over identifier, gain identifier
+    (``progress``: a bar of the simulated runs, see :func:`progress_bar`)."""
     rng = np.random.default_rng(seed)
     windows_per_run = WINDOW // HOP  # onset to onset + t_w
     runs = -(-PAPER_PER_CLASS // windows_per_run)
@@ -183,7 +203,13 @@ def paper_datasets(seed: int = 0) -> dict[str, Dataset]:
     for kind, (label, size) in PAPER_CLASS_FAULTS.items():
         configs += [ScenarioConfig(seed=s, faults=(FaultSpec.from_display(label, size, PAPER_FAULT_T_S),)) for s in seeds(runs)]
     t0 = PAPER_FAULT_T_S
-    X, y = _labelled_rows(FeatureSet.PAPER, configs, onset_span=WINDOW, normal_ends_range=(t0, t0 + WINDOW * 1e-3))
+    n_runs = len(configs) + 3 * (len(PAPER_HARD_OVER_SIZES) + len(PAPER_GAIN_SIZES))
+    with progress_bar(n_runs, "paper data", progress) as bar:
+        return _paper_datasets(rng, seeds, configs, t0, bar)
+
+
+def _paper_datasets(rng, seeds, configs, t0, bar) -> dict[str, Dataset]:
+    X, y = _labelled_rows(FeatureSet.PAPER, configs, onset_span=WINDOW, normal_ends_range=(t0, t0 + WINDOW * 1e-3), bar=bar)
     names = feature_names(FeatureSet.PAPER)
     out = {"classifier": Dataset(X, y, names, {"per_class": PAPER_PER_CLASS, "fault_t_s": t0, "sizes": {k.label: v[1] for k, v in PAPER_CLASS_FAULTS.items()}})}
     for name, label, sizes in (("hard_over", "hard_over", PAPER_HARD_OVER_SIZES), ("slow_varying", "slow_varying", PAPER_GAIN_SIZES)):
@@ -193,7 +219,7 @@ def paper_datasets(seed: int = 0) -> dict[str, Dataset]:
                 cfgs.append(ScenarioConfig(seed=s, faults=(FaultSpec.from_display(label, size, t0),)))
                 targets.append(size)
         rows, ys = [], []
-        for cfg, size, (data, tracked) in zip(cfgs, targets, _run_tracked(cfgs), strict=True):
+        for cfg, size, (data, tracked) in zip(cfgs, targets, _run_tracked(cfgs, bar), strict=True):
             k_f = onset_step(t0, cfg.sim.firmware.dt_s)
             ends = window_ends(data.shape[0])
             ends = ends[ends >= k_f][:3]  # 3 windows per seed, 9 per size
@@ -229,7 +255,7 @@ def _random_fault(rng: np.random.Generator, kind: FaultKind, t_s: float) -> Faul
     return FaultSpec.from_display(kind, sign * rng.uniform(8.0, 60.0), t_s)
 
 
-def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int = 0, onset_span: int = 300, duration_s: float = 3.0, normal_per_run: int = 40, early_extra: int = 3, noise_scales: tuple[float, float] = (0.4, 3.0), nominal_noise_share: float = 0.5) -> Dataset:
+def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int = 0, onset_span: int = 300, duration_s: float = 3.0, normal_per_run: int = 40, early_extra: int = 3, noise_scales: tuple[float, float] = (0.4, 3.0), nominal_noise_share: float = 0.5, progress: bool | None = False) -> Dataset:
     """Our classifier's training set (see the module docstring).
 
     A share ``1 - nominal_noise_share`` of the runs scale every IMU noise figure by a
@@ -264,7 +290,8 @@ def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int
             t_f = float(rng.uniform(0.5, duration_s - 0.35))
             ref = _random_reference(rng, duration_s, min_abs_deg=4.0 if kind is FaultKind.SLOW_VARYING else 0.0)
             configs.append(ScenarioConfig(seed=new_seed(), duration_s=duration_s, reference=ref, gusts=gusts(), faults=(_random_fault(rng, kind, t_f),), sim=sim()))
-    X, y = _labelled_rows(FeatureSet.WITNESS, configs, onset_span=onset_span, normal_per_run=normal_per_run, early_extra=early_extra, seed=seed)
+    with progress_bar(len(configs), "witness data", progress) as bar:
+        X, y = _labelled_rows(FeatureSet.WITNESS, configs, onset_span=onset_span, normal_per_run=normal_per_run, early_extra=early_extra, seed=seed, bar=bar)
     meta = {"noise_scales": list(noise_scales), "nominal_noise_share": nominal_noise_share, "runs_per_class": runs_per_class, "normal_runs": normal_runs, "normal_windows_per_run": normal_per_run, "early_extra_windows_per_run": early_extra, "onset_span_samples": onset_span, "seed": seed, "duration_s": duration_s}
     return Dataset(X, y, feature_names(FeatureSet.WITNESS), meta)
 
@@ -272,60 +299,171 @@ def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int
 # --- fitting and export ------------------------------------------------------------
 
 
-def fit_classifier(ds: Dataset, n_estimators: int = 500, max_features: int = 8, seed: int = 0, n_jobs: int = 2, min_samples_leaf: int = 1):
+def _fit_forest(forest, X: np.ndarray, y: np.ndarray, bar=None, chunks: int = 20):
+    """Fit ``forest`` (oob_score and n_estimators set) growing it by warm start in about
+    ``chunks`` steps, so a bar can count the trees. sklearn draws every tree's seed from
+    ``random_state`` in order, so the trees equal one call's (a test holds the bytes equal);
+    the OOB score is computed once, over all trees."""
+    n_total, oob = forest.n_estimators, forest.oob_score
+    step = max(1, -(-n_total // chunks))
+    forest.set_params(warm_start=True, oob_score=False)
+    for n in [*range(step, n_total, step), n_total]:
+        forest.set_params(n_estimators=n, oob_score=oob and n == n_total)
+        forest.fit(X, y)
+        if bar is not None:
+            bar.n = n
+            bar.refresh()
+    forest.set_params(warm_start=False)
+    return forest
+
+
+def fit_classifier(ds: Dataset, n_estimators: int = 500, max_features: int = 8, seed: int = 0, n_jobs: int = 2, min_samples_leaf: int = 1, bar=None):
     from sklearn.ensemble import RandomForestClassifier
 
     clf = RandomForestClassifier(n_estimators=n_estimators, max_features=max_features, min_samples_leaf=min_samples_leaf, oob_score=True, random_state=seed, n_jobs=n_jobs)
-    clf.fit(ds.X, ds.y)
-    return clf
+    return _fit_forest(clf, ds.X, ds.y, bar)
 
 
-def fit_regressor(ds: Dataset, n_estimators: int, max_features: int, seed: int = 0, n_jobs: int = 2):
+def fit_regressor(ds: Dataset, n_estimators: int, max_features: int, seed: int = 0, n_jobs: int = 2, min_samples_leaf: int = 1, bar=None):
     from sklearn.ensemble import RandomForestRegressor
 
-    reg = RandomForestRegressor(n_estimators=n_estimators, max_features=max_features, oob_score=True, random_state=seed, n_jobs=n_jobs)
-    reg.fit(ds.X, ds.y)
-    return reg
+    reg = RandomForestRegressor(n_estimators=n_estimators, max_features=max_features, min_samples_leaf=min_samples_leaf, oob_score=True, random_state=seed, n_jobs=n_jobs)
+    return _fit_forest(reg, ds.X, ds.y, bar)
 
 
-#: The shipped models and their hyperparameters: (name, kind, n_estimators, max_features,
-#: min_samples_leaf). The paper's are Table 2's. Ours: 100 trees with leaves of at least 3
-#: rows (measured on its 37 397 rows: OOB error 1.79 % against 1.68 % for 500 fully grown
-#: trees, a 10.7 MB model against 71 MB, a decision's forest p99 0.43 ms against 1.8 ms).
-MODEL_SPECS: tuple[tuple[str, str, int, int, int], ...] = (
-    ("paper_classifier", "classifier", 500, 8, 1),
-    ("paper_hard_over", "regressor", 136, 12, 1),
-    ("paper_slow_varying", "regressor", 92, 12, 1),
-    ("witness_classifier", "classifier", 100, 8, 3),
-)
+#: Where ``aftc train`` reads its configuration by default: beside the shipped models.
+TRAINING_CONFIG = "training.toml"
 
 
-def train_default_models(directory: str | Path, seed: int = 0, log=print, only: Sequence[str] | None = None) -> dict:
-    """Train and save every model the diagnoser ships with (or those named in ``only``);
-    returns a summary."""
+def default_training_config() -> Path:
+    """The committed configuration the shipped models are built from (``models/training.toml``)."""
+    from importlib import resources
+
+    return Path(str(resources.files("aftc_companion.models"))) / TRAINING_CONFIG
+
+
+def _training_config_model():
+    from datetime import datetime
+    from typing import Literal
+
+    from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, model_validator
+
+    class ModelSpec(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        name: Literal["paper_classifier", "paper_hard_over", "paper_slow_varying", "witness_classifier"]
+        task: Literal["classifier", "regressor"]
+        n_estimators: int = Field(ge=1, le=100_000)
+        max_features: int = Field(ge=1)
+        min_samples_leaf: int = Field(1, ge=1)
+
+    class WitnessRecipe(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        runs_per_class: int = Field(300, ge=1)
+        normal_runs: int = Field(400, ge=1)
+        onset_span: int = Field(300, ge=1)
+        duration_s: float = Field(3.0, gt=1.0)
+        normal_per_run: int = Field(40, ge=1)
+        early_extra: int = Field(3, ge=0, le=40)
+        noise_scales: tuple[float, float] = (0.4, 3.0)
+        nominal_noise_share: float = Field(0.5, ge=0, le=1)
+
+    class TrainingConfig(BaseModel):
+        """``models/training.toml``: see that file's comments."""
+
+        model_config = ConfigDict(extra="forbid")
+        seed: int = Field(0, ge=0, le=2**31 - 1)
+        n_jobs: int = Field(2, ge=1, le=64)
+        created_utc: AwareDatetime | None = None
+        witness: WitnessRecipe = WitnessRecipe()
+        models: tuple[ModelSpec, ...]
+
+        @model_validator(mode="after")
+        def _check(self):
+            names = [m.name for m in self.models]
+            if len(set(names)) != len(names) or not names:
+                raise ValueError("models: each name once, at least one")
+            for m in self.models:
+                want = "regressor" if m.name in ("paper_hard_over", "paper_slow_varying") else "classifier"
+                if m.task != want:
+                    raise ValueError(f"models: {m.name} is a {want}")
+            return self
+
+        def stamp(self, environ=None) -> datetime | None:
+            """The manifests' created_utc: $SOURCE_DATE_EPOCH, else the file's, else None (now)."""
+            import os
+            from datetime import timezone
+
+            env = (os.environ if environ is None else environ).get("SOURCE_DATE_EPOCH")
+            if env:
+                return datetime.fromtimestamp(int(env), timezone.utc)
+            return self.created_utc
+
+    return TrainingConfig
+
+
+def load_training_config(path: str | Path | None = None, **overrides):
+    """The training configuration from TOML (default :func:`default_training_config`);
+    ValueError with one line naming the key."""
+    import tomllib
+
+    from pydantic import ValidationError
+
+    path = Path(path) if path is not None else default_training_config()
+    try:
+        with open(path, "rb") as fh:
+            values = tomllib.load(fh)
+    except OSError as exc:
+        raise ValueError(f"{path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return _training_config_model()(**values)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise ValueError(f"{path}: {'.'.join(str(p) for p in err['loc']) or 'config'}: {err['msg']}") from None
+
+
+def train_default_models(directory: str | Path, config=None, *, seed: int | None = None, log=print, only: Sequence[str] | None = None, progress: bool | None = False) -> dict:
+    """Train and save the models of ``config`` (a :func:`load_training_config` result; default
+    the committed ``models/training.toml``), or those named in ``only``; ``seed`` overrides the
+    file's. ``progress``: tqdm bars on stderr (None: only on a terminal). Returns a summary."""
     from aftc_companion.research.forest_compiler import save_forest
 
+    cfg = load_training_config() if config is None else config
+    if seed is not None:
+        cfg = cfg.model_copy(update={"seed": seed})
+    seed = cfg.seed
+    stamp = cfg.stamp()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     summary = {}
-    specs = [s for s in MODEL_SPECS if only is None or s[0] in only]
+    specs = [s for s in cfg.models if only is None or s.name in only]
     data: dict[str, Dataset] = {}
-    if any(name.startswith("paper_") for name, *_ in specs):
+    if any(s.name.startswith("paper_") for s in specs):
         t = time.perf_counter()
-        paper = paper_datasets(seed)
+        paper = paper_datasets(seed, progress=progress)
         data |= {"paper_classifier": paper["classifier"], "paper_hard_over": paper["hard_over"], "paper_slow_varying": paper["slow_varying"]}
         log(f"paper datasets: {', '.join(f'{k} {len(v)} rows' for k, v in paper.items())} ({time.perf_counter() - t:.1f} s)")
-    if any(name == "witness_classifier" for name, *_ in specs):
+    if any(s.name == "witness_classifier" for s in specs):
         t = time.perf_counter()
-        data["witness_classifier"] = wit = witness_dataset(seed=seed)
+        data["witness_classifier"] = wit = witness_dataset(seed=seed, progress=progress, **cfg.witness.model_dump())
         log(f"witness dataset: {len(wit)} rows, classes {np.bincount(wit.y).tolist()} ({time.perf_counter() - t:.1f} s)")
-    for name, task, n, m, leaf in specs:
+    for spec in specs:
+        name, task, n, m, leaf = spec.name, spec.task, spec.n_estimators, spec.max_features, spec.min_samples_leaf
         ds = data[name]
         t = time.perf_counter()
-        model = fit_classifier(ds, n, m, seed, min_samples_leaf=leaf) if task == "classifier" else fit_regressor(ds, n, m, seed)
+        with progress_bar(n, f"{name} fit", progress, unit="tree") as bar:
+            fit = fit_classifier if task == "classifier" else fit_regressor
+            model = fit(ds, n, m, seed, n_jobs=cfg.n_jobs, min_samples_leaf=leaf, bar=bar)
+        t_fit = time.perf_counter() - t
         oob = float(1.0 - model.oob_score_) if task == "classifier" else float(np.mean((model.oob_prediction_ - ds.y) ** 2))
         training = {"seed": seed, "rows": len(ds), "n_estimators": n, "max_features": m, "min_samples_leaf": leaf, "sample_rate_hz": 1000.0, "oob_error" if task == "classifier" else "oob_mse": oob, **ds.meta}
-        save_forest(directory, name, model, feature_names=list(ds.feature_names), classes=[int(c) for c in model.classes_] if task == "classifier" else None, training=training, compress=True)
+        t = time.perf_counter()
+        with progress_bar(1, f"{name} compile", progress, unit="model") as bar:
+            save_forest(directory, name, model, feature_names=list(ds.feature_names), classes=[int(c) for c in model.classes_] if task == "classifier" else None, training=training, compress=True, created_utc=stamp)
+            bar.update(1)
         summary[name] = training
-        log(f"{name}: {task}, {n} trees, m={m}, min leaf {leaf}, rows {len(ds)}, OOB {'error' if task == 'classifier' else 'MSE'} {oob:.4g} ({time.perf_counter() - t:.1f} s)")
+        size = (directory / f"{name}.onnx.gz").stat().st_size
+        log(f"{name}: {task}, {n} trees, m={m}, min leaf {leaf}, rows {len(ds)}, OOB {'error' if task == 'classifier' else 'MSE'} {oob:.4g}, {size / 1024:.0f} KiB gzip (fit {t_fit:.1f} s, compile {time.perf_counter() - t:.1f} s)")
     return summary

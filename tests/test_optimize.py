@@ -1,0 +1,91 @@
+"""aftc optimize (research/optimize.py): the fitness of Eq. 17, the per-seed verdict, the
+command's outputs and its one-line errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from aftc_companion.apps.cli import main
+from aftc_companion.research.optimize import ForestFitness, compare_runs, load_optimize_config
+
+
+def test_fitness_is_xi1_oob_plus_xi2_time():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(120, 6))
+    y = (X[:, 0] > 0).astype(int) + (X[:, 1] > 0.5)
+    f = ForestFitness(X, y, "classifier", xi1=1.0, xi2=10.0, forest_seed=0)
+    d = f.details((30, 4))
+    assert (d["n"], d["m"]) == (30, 4)
+    assert 0 <= d["oob"] < 0.5 and d["time_s"] > 0
+    assert d["fitness"] == pytest.approx(d["oob"] + 10.0 * d["time_s"])
+    assert f.details((30, 4))["oob"] == d["oob"]  # the forest's seed is fixed: oob is a function of the point
+    reg = ForestFitness(X, X[:, 0] * 2.0, "regressor", 1.0, 0.0).details((1, 6))  # one tree: some rows have no OOB vote
+    assert np.isfinite(reg["oob"]) and reg["fitness"] == reg["oob"]
+
+
+def _run(seed, curve):
+    return {"seed": seed, "fitness": curve, "evaluations": list(range(6, 6 * len(curve) + 1, 6))}
+
+
+def test_the_verdict_needs_lower_and_fewer_iterations():
+    held = compare_runs(_run(0, [5, 4, 3, 3, 2, 2]), _run(0, [5, 3, 2, 1, 1, 1]))
+    assert held["holds"] and held["ssa_iter"] == 4 and held["lssa_iter_to_ssa"] == 2 and held["lssa_iter"] == 3
+    late = compare_runs(_run(1, [5, 2, 2, 2]), _run(1, [5, 4, 3, 1]))
+    assert late["lower"] and not late["fewer_iterations"] and not late["holds"]
+    tie = compare_runs(_run(2, [5, 3, 3]), _run(2, [5, 4, 3]))
+    assert tie["equal"] and not tie["holds"]
+
+
+def test_optimize_quick_writes_the_documented_curves(tmp_path, capsys):
+    out = tmp_path / "opt"
+    assert main(["optimize", "--quick", "--models", "paper_hard_over", "--seeds", "1", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "Table 2 (paper)" in text and "136" in text and "LSSA lower than SSA on" in text
+    curves = json.loads((out / "curves.json").read_text())
+    assert curves["format"] == "aftc-optimize-curves/1" and curves["iterations"] == 5
+    runs = curves["models"]["paper_hard_over"]
+    for variant in ("ssa", "lssa"):
+        (run,) = runs[variant]
+        assert run["seed"] == 0 and len(run["fitness"]) == 6 == len(run["evaluations"])
+        assert all(a >= b for a, b in zip(run["fitness"], run["fitness"][1:]))
+    assert runs["ssa"][0]["fitness"][0] == runs["lssa"][0]["fitness"][0]
+    doc = json.loads((out / "optimize.json").read_text())
+    row = doc["models"]["paper_hard_over"]
+    best = row["best"]["lssa"]
+    assert 1 <= best["n"] <= 60 and best["m"] % 2 == 0 and row["table2"]["optimum"] == {"n": 136, "m": 12}
+    assert all(p[2] >= best["fitness"] for r in row["runs"] for p in r["lssa"]["points"])
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["optimize", "--models", "paper_nope"], "argument --models: models are"),
+        (["optimize", "--seeds", "0"], "argument --seeds"),
+    ],
+)
+def test_optimize_bad_arguments_are_one_line(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and message in err and err.count("\n") == 1
+
+
+def test_optimize_bad_config_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "opt.toml"
+    bad.write_text("iterations = 0\n")
+    with pytest.raises(SystemExit) as exc:
+        main(["optimize", "--config", str(bad)])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "iterations" in err and err.count("\n") == 1
+    bad.write_text('[spaces.paper_hard_over]\nn = [1, 300]\nm = [2, 28, 2]\nxi1 = 1\nxi2 = 1e-3\n')
+    cfg = load_optimize_config(bad)
+    assert cfg.space("paper_hard_over").xi2 == 1e-3 and cfg.population == 5 and cfg.safety == 0.8
+
+
+def test_the_light_options_module_names_the_same_models():
+    from aftc_companion.research import optimize, optimize_cli
+
+    assert optimize_cli.MODELS == optimize.MODELS
