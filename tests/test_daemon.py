@@ -21,7 +21,7 @@ from aftc_companion.apps.daemon import (
     load_settings,
     statustext_messages,
 )
-from aftc_companion.apps.daemon.companion import Companion
+from aftc_companion.apps.daemon.companion import SAMPLES_STALE_S, Companion
 from aftc_companion.core.diagnosis import Detection, Diagnoser, DiagnoserConfig
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.io.link import MavlinkEndpoint, memory_pair
@@ -104,11 +104,11 @@ def test_bad_settings_are_refused_in_one_line_naming_the_field(argv, env, toml, 
 @pytest.mark.parametrize(
     ("kind", "size", "text", "severity"),
     [
-        (FaultKind.HARD_OVER, 2.0412, "AFTC: hard_over 2.04 deg @1.519s", mavlink.MAV_SEVERITY_WARNING),
-        (FaultKind.SLOW_VARYING, 0.9391, "AFTC: slow_varying x0.939 @1.519s", mavlink.MAV_SEVERITY_WARNING),
+        (FaultKind.HARD_OVER, 2.0412, "AFTC: hard_over 2.04 deg @1.519s", mavlink.MAV_SEVERITY_ERROR),
+        (FaultKind.SLOW_VARYING, 0.9391, "AFTC: slow_varying x0.939 @1.519s", mavlink.MAV_SEVERITY_ERROR),
         (FaultKind.STUCK, 10.03, "AFTC: stuck 10.03 deg @1.519s", mavlink.MAV_SEVERITY_CRITICAL),
-        (FaultKind.OUTLIER, None, "AFTC: outlier @1.519s", mavlink.MAV_SEVERITY_NOTICE),
-        (FaultKind.NORMAL, None, "AFTC: back to normal @1.519s", mavlink.MAV_SEVERITY_INFO),
+        (FaultKind.OUTLIER, None, "AFTC: outlier @1.519s", mavlink.MAV_SEVERITY_WARNING),
+        (FaultKind.NORMAL, None, "AFTC: back to normal @1.519s", mavlink.MAV_SEVERITY_NOTICE),
     ],
 )
 def test_detection_text_and_severity(kind, size, text, severity):
@@ -275,7 +275,8 @@ def flight(witness_models, tmp_path_factory):
             while True:
                 gcs_log.extend(await gcs.recv())
 
-        settings = _settings(on_fault_command="land", named_value_rate_hz=NAMED_VALUE_RATE_HZ, tlog=str(tlog))
+        # no repeats of the standing fault (wall time): the texts below are exact
+        settings = _settings(on_fault_command="land", named_value_rate_hz=NAMED_VALUE_RATE_HZ, tlog=str(tlog), fault_repeat_s=0)
         stop = asyncio.Event()
         async with Companion(settings, link, models=witness_models) as comp, mv:
             drainer = asyncio.ensure_future(drain())
@@ -314,7 +315,7 @@ def test_statustext_on_the_confirmed_fault(flight):
     assert det.kind is FaultKind.HARD_OVER and 1.5 <= det.t_s < 1.6
     texts = [m for m in flight["sent"] if m.get_type() == "STATUSTEXT"]
     # how the stream is diagnosed, once, then the detection
-    assert [(m.severity, m.text) for m in texts] == [(mavlink.MAV_SEVERITY_NOTICE, "AFTC: nominal diagnosis at 1000 Hz"), (mavlink.MAV_SEVERITY_WARNING, detection_text(det))]
+    assert [(m.severity, m.text) for m in texts] == [(mavlink.MAV_SEVERITY_NOTICE, "AFTC: nominal diagnosis at 1000 Hz"), (mavlink.MAV_SEVERITY_ERROR, detection_text(det))]
     assert re.fullmatch(r"AFTC: hard_over \d\.\d\d deg @1\.5\d\ds", texts[1].text) and len(texts[1].text) <= 50
     # forwarded by the vehicle to its ground station, as the companion's own frame
     fwd = [m for m in flight["gcs"] if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191]
@@ -323,7 +324,7 @@ def test_statustext_on_the_confirmed_fault(flight):
 
 def test_named_values_at_their_rate_in_sample_time(flight):
     sent = flight["sent"]
-    for type_name, name in (("NAMED_VALUE_INT", "aftc_kind"), ("NAMED_VALUE_FLOAT", "aftc_size"), ("NAMED_VALUE_FLOAT", "aftc_conf")):
+    for type_name, name in (("NAMED_VALUE_INT", "aftc_kind"), ("NAMED_VALUE_FLOAT", "aftc_size"), ("NAMED_VALUE_FLOAT", "aftc_conf"), ("NAMED_VALUE_FLOAT", "aftc_meas"), ("NAMED_VALUE_FLOAT", "aftc_corr")):
         ms = [m for m in sent if m.get_type() == type_name and m.name == name]
         assert len(ms) == round(FLIGHT_S * NAMED_VALUE_RATE_HZ), name
         assert [m.time_boot_ms for m in ms] == [round(1000 * k / NAMED_VALUE_RATE_HZ) for k in range(len(ms))]
@@ -578,3 +579,60 @@ def test_the_landed_state_is_asked_for_when_the_autopilot_does_not_stream_it(wit
     reqs = _run(scenario())
     phase = [m for m in reqs if int(m.param1) == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE]
     assert len(phase) == 3 and all(m.param2 == 500_000.0 for m in phase)  # 2 Hz, three tries
+
+
+def test_heartbeat_state_and_the_standing_fault_repeated_at_most_every_3_s(witness_models):
+    """HEARTBEAT system_status STANDBY before samples, in the warm-up and while the stream is
+    silent, ACTIVE while diagnosing, CRITICAL while compensating; the standing fault's
+    STATUSTEXT again only once ``fault_repeat_s`` (3 s) of wall time has passed, on a clock the
+    test moves."""
+    samples = _samples(1700, faults=(parse_fault(FAULT),))
+    now = [100.0]
+
+    async def scenario():
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        # heartbeats every 5 s: the test calls the repeat itself, the clock is its own
+        async with Companion(_settings(heartbeat_rate_hz=0.2), fa.companion_link, models=witness_models, clock=lambda: now[0]) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            states = {"before": comp.system_status()}
+            texts = []
+
+            def odometry(m):
+                if m.get_type() == "STATUSTEXT":
+                    texts.append(m)
+                return m.get_type() == "ODOMETRY"
+
+            for k, s in enumerate(samples):
+                await fa.autopilot.send(*codec.sample_messages(s))
+                await fa.answer(odometry)
+                if k == 500:
+                    states["warm-up"] = comp.system_status()
+                elif k == 1300:
+                    states["diagnosing"] = comp.system_status()
+                    now[0] += SAMPLES_STALE_S + 0.1
+                    states["silent"] = comp.system_status()
+            states["compensating"] = comp.system_status()
+            said = len(texts)
+            now[0] += 2.9
+            early = comp.repeat_standing_fault()
+            now[0] += 0.2
+            late = comp.repeat_standing_fault()
+            again = comp.repeat_standing_fault()
+            texts.append(await fa.answer(lambda m: m.get_type() == "STATUSTEXT"))
+            stop.set()
+            stats = await task
+            return states, texts, said, (early, late, again), stats, comp
+
+    states, texts, said, repeats, stats, comp = _run(scenario())
+    assert states == {"before": mavlink.MAV_STATE_STANDBY, "warm-up": mavlink.MAV_STATE_STANDBY, "diagnosing": mavlink.MAV_STATE_ACTIVE,
+                      "silent": mavlink.MAV_STATE_STANDBY, "compensating": mavlink.MAV_STATE_CRITICAL}
+    (det,) = comp.detections
+    assert det.kind is FaultKind.HARD_OVER
+    assert repeats == (False, True, False) and stats.fault_repeats == 1
+    first = next(m for m in texts if m.text.startswith("AFTC: hard_over"))
+    repeat = texts[said] if len(texts) > said else None
+    assert first.severity == mavlink.MAV_SEVERITY_ERROR
+    # the repeat: same fault, same decision time, same severity (the size may be the refined one)
+    assert repeat is not None and repeat.severity == first.severity and repeat.text.split(" @")[1] == first.text.split(" @")[1]
+    assert repeat.text.startswith("AFTC: hard_over ")

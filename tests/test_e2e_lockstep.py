@@ -117,9 +117,11 @@ def test_daemon_stats_and_final_log_line(e2e):
 
 def test_the_ground_station_sees_the_daemon_statustext(e2e):
     texts = [m for m in e2e["gcs"] if m.get_type() == "STATUSTEXT" and (m.get_srcSystem(), m.get_srcComponent()) == (1, 191)]
-    mode, detection = texts
+    mode, detection, *repeats = texts
     assert (mode.severity, mode.text) == (mavlink.MAV_SEVERITY_NOTICE, "AFTC: nominal diagnosis at 1000 Hz")
-    assert detection.severity == mavlink.MAV_SEVERITY_WARNING
+    assert detection.severity == mavlink.MAV_SEVERITY_ERROR
+    # the standing fault said again (at most every 3 s of wall time), with its decision time
+    assert all(r.severity == mavlink.MAV_SEVERITY_ERROR and r.text.split(" @")[1] == detection.text.split(" @")[1] for r in repeats)
     assert re.fullmatch(r"AFTC: hard_over \d\.\d\d deg @1\.5\d\ds", detection.text)
     assert any(m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191 and m.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER for m in e2e["gcs"])
 
@@ -136,4 +138,4 @@ def test_tlog_holds_both_directions(e2e, monkeypatch):
             counts[key] = counts.get(key, 0) + 1
     finally:
         conn.close()
-    assert counts[("ODOMETRY", 191)] == STEPS and counts[("HIGHRES_IMU", 1)] == STEPS and counts[("STATUSTEXT", 191)] == 2  # the mode, the detection
+    assert counts[("ODOMETRY", 191)] == STEPS and counts[("HIGHRES_IMU", 1)] == STEPS and counts[("STATUSTEXT", 191)] == 2 + e2e["summary"]["stats"]["fault_repeats"]  # the mode, the detection, its repeats

@@ -112,7 +112,7 @@ def test_mavproxy_prints_the_daemon_fault_statustext(tmp_path):
         peer.wait_for(lambda m: m.get_type() == "ATTITUDE" and m.time_boot_ms > 1000, 60.0)
         peer.send(command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SENSOR_ACCEL, mavlink.FAILURE_TYPE_WRONG, 0, 2.0))
         text = peer.wait_for(lambda m: m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191, 20.0)
-        assert text.text.startswith("AFTC: hard_over") and text.severity == mavlink.MAV_SEVERITY_WARNING
+        assert text.text.startswith("AFTC: hard_over") and text.severity == mavlink.MAV_SEVERITY_ERROR
         assert "AFTC: hard_over" in lines.wait_for("AFTC: hard_over")
     finally:
         _stop(mavproxy)

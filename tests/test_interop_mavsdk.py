@@ -139,5 +139,5 @@ def test_mavsdk_sees_the_daemon_fault_statustext(tmp_path):
     finally:
         vehicle.close()
         daemon.close()
-    assert got["status"].type == StatusTextType.WARNING
+    assert got["status"].type == StatusTextType.ERROR  # QGroundControl pops it up
     assert re.fullmatch(r"AFTC: hard_over \d\.\d\d deg @\d+\.\d{3}s", got["status"].text), got["status"].text

@@ -36,6 +36,7 @@ log = logging.getLogger(__name__)
 def add_sitl_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``aftc sitl`` options to ``parser``."""
     links = parser.add_argument_group("links (PX4 SITL ports by default)")
+    links.add_argument("--system-id", type=bounded(1, 255, "system-id", int), default=1, metavar="N", help="MAVLink system id of the vehicle (default 1; its companion shares it)")
     links.add_argument("--host", default="127.0.0.1", help="address both links bind to and send to (default 127.0.0.1)")
     links.add_argument("--gcs-port", type=bounded(1, 65535, "gcs-port", int), default=14550, metavar="PORT", help="GCS link destination port (default 14550)")
     links.add_argument("--gcs-local-port", type=bounded(0, 65535, "gcs-local-port", int), default=18570, metavar="PORT", help="GCS link local port, 0 = ephemeral (default 18570)")
@@ -95,6 +96,7 @@ def run_sitl(args: argparse.Namespace) -> int:
 
     try:
         config = MavlinkVehicleConfig(
+            system_id=getattr(args, "system_id", 1),
             onboard_rate_hz=args.onboard_rate,
             gcs_rate_hz=args.gcs_rate,
             lockstep=args.lockstep,

@@ -19,9 +19,12 @@ from pathlib import Path
 from aftc_companion.apps.daemon.reports import (
     CORRECTION_QUALITY_FAILED,
     NAME_CONF,
+    NAME_CORR,
     NAME_KIND,
+    NAME_MEAS,
     NAME_SIZE,
-    STATUSTEXT_SEVERITY,
+    RESTORED_SEVERITY,
+    detection_severity,
     detection_text,
     fault_command,
     statustext_messages,
@@ -51,6 +54,8 @@ STREAM_MESSAGE_IDS = SAMPLE_MESSAGE_IDS
 OPTIONAL_STREAM_TRIES = 3
 #: The flight phase's stream (landed state) and its rate (Hz): PX4 may not stream it by default.
 PHASE_STREAM = (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)
+#: HEARTBEAT says STANDBY when no sample came for this long (s of wall time).
+SAMPLES_STALE_S = 2.0
 
 
 class Companion:
@@ -108,6 +113,9 @@ class Companion:
         self._next_named_us = 0
         self._named_interval_us = round(1e6 / settings.named_value_rate_hz) if settings.named_value_rate_hz > 0 else 0
         self._chunk_id = 0
+        self._diagnosis_t0 = math.nan  # sample time the diagnosis (re)started at: its warm-up runs from there
+        self._standing: tuple[FaultKind, int, str] | None = None  # the standing fault's STATUSTEXT (kind, severity, text), repeated
+        self._standing_said_at = -math.inf
         self._latency_sum_s = 0.0
         self._fault_command = fault_command(settings.on_fault_command, self._autopilot)
         self._max_offset_rad = math.radians(settings.correction_max_offset_deg)
@@ -241,14 +249,61 @@ class Companion:
         if self.endpoint.pending:
             self.endpoint.flush_nowait()
 
+    def system_status(self) -> int:
+        """The HEARTBEAT's ``system_status``: CRITICAL while a confirmed fault is compensated
+        (what the vehicle flies on is the companion's correction); ACTIVE while it diagnoses;
+        STANDBY before the first sample, while the stream is silent (``SAMPLES_STALE_S``),
+        during the diagnosis's warm-up (``warmup_s`` of samples after a start or reset: no
+        decision yet) and while it takes none (disarmed, landed, settling, a stream it does not
+        serve)."""
+        status = self.diagnoser.status
+        if status.kind.is_fault:
+            return mavlink.MAV_STATE_CRITICAL
+        if self.stats.samples == 0 or self._clock() - self._last_stream_wall.get(mavlink.MAVLINK_MSG_ID_ATTITUDE, -math.inf) > SAMPLES_STALE_S:
+            return mavlink.MAV_STATE_STANDBY
+        if not self._last_sample_t - self._diagnosis_t0 >= self.diagnoser.config.warmup_s:  # NaN: not started
+            return mavlink.MAV_STATE_STANDBY
+        if not status.diagnosing or status.mode == "off":
+            return mavlink.MAV_STATE_STANDBY
+        return mavlink.MAV_STATE_ACTIVE
+
     def _heartbeat(self) -> mavlink.MAVLink_heartbeat_message:
-        if self.stats.samples == 0:
-            state = mavlink.MAV_STATE_STANDBY
-        elif self.diagnoser.status.kind is not FaultKind.NORMAL:
-            state = mavlink.MAV_STATE_CRITICAL  # compensating a confirmed fault
-        else:
-            state = mavlink.MAV_STATE_ACTIVE
-        return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, state, 3)
+        return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, self.system_status(), 3)
+
+    def repeat_standing_fault(self) -> bool:
+        """Once a heartbeat, off the sample path: the STATUSTEXT of the fault being compensated
+        again, at most every ``fault_repeat_s`` of wall time (as PX4 repeats its failover
+        messages; MAVProxy suppresses a repeat within 2 s, so 3 s shows each): a ground station
+        that connected late, or a pilot who missed it, sees it. True when it was sent."""
+        every = self.settings.fault_repeat_s
+        kind = self.diagnoser.status.kind
+        if every <= 0 or not kind.is_fault:  # nothing compensated: recovered, withdrawn or reset
+            self._standing = None
+            return False
+        now = self._clock()
+        if now - self._standing_said_at < every:
+            return False
+        if self._standing is None or self._standing[0] is not kind:
+            # the fault in force is another than the last one said (e.g. a later one withdrawn):
+            # its record, revisions applied
+            det = next((d for d in reversed(self.detections) if d.kind is kind), None)
+            if det is None:
+                return False
+            self._standing = (kind, detection_severity(det), detection_text(dataclasses.replace(det, size_est=det.size_final)))
+        self._standing_said_at = now
+        self._statustext(*self._standing[1:])
+        self.stats.fault_repeats += 1
+        self._flush()
+        return True
+
+    def _stand(self, kind: FaultKind, severity: int, text: str) -> None:
+        """``text`` now says the standing fault ``kind`` (compensated), said just now; an outlier
+        or an unknown anomaly (nothing compensated) leaves it, a return to normal ends it."""
+        if kind in (FaultKind.HARD_OVER, FaultKind.SLOW_VARYING, FaultKind.STUCK):
+            self._standing = (kind, severity, text)
+            self._standing_said_at = self._clock()
+        elif kind is FaultKind.NORMAL:
+            self._standing = None
 
     async def _heartbeats(self) -> None:
         # nothing goes out before somebody spoke: a udpin link has nowhere to send it
@@ -257,6 +312,7 @@ class Companion:
         while True:
             self._queue(self._heartbeat())
             self.stats.heartbeats += 1
+            self.repeat_standing_fault()
             self._flush()
             self._save_state()
             self._check_kernel_drops()
@@ -380,6 +436,7 @@ class Companion:
                 st.stream_wall_s = t_rx - self._stream0[0]
                 st.stream_cpu_s = time.process_time() - self._stream0[1]
         if st.samples == 1:
+            self._diagnosis_t0 = s.time_s
             self._maybe_restore(s)
         if (self._assembler.restarts, self._assembler.jumps) != self._timelines_seen:
             self._restart_diagnosis(s)
@@ -414,7 +471,7 @@ class Companion:
             st.samples_over_1ms += 1
         self._report_events(out.events)
         if self._named_interval_us and t_us >= self._next_named_us:
-            self._named_values(t_us, out.status)
+            self._named_values(t_us, out.status, s.pitch_rad, theta)
             nxt = self._next_named_us + self._named_interval_us
             self._next_named_us = nxt if nxt > t_us else t_us + self._named_interval_us
 
@@ -482,7 +539,8 @@ class Companion:
         text = f"AFTC: restored {c.kind.label} {c.display():.3g}{' deg' if c.kind is FaultKind.HARD_OVER else ''}"
         log.warning("restart in flight: %s (saved %.3f s before this sample)", text.removeprefix("AFTC: "), gap,
                     extra={"aftc": {"event": "restored", "corrections": [{"kind": x.kind.label, "value": x.value} for x in saved["corrections"]]}})
-        self._statustext(mavlink.MAV_SEVERITY_WARNING, text)
+        self._statustext(RESTORED_SEVERITY, text)
+        self._stand(c.kind, RESTORED_SEVERITY, text)
 
     def _report_mode(self, status: FaultStatus) -> None:
         """How the stream is diagnosed, once per change (not the flight phase: it is routine),
@@ -550,6 +608,7 @@ class Companion:
         self._gaps_before_restarts = (self._gaps_before_restarts[0] + gaps[0], self._gaps_before_restarts[1] + gaps[1])
         self.diagnoser.reset()
         self._next_named_us = 0
+        self._diagnosis_t0 = s.time_s
         if restarted:
             log.warning("autopilot restarted (sample time went back to %.3f s): diagnosis reset", s.time_s, extra={"aftc": {"event": "autopilot_restart", "t_s": s.time_s}})
             self._statustext(mavlink.MAV_SEVERITY_INFO, "AFTC: autopilot restarted, diagnosis reset")
@@ -557,13 +616,16 @@ class Companion:
             log.warning("sample time jumped ahead to %.3f s (a gap in the stream): diagnosis reset", s.time_s, extra={"aftc": {"event": "time_jump", "t_s": s.time_s}})
             self._statustext(mavlink.MAV_SEVERITY_WARNING, "AFTC: gap in the samples, diagnosis reset")
 
-    def _named_values(self, t_us: int, status: FaultStatus) -> None:
+    def _named_values(self, t_us: int, status: FaultStatus, pitch_rad: float, theta_rad: float | None) -> None:
         t_ms = t_us // 1000
         size = math.nan if status.size_est is None else float(status.size_est)
+        corr = math.nan if theta_rad is None else math.degrees(theta_rad)
         self._queue(mavlink.MAVLink_named_value_int_message(t_ms, NAME_KIND, int(status.kind)))
         self._queue(mavlink.MAVLink_named_value_float_message(t_ms, NAME_SIZE, size))
         self._queue(mavlink.MAVLink_named_value_float_message(t_ms, NAME_CONF, float(status.confidence)))
-        self.stats.named_values += 3
+        self._queue(mavlink.MAVLink_named_value_float_message(t_ms, NAME_MEAS, math.degrees(pitch_rad)))
+        self._queue(mavlink.MAVLink_named_value_float_message(t_ms, NAME_CORR, corr))
+        self.stats.named_values += 5
 
     def _statustext(self, severity: int, text: str) -> None:
         self._chunk_id = self._chunk_id % 0xFFFF + 1
@@ -578,18 +640,24 @@ class Companion:
             if self.detections[i] is rev.previous:
                 self.detections[i] = rev.detection
                 break
-        if not rev.reclassified:
-            return
         det = rev.detection
+        if not rev.reclassified:  # the repeats carry the refined size, the decision's time
+            if self._standing is not None and self._standing[0] is det.kind and rev.reason == "identified":
+                self._standing = (det.kind, self._standing[1], detection_text(dataclasses.replace(det, size_est=det.size_final)))
+            return
         text = detection_text(dataclasses.replace(det, t_s=rev.t_s, size_est=det.size_final)).replace("AFTC: ", "AFTC: now ", 1)
-        self._statustext(STATUSTEXT_SEVERITY[det.kind], text)
+        severity = detection_severity(det)
+        self._statustext(severity, text)
+        self._stand(det.kind, severity, text)
         log.warning("detection revised: %s (was %s)", text, rev.previous.kind.label, extra={"aftc": {"event": "revision", "was": rev.previous.kind.label, **det.to_json()}})
 
     def _report(self, det: Detection) -> None:
         self.detections.append(det)
         self.stats.detections += 1
         text = detection_text(det)
-        self._statustext(STATUSTEXT_SEVERITY[det.kind], text)
+        severity = detection_severity(det)
+        self._statustext(severity, text)
+        self._stand(det.kind, severity, text)
         log.log(
             logging.WARNING if det.kind.is_fault else logging.INFO,
             "detection: %s", text,

@@ -14,10 +14,15 @@ if TYPE_CHECKING:  # the reports need no diagnoser at import time (aftc --help s
 __all__ = [
     "CORRECTION_QUALITY_FAILED",
     "NAME_CONF",
+    "NAME_CORR",
     "NAME_KIND",
+    "NAME_MEAS",
     "NAME_SIZE",
     "ON_FAULT_COMMANDS",
+    "RESTORED_SEVERITY",
     "STATUSTEXT_SEVERITY",
+    "WITHDRAWN_SEVERITY",
+    "detection_severity",
     "detection_text",
     "fault_command",
     "statustext_messages",
@@ -26,15 +31,24 @@ __all__ = [
 #: ODOMETRY.quality of an answer the companion cannot stand behind: "fly on your own measurement".
 CORRECTION_QUALITY_FAILED = -1
 
-#: STATUSTEXT severity of a confirmed detection, by fault kind.
+#: STATUSTEXT severity of a confirmed detection, by fault kind, chosen for what ground stations
+#: surface: QGroundControl pops up EMERGENCY..ERROR (0-3) and only lists WARNING and below;
+#: MAVProxy prints CRITICAL and above white on red, ERROR and WARNING on orange, NOTICE on
+#: yellow, INFO on green. A confirmed fault that changes what the vehicle flies on is at least
+#: ERROR (docs/mavlink.md, "Reporting to the ground", says why for each).
 STATUSTEXT_SEVERITY: dict[FaultKind, int] = {
-    FaultKind.STUCK: mavlink.MAV_SEVERITY_CRITICAL,  # a dead sensor: the pitch is now the gyro's alone
-    FaultKind.HARD_OVER: mavlink.MAV_SEVERITY_WARNING,
-    FaultKind.SLOW_VARYING: mavlink.MAV_SEVERITY_WARNING,
-    FaultKind.OUTLIER: mavlink.MAV_SEVERITY_NOTICE,  # a glitch, gated and gone
-    FaultKind.NORMAL: mavlink.MAV_SEVERITY_INFO,  # back to normal
+    FaultKind.STUCK: mavlink.MAV_SEVERITY_CRITICAL,  # a dead sensor: the pitch is now the gyro's alone, until it recovers
+    FaultKind.HARD_OVER: mavlink.MAV_SEVERITY_ERROR,  # the vehicle now flies on a corrected pitch
+    FaultKind.SLOW_VARYING: mavlink.MAV_SEVERITY_ERROR,  # the same, a gain
+    FaultKind.OUTLIER: mavlink.MAV_SEVERITY_WARNING,  # a glitch, gated and gone: nothing changes after it
+    FaultKind.NORMAL: mavlink.MAV_SEVERITY_NOTICE,  # back to normal: the vehicle flies on its own sensor again
     FaultKind.UNKNOWN: mavlink.MAV_SEVERITY_WARNING,  # something outside the fault model: look, nothing compensated
 }
+#: A confirmed fault withdrawn (identification found noise): the correction is undone, the
+#: vehicle is back on its own sensor; listed, not popped up (it ends an ERROR already shown).
+WITHDRAWN_SEVERITY = mavlink.MAV_SEVERITY_WARNING
+#: A compensation taken back after a restart in flight: the vehicle flies on a corrected pitch.
+RESTORED_SEVERITY = mavlink.MAV_SEVERITY_ERROR
 
 #: ``on_fault_command`` choices -> (command, params 1-7). ``hold`` uses PX4's custom
 #: modes (main mode AUTO = 4, sub mode LOITER = 3), as QGroundControl sends it.
@@ -66,6 +80,14 @@ def detection_text(det: Detection) -> str:
     else:
         what = f" {size:.2f} deg"
     return f"AFTC: {kind.label}{what} @{det.t_s:.3f}s"
+
+
+def detection_severity(det: Detection) -> int:
+    """The STATUSTEXT severity of a detection (:data:`STATUSTEXT_SEVERITY`, a withdrawal
+    :data:`WITHDRAWN_SEVERITY`)."""
+    if det.kind is FaultKind.NORMAL and det.withdrawn is not None:
+        return WITHDRAWN_SEVERITY
+    return STATUSTEXT_SEVERITY[det.kind]
 
 
 def statustext_messages(severity: int, text: str, chunk_id: int) -> list[mavlink.MAVLink_statustext_message]:
@@ -108,3 +130,5 @@ def _named_value_name(name: str) -> bytes:
 NAME_KIND = _named_value_name("aftc_kind")
 NAME_SIZE = _named_value_name("aftc_size")
 NAME_CONF = _named_value_name("aftc_conf")
+NAME_MEAS = _named_value_name("aftc_meas")  # the sample's measured pitch (deg)
+NAME_CORR = _named_value_name("aftc_corr")  # the pitch the companion answered for it (deg; NaN: none)

@@ -47,6 +47,7 @@ class CompanionStats:
     detections: int = 0
     statustexts: int = 0
     named_values: int = 0
+    fault_repeats: int = 0  # STATUSTEXT repeats of the standing fault (fault_repeat_s)
     heartbeats: int = 0
     stream_requests: int = 0
     commands_sent: int = 0
