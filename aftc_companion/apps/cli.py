@@ -111,6 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
     from aftc_companion.apps.replay import add_replay_arguments
 
     add_replay_arguments(rep)
+    mon = sub.add_parser("monitor", help="live ground-station dashboard of the companion's reports", description="Watch every vehicle on a ground-station link: the companion's state, faults, measured against corrected pitch, events (docs/monitor.md).")
+    from aftc_companion.apps.monitor import add_monitor_arguments
+
+    add_monitor_arguments(mon)
     return parser
 
 
@@ -207,6 +211,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             args.prog = "aftc replay"
             return run_replay(args)
+        if args.command == "monitor":
+            from aftc_companion.apps.monitor import run_monitor
+
+            args.prog = "aftc monitor"
+            return run_monitor(args)
         if args.command == "demo":
             from aftc_companion.apps.demo import run_demo
 
