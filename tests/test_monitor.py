@@ -143,6 +143,36 @@ def test_link_loss_companion_loss_and_restart_by_the_clock():
     assert fleet.events[-1].fields == {"silent_s": 9.0, "state": "STANDBY"}
 
 
+def test_a_ground_station_is_no_vehicle_and_a_restored_fault_is_one_event():
+    fleet = Fleet()
+    assert fleet.on_message(T0, 255, 190, "HEARTBEAT", {"type": 6, "autopilot": 8, "system_status": 4}) == []
+    assert 255 not in fleet.vehicles
+    restored = _text("AFTC: restored hard_over 2.01 deg")
+    got = _events(fleet, (0.0, COMPANION, "HEARTBEAT", _hb(3)), (0.1, COMPANION, "STATUSTEXT", restored), (3.1, COMPANION, "STATUSTEXT", restored))
+    assert got == ["vehicle", "companion", "restored"]  # its repeat 3 s later is none
+    for k in range(60, 100):
+        fleet.on_message(T0 + k / 10, 1, 1, "ATTITUDE", None)
+    assert [e.event for e in fleet.tick(T0 + 9.9)] == ["companion_lost"]
+    # restarted again, it restores again: news
+    assert _events(fleet, (12.0, COMPANION, "HEARTBEAT", _hb(3)), (12.1, COMPANION, "STATUSTEXT", restored)) == ["companion_restart", "restored"]
+
+
+def test_a_stalled_stream_while_the_others_flow_is_a_gap():
+    fleet = Fleet()
+    for k in range(200):  # 2 s: the autopilot at 100 Hz, the companion's corrections with it for 1 s
+        fleet.on_message(T0 + k / 100, 1, 1, "ATTITUDE", None)
+        if k < 100:
+            fleet.on_message(T0 + k / 100, 1, COMPANION, "ODOMETRY", None)
+        if k % 10 == 0:
+            assert fleet.tick(T0 + k / 100) == []
+    (gap,) = fleet.tick(T0 + 2.0)
+    assert (gap.event, gap.fields["component"], gap.fields["message"], gap.fields["silent_s"]) == ("stream_gap", COMPANION, "ODOMETRY", 1.01)
+    assert fleet.tick(T0 + 2.01) == []  # said once
+    assert _events(fleet, (2.02, COMPANION, "ODOMETRY", None)) == ["stream_back"]
+    # the whole link going silent is a link loss, not a gap per stream
+    assert [e.event for e in fleet.tick(T0 + 5.1)] == ["link_lost"]
+
+
 def test_chunked_statustext_is_assembled():
     fleet = Fleet()
     long = "AFTC: " + "x" * 60

@@ -61,6 +61,9 @@ EXIT_USAGE = 2
 
 #: MAV_COMP_ID_ONBOARD_COMPUTER: the daemon's component (docs/daemon.md).
 COMPANION_COMPONENT_ID = 191
+#: MAV_COMP_ID_AUTOPILOT1: a system is a vehicle once its autopilot (or its companion) speaks;
+#: a ground station's heartbeats (component 190, another system id) make no panel.
+AUTOPILOT_COMPONENT_ID = 1
 #: A vehicle whose messages stop for this long (s) is reported lost: its GCS link streams
 #: ATTITUDE at 50 Hz, so three seconds of silence is no scheduling hiccup.
 DEFAULT_LINK_TIMEOUT_S = 3.0
@@ -74,6 +77,13 @@ PLOT_WINDOW_S = 20.0
 #: named value was said before: heard first as a repeat (the original leaves with the decision,
 #: a repeat 3 s of wall time later).
 LATE_S = 0.5
+#: A stream of at least STREAM_GAP_MIN_HZ silent for STREAM_GAP_S (and STREAM_GAP_PERIODS of its
+#: periods) while the vehicle's other streams still flow (heard within STREAM_GAP_OTHERS_S) is
+#: a gap: e.g. the companion's corrections stop while the autopilot streams on.
+STREAM_GAP_MIN_HZ = 5.0
+STREAM_GAP_S = 1.0
+STREAM_GAP_PERIODS = 10
+STREAM_GAP_OTHERS_S = 0.5
 #: Events the log keeps.
 LOG_EVENTS = 500
 #: Streams whose content the monitor reads (the others are only counted and timed).
@@ -180,6 +190,10 @@ class Event:
             return f"link lost: nothing for {f['silent_s']:.1f} s"
         if self.event == "link_back":
             return f"link back after {f['silent_s']:.1f} s"
+        if self.event == "stream_gap":
+            return f"{f['component']}:{f['message']} ({f['rate_hz']:g} Hz) silent for {f['silent_s']:.1f} s"
+        if self.event == "stream_back":
+            return f"{f['component']}:{f['message']} again"
         if self.event == "companion":
             return f"companion heard (component {f['component']}), {f['state']}"
         if self.event == "companion_state":
@@ -208,6 +222,8 @@ class _Stream:
     rate_hz: float | None = None
     window_count: int = 0
     window_t0: float = math.nan
+    in_gap: bool = False
+    flowing_hz: float | None = None  # the rate of the last window that had messages
 
 
 class VehicleState:
@@ -239,24 +255,28 @@ class VehicleState:
         self._seen_detections: set[tuple[str, float]] = set()
 
     # the stream table ---------------------------------------------------------------------
-    def _count(self, t: float, component: int, name: str) -> None:
+    def _count(self, t: float, component: int, name: str) -> _Stream:
         s = self.streams.get((component, name))
         if s is None:
             s = self.streams[(component, name)] = _Stream(window_t0=t)
         s.count += 1
         s.window_count += 1
         s.last = t
+        return s
+
+    def _update_rates(self, t: float) -> None:
+        for s in self.streams.values():
+            span = t - s.window_t0
+            if span >= 1.0:
+                s.rate_hz, s.window_count, s.window_t0 = s.window_count / span, 0, t
+                if s.rate_hz > 0:
+                    s.flowing_hz = s.rate_hz
 
     def stream_rows(self, t: float) -> list[tuple[int, str, float | None, float]]:
         """(component, message, rate in Hz or None, age in s) of every stream, rates over the
         last second or more."""
-        rows = []
-        for (comp, name), s in sorted(self.streams.items()):
-            span = t - s.window_t0
-            if span >= 1.0:
-                s.rate_hz, s.window_count, s.window_t0 = s.window_count / span, 0, t
-            rows.append((comp, name, s.rate_hz, t - s.last))
-        return rows
+        self._update_rates(t)
+        return [(comp, name, s.rate_hz, t - s.last) for (comp, name), s in sorted(self.streams.items())]
 
     # the named values -------------------------------------------------------------------------
     def _named(self, name: str, t_ms: int, value: Any) -> None:
@@ -311,20 +331,25 @@ class Fleet:
         out: list[Event] = []
         v = self.vehicles.get(system)
         if v is None:
+            if component not in (AUTOPILOT_COMPONENT_ID, self.companion_component):
+                return out  # a ground station (another system id) or a component of a vehicle not heard yet
             v = self.vehicles[system] = VehicleState(system, t, self.companion_component)
             self._emit(out, t, system, "vehicle")
         elif not v.link_up:
             v.link_up = True
             self._emit(out, t, system, "link_back", silent_s=round(t - v.last_heard, 3))
         v.last_heard = t
-        v._count(t, component, name)
+        stream = v._count(t, component, name)
+        if stream.in_gap:
+            stream.in_gap = False
+            self._emit(out, t, system, "stream_back", component=component, message=name)
         if name not in _READ or fields_json is None:
             return out
         f = json.loads(fields_json) if isinstance(fields_json, str) else fields_json
         if name == "HEARTBEAT":
             if component == self.companion_component:
                 self._companion_heartbeat(out, v, t, f.get("system_status"))
-            elif component == 1:
+            elif component == AUTOPILOT_COMPONENT_ID:
                 v.autopilot = f
         elif name == "STATUSTEXT":
             self._statustext(out, v, t, component, f)
@@ -336,6 +361,13 @@ class Fleet:
         """Link and companion losses by wall time ``t``."""
         out: list[Event] = []
         for v in self.vehicles.values():
+            v._update_rates(t)
+            if t - v.last_heard < STREAM_GAP_OTHERS_S:  # the link flows: a stream that stalls is a gap
+                for (comp, name), s in v.streams.items():
+                    hz = s.flowing_hz
+                    if not s.in_gap and hz is not None and hz >= STREAM_GAP_MIN_HZ and t - s.last > max(STREAM_GAP_S, STREAM_GAP_PERIODS / hz):
+                        s.in_gap = True
+                        self._emit(out, t, v.system, "stream_gap", component=comp, message=name, silent_s=round(t - s.last, 3), rate_hz=round(hz, 1))
             if v.link_up and t - v.last_heard > self.link_timeout_s:
                 v.link_up = False
                 self._emit(out, t, v.system, "link_lost", silent_s=round(t - v.last_heard, 3))
@@ -353,6 +385,8 @@ class Fleet:
             silent = t - (v.companion_lost_at if v.companion_lost_at is not None else v.companion_heard)
             # a daemon that started again says STANDBY (no sample yet, or its warm-up)
             self._emit(out, t, v.system, "companion_restart" if state == _STATE_STANDBY else "companion_back", silent_s=round(silent, 3), state=name)
+            # a compensation it restores now is news again (a restore's text has no decision time)
+            v._seen_detections = {k for k in v._seen_detections if k[1] != -1.0}
         elif state != v.companion_state:
             self._emit(out, t, v.system, "companion_state", was=_state_name(v.companion_state), state=name)
         v.companion_up, v.companion_heard, v.companion_state = True, t, state
@@ -388,7 +422,7 @@ class Fleet:
         event = report.event
         if event in ("detection", "restored"):
             key = (report.kind.label, report.t_s if report.t_s is not None else -1.0)
-            if event == "detection" and key in v._seen_detections:  # the standing fault said again: no new event
+            if key in v._seen_detections:  # the standing fault said again: no new event
                 return
             v._seen_detections.add(key)
             if event == "detection" and report.t_s is not None and v.vehicle_time_s - report.t_s > LATE_S:
@@ -408,7 +442,7 @@ _STATE_STYLE = {"ACTIVE": "bold green", "CRITICAL": "bold white on red", "STANDB
 _EVENT_STYLE = {
     "detection": "bold red", "reread": "bold red", "restored": "bold red", "withdrawal": "yellow", "recovery": "green",
     "anomaly": "yellow", "link_lost": "bold red", "link_back": "green", "companion_lost": "bold red", "companion_restart": "yellow",
-    "companion_back": "green", "gap": "yellow", "drops": "yellow", "autopilot_restart": "yellow", "numerical_failure": "red",
+    "companion_back": "green", "gap": "yellow", "stream_gap": "yellow", "stream_back": "green", "drops": "yellow", "autopilot_restart": "yellow", "numerical_failure": "red",
 }
 
 
