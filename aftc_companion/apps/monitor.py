@@ -452,7 +452,7 @@ def _fault_line(v: VehicleState) -> str:
     if not v.kind.is_fault:
         return "none (normal)" if v.kind is FaultKind.NORMAL else v.kind.label
     size = "" if v.size is None else (f" x{v.size:.3f}" if v.kind is FaultKind.SLOW_VARYING else f" {v.size:.2f} deg")
-    conf = "" if v.confidence is None else f" (aftc_conf {v.confidence:.2f}: the forest at its last decision)"
+    conf = "" if v.confidence is None else f" (forest p {v.confidence:.2f})"
     return f"{v.kind.label}{size}{conf}"
 
 
@@ -474,7 +474,7 @@ def _plot(v: VehicleState, width: int, height: int):
         for t_s, _ in v.marks:
             if ts[0] <= t_s <= ts[-1]:
                 plt.vline(t_s, color="yellow")
-        plt.xlabel("vehicle time (s); yellow: decisions")
+        plt.xlabel("vehicle time (s); │ marks a decision")
     else:
         plt.title("pitch (deg): waiting for aftc_meas / aftc_corr")
     plt.ylabel("pitch (deg)")
