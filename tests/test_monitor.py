@@ -143,6 +143,14 @@ def test_link_loss_companion_loss_and_restart_by_the_clock():
     assert fleet.events[-1].fields == {"silent_s": 9.0, "state": "STANDBY"}
 
 
+def test_a_quick_companion_restart_is_seen_by_its_standby_after_missed_heartbeats():
+    fleet = Fleet()
+    got = _events(fleet, (0.0, COMPANION, "HEARTBEAT", _hb(4)), (1.0, COMPANION, "HEARTBEAT", _hb(5)), (4.0, COMPANION, "HEARTBEAT", _hb(3)), (5.0, COMPANION, "HEARTBEAT", _hb(4)))
+    assert got == ["vehicle", "companion", "companion_state", "companion_restart", "companion_state"]
+    # STANDBY on time (e.g. landed) is a state change, no restart
+    assert _events(fleet, (6.0, COMPANION, "HEARTBEAT", _hb(3))) == ["companion_state"]
+
+
 def test_a_ground_station_is_no_vehicle_and_a_restored_fault_is_one_event():
     fleet = Fleet()
     assert fleet.on_message(T0, 255, 190, "HEARTBEAT", {"type": 6, "autopilot": 8, "system_status": 4}) == []

@@ -70,6 +70,9 @@ DEFAULT_LINK_TIMEOUT_S = 3.0
 #: The companion is lost after this many of its 1 Hz heartbeats are missed (peers count a link
 #: lost after 4-5, ``../shared/docs/mavlink-facts.md``).
 COMPANION_MISSED_HEARTBEATS = 5
+#: Its heartbeat back in STANDBY (a fresh daemon: no sample yet, or its warm-up) after this long
+#: a silence (two heartbeats missed) is a restart even before it counted as lost.
+COMPANION_RESTART_SILENCE_S = 2.5
 DEFAULT_TIMEOUT_S = 10.0
 #: Seconds of vehicle time the pitch plot shows.
 PLOT_WINDOW_S = 20.0
@@ -318,6 +321,7 @@ class Fleet:
         self.vehicles: dict[int, VehicleState] = {}
         self.events: collections.deque[Event] = collections.deque(maxlen=LOG_EVENTS)
         self.lock = threading.Lock()  # MAVSDK calls back on its own thread; the dashboard reads on the loop
+        self.unreadable = 0  # messages whose content could not be read (malformed JSON or fields)
 
     def _emit(self, out: list[Event], t: float, system: int, event: str, **fields: Any) -> Event:
         e = Event(t, system, event, fields)
@@ -386,6 +390,10 @@ class Fleet:
             # a daemon that started again says STANDBY (no sample yet, or its warm-up)
             self._emit(out, t, v.system, "companion_restart" if state == _STATE_STANDBY else "companion_back", silent_s=round(silent, 3), state=name)
             # a compensation it restores now is news again (a restore's text has no decision time)
+            v._seen_detections = {k for k in v._seen_detections if k[1] != -1.0}
+        elif state == _STATE_STANDBY and v.companion_state != _STATE_STANDBY and t - v.companion_heard > COMPANION_RESTART_SILENCE_S:
+            # back in STANDBY after missed heartbeats, before it counted as lost: a quick restart
+            self._emit(out, t, v.system, "companion_restart", silent_s=round(t - v.companion_heard, 3), state=name)
             v._seen_detections = {k for k in v._seen_detections if k[1] != -1.0}
         elif state != v.companion_state:
             self._emit(out, t, v.system, "companion_state", was=_state_name(v.companion_state), state=name)
@@ -547,7 +555,8 @@ def render(fleet: Fleet, t: float, width: int, height: int):
         log.append(e.describe())
     if not vehicles:
         panels = [Text("waiting for a vehicle ...")]
-    return Group(*panels, Panel(log, title="events", title_align="left", height=log_lines + 2))
+    title = "events" + (f" ({fleet.unreadable} messages not understood)" if fleet.unreadable else "")
+    return Group(*panels, Panel(log, title=title, title_align="left", height=log_lines + 2))
 
 
 # --- MAVSDK and the terminal ------------------------------------------------------------------
@@ -594,8 +603,12 @@ async def _monitor(args: argparse.Namespace, prog: str) -> int:
 
     def on_message(m, _user_data=None) -> None:  # MAVSDK's thread: cheap, no event loop hop per message
         name = m.message_name
-        with fleet.lock:
-            evs = fleet.on_message(time.time(), m.system_id, m.component_id, name, m.fields_json if name in _READ else None)
+        try:
+            with fleet.lock:
+                evs = fleet.on_message(time.time(), m.system_id, m.component_id, name, m.fields_json if name in _READ else None)
+        except (ValueError, TypeError, KeyError, AttributeError):  # content we cannot read: counted, never printed over the screen
+            fleet.unreadable += 1
+            return
         deliver(evs)
 
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
