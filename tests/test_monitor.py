@@ -106,8 +106,9 @@ def test_a_flight_seen_from_the_ground_gives_each_event_once():
         (4.1, COMPANION, "HEARTBEAT", _hb(5)),
         (7.0, COMPANION, "STATUSTEXT", _text("AFTC: hard_over 2.01 deg @4.000s")),  # the repeat, refined: no new event
         (7.2, COMPANION, "STATUSTEXT", _text("AFTC: now slow_varying x0.940 @4.300s")),
-        (9.0, COMPANION, "STATUSTEXT", _text("AFTC: back to normal @9.000s", 5)),
-        (9.1, 1, "STATUSTEXT", _text("Pitch fault: cleared", 5)),
+        (10.2, COMPANION, "STATUSTEXT", _text("AFTC: now slow_varying x0.940 @4.300s")),  # its repeat: none
+        (11.0, COMPANION, "STATUSTEXT", _text("AFTC: back to normal @11.000s", 5)),
+        (11.1, 1, "STATUSTEXT", _text("Pitch fault: cleared", 5)),
     )
     assert got == ["vehicle", "companion", "companion_state", "detection", "companion_state", "reread", "recovery", "statustext"]
     det = next(e for e in fleet.events if e.event == "detection")
@@ -247,6 +248,7 @@ DEMO_DURATION_S = 8.0  # 5 s of flight after the fault: long enough for a repeat
 SCREEN_POLL_S = 0.05
 SCENARIO_TIMEOUT_S = 120.0
 MAX_SCREEN_LAG_S = 0.5
+LINK_LOSS_WAIT_S = 8.0  # the link timeout (3 s) after the vehicle's last message, and slack
 TMUX_SIZE = ("200", "60")
 _DAEMON_DECISION = re.compile(r"^companion \| (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),(\d{3}) \w+ aftc_companion\.daemon: detection: (AFTC: (\w+) (\d+\.\d+) deg @[\d.]+s)$")
 
@@ -366,6 +368,10 @@ def fanout(tmp_path_factory):
         procs["demo"] = _demo(AFTC, gcs)
         lines = {name: _Lines(p.stdout) for name, p in procs.items()}
         procs["demo"].wait(SCENARIO_TIMEOUT_S)
+        # the vehicle is gone: the monitor says so within its link timeout (3 s)
+        deadline = time.monotonic() + LINK_LOSS_WAIT_S
+        while time.monotonic() < deadline and not any('"event": "link_lost"' in l for _, l in lines["json"].lines):
+            time.sleep(SCREEN_POLL_S)  # a poll of the lines read so far, bounded by the deadline
         codes = {name: _stop(p, signal.SIGINT if name == "json" else signal.SIGTERM) for name, p in procs.items()}
     finally:
         for p in procs.values():
@@ -426,3 +432,5 @@ def test_json_and_mavproxy_show_the_same_events(fanout):
     assert (_key(det["text"]), det["kind"], det["severity"], det["system"]) == (_key(decision), kind, "ERROR", 1)
     assert {"diagnosis", "companion", "statustext", "detection"} <= {e["event"] for e in events}
     assert any(e["event"] == "companion_state" and e["state"] == "CRITICAL" for e in events)
+    (lost,) = [e for e in events if e["event"] == "link_lost"]
+    assert lost["system"] == 1 and 3.0 <= lost["silent_s"] < 3.5

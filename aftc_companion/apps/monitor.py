@@ -255,7 +255,7 @@ class VehicleState:
         self.marks: collections.deque[tuple[float, str]] = collections.deque(maxlen=32)  # (t_s, event) on the vehicle clock
         self._pending_pitch: dict[int, dict[str, float]] = {}
         self._texts: dict[tuple[int, int], list[str]] = {}  # chunked STATUSTEXT being assembled
-        self._seen_detections: set[tuple[str, float]] = set()
+        self._seen_detections: set[tuple[bool, str, float]] = set()  # (re-read, class, decision time) said
 
     # the stream table ---------------------------------------------------------------------
     def _count(self, t: float, component: int, name: str) -> _Stream:
@@ -390,11 +390,11 @@ class Fleet:
             # a daemon that started again says STANDBY (no sample yet, or its warm-up)
             self._emit(out, t, v.system, "companion_restart" if state == _STATE_STANDBY else "companion_back", silent_s=round(silent, 3), state=name)
             # a compensation it restores now is news again (a restore's text has no decision time)
-            v._seen_detections = {k for k in v._seen_detections if k[1] != -1.0}
+            v._seen_detections = {k for k in v._seen_detections if k[2] != -1.0}
         elif state == _STATE_STANDBY and v.companion_state != _STATE_STANDBY and t - v.companion_heard > COMPANION_RESTART_SILENCE_S:
             # back in STANDBY after missed heartbeats, before it counted as lost: a quick restart
             self._emit(out, t, v.system, "companion_restart", silent_s=round(t - v.companion_heard, 3), state=name)
-            v._seen_detections = {k for k in v._seen_detections if k[1] != -1.0}
+            v._seen_detections = {k for k in v._seen_detections if k[2] != -1.0}
         elif state != v.companion_state:
             self._emit(out, t, v.system, "companion_state", was=_state_name(v.companion_state), state=name)
         v.companion_up, v.companion_heard, v.companion_state = True, t, state
@@ -428,8 +428,8 @@ class Fleet:
         if report.detail is not None:
             fields["detail"] = report.detail
         event = report.event
-        if event in ("detection", "restored"):
-            key = (report.kind.label, report.t_s if report.t_s is not None else -1.0)
+        if event in ("detection", "reread", "restored"):
+            key = (event == "reread", report.kind.label, report.t_s if report.t_s is not None else -1.0)
             if key in v._seen_detections:  # the standing fault said again: no new event
                 return
             v._seen_detections.add(key)
