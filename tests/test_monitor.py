@@ -258,13 +258,21 @@ class _Lines:
 
     def __init__(self, stream) -> None:
         self.lines: list[tuple[float, str]] = []
+        self._cond = threading.Condition()
         self._thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
         self._thread.start()
 
     def _read(self, stream) -> None:
         for line in stream:
-            self.lines.append((time.time(), line.rstrip("\n")))
+            with self._cond:
+                self.lines.append((time.time(), line.rstrip("\n")))
+                self._cond.notify_all()
         stream.close()
+
+    def wait_for(self, text: str, timeout_s: float) -> bool:
+        """True once a line containing ``text`` has been read, False after ``timeout_s``."""
+        with self._cond:
+            return self._cond.wait_for(lambda: any(text in l for _, l in self.lines), timeout_s)
 
     def texts(self) -> list[str]:
         return [l for _, l in self.lines]
@@ -368,10 +376,7 @@ def fanout(tmp_path_factory):
         procs["demo"] = _demo(AFTC, gcs)
         lines = {name: _Lines(p.stdout) for name, p in procs.items()}
         procs["demo"].wait(SCENARIO_TIMEOUT_S)
-        # the vehicle is gone: the monitor says so within its link timeout (3 s)
-        deadline = time.monotonic() + LINK_LOSS_WAIT_S
-        while time.monotonic() < deadline and not any('"event": "link_lost"' in l for _, l in lines["json"].lines):
-            time.sleep(SCREEN_POLL_S)  # a poll of the lines read so far, bounded by the deadline
+        lines["json"].wait_for('"event": "link_lost"', LINK_LOSS_WAIT_S)  # the vehicle is gone: said within the link timeout (3 s)
         codes = {name: _stop(p, signal.SIGINT if name == "json" else signal.SIGTERM) for name, p in procs.items()}
     finally:
         for p in procs.values():
