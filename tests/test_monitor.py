@@ -408,9 +408,9 @@ def test_the_dashboard_shows_the_fault_within_half_a_second_of_the_decision(dash
 
 def test_a_second_vehicle_has_its_own_panel(dashboard):
     final = dashboard["final"]
-    assert re.search(r"vehicle 1 \(autopilot 12", final) and re.search(r"vehicle 2 \(autopilot 12", final), final
+    assert "vehicle 1 (PX4 quadrotor)" in final and "vehicle 2 (PX4 quadrotor)" in final, final
     # system 1 has a companion, system 2 none
-    panel2 = final[final.index("vehicle 2 (autopilot"):]
+    panel2 = final[final.index("vehicle 2 (PX4 quadrotor)"):]
     assert "companion not heard" in panel2 and "vehicle 2 heard" in final
 
 

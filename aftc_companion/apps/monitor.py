@@ -454,6 +454,17 @@ _EVENT_STYLE = {
 }
 
 
+#: MAV_AUTOPILOT and MAV_TYPE values a panel names (others are shown as numbers).
+_AUTOPILOTS = {3: "ArduPilot", 12: "PX4"}
+_TYPES = {1: "fixed wing", 2: "quadrotor", 13: "hexarotor", 14: "octorotor"}
+
+
+def _vehicle_kind(heartbeat: dict) -> str:
+    """E.g. ``PX4 quadrotor`` from the autopilot's HEARTBEAT."""
+    ap, kind = heartbeat.get("autopilot"), heartbeat.get("type")
+    return f"{_AUTOPILOTS.get(ap, f'autopilot {ap}')} {_TYPES.get(kind, f'type {kind}')}"
+
+
 def _fault_line(v: VehicleState) -> str:
     if v.kind is None:
         return "no report yet"
@@ -528,7 +539,7 @@ def _vehicle_panel(v: VehicleState, t: float, width: int, height: int):
     grid.add_column()
     grid.add_row(info, _plot(v, width - info_width - 5, height - 2))
     ap = v.autopilot
-    what = "" if ap is None else f" (autopilot {ap.get('autopilot')}, type {ap.get('type')})"
+    what = "" if ap is None else f" ({_vehicle_kind(ap)})"
     return Panel(grid, title=f"[bold]vehicle {v.system}[/]{what}", title_align="left", height=height, border_style="green" if v.link_up else "red")
 
 
