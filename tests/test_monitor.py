@@ -194,9 +194,14 @@ def test_stream_rates_and_ages():
     fleet = Fleet()
     for k in range(101):
         fleet.on_message(T0 + k * 0.02, 1, 1, "ATTITUDE", None)  # 50 Hz for 2 s
+    fleet.on_message(T0 + 0.5, 1, 1, "COMMAND_ACK", None)  # a one-off reply
     v = fleet.vehicles[1]
-    ((comp, name, rate, age),) = v.stream_rows(T0 + 2.5)
-    assert (comp, name) == (1, "ATTITUDE") and rate == pytest.approx(101 / 2.5) and age == pytest.approx(0.5)
+    rows = v.stream_rows(T0 + 2.5)
+    assert [(comp, name) for comp, name, *_ in rows] == [(1, "ATTITUDE"), (1, "COMMAND_ACK")]
+    (_, _, rate, age, stale), (_, _, _, ack_age, ack_stale) = rows
+    assert rate == pytest.approx(101 / 2.5) and age == pytest.approx(0.5) and not stale
+    assert ack_age == pytest.approx(2.0) and not ack_stale
+    assert v.stream_rows(T0 + 4.1)[0][4] and not v.stream_rows(T0 + 4.1)[1][4]  # the stream stale past 2 s, the reply never
 
 
 def test_the_dashboard_shows_each_vehicle_its_fault_and_the_log():

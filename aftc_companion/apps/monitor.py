@@ -87,6 +87,8 @@ STREAM_GAP_MIN_HZ = 5.0
 STREAM_GAP_S = 1.0
 STREAM_GAP_PERIODS = 10
 STREAM_GAP_OTHERS_S = 0.5
+#: Messages of one kind before the dashboard treats them as a stream that can go stale.
+STREAM_MIN_COUNT = 5
 #: Events the log keeps.
 LOG_EVENTS = 500
 #: Streams whose content the monitor reads (the others are only counted and timed).
@@ -275,11 +277,17 @@ class VehicleState:
                 if s.rate_hz > 0:
                     s.flowing_hz = s.rate_hz
 
-    def stream_rows(self, t: float) -> list[tuple[int, str, float | None, float]]:
-        """(component, message, rate in Hz or None, age in s) of every stream, rates over the
-        last second or more."""
+    def stream_rows(self, t: float) -> list[tuple[int, str, float | None, float, bool]]:
+        """(component, message, rate in Hz or None, age in s, stale) of every stream, rates over
+        the last second or more. Stale: a stream (at least STREAM_MIN_COUNT messages) silent for
+        more than three of its periods and two seconds; a one-off reply never is."""
         self._update_rates(t)
-        return [(comp, name, s.rate_hz, t - s.last) for (comp, name), s in sorted(self.streams.items())]
+        rows = []
+        for (comp, name), s in sorted(self.streams.items()):
+            age = t - s.last
+            stale = s.count >= STREAM_MIN_COUNT and s.flowing_hz is not None and age > max(2.0, 3.0 / s.flowing_hz)
+            rows.append((comp, name, s.rate_hz, age, stale))
+        return rows
 
     # the named values -------------------------------------------------------------------------
     def _named(self, name: str, t_ms: int, value: Any) -> None:
@@ -526,12 +534,12 @@ def _vehicle_panel(v: VehicleState, t: float, width: int, height: int):
         _, meas, corr = v.pitch[-1]
         info.add_row("pitch", f"measured {meas:.2f} deg, corrected " + (f"{corr:.2f} deg" if math.isfinite(corr) else "none"))
     streams = Text()
-    for comp_id, name, rate, s_age in v.stream_rows(t):
+    for comp_id, name, rate, s_age, stale in v.stream_rows(t):
         if streams:
             streams.append("  ")
         streams.append(f"{comp_id}:{name} ", style="bold" if comp_id == v.companion_component else "")
-        streams.append(f"{rate:.0f} Hz " if rate is not None else "")
-        streams.append(f"{s_age:.1f} s", style="red" if s_age > 2.0 else "dim")
+        streams.append(f"{rate:.0f} Hz " if rate else "")
+        streams.append(f"{s_age:.1f} s", style="bold red" if stale else "dim")
     info.add_row("streams", streams)
     info_width = min(70, max(40, width // 2))
     grid = Table.grid(padding=(0, 1))
