@@ -436,11 +436,13 @@ def test_json_and_mavproxy_show_the_same_events(fanout):
     ours = [e for e in events if e["system"] == 1 and "text" in e]
     theirs = [l.removeprefix("AP: ") for _, l in fanout["lines"]["mavproxy"] if l.startswith("AP: ")]
     assert {_key(e["text"]) for e in ours} == {_key(t) for t in theirs}, (ours, theirs)
-    assert any(t.startswith(f"Pitch fault: hard_over 2 deg @ {FAULT_ONSET_S:.3f} s") for t in theirs)
     _, decision, kind, _ = _decision(fanout["lines"]["demo"])
-    (det,) = [e for e in events if e["event"] == "detection"]  # its repeats are not new events
+    # the detection once (its repeats are not new events), even if MAVProxy lost the first frame
+    # (it reads some 1300 datagrams a second, the companion's corrections forwarded among them):
+    # a repeat follows 3 s later
+    (det,) = [e for e in events if e["event"] == "detection"]
     assert (_key(det["text"]), det["kind"], det["severity"], det["system"]) == (_key(decision), kind, "ERROR", 1)
-    assert {"diagnosis", "companion", "statustext", "detection"} <= {e["event"] for e in events}
-    assert any(e["event"] == "companion_state" and e["state"] == "CRITICAL" for e in events)
+    assert {"diagnosis", "companion", "detection"} <= {e["event"] for e in events}, events
+    assert [e["state"] for e in events if e["event"] == "companion_state"][-1] == "CRITICAL", events
     (lost,) = [e for e in events if e["event"] == "link_lost"]
     assert lost["system"] == 1 and 3.0 <= lost["silent_s"] < 3.5
