@@ -74,8 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--trace", metavar="PATH", help="write the per-step trace (.csv, or .npz)")
 
     ev = sub.add_parser("evaluate", help="reproduce the paper's tables, ours beside theirs", description="Reproduce the paper's Tables 3-8 and Fig. 10-13 (docs/evaluation.md).")
-    ev.add_argument("--suite", choices=("paper", "holdout", "harm"), default="paper", help="paper: the paper's setup; holdout: our own random held-out scenarios; harm: real-time flights as processes, perturbed, against the same flights without a companion (docs/robustness.md)")
-    ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=None, metavar="N", help="noise seeds per fault size (paper, default 100), runs per class (holdout, default 100) or flights (harm, default 210)")
+    ev.add_argument("--suite", choices=("paper", "holdout", "harm", "monte-carlo"), default="paper", help="paper: the paper's setup; holdout: our own random held-out scenarios; harm: real-time flights as processes, perturbed, against the same flights without a companion (docs/robustness.md); monte-carlo: the paper's Fig. 9 campaign, 2950 runs a method and setup (docs/campaigns.md)")
+    ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=None, metavar="N", help="noise seeds per fault size (paper, default 100; monte-carlo, default 5, at most 100), runs per class (holdout, default 100) or flights (harm, default 210)")
+    # campaigns (docs/campaigns.md)
+    ev.add_argument("--scheduler", default=None, metavar="ADDRESS", help="run the suite's cases on the Dask cluster at this scheduler (tcp://HOST:8786; the distributed extra); not with harm")
+    ev.add_argument("--setup", choices=("paper", "random", "both"), default="both", help="monte-carlo: Sec. 4's flight with faults at 1.5 s, random maneuvers and gusts with faults during maneuvers, or both (default)")
+    ev.add_argument("--stride", type=bounded(1, 295, "stride", int), default=1, metavar="K", help="monte-carlo: every K-th fault size only (a quicker look; default 1, all 295)")
     ev.add_argument("--settle-runs", type=bounded(1, 10000, "settle-runs", int), default=20, metavar="N", help="seeds per AFTC settling scenario (default 20)")
     ev.add_argument("--workers", type=bounded(1, 64, "workers", int), default=None, metavar="N", help="worker processes (default: all cores)")
     ev.add_argument("--methods", type=arg_type(_parse_methods, "methods"), default=None, metavar="M,M", help="subset of paper,contrast,ours (default: all three for paper, ours for holdout)")
@@ -120,16 +124,20 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         doc = run_harm_suite(runs=args.runs or 210, json_rows=Path(args.json) if args.json else None)
         return 0 if all(r["ok"] for r in doc["rows"]) else 1
-    args.runs = args.runs or 100
-    if args.suite == "holdout":
+    if args.suite == "monte-carlo":
+        from aftc_companion.research.montecarlo import SETUPS, run_monte_carlo
+
+        setups = SETUPS if args.setup == "both" else (args.setup,)
+        doc = run_monte_carlo(runs=args.runs or 5, workers=args.workers, methods=args.methods or ("paper", "ours"), setups=setups, scheduler=args.scheduler, stride=args.stride)
+    elif args.suite == "holdout":
         from aftc_companion.research.holdout import run_holdout_suite
 
-        doc = run_holdout_suite(runs=args.runs, workers=args.workers, methods=args.methods or ("ours",), profile=args.profile, rate_hz=args.rate_hz)
+        doc = run_holdout_suite(runs=args.runs or 100, workers=args.workers, methods=args.methods or ("ours",), profile=args.profile, rate_hz=args.rate_hz, scheduler=args.scheduler)
     else:
         from aftc_companion.core.diagnosis import METHODS
         from aftc_companion.research.evaluate import run_paper_suite
 
-        doc = run_paper_suite(runs=args.runs, settle_runs=args.settle_runs, workers=args.workers, methods=args.methods or (METHODS if args.profile == "paper" else ("ours",)), profile=args.profile, rate_hz=args.rate_hz)
+        doc = run_paper_suite(runs=args.runs or 100, settle_runs=args.settle_runs, workers=args.workers, methods=args.methods or (METHODS if args.profile == "paper" else ("ours",)), profile=args.profile, rate_hz=args.rate_hz, scheduler=args.scheduler)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(doc, fh, indent=2, default=str)
@@ -160,6 +168,13 @@ def _check(sub: argparse.ArgumentParser, args: argparse.Namespace, extra: list[s
     faults = getattr(args, "fault", None) or []
     if args.command in ("simulate", "sitl") and duration is not None and any(f.t_s >= duration for f in faults):
         sub.error(f"argument --fault: every fault must start before --duration ({duration:g} s)")
+    if args.command == "evaluate":
+        if args.scheduler is not None and args.suite == "harm":
+            sub.error("argument --scheduler: the harm suite flies processes in real time on this machine; use it with paper, holdout or monte-carlo")
+        if args.suite == "monte-carlo" and args.profile != "paper":
+            sub.error("argument --profile: the monte-carlo suite flies the paper's profile only")
+        if args.suite == "monte-carlo" and (args.runs or 5) > 100:
+            sub.error("argument --runs: the monte-carlo suite takes at most 100 noise seeds per size")
     if args.command == "train":
         from aftc_companion.io.models import default_models_dir
 
@@ -215,6 +230,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # e.g. piped into head
         return 0
     except ModelArtifactError as exc:  # a missing, corrupt or foreign model file: one line
+        print(f"aftc {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except RuntimeError as exc:
+        from aftc_companion.research.jobs import CampaignError
+
+        if not isinstance(exc, CampaignError):  # no distributed, no scheduler there: one line
+            raise
         print(f"aftc {args.command}: error: {exc}", file=sys.stderr)
         return 1
     parser.error(f"unknown command {args.command!r}")

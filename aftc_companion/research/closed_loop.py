@@ -17,7 +17,7 @@ from sitl_shim.vehicle import Vehicle
 from aftc_companion.core.diagnosis import Diagnoser, DiagnoserConfig, DiagnoserModels
 from aftc_companion.core.samples import correction_roundtrip, quantize_sample
 
-__all__ = ["run_aftc"]
+__all__ = ["aftc_step", "run_aftc"]
 
 
 def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: DiagnoserConfig | None = None, *, airborne_at_s: float | None = None) -> ScenarioResult:
@@ -35,18 +35,21 @@ def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: 
     n = config.n_steps
     rows = np.empty((n, len(veh.trace_names)))
     for k in range(n):
-        veh.sense()
-        if not veh.published:
-            rows[k] = veh.actuate()
-            continue
-        s = quantize_sample(veh.sample())
-        out = diag.update(s)
-        if out.theta_aftc_rad is None:
-            rows[k] = veh.actuate()
-        else:
-            rows[k] = veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)
+        rows[k] = aftc_step(veh, diag)
     cfg = config if config.controller == "aftc" else config.model_copy(update={"controller": "aftc"})
     trace = Trace(rows, veh.trace_names)
     result = ScenarioResult(config=cfg, trace=trace, detections=[d.to_json() for d in diag.detections], factors=veh.factors)
     result.diagnoser = diag  # type: ignore[attr-defined]
     return result
+
+
+def aftc_step(veh: Vehicle, diag: Diagnoser) -> np.ndarray:
+    """One firmware step of the active loop (see the module docstring); the trace row."""
+    veh.sense()
+    if not veh.published:
+        return veh.actuate()
+    s = quantize_sample(veh.sample())
+    out = diag.update(s)
+    if out.theta_aftc_rad is None:
+        return veh.actuate()
+    return veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)

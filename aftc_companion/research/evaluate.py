@@ -59,9 +59,9 @@ from sitl_shim.vehicle import onset_step
 from aftc_companion.core.diagnosis import METHODS, DiagnoserConfig, Method
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.io.models import load_models
-from aftc_companion.research.jobs import run_jobs, worker_models
+from aftc_companion.research.jobs import executor_label, run_jobs, worker_models
 
-__all__ = ["PAPER", "run_paper_suite", "hybrid_accuracy"]
+__all__ = ["PAPER", "first_diagnosis", "run_paper_suite", "hybrid_accuracy"]
 
 FAULT_T_S = 1.5
 DEG = math.pi / 180.0
@@ -157,6 +157,20 @@ class Outcome:
     detections: list = field(default_factory=list)
 
 
+def first_diagnosis(detections: list[dict], t_f: float) -> tuple[str, str, bool, dict | None]:
+    """A run's diagnosis by the rule of the module docstring: ``(kind, kind at the decision,
+    early, the first confirmation after the onset or None)``; an early confirmation (before
+    ``t_f``) is the run's diagnosis, and no confirmation is ``normal``."""
+    early = any(d["t_s"] < t_f for d in detections)
+    after = [d for d in detections if d["t_s"] >= t_f]
+    first = after[0] if (after and not early) else None
+    if early:
+        return detections[0]["kind"], detections[0]["kind_at_decision"], True, None
+    if first is None:
+        return "normal", "normal", False, None
+    return first["kind"], first["kind_at_decision"], False, first
+
+
 def _run_case(args) -> Outcome:
     from aftc_companion.research.closed_loop import run_aftc
 
@@ -170,9 +184,7 @@ def _run_case(args) -> Outcome:
     res = run_aftc(cfg, worker_models()[Method(method)], DiagnoserConfig.for_method(method), airborne_at_s=airborne_at(cfg))
     t_f = min((f.t_s for f in faults), default=math.inf)
     dets = res.detections
-    early = any(d["t_s"] < t_f for d in dets)
-    after = [d for d in dets if d["t_s"] >= t_f]
-    first = after[0] if (after and not early) else None
+    first_kind, first_kind_at_decision, early, first = first_diagnosis(dets, t_f)
     effect = None
     if faults:
         (twin,) = run_batch([cfg.model_copy(update={"controller": "pftc", "faults": ()})])
@@ -182,8 +194,8 @@ def _run_case(args) -> Outcome:
         method=method,
         case=case,
         seed=seed,
-        first_kind=(dets[0]["kind"] if early else (first["kind"] if first else "normal")),
-        first_kind_at_decision=(dets[0]["kind_at_decision"] if early else (first["kind_at_decision"] if first else "normal")),
+        first_kind=first_kind,
+        first_kind_at_decision=first_kind_at_decision,
         early=early,
         delay_s=(first["t_s"] - t_f) if first else None,
         size_est=first["size_est"] if first else None,
@@ -195,8 +207,8 @@ def _run_case(args) -> Outcome:
     )
 
 
-def _run_all(jobs, workers: int, models_dir) -> list[Outcome]:
-    return run_jobs(_run_case, jobs, workers, models_dir)
+def _run_all(jobs, workers: int, models_dir, scheduler: str | None = None) -> list[Outcome]:
+    return run_jobs(_run_case, jobs, workers, models_dir, scheduler=scheduler)
 
 
 # --- offline classification (Table 3) ---------------------------------------------
@@ -253,9 +265,10 @@ def _sec(x: float | None) -> str:
     return "  -   " if x is None else f"{x:6.3f}"
 
 
-def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None = None, models_dir=None, methods: Sequence[str] = METHODS, out=sys.stdout, profile: str = "paper", rate_hz: float | None = None) -> dict:
+def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None = None, models_dir=None, methods: Sequence[str] = METHODS, out=sys.stdout, profile: str = "paper", rate_hz: float | None = None, scheduler: str | None = None) -> dict:
     """Run the whole suite; print the tables; return the JSON document.
 
+    ``scheduler`` a Dask scheduler's address runs the cases there (:func:`run_jobs`).
     ``profile`` px4 flies the same cases with the PX4-like sensing (Table 3, offline on the
     paper's 1 kHz windows, is then left out)."""
     t_start = time.perf_counter()
@@ -263,7 +276,7 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
     cases, settle = _cases(runs, settle_runs)
     jobs = [(m, c, s, f, profile, rate_hz) for m in methods for (c, s, f) in cases]
     jobs += [(m, c, s, f, profile, rate_hz) for m in methods if m != "contrast" for (c, s, f) in settle]
-    outcomes = _run_all(jobs, workers, models_dir)
+    outcomes = _run_all(jobs, workers, models_dir, scheduler)
     by = {}
     for o in outcomes:
         by.setdefault((o.method, o.case), []).append(o)
@@ -397,5 +410,5 @@ def run_paper_suite(runs: int = 100, settle_runs: int = 20, workers: int | None 
             summary["aftc_settling_s"].setdefault(m, {})[name] = {"effect_settling_s": None if math.isinf(effm) else effm, "strict_median_s": None if math.isinf(strict) else strict, "steady_state_error_deg": sse, "paper": paper_v}
             p(f"  {m:9s} {name:12s} paper {pv:>8s} | effect {('never' if math.isinf(effm) else f'{effm:6.3f}'):>7s}   strict {('never' if math.isinf(strict) else f'{strict:6.3f}'):>7s}   sse {sse:6.3f}")
     elapsed = time.perf_counter() - t_start
-    p(f"\nsuite: {len(jobs)} closed-loop runs on {workers} workers in {elapsed:.0f} s")
+    p(f"\nsuite: {len(jobs)} closed-loop runs on {executor_label(workers, scheduler)} in {elapsed:.0f} s")
     return {"runs": runs, "settle_runs": settle_runs, "methods": list(methods), "profile": profile, "rate_hz": rate_hz, "elapsed_s": elapsed, "rows": rows, "summary": summary}

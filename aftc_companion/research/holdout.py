@@ -37,7 +37,7 @@ from sitl_shim.scenario import GustStep, ReferenceStep, ScenarioConfig
 
 from aftc_companion.core.diagnosis import DiagnoserConfig, Method
 from aftc_companion.research.evaluate import HYBRID
-from aftc_companion.research.jobs import run_jobs, worker_models
+from aftc_companion.research.jobs import executor_label, run_jobs, worker_models
 from aftc_companion.research.simulate import airborne_at, simulation_params
 from sitl_shim.params import SimulationParams
 
@@ -127,8 +127,8 @@ def _summarise(method: str, kind: str, runs: list[dict]) -> dict:
     return row
 
 
-def run_holdout_suite(runs: int = 100, workers: int | None = None, models_dir=None, methods: Sequence[str] = ("ours",), out=sys.stdout, profile: str = "paper", rate_hz: float | None = None) -> dict:
-    """Run the held-out suite; print one line per method and class; return the JSON document.
+def run_holdout_suite(runs: int = 100, workers: int | None = None, models_dir=None, methods: Sequence[str] = ("ours",), out=sys.stdout, profile: str = "paper", rate_hz: float | None = None, scheduler: str | None = None) -> dict:
+    """Run the held-out suite (on the Dask cluster at ``scheduler``, if given); print one line per method and class; return the JSON document.
 
     With the px4 profile the same runs are also flown in the paper profile, and each class's
     figures are printed beside those (``rows`` holds both, ``profile`` and ``rate_hz`` say which).
@@ -137,7 +137,7 @@ def run_holdout_suite(runs: int = 100, workers: int | None = None, models_dir=No
     workers = workers or os.cpu_count() or 1
     profiles = [(profile, rate_hz)] + ([("paper", None)] if profile != "paper" else [])
     jobs = [(m, k, i, p, r) for p, r in profiles for m in methods for k in KINDS for i in range(runs)]
-    results = run_jobs(_run, jobs, workers, models_dir)
+    results = run_jobs(_run, jobs, workers, models_dir, scheduler=scheduler)
     rows = [
         _summarise(m, k, [x for x in results if x["method"] == m and x["kind"] == k and x["profile"] == p])
         for p, _ in profiles for m in methods for k in KINDS
@@ -159,5 +159,5 @@ def run_holdout_suite(runs: int = 100, workers: int | None = None, models_dir=No
                 f"identification {f(row['identification_error_pct'], '5.2f')} %",
                 file=out,
             )
-    print(f"\nsuite: {len(jobs)} closed-loop runs on {workers} workers in {elapsed:.0f} s", file=out)
+    print(f"\nsuite: {len(jobs)} closed-loop runs on {executor_label(workers, scheduler)} in {elapsed:.0f} s", file=out)
     return {"suite": "holdout", "runs": runs, "methods": list(methods), "profile": profile, "rate_hz": rate_hz, "elapsed_s": elapsed, "rows": rows, "seed_base": HOLDOUT_SEED_BASE}
