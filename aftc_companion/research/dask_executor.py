@@ -16,9 +16,12 @@ from distributed import Client, as_completed
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from aftc_companion import __version__
-from aftc_companion.research import jobs as _jobs
+from aftc_companion.research.workers import CampaignError, set_plugin_dir
 
-__all__ = ["ModelFilesPlugin", "run_on_cluster"]
+__all__ = ["CONNECT_TIMEOUT_S", "ModelFilesPlugin", "run_on_cluster"]
+
+#: how long the client tries to reach the scheduler before it gives up
+CONNECT_TIMEOUT_S = 10
 
 
 class ModelFilesPlugin(WorkerPlugin):
@@ -39,15 +42,14 @@ class ModelFilesPlugin(WorkerPlugin):
 
     def setup(self, worker=None) -> None:
         if self.version != __version__:
-            raise _jobs.CampaignError(f"worker has aftc-companion {__version__}, the client {self.version}: install the same version on every worker")
+            raise CampaignError(f"worker has aftc-companion {__version__}, the client {self.version}: install the same version on every worker")
         self._dir = tempfile.mkdtemp(prefix="aftc-models-")
         for name, data in self.files.items():
             (Path(self._dir) / name).write_bytes(data)
-        _jobs._WORKER["plugin_dir"] = self._dir
+        set_plugin_dir(self._dir)
 
     def teardown(self, worker=None) -> None:
-        if _jobs._WORKER.get("plugin_dir") == self._dir:
-            _jobs._WORKER.pop("plugin_dir", None)
+        set_plugin_dir(None)
         if self._dir is not None:
             shutil.rmtree(self._dir, ignore_errors=True)
             self._dir = None
@@ -56,9 +58,9 @@ class ModelFilesPlugin(WorkerPlugin):
 def run_on_cluster(fn: Callable, jobs: list, scheduler: str, files: dict[str, bytes], on_result: Callable[[object], None] | None = None) -> list:
     """``[fn(job) for job in jobs]`` on the cluster at ``scheduler``, in job order."""
     try:
-        client = Client(scheduler, timeout="10s", set_as_default=False)
+        client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s", set_as_default=False)
     except (OSError, TimeoutError) as exc:
-        raise _jobs.CampaignError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+        raise CampaignError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
     with client:
         if not client.scheduler_info().get("workers"):
             client.wait_for_workers(1, timeout=30)
@@ -67,12 +69,14 @@ def run_on_cluster(fn: Callable, jobs: list, scheduler: str, files: dict[str, by
         index = {f.key: i for i, f in enumerate(futures)}
         results: list = [None] * len(jobs)
         try:
-            for fut in as_completed(futures):
+            for fut in as_completed(futures, loop=client.loop):
                 r = fut.result()
                 results[index[fut.key]] = r
                 if on_result is not None:
                     on_result(r)
-        finally:
+        except BaseException:  # a job failed, or Ctrl-C: stop the others
             client.cancel(futures)
+            raise
+        finally:
             client.unregister_worker_plugin(ModelFilesPlugin.name)
     return results

@@ -32,31 +32,14 @@ from __future__ import annotations
 import functools
 import importlib.util
 import multiprocessing as mp
-import threading
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from aftc_companion.core.diagnosis import DiagnoserModels, Method
-from aftc_companion.io.models import default_models_dir, load_models, model_names
+from aftc_companion.core.diagnosis import Method
+from aftc_companion.io.models import default_models_dir, model_names
+from aftc_companion.research.workers import _WORKER, CampaignError, load_into_process, worker_models
 
 __all__ = ["CampaignError", "executor_label", "model_files", "run_jobs", "worker_models"]
-
-#: the models of this process (local pool, in process) or the directory a Dask plugin wrote
-_WORKER: dict = {}
-#: the models of this thread, on a Dask worker
-_THREAD = threading.local()
-
-
-class CampaignError(RuntimeError):
-    """A campaign cannot run on the executor asked for (no ``distributed``, no scheduler)."""
-
-
-def _load_all(models_dir) -> dict[Method, DiagnoserModels]:
-    return {m: load_models(m, models_dir) for m in Method}
-
-
-def _worker_init(models_dir) -> None:
-    _WORKER["models"] = _load_all(models_dir)
 
 
 def _indexed(fn: Callable, item: tuple[int, object]) -> tuple[int, object]:
@@ -68,7 +51,8 @@ def run_jobs(fn: Callable, jobs: Iterable, workers: int, models_dir=None, *, sch
     """``[fn(job) for job in jobs]``, in job order, on one of three executors.
 
     - ``scheduler`` given: on the Dask cluster at that address (``workers`` is then the
-      cluster's business and ignored); the models travel in a :class:`ModelFilesPlugin`.
+      cluster's business and ignored); the models travel in a
+      :class:`~aftc_companion.research.dask_executor.ModelFilesPlugin`.
     - ``workers`` > 1: on that many forked processes, each with the models loaded once.
     - else in this process.
 
@@ -79,7 +63,7 @@ def run_jobs(fn: Callable, jobs: Iterable, workers: int, models_dir=None, *, sch
     jobs = list(jobs)
     # load once here first: a corrupt or missing model fails once, with its own error, instead
     # of killing every worker the pool would then respawn, forever
-    _worker_init(models_dir)
+    load_into_process(models_dir)
     if scheduler is not None:
         _WORKER.clear()
         return _run_dask(fn, jobs, scheduler, models_dir, on_result)
@@ -93,7 +77,7 @@ def run_jobs(fn: Callable, jobs: Iterable, workers: int, models_dir=None, *, sch
     _WORKER.clear()
     results: list = [None] * len(jobs)
     ctx = mp.get_context("fork")
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(models_dir,)) as pool:
+    with ctx.Pool(workers, initializer=load_into_process, initargs=(models_dir,)) as pool:
         for i, r in pool.imap_unordered(functools.partial(_indexed, fn), enumerate(jobs)):
             results[i] = r
             if on_result is not None:
@@ -106,21 +90,6 @@ def executor_label(workers: int, scheduler: str | None = None) -> str:
     if scheduler is not None:
         return f"the Dask cluster at {scheduler}"
     return "1 process" if workers <= 1 else f"{workers} workers"
-
-
-def worker_models() -> dict[Method, DiagnoserModels]:
-    """The models of this worker, by method (of this thread, on a Dask worker)."""
-    directory = _WORKER.get("plugin_dir")
-    if directory is None:
-        try:
-            return _WORKER["models"]
-        except KeyError:
-            raise CampaignError("no models in this worker: run the job through run_jobs") from None
-    models = getattr(_THREAD, "models", None)
-    if models is None or getattr(_THREAD, "directory", None) != directory:
-        models = _THREAD.models = _load_all(directory)
-        _THREAD.directory = directory
-    return models
 
 
 # --- Dask ---------------------------------------------------------------------------------

@@ -179,7 +179,7 @@ def run_group(job) -> list[dict]:
             "early": early,
             "delay_s": (first["t_s"] - faults[i].t_s) if first else None,
             "size_final": first.get("size_final") if first else None,
-            "detections": len(dets),
+            "detections": dets,
         }
     return rows  # type: ignore[return-value]
 
@@ -205,8 +205,7 @@ def _summary(rows: list[dict], methods: Sequence[str], setups: Sequence[str]) ->
                 bands = []
                 for lo, hi in BANDS[kind]:
                     b = [r for r in sel if _in_band(r["size"], lo, hi)]
-                    if b:
-                        bands.append({"lo": lo, "hi": hi, "runs": len(b), "fpr_pct": _rate(b, false_cls), "accuracy_pct": _rate(b, kind), "paper": _paper_anchor(kind, lo, hi)})
+                    bands.append({"lo": lo, "hi": hi, "runs": len(b), "fpr_pct": _rate(b, false_cls), "accuracy_pct": _rate(b, kind), "paper": _paper_anchor(kind, lo, hi)})
                 out.setdefault(setup, {}).setdefault(method, {})[kind] = {
                     "false_class": false_cls,
                     "runs": len(sel),
