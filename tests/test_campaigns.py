@@ -133,11 +133,12 @@ def test_the_plugin_refuses_a_worker_of_another_version_and_ships_every_model_fi
         ModelFilesPlugin(files, version="0.0.0-other").setup()
 
 
-def test_a_small_campaign_on_a_two_worker_local_cluster_equals_the_local_pool():
+def test_a_small_campaign_on_a_two_worker_local_cluster_equals_the_local_pool_and_in_process():
     from distributed import LocalCluster
 
     jobs = campaign_jobs(("paper", "ours"), ("paper", "random"), runs=1, stride=295)  # one size a class
     pool = run_jobs(run_group, jobs, 2)
+    assert pool == run_jobs(run_group, jobs, 1)  # the pool as in process
     # processes, one thread each: a worker is a process as on a real cluster, and the forest
     # runtimes' scratch buffers are never shared between threads
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host=LOCALHOST, dashboard_address=None) as cluster:

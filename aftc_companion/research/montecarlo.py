@@ -230,12 +230,13 @@ def _print(summary: dict, runs: int, out) -> None:
             fig = "9a" if kind == "hard_over" else "9b"
             p(f"  Fig. {fig}  {kind} faults diagnosed as {false_cls} (FPR %); the paper's figures are Tables 5-6's at the sizes they tabulate")
             methods = [m for m in by_method if kind in by_method[m]]
-            p(f"    {'size band':17s} {'paper (Tables 5-6)':>22s} | " + " | ".join(f"{m + ' FPR':>10s} {m + ' acc':>10s}" for m in methods))
+            p(f"    {'size band':15s} {'the paper (Tab. 5-6)':>21s} |" + "".join(f" {m + ' FPR':>13s} {'acc':>7s} |" for m in methods) + f" {'runs':>5s}")
             for j, band in enumerate(by_method[methods[0]][kind]["bands"]):
                 anchor = ", ".join(f"{v:g} @{s:g}" for s, v in band["paper"]) or "-"
-                cells = " | ".join(f"{fmt(by_method[m][kind]['bands'][j]['fpr_pct']):>10s} {fmt(by_method[m][kind]['bands'][j]['accuracy_pct']):>10s}" for m in methods)
                 close = "]" if band["hi"] in _RANGE_ENDS else ")"
-                p(f"    [{band['lo']:<5g}, {band['hi']:<5g}{close} {anchor:>22s} | {cells}")
+                cells = "".join(f" {fmt(by_method[m][kind]['bands'][j]['fpr_pct']):>13s} {fmt(by_method[m][kind]['bands'][j]['accuracy_pct']):>7s} |" for m in methods)
+                label = "[{:g}, {:g}{}".format(band["lo"], band["hi"], close)
+                p(f"    {label:15s} {anchor:>21s} |{cells} {band['runs']:5d}")
             for m in methods:
                 s = by_method[m][kind]
                 wrong = ", ".join(f"{c} {n}" for c, n in s["wrong"].items()) or "none"
