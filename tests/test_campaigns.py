@@ -133,17 +133,32 @@ def test_the_plugin_refuses_a_worker_of_another_version_and_ships_every_model_fi
         ModelFilesPlugin(files, version="0.0.0-other").setup()
 
 
-def test_a_small_campaign_on_a_two_worker_local_cluster_equals_the_local_pool_and_in_process():
+@pytest.fixture(scope="module")
+def cluster():
+    """Two worker processes, one thread each (a worker is a process, as on a real cluster;
+    the forest runtimes' scratch buffers are never shared between threads), on 127.0.0.1."""
     from distributed import LocalCluster
 
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host=LOCALHOST, dashboard_address=None) as c:
+        yield c
+
+
+def test_a_small_campaign_on_a_two_worker_local_cluster_equals_the_local_pool_and_in_process(cluster):
     jobs = campaign_jobs(("paper", "ours"), ("paper", "random"), runs=1, stride=295)  # one size a class
     pool = run_jobs(run_group, jobs, 2)
     assert pool == run_jobs(run_group, jobs, 1)  # the pool as in process
-    # processes, one thread each: a worker is a process as on a real cluster, and the forest
-    # runtimes' scratch buffers are never shared between threads
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host=LOCALHOST, dashboard_address=None) as cluster:
-        assert len(cluster.workers) == 2
-        seen = []
-        dask = run_jobs(run_group, jobs, 2, scheduler=cluster.scheduler_address, on_result=seen.append)
+    assert len(cluster.workers) == 2
+    seen = []
+    dask = run_jobs(run_group, jobs, 2, scheduler=cluster.scheduler_address, on_result=seen.append)
     assert dask == pool
     assert len(seen) == len(jobs) == 8 and sum(len(r) for r in dask) == 8
+
+
+def test_the_holdout_suite_on_the_cluster_equals_the_local_pool(cluster):
+    from aftc_companion.research.holdout import run_holdout_suite
+
+    local = run_holdout_suite(runs=1, workers=2, out=io.StringIO())
+    out = io.StringIO()
+    remote = run_holdout_suite(runs=1, out=out, scheduler=cluster.scheduler_address)
+    assert remote["rows"] == local["rows"]
+    assert f"on the Dask cluster at {cluster.scheduler_address}" in out.getvalue()
