@@ -101,11 +101,12 @@ def _square_after_a_pause(x: int) -> int:
     return x * x
 
 
-def test_cli_refuses_the_scheduler_for_harm_and_the_px4_profile_for_monte_carlo(capsys):
+def test_cli_refuses_the_scheduler_for_harm_and_what_monte_carlo_cannot_take(capsys):
     for argv, word in (
         (["evaluate", "--suite", "harm", "--scheduler", f"tcp://{LOCALHOST}:8786"], "--scheduler"),
         (["evaluate", "--suite", "monte-carlo", "--profile", "px4"], "--profile"),
         (["evaluate", "--suite", "monte-carlo", "--runs", "101"], "--runs"),
+        (["evaluate", "--suite", "holdout", "--stride", "3"], "--stride"),
     ):
         with pytest.raises(SystemExit) as exc:
             main(argv)

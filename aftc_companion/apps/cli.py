@@ -78,8 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=None, metavar="N", help="noise seeds per fault size (paper, default 100; monte-carlo, default 5, at most 100), runs per class (holdout, default 100) or flights (harm, default 210)")
     # campaigns (docs/campaigns.md)
     ev.add_argument("--scheduler", default=None, metavar="ADDRESS", help="run the suite's cases on the Dask cluster at this scheduler (tcp://HOST:8786; the distributed extra); not with harm")
-    ev.add_argument("--setup", choices=("paper", "random", "both"), default="both", help="monte-carlo: Sec. 4's flight with faults at 1.5 s, random maneuvers and gusts with faults during maneuvers, or both (default)")
-    ev.add_argument("--stride", type=bounded(1, 295, "stride", int), default=1, metavar="K", help="monte-carlo: every K-th fault size only (a quicker look; default 1, all 295)")
+    ev.add_argument("--setup", choices=("paper", "random", "both"), default=None, help="monte-carlo: Sec. 4's flight with faults at 1.5 s, random maneuvers and gusts with faults during maneuvers, or both (default)")
+    ev.add_argument("--stride", type=bounded(1, 295, "stride", int), default=None, metavar="K", help="monte-carlo: every K-th fault size only (a quicker look; default 1, all 295)")
     ev.add_argument("--settle-runs", type=bounded(1, 10000, "settle-runs", int), default=20, metavar="N", help="seeds per AFTC settling scenario (default 20)")
     ev.add_argument("--workers", type=bounded(1, 64, "workers", int), default=None, metavar="N", help="worker processes (default: all cores)")
     ev.add_argument("--methods", type=arg_type(_parse_methods, "methods"), default=None, metavar="M,M", help="subset of paper,contrast,ours (default: all three for paper, ours for holdout)")
@@ -127,8 +127,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.suite == "monte-carlo":
         from aftc_companion.research.montecarlo import SETUPS, run_monte_carlo
 
-        setups = SETUPS if args.setup == "both" else (args.setup,)
-        doc = run_monte_carlo(runs=args.runs or 5, workers=args.workers, methods=args.methods or ("paper", "ours"), setups=setups, scheduler=args.scheduler, stride=args.stride)
+        setups = SETUPS if args.setup in (None, "both") else (args.setup,)
+        doc = run_monte_carlo(runs=args.runs or 5, workers=args.workers, methods=args.methods or ("paper", "ours"), setups=setups, scheduler=args.scheduler, stride=args.stride or 1)
     elif args.suite == "holdout":
         from aftc_companion.research.holdout import run_holdout_suite
 
@@ -171,6 +171,9 @@ def _check(sub: argparse.ArgumentParser, args: argparse.Namespace, extra: list[s
     if args.command == "evaluate":
         if args.scheduler is not None and args.suite == "harm":
             sub.error("argument --scheduler: the harm suite flies processes in real time on this machine; use it with paper, holdout or monte-carlo")
+        for opt in ("setup", "stride"):
+            if args.suite != "monte-carlo" and getattr(args, opt) is not None:
+                sub.error(f"argument --{opt}: only with --suite monte-carlo")
         if args.suite == "monte-carlo" and args.profile != "paper":
             sub.error("argument --profile: the monte-carlo suite flies the paper's profile only")
         if args.suite == "monte-carlo" and (args.runs or 5) > 100:
