@@ -163,3 +163,17 @@ def test_the_holdout_suite_on_the_cluster_equals_the_local_pool(cluster):
     remote = run_holdout_suite(runs=1, out=out, scheduler=cluster.scheduler_address)
     assert remote["rows"] == local["rows"]
     assert f"on the Dask cluster at {cluster.scheduler_address}" in out.getvalue()
+
+
+def test_an_early_alarm_counts_for_its_class_and_against_the_accuracy():
+    from aftc_companion.research.montecarlo import _summary
+
+    def row(diagnosis, early, flight):
+        return {"setup": "paper", "method": "ours", "fault": "hard_over", "size": 2.5, "flight": flight, "diagnosis": diagnosis, "early": early}
+
+    rows = [row("hard_over", True, "a"), row("slow_varying", True, "a"), row("hard_over", False, "b"), row("slow_varying", False, "b")]
+    s = _summary(rows, ("ours",), ("paper",))["paper"]["ours"]["hard_over"]
+    assert s["fpr_pct"] == 50.0  # both slow-varying diagnoses, the early one included
+    assert s["accuracy_pct"] == 25.0  # an early hard-over confirmation is not a correct diagnosis
+    assert s["wrong"] == {"early hard_over": 1, "early slow_varying": 1, "slow_varying": 1}
+    assert (s["flights"], s["flights_alarmed_early"]) == (2, 1)

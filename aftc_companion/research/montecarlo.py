@@ -27,7 +27,11 @@ spaced evenly over both ranges, both ends in, in proportion to their widths: 159
 
 A run's diagnosis is that of the paper suite (:func:`~aftc_companion.research.evaluate.
 first_diagnosis`): the first confirmation after the onset (ours: the class once identified),
-an early one counts as itself, none is normal.
+an early one (before the onset) counts as itself, none is normal. Fig. 9's rate is the share
+of runs diagnosed as its false class, early ones included; the accuracy is the share whose
+diagnosis is the true class with nothing confirmed before the onset. The runs of one flight
+share its prefix (below): a false alarm before the onsets counts in each of them, so the
+table also says in how many flights one came early.
 
 Fig. 9's curves are a figure whose values the text does not give; the only numbers the
 paper prints at sizes on these grids are Tables 5 and 6 (100 seeds at 1.275, 2, 3, 4 deg and
@@ -185,7 +189,14 @@ def run_group(job) -> list[dict]:
 
 
 def _rate(rows: list[dict], cls: str) -> float | None:
+    """Share of runs diagnosed as ``cls`` (%), an early confirmation of it included."""
     return 100.0 * sum(r["diagnosis"] == cls for r in rows) / len(rows) if rows else None
+
+
+def _accuracy(rows: list[dict], kind: str) -> float | None:
+    """Share of runs whose first confirmation after the onset is the true class, with none
+    before the onset (%)."""
+    return 100.0 * sum(r["diagnosis"] == kind and not r["early"] for r in rows) / len(rows) if rows else None
 
 
 def _summary(rows: list[dict], methods: Sequence[str], setups: Sequence[str]) -> dict:
@@ -205,14 +216,16 @@ def _summary(rows: list[dict], methods: Sequence[str], setups: Sequence[str]) ->
                 bands = []
                 for lo, hi in BANDS[kind]:
                     b = [r for r in sel if _in_band(r["size"], lo, hi)]
-                    bands.append({"lo": lo, "hi": hi, "runs": len(b), "fpr_pct": _rate(b, false_cls), "accuracy_pct": _rate(b, kind), "paper": _paper_anchor(kind, lo, hi)})
+                    bands.append({"lo": lo, "hi": hi, "runs": len(b), "fpr_pct": _rate(b, false_cls), "accuracy_pct": _accuracy(b, kind), "paper": _paper_anchor(kind, lo, hi)})
                 out.setdefault(setup, {}).setdefault(method, {})[kind] = {
                     "false_class": false_cls,
                     "runs": len(sel),
                     "fpr_pct": _rate(sel, false_cls),
-                    "accuracy_pct": _rate(sel, kind),
+                    "accuracy_pct": _accuracy(sel, kind),
                     "early_pct": 100.0 * sum(r["early"] for r in sel) / len(sel),
-                    "wrong": dict(Counter(r["diagnosis"] for r in sel if r["diagnosis"] != kind).most_common()),
+                    "flights": len({r["flight"] for r in sel}),
+                    "flights_alarmed_early": len({r["flight"] for r in sel if r["early"]}),
+                    "wrong": dict(Counter(("early " if r["early"] else "") + r["diagnosis"] for r in sel if r["early"] or r["diagnosis"] != kind).most_common()),
                     "bands": bands,
                     "fpr_by_size_pct": {s: _rate(v, false_cls) for s, v in sorted(by_size.items())},
                 }
@@ -241,7 +254,8 @@ def _print(summary: dict, runs: int, out) -> None:
                 s = by_method[m][kind]
                 wrong = ", ".join(f"{c} {n}" for c, n in s["wrong"].items()) or "none"
                 claim = f"paper: only {false_cls}"
-                p(f"    {m:6s} all {s['runs']} runs: FPR {fmt(s['fpr_pct'])} %  accuracy {fmt(s['accuracy_pct'])} %  early {s['early_pct']:5.2f} %   wrong diagnoses: {wrong}   ({claim})")
+                early = f"early {s['early_pct']:5.2f} % (in {s['flights_alarmed_early']} of {s['flights']} flights)"
+                p(f"    {m:6s} all {s['runs']} runs: FPR {fmt(s['fpr_pct'])} %  accuracy {fmt(s['accuracy_pct'])} %  {early}   wrong diagnoses: {wrong}   ({claim})")
 
 
 def run_monte_carlo(runs: int = 5, workers: int | None = None, models_dir=None, methods: Sequence[str] = ("paper", "ours"), setups: Sequence[str] = SETUPS, out=sys.stdout, scheduler: str | None = None, stride: int = 1, progress: bool = True) -> dict:
