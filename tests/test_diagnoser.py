@@ -337,3 +337,28 @@ def test_a_gyro_spike_is_refused_and_a_lasting_step_is_taken(ours):
     for k in range(20):
         d2.update(replace(s0, time_s=s0.time_s + 0.001 * k, gyro_y_rad_s=0.0 if k < 2 else 20.0))
     assert d2.refused == {"gyro step beyond its physical bound": 10}
+
+
+def test_confidence_of_a_compensation_is_that_of_its_confirmation(ours):
+    """Once compensated, the forest sees the corrected stream and calls it normal: the status's
+    confidence is the probability of the fault at the decision that confirmed it, not the
+    forest's later calls (which made every compensated answer go out at ODOMETRY quality 1)."""
+    from aftc_companion.research.closed_loop import aftc_step
+
+    cfg = ScenarioConfig(controller="aftc", seed=7, faults=(parse_fault("hard_over:2@1.5"),))
+    veh = Vehicle(cfg.sim, seed=cfg.seed, reference=[(r.t_s, r.pitch_rad) for r in cfg.reference], faults=cfg.faults)
+    diag = Diagnoser(ours)
+    confirmed_p = None
+    later = []
+    for _ in range(cfg.n_steps):
+        before = diag.status.kind
+        aftc_step(veh, diag)
+        diag.run_pending()
+        st = diag.status
+        if before is FaultKind.NORMAL and st.kind is FaultKind.HARD_OVER:
+            confirmed_p = float(st.probabilities[int(FaultKind.HARD_OVER)])
+        elif confirmed_p is not None and st.probabilities is not None:
+            later.append((st.confidence, float(st.probabilities[int(FaultKind.HARD_OVER)])))
+    assert confirmed_p is not None and confirmed_p > 0.5
+    assert later and all(conf == confirmed_p for conf, _ in later)
+    assert min(p for _, p in later) < 0.5  # the forest's own later calls: the compensation works

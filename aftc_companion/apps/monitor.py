@@ -479,7 +479,7 @@ def _fault_line(v: VehicleState) -> str:
     if not v.kind.is_fault:
         return "none (normal)" if v.kind is FaultKind.NORMAL else v.kind.label
     size = "" if v.size is None else (f" x{v.size:.3f}" if v.kind is FaultKind.SLOW_VARYING else f" {v.size:.2f} deg")
-    conf = "" if v.confidence is None else f" (forest p {v.confidence:.2f})"
+    conf = "" if v.confidence is None else f" (p {v.confidence:.2f} at confirmation)"
     return f"{v.kind.label}{size}{conf}"
 
 

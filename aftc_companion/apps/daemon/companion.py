@@ -693,9 +693,9 @@ def warm_up(models: DiagnoserModels, config) -> int:
 
 def correction_quality(status: FaultStatus, changed: bool) -> int:
     """ODOMETRY.quality of an answer: 100 for the measurement itself (nothing changed) or a
-    compensation the forest is sure of; else the forest's probability of the compensated fault
-    in per cent (1..99), and 50 for a measurement replaced by the witness before any fault is
-    confirmed (the innovation gate). Below 100 means: a correction, not yet a certain one."""
+    compensation the forest was sure of when it confirmed the fault; else that probability in
+    per cent (1..99), and 50 for a measurement replaced by the witness before any fault is
+    confirmed (the innovation gate). Below 100 means: a correction, not a certain one."""
     if not changed:
         return CORRECTION_QUALITY_TRUSTED
     if status.compensating:

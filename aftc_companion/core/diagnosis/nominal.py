@@ -82,6 +82,11 @@ class NominalDiagnosis:
         self._features: np.ndarray | None = None
         self._pending: tuple[int, float, float | None, bool, bool] | None = None
         self._status = FaultStatus(0.0, FaultKind.NORMAL, None, 1.0, None, False, False)
+        # the forest's probability of the class it confirmed, when it did: the confidence of a
+        # compensation (1 for one restored after a restart). Once compensated, the forest sees
+        # the corrected stream and calls it normal, so its current probability of the fault
+        # says how well the compensation works, not how sure the diagnosis was.
+        self._confirmed_p = 1.0
         self._prev: tuple[ImuSample, float] | None = None  # the last sample and the pitch the tracker took from it
         self.gaps = 0  # holes in the stream (one or more samples missing)
         self.samples_missing = 0  # samples bridged over them
@@ -166,6 +171,7 @@ class NominalDiagnosis:
             dst = st.decider.update(probs, t, n_trees=self.models.classifier.n_estimators, change_statistic=change, sprt=on_grid)
             if dst.changed and dst.kind is not FaultKind.NORMAL:
                 # 4. a confirmed fault: identified and compensated by the method
+                self._confirmed_p = float(probs[int(dst.kind)])
                 events += self._method.confirm(st, dst.kind, k, t, self._features)
         self._status = self._snapshot(t, probs, gated)
         return tuple(events)
@@ -212,5 +218,8 @@ class NominalDiagnosis:
     def _snapshot(self, t: float, probs, gated: bool) -> FaultStatus:
         st = self._state
         kind, size = compensated_fault(st.stuck, st.chain.active)
-        conf = float(probs[int(kind)]) if probs is not None else self._status.confidence
+        if kind is not FaultKind.NORMAL:
+            conf = self._confirmed_p
+        else:
+            conf = float(probs[int(kind)]) if probs is not None else self._status.confidence
         return FaultStatus(t, kind, size, conf, probs, gated, bool(st.chain) or st.stuck)
