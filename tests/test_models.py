@@ -8,6 +8,8 @@ pickles into a copy of a shipped artifact and show the audit, and the loader, re
 
 from __future__ import annotations
 
+import tomllib
+
 import gzip
 import pickle
 import shutil
@@ -22,7 +24,7 @@ from aftc_companion.io.models import default_models_dir, model_names
 from .oracles import GZIP_MAGIC, audit_artifact_directory, is_pickle_stream
 
 #: What the models package holds besides models: its own module and that module's bytecode.
-PACKAGE_FILES = ("__init__.py", "__pycache__/*")
+PACKAGE_FILES = ("__init__.py", "__pycache__/*", "training.toml")  # training.toml: checked below
 #: The smallest shipped artifact (about 10 kB gzip), copied for the tampering tests.
 SMALL_MODEL = "paper_slow_varying"
 #: What a pickled model could be: any object; this one executes nothing when loaded.
@@ -40,6 +42,8 @@ def artifact_copy(tmp_path: Path) -> Path:
 
 def test_shipped_models_are_manifests_and_checked_onnx_only():
     manifests = audit_artifact_directory(default_models_dir(), skip=PACKAGE_FILES)
+    config = (default_models_dir() / "training.toml").read_bytes()  # aftc train's configuration: data, not code
+    assert not is_pickle_stream(config) and tomllib.loads(config.decode("utf-8"))
     needed = {name for method in ("ours", "paper", "contrast") for name in model_names(method).values()}
     assert needed <= set(manifests)
     assert all(m.compression == "gzip" for m in manifests.values())

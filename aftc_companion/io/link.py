@@ -40,6 +40,7 @@ from typing import Protocol, runtime_checkable
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from aftc_companion.io.hot_frames import split_frame
 from aftc_companion.io.urls import LinkAddress, parse_url
 
 __all__ = [
@@ -551,7 +552,9 @@ class MavlinkEndpoint:
     be queued (:meth:`queue`, :meth:`queue_raw`) and sent together by
     :meth:`flush`, several to a datagram up to ``max_datagram`` bytes.
     Incoming bytes go through the dialect's ``parse_buffer`` in robust mode:
-    bad frames and unknown ids are counted and skipped, never raised. With
+    bad frames and unknown ids are counted and skipped, never raised; the four sample
+    messages of a datagram are decoded by :mod:`.hot_frames` instead (the same messages and
+    counters, in half the time; ``fast_decode=False`` turns it off). With
     ``datagrams=True`` (UDP, memory) a frame cut off at the end of a datagram
     is discarded; with False (serial) the parser carries it over.
     """
@@ -565,6 +568,7 @@ class MavlinkEndpoint:
         datagrams: bool = True,
         max_datagram: int = MAX_DATAGRAM_BYTES,
         signing: Signing | None = None,
+        fast_decode: bool = True,
     ) -> None:
         if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
             raise ValueError(f"system id must be 1..255 and component id 0..255, got {system_id}/{component_id}")
@@ -574,6 +578,9 @@ class MavlinkEndpoint:
         self.datagrams = datagrams
         self.max_datagram = max_datagram
         self.signing = signing
+        #: the sample messages decoded by :mod:`.hot_frames` (False: pymavlink parses everything;
+        #: the tests' reference)
+        self.fast_decode = fast_decode
         self.stats = FrameStats()
         self._tx = _MAVLink(None, system_id, component_id)
         self._rx_signing: mavlink.MAVLinkSigning | None = None
@@ -661,14 +668,50 @@ class MavlinkEndpoint:
             self.queue(m)
         await self.flush()
 
-    def parse(self, data: bytes) -> list[mavlink.MAVLink_message]:
-        """Messages in ``data``; malformed bytes are counted in ``stats``, never raised."""
+    def _pymavlink(self, data: bytes) -> list | None:
         try:
-            msgs = self._rx.parse_buffer(data) or []
+            return self._rx.parse_buffer(data) or []
         except Exception as exc:  # robust mode should not raise; never let it escape
             log.debug("parser error: %s", exc)
             self.stats.bad_frames += 1
             self._rx = self._new_parser()
+            return None
+
+    def _fast_signature(self, frame: bytes, system: int, component: int) -> bool:
+        mav = self._rx
+        if not _check_signature(mav, frame, system, component):
+            return False
+        mav.signing.sig_count += 1  # as pymavlink counts a signed frame it takes
+        mav.signing.goodsig_count += 1
+        return True
+
+    def _split(self, data: bytes) -> list | None:
+        """The frames of one datagram: the sample messages decoded by :mod:`.hot_frames`,
+        every other frame (and whatever cannot be framed) by pymavlink's parser."""
+        check = self._fast_signature if self._rx_signing is not None else None
+        msgs: list = []
+        pos, n = 0, len(data)
+        while pos < n:
+            msg, end = split_frame(data, pos, check)
+            if msg is not None:
+                msgs.append(msg)
+            else:
+                more = self._pymavlink(data[pos:] if end < 0 else data[pos:end])
+                if more is None:
+                    return None
+                msgs += more
+                if end < 0:
+                    break
+            pos = end
+        return msgs
+
+    def parse(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        """Messages in ``data``; malformed bytes are counted in ``stats``, never raised."""
+        if self.fast_decode and self.datagrams and self._rx.buf_len() == 0:
+            msgs = self._split(data)
+        else:
+            msgs = self._pymavlink(data)
+        if msgs is None:
             return []
         out = []
         for m in msgs:
