@@ -1,0 +1,70 @@
+"""Soak: the vehicle and the daemon as processes in real time for half an hour (slow suite).
+
+``AFTC_SOAK_S`` sets the flight's length (default 1800 s). A 2 deg hard-over starts at a third
+of it. Every 10 s the daemon's resident memory is read from /proc. Held at the end: both
+processes lived to the end and stopped cleanly; the fault was detected once, as itself, and
+nothing before it; the vehicle flew at least 90 % of its steps on the companion's pitch; no
+handler error, no bad frame, at most 0.1 % of the frames lost on the way, and the daemon's memory after its
+first two minutes grew by less than 10 MB (a leak of 100 bytes a sample would be 180 MB).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from aftc_companion.io.processes import read_summary, start_pair
+
+from tests.mavlink_peers import free_udp_port
+
+pytestmark = pytest.mark.slow
+
+SOAK_S = float(os.environ.get("AFTC_SOAK_S", "1800"))
+
+
+def _rss_mb(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def test_half_an_hour_in_real_time(tmp_path):
+    fault_t = round(SOAK_S / 3, 3)
+    ports = {k: free_udp_port() for k in ("onboard", "onboard_local", "gcs")}
+    pair = start_pair(
+        tmp_path, vehicle_args=["--duration", f"{SOAK_S:g}", "--fault", f"hard_over:2@{fault_t:g}", "--log-level", "warning"],
+        onboard_port=ports["onboard"], onboard_local_port=ports["onboard_local"], gcs_port=ports["gcs"], gcs_local_port=0,
+        trace=False,
+    )
+    rss: list[tuple[float, float]] = []
+    try:
+        t0 = time.monotonic()
+        while pair.vehicle.proc.poll() is None and time.monotonic() - t0 < SOAK_S + 120:
+            mb = _rss_mb(pair.daemon.proc.pid)
+            if mb is not None:
+                rss.append((time.monotonic() - t0, mb))
+            time.sleep(10.0)
+        assert pair.vehicle.wait(60) == 0
+        assert pair.daemon.stop() == 0
+    finally:
+        pair.close()
+    v, d = read_summary(pair.vehicle_summary_path, "vehicle"), read_summary(pair.daemon_summary_path, "companion")
+    vs, ds = v["stats"], d["stats"]
+    print(f"soak {SOAK_S:g} s: steps {vs['steps']}, on correction {vs['steps_on_correction']}, samples {ds['samples']}, "
+          f"missing {ds.get('samples_missing')}, detections {[x['kind'] for x in d['detections']]}, "
+          f"daemon rss {rss[0][1] if rss else None:.0f} -> {rss[-1][1] if rss else None:.0f} MB")
+    assert [x["kind"] for x in d["detections"]] == ["hard_over"]
+    assert d["detections"][0]["t_s"] >= fault_t
+    assert vs["steps_on_correction"] >= 0.9 * vs["steps"]
+    assert ds["handler_errors"] == 0 and ds["bad_frames"] == 0
+    assert ds["frames_lost"] <= 0.001 * ds["frames_in"]  # at most 0.1 % lost on the way (a busy machine drops some)
+    settled = [mb for t, mb in rss if t >= 120.0]
+    assert len(settled) >= 2, "the flight was too short to judge the memory"
+    assert max(settled) - settled[0] < 10.0, f"daemon memory grew {settled[0]:.0f} -> {max(settled):.0f} MB"
