@@ -177,3 +177,52 @@ def test_an_early_alarm_counts_for_its_class_and_against_the_accuracy():
     assert s["accuracy_pct"] == 25.0  # an early hard-over confirmation is not a correct diagnosis
     assert s["wrong"] == {"early hard_over": 1, "early slow_varying": 1, "slow_varying": 1}
     assert (s["flights"], s["flights_alarmed_early"]) == (2, 1)
+
+
+# --- training data and the hyperparameter search on the same executors -------------------
+
+
+def _small_witness_set(**kw):
+    from aftc_companion.research.training import witness_dataset
+
+    return witness_dataset(runs_per_class=2, normal_runs=3, duration_s=2.0, normal_per_run=5, seed=3, **kw)
+
+
+def test_training_data_are_the_same_in_process_on_a_pool_and_on_the_cluster(cluster):
+    import functools
+
+    here = _small_witness_set()
+    assert len(here) > 0 and set(here.y.tolist()) == {0, 1, 2, 3, 4}
+    calls = []
+
+    def counting(fn, jobs, **kw):
+        calls.append(len(jobs))
+        return run_jobs(fn, jobs, **kw)
+
+    for kw in ({"workers": 2}, {"workers": 1, "scheduler": cluster.scheduler_address}):
+        calls.clear()
+        other = _small_witness_set(executor=functools.partial(counting, models=False, **kw))
+        assert calls == [1]  # 11 runs of one length: one batch, through run_jobs
+        assert np.array_equal(other.X, here.X) and np.array_equal(other.y, here.y), kw
+
+
+def test_optimize_on_the_cluster_gives_the_curves_of_the_run_in_process(cluster, tmp_path, capsys):
+    # paper_classifier's fitness is the OOB error alone (xi2 = 0, Table 2): no timing in it
+    argv = ["optimize", "--quick", "--models", "paper_classifier", "--seeds", "1"]
+    assert main([*argv, "--out", str(tmp_path / "here")]) == 0
+    assert main([*argv, "--out", str(tmp_path / "dask"), "--scheduler", cluster.scheduler_address]) == 0
+    capsys.readouterr()
+    here, dask = (json.loads((tmp_path / d / "curves.json").read_text()) for d in ("here", "dask"))
+    assert dask == here and here["models"]["paper_classifier"]["lssa"][0]["fitness"]
+
+
+@pytest.mark.parametrize("command", [["train", "--out", "OUT"], ["optimize", "--quick", "--models", "paper_hard_over", "--seeds", "1"]])
+def test_train_and_optimize_name_an_unreachable_scheduler_in_one_line(command, monkeypatch, capsys, tmp_path):
+    from aftc_companion.research import dask_executor
+
+    monkeypatch.setattr(dask_executor, "CONNECT_TIMEOUT_S", 0.5)
+    argv = [str(tmp_path / "out") if a == "OUT" else a for a in command]
+    code = main([*argv, "--scheduler", f"tcp://{LOCALHOST}:9"])
+    assert code == 1
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
+    assert err == [err[0]] and "cannot reach the Dask scheduler" in err[0] and err[0].startswith(f"aftc {command[0]}: error:")

@@ -94,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--config", metavar="FILE", help="training configuration (TOML; default the shipped models/training.toml)")
     tr.add_argument("--seed", type=bounded(0, 2**31 - 1, "seed", int), default=None, metavar="N", help="training seed (default the configuration's, 0)")
     tr.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None, help="progress bars on stderr (default: only on a terminal)")
+    tr.add_argument("--workers", type=bounded(1, 64, "workers", int), default=1, metavar="N", help="worker processes for the training data's simulated runs (default 1: in process); the same bytes")
+    tr.add_argument("--scheduler", default=None, metavar="ADDRESS", help="fly the training data's runs on the Dask cluster at this scheduler (tcp://HOST:8786; the distributed extra); the forests are fitted here")
 
     opt = sub.add_parser("optimize", help="forest hyperparameters by the sparrow searches SSA and LSSA (Table 2, Fig. 8)", description="Search Table 2's forests' trees and max_features by the vanilla sparrow search and the improved one (LSSA, paper Sec. 3.2.2); print the optima beside Table 2's and compare the curves (docs/optimize.md).")
     from aftc_companion.research.optimize_cli import add_optimize_arguments
@@ -225,7 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 config = load_training_config(args.config)
             except ValueError as exc:
                 _subparser(parser, "train").error(f"argument --config: {exc}")
-            train_default_models(args.out, config, seed=args.seed, progress=args.progress)
+            train_default_models(args.out, config, seed=args.seed, progress=args.progress, workers=args.workers, scheduler=args.scheduler)
             return 0
         if args.command == "optimize":
             from aftc_companion.research.optimize_cli import run_optimize_command

@@ -47,26 +47,30 @@ def _indexed(fn: Callable, item: tuple[int, object]) -> tuple[int, object]:
     return i, fn(job)
 
 
-def run_jobs(fn: Callable, jobs: Iterable, workers: int, models_dir=None, *, scheduler: str | None = None, on_result: Callable[[object], None] | None = None) -> list:
+def run_jobs(fn: Callable, jobs: Iterable, workers: int, models_dir=None, *, scheduler: str | None = None, on_result: Callable[[object], None] | None = None, models: bool = True) -> list:
     """``[fn(job) for job in jobs]``, in job order, on one of three executors.
 
     - ``scheduler`` given: on the Dask cluster at that address (``workers`` is then the
       cluster's business and ignored); the models travel in a
       :class:`~aftc_companion.research.dask_executor.ModelFilesPlugin`.
-    - ``workers`` > 1: on that many forked processes, each with the models loaded once.
+    - ``workers`` > 1: on that many forked processes, each with the models loaded once
+      (``models`` False: spawned processes, which load nothing).
     - else in this process.
 
     The models are loaded in this process first, so that a bad model raises here, once
     (:class:`~aftc_companion.core.forest.ModelArtifactError`). ``on_result`` is called here
-    with each result as it arrives (in completion order; for a progress bar).
+    with each result as it arrives (in completion order; for a progress bar). ``models``
+    False: jobs that need no model (training data, the hyperparameter search): nothing is
+    loaded, and a Dask cluster gets no model files (its plugin still checks the version).
     """
     jobs = list(jobs)
     # load once here first: a corrupt or missing model fails once, with its own error, instead
     # of killing every worker the pool would then respawn, forever
-    load_into_process(models_dir)
+    if models:
+        load_into_process(models_dir)
     if scheduler is not None:
         _WORKER.clear()
-        return _run_dask(fn, jobs, scheduler, models_dir, on_result)
+        return _run_dask(fn, jobs, scheduler, model_files(models_dir) if models else {}, on_result)
     if workers <= 1:
         out = []
         for j in jobs:
@@ -76,8 +80,14 @@ def run_jobs(fn: Callable, jobs: Iterable, workers: int, models_dir=None, *, sch
         return out
     _WORKER.clear()
     results: list = [None] * len(jobs)
-    ctx = mp.get_context("fork")
-    with ctx.Pool(workers, initializer=load_into_process, initargs=(models_dir,)) as pool:
+    if models:  # forked after the models were checked here: each worker loads them once
+        ctx, init = mp.get_context("fork"), {"initializer": load_into_process, "initargs": (models_dir,)}
+    else:
+        # nothing to inherit: fresh interpreters, safe whatever ran here before (a worker forked
+        # after the simulator's parallel kernel ran here dies at its first batch: "fork() called
+        # from a process already using GNU OpenMP", and the pool then waits forever)
+        ctx, init = mp.get_context("spawn"), {}
+    with ctx.Pool(workers, **init) as pool:
         for i, r in pool.imap_unordered(functools.partial(_indexed, fn), enumerate(jobs)):
             results[i] = r
             if on_result is not None:
@@ -108,9 +118,9 @@ def model_files(models_dir=None) -> dict[str, bytes]:
     return files
 
 
-def _run_dask(fn: Callable, jobs: list, scheduler: str, models_dir, on_result) -> list:
+def _run_dask(fn: Callable, jobs: list, scheduler: str, files: dict[str, bytes], on_result) -> list:
     if importlib.util.find_spec("distributed") is None:
         raise CampaignError("--scheduler needs dask.distributed: pip install 'aftc-companion[distributed]'")
     from aftc_companion.research.dask_executor import run_on_cluster
 
-    return run_on_cluster(fn, jobs, scheduler, model_files(models_dir), on_result)
+    return run_on_cluster(fn, jobs, scheduler, files, on_result)

@@ -30,6 +30,7 @@ def add_optimize_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=bounded(1, 1000, "seeds", int), default=None, metavar="K", help="number of search seeds (default 5)")
     parser.add_argument("--models", type=arg_type(_parse_models, "models"), default=None, metavar="M,M", help=f"subset of {','.join(MODELS)} (default all)")
     parser.add_argument("--workers", type=bounded(1, 64, "workers", int), default=1, metavar="N", help="worker processes, one (model, seed) job each (default 1)")
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS", help="run the (model, seed) jobs on the Dask cluster at this scheduler (tcp://HOST:8786; the distributed extra; --workers is then ignored)")
     parser.add_argument("--quick", action="store_true", help="a small run for tests: 5 iterations, 2 seeds, 20 rows per class, n <= 60")
 
 
@@ -50,11 +51,11 @@ def run_optimize_command(args: argparse.Namespace, error) -> int:
     except ValueError as exc:
         error(f"argument --config: {exc}" if args.config else str(exc))
         return 2
-    if args.workers > 1:
+    if args.workers > 1 or args.scheduler is not None:
         from aftc_companion.research.jobs import run_jobs
 
-        def map_fn(fn, jobs):
-            return run_jobs(fn, jobs, args.workers)
+        def map_fn(fn, jobs):  # the search loads no model: none is loaded or shipped
+            return run_jobs(fn, jobs, args.workers, scheduler=args.scheduler, models=False)
     else:
         map_fn = map
     run_optimize(cfg, args.out, map_fn=map_fn)

@@ -126,42 +126,72 @@ def progress_bar(total: int, desc: str, progress: bool | None, unit: str = "run"
     return tqdm(total=total, desc=desc, unit=unit, disable=None if progress is None else not progress, leave=True, dynamic_ncols=True)
 
 
-def _run_tracked(configs: Sequence[ScenarioConfig], bar=None) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(trace data, tracker outputs) per config, batched by run length, ``BATCH`` at a time;
-    ``bar`` (a tqdm bar) counts the runs."""
-    by_len: dict[int, list[int]] = {}
-    for i, c in enumerate(configs):
-        by_len.setdefault(c.n_steps, []).append(i)
-    out: list = [None] * len(configs)
-    for idx_all in by_len.values():
-        for k in range(0, len(idx_all), BATCH):
-            idx = idx_all[k : k + BATCH]
-            for i, res in zip(idx, run_batch([configs[i] for i in idx]), strict=True):
-                out[i] = (res.trace.data, track_trace(res.trace.data))
-            if bar is not None:
-                bar.update(len(idx))
+def _feature_batch(job: tuple) -> list[np.ndarray]:
+    """One batch of runs of one length: ``(feature_set, [(config, ends), ...])`` -> the feature
+    rows of each run's windows ending at ``ends`` (a job for :func:`~aftc_companion.research.jobs.run_jobs`:
+    it ships configs and sample indices out and feature rows back, never the traces)."""
+    feature_set, items = job
+    out = []
+    for (cfg, ends), res in zip(items, run_batch([c for c, _ in items]), strict=True):
+        data = res.trace.data
+        if data.shape[0] != cfg.n_steps:  # the ends were computed from the config's length
+            raise RuntimeError(f"run of seed {cfg.seed}: {data.shape[0]} steps, its config says {cfg.n_steps}")
+        out.append(features_at(feature_set, data, track_trace(data), ends))
     return out
 
 
-def _labelled_rows(feature_set, configs, *, onset_span: int, normal_ends_range: tuple[float, float] | None = None, normal_per_run: int | None = None, early_extra: int = 0, seed: int = 0, bar=None):
+def _rows_at(feature_set, configs: Sequence[ScenarioConfig], ends: Sequence[np.ndarray], bar=None, executor=None) -> list[np.ndarray]:
+    """Feature rows of each config's windows ending at its ``ends``, the runs batched by length,
+    ``BATCH`` at a time, through ``executor`` (``executor(fn, jobs, on_result)``, e.g. a
+    :func:`~aftc_companion.research.jobs.run_jobs` partial; None: in this process). ``bar``
+    (a tqdm bar) counts the runs. The rows do not depend on the executor: every run's noise
+    comes from its own seed and ``run_batch`` gives each the same result in any batch."""
+    by_len: dict[int, list[int]] = {}
+    for i, c in enumerate(configs):
+        by_len.setdefault(c.n_steps, []).append(i)
+    index = [idx_all[k : k + BATCH] for idx_all in by_len.values() for k in range(0, len(idx_all), BATCH)]
+    jobs = [(FeatureSet(feature_set), [(configs[i], np.asarray(ends[i], dtype=np.int64)) for i in idx]) for idx in index]
+
+    def counted(rows):
+        if bar is not None:
+            bar.update(len(rows))
+
+    if executor is None:
+        results = []
+        for job in jobs:
+            results.append(_feature_batch(job))
+            counted(results[-1])
+    else:
+        results = executor(_feature_batch, jobs, on_result=counted)
+    out: list = [None] * len(configs)
+    for idx, rows in zip(index, results, strict=True):
+        for i, r in zip(idx, rows, strict=True):
+            out[i] = r
+    return out
+
+
+def _labelled_rows(feature_set, configs, *, onset_span: int, normal_ends_range: tuple[float, float] | None = None, normal_per_run: int | None = None, early_extra: int = 0, seed: int = 0, bar=None, executor=None):
     """Rows and class labels: windows ending before the first onset are normal,
     up to ``onset_span`` samples after it the fault's class, later ones dropped.
     ``normal_per_run`` keeps that many normal windows of a fault-free run (seeded choice);
     ``early_extra`` adds that many windows per fault run ending 1-40 samples after the
-    onset, off the grid, since the first decisions after an onset matter most."""
+    onset, off the grid, since the first decisions after an onset matter most. Which windows
+    a run gives depends on its config alone, so they are chosen here, in config order, before
+    any run is flown (the runs may fly elsewhere: ``executor``, see :func:`_rows_at`)."""
     rng = np.random.default_rng(seed)
-    X, y = [], []
-    for cfg, (data, tracked) in zip(configs, _run_tracked(configs, bar), strict=True):
-        ends = window_ends(data.shape[0])
+    ends_all, labels = [], []
+    for cfg in configs:
+        n_steps = cfg.n_steps
+        ends = window_ends(n_steps)
         if cfg.faults:
             f = min(cfg.faults, key=lambda f: f.t_s)
             k_f = onset_step(f.t_s, cfg.sim.firmware.dt_s)
             fault_ends = ends[(ends >= k_f) & (ends < k_f + onset_span)]
             if early_extra:
                 extra = k_f + rng.choice(np.arange(1, 41), size=early_extra, replace=False)
-                fault_ends = np.union1d(fault_ends, extra[extra < data.shape[0]])
-            X.append(features_at(feature_set, data, tracked, fault_ends))
-            y.append(np.full(fault_ends.size, int(f.kind)))
+                fault_ends = np.union1d(fault_ends, extra[extra < n_steps])
+            ends_all.append(fault_ends)
+            labels.append(np.full(fault_ends.size, int(f.kind)))
         else:
             sel = ends
             if normal_ends_range is not None:
@@ -169,9 +199,9 @@ def _labelled_rows(feature_set, configs, *, onset_span: int, normal_ends_range: 
                 sel = ends[(ends >= lo) & (ends < hi)]
             if normal_per_run is not None and sel.size > normal_per_run:
                 sel = np.sort(rng.choice(sel, size=normal_per_run, replace=False))
-            X.append(features_at(feature_set, data, tracked, sel))
-            y.append(np.zeros(sel.size, dtype=int))
-    return np.concatenate(X), np.concatenate(y)
+            ends_all.append(sel)
+            labels.append(np.zeros(sel.size, dtype=int))
+    return np.concatenate(_rows_at(feature_set, configs, ends_all, bar, executor)), np.concatenate(labels)
 
 
 # --- the paper's recipe (Table 2) ------------------------------------------------
@@ -189,9 +219,10 @@ PAPER_PER_CLASS = 500
 PAPER_PER_SIZE = 9
 
 
-def paper_datasets(seed: int = 0, progress: bool | None = False) -> dict[str, Dataset]:
+def paper_datasets(seed: int = 0, progress: bool | None = False, executor=None) -> dict[str, Dataset]:
     """Training sets of Table 2: classifier, hard-over identifier, gain identifier
-    (``progress``: a bar of the simulated runs, see :func:`progress_bar`)."""
+    (``progress``: a bar of the simulated runs, see :func:`progress_bar`; ``executor``: where
+    the runs fly, see :func:`_rows_at`)."""
     rng = np.random.default_rng(seed)
     windows_per_run = WINDOW // HOP  # onset to onset + t_w
     runs = -(-PAPER_PER_CLASS // windows_per_run)
@@ -205,11 +236,11 @@ def paper_datasets(seed: int = 0, progress: bool | None = False) -> dict[str, Da
     t0 = PAPER_FAULT_T_S
     n_runs = len(configs) + 3 * (len(PAPER_HARD_OVER_SIZES) + len(PAPER_GAIN_SIZES))
     with progress_bar(n_runs, "paper data", progress) as bar:
-        return _paper_datasets(rng, seeds, configs, t0, bar)
+        return _paper_datasets(rng, seeds, configs, t0, bar, executor)
 
 
-def _paper_datasets(rng, seeds, configs, t0, bar) -> dict[str, Dataset]:
-    X, y = _labelled_rows(FeatureSet.PAPER, configs, onset_span=WINDOW, normal_ends_range=(t0, t0 + WINDOW * 1e-3), bar=bar)
+def _paper_datasets(rng, seeds, configs, t0, bar, executor) -> dict[str, Dataset]:
+    X, y = _labelled_rows(FeatureSet.PAPER, configs, onset_span=WINDOW, normal_ends_range=(t0, t0 + WINDOW * 1e-3), bar=bar, executor=executor)
     names = feature_names(FeatureSet.PAPER)
     out = {"classifier": Dataset(X, y, names, {"per_class": PAPER_PER_CLASS, "fault_t_s": t0, "sizes": {k.label: v[1] for k, v in PAPER_CLASS_FAULTS.items()}})}
     for name, label, sizes in (("hard_over", "hard_over", PAPER_HARD_OVER_SIZES), ("slow_varying", "slow_varying", PAPER_GAIN_SIZES)):
@@ -218,13 +249,13 @@ def _paper_datasets(rng, seeds, configs, t0, bar) -> dict[str, Dataset]:
             for s in seeds(3):
                 cfgs.append(ScenarioConfig(seed=s, faults=(FaultSpec.from_display(label, size, t0),)))
                 targets.append(size)
-        rows, ys = [], []
-        for cfg, size, (data, tracked) in zip(cfgs, targets, _run_tracked(cfgs, bar), strict=True):
+        ends_all, ys = [], []
+        for cfg, size in zip(cfgs, targets, strict=True):
             k_f = onset_step(t0, cfg.sim.firmware.dt_s)
-            ends = window_ends(data.shape[0])
-            ends = ends[ends >= k_f][:3]  # 3 windows per seed, 9 per size
-            rows.append(features_at(FeatureSet.PAPER, data, tracked, ends))
-            ys.append(np.full(ends.size, size))
+            ends = window_ends(cfg.n_steps)
+            ends_all.append(ends[ends >= k_f][:3])  # 3 windows per seed, 9 per size
+            ys.append(np.full(ends_all[-1].size, size))
+        rows = _rows_at(FeatureSet.PAPER, cfgs, ends_all, bar, executor)
         out[name] = Dataset(np.concatenate(rows), np.concatenate(ys), names, {"sizes": list(sizes), "per_size": PAPER_PER_SIZE, "fault_t_s": t0})
     return out
 
@@ -255,8 +286,9 @@ def _random_fault(rng: np.random.Generator, kind: FaultKind, t_s: float) -> Faul
     return FaultSpec.from_display(kind, sign * rng.uniform(8.0, 60.0), t_s)
 
 
-def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int = 0, onset_span: int = 300, duration_s: float = 3.0, normal_per_run: int = 40, early_extra: int = 3, noise_scales: tuple[float, float] = (0.4, 3.0), nominal_noise_share: float = 0.5, progress: bool | None = False) -> Dataset:
-    """Our classifier's training set (see the module docstring).
+def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int = 0, onset_span: int = 300, duration_s: float = 3.0, normal_per_run: int = 40, early_extra: int = 3, noise_scales: tuple[float, float] = (0.4, 3.0), nominal_noise_share: float = 0.5, progress: bool | None = False, executor=None) -> Dataset:
+    """Our classifier's training set (see the module docstring; ``executor``: where the runs
+    fly, see :func:`_rows_at`).
 
     A share ``1 - nominal_noise_share`` of the runs scale every IMU noise figure by a
     log-uniform factor in ``noise_scales``: a real sensor is not the paper's 0.0045 rad,
@@ -291,7 +323,7 @@ def witness_dataset(runs_per_class: int = 300, normal_runs: int = 400, seed: int
             ref = _random_reference(rng, duration_s, min_abs_deg=4.0 if kind is FaultKind.SLOW_VARYING else 0.0)
             configs.append(ScenarioConfig(seed=new_seed(), duration_s=duration_s, reference=ref, gusts=gusts(), faults=(_random_fault(rng, kind, t_f),), sim=sim()))
     with progress_bar(len(configs), "witness data", progress) as bar:
-        X, y = _labelled_rows(FeatureSet.WITNESS, configs, onset_span=onset_span, normal_per_run=normal_per_run, early_extra=early_extra, seed=seed, bar=bar)
+        X, y = _labelled_rows(FeatureSet.WITNESS, configs, onset_span=onset_span, normal_per_run=normal_per_run, early_extra=early_extra, seed=seed, bar=bar, executor=executor)
     meta = {"noise_scales": list(noise_scales), "nominal_noise_share": nominal_noise_share, "runs_per_class": runs_per_class, "normal_runs": normal_runs, "normal_windows_per_run": normal_per_run, "early_extra_windows_per_run": early_extra, "onset_span_samples": onset_span, "seed": seed, "duration_s": duration_s}
     return Dataset(X, y, feature_names(FeatureSet.WITNESS), meta)
 
@@ -424,11 +456,21 @@ def load_training_config(path: str | Path | None = None, **overrides):
         raise ValueError(f"{path}: {'.'.join(str(p) for p in err['loc']) or 'config'}: {err['msg']}") from None
 
 
-def train_default_models(directory: str | Path, config=None, *, seed: int | None = None, log=print, only: Sequence[str] | None = None, progress: bool | None = False) -> dict:
+def train_default_models(directory: str | Path, config=None, *, seed: int | None = None, log=print, only: Sequence[str] | None = None, progress: bool | None = False, workers: int = 1, scheduler: str | None = None) -> dict:
     """Train and save the models of ``config`` (a :func:`load_training_config` result; default
     the committed ``models/training.toml``), or those named in ``only``; ``seed`` overrides the
-    file's. ``progress``: tqdm bars on stderr (None: only on a terminal). Returns a summary."""
+    file's. ``progress``: tqdm bars on stderr (None: only on a terminal). Returns a summary.
+
+    The training data's simulated runs fly in this process (``workers`` 1), on a local pool of
+    ``workers`` processes, or on the Dask cluster at ``scheduler``, in batches of ``BATCH``
+    runs through :func:`~aftc_companion.research.jobs.run_jobs`; the same bytes on any of
+    them. The forests are fitted and compiled here (``n_jobs`` threads of the configuration)."""
+    import functools
+
     from aftc_companion.research.forest_compiler import save_forest
+    from aftc_companion.research.jobs import run_jobs
+
+    executor = None if workers <= 1 and scheduler is None else functools.partial(run_jobs, workers=workers, scheduler=scheduler, models=False)
 
     cfg = load_training_config() if config is None else config
     if seed is not None:
@@ -442,12 +484,12 @@ def train_default_models(directory: str | Path, config=None, *, seed: int | None
     data: dict[str, Dataset] = {}
     if any(s.name.startswith("paper_") for s in specs):
         t = time.perf_counter()
-        paper = paper_datasets(seed, progress=progress)
+        paper = paper_datasets(seed, progress=progress, executor=executor)
         data |= {"paper_classifier": paper["classifier"], "paper_hard_over": paper["hard_over"], "paper_slow_varying": paper["slow_varying"]}
         log(f"paper datasets: {', '.join(f'{k} {len(v)} rows' for k, v in paper.items())} ({time.perf_counter() - t:.1f} s)")
     if any(s.name == "witness_classifier" for s in specs):
         t = time.perf_counter()
-        data["witness_classifier"] = wit = witness_dataset(seed=seed, progress=progress, **cfg.witness.model_dump())
+        data["witness_classifier"] = wit = witness_dataset(seed=seed, progress=progress, executor=executor, **cfg.witness.model_dump())
         log(f"witness dataset: {len(wit)} rows, classes {np.bincount(wit.y).tolist()} ({time.perf_counter() - t:.1f} s)")
     for spec in specs:
         name, task, n, m, leaf = spec.name, spec.task, spec.n_estimators, spec.max_features, spec.min_samples_leaf
