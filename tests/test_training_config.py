@@ -1,5 +1,6 @@
-"""aftc train's committed configuration and its reproducibility: a forest grown by warm start
-(for the progress bar) equals one fit, and a fixed stamp makes the manifest a function of
+"""aftc train's committed configuration and its reproducibility: the shipped manifests say what
+the configuration says (and, slow, aftc train gives the shipped bytes), a forest grown by warm
+start (for the progress bar) equals one fit, and a fixed stamp makes the manifest a function of
 its inputs."""
 
 from __future__ import annotations
@@ -13,24 +14,76 @@ import pytest
 
 from aftc_companion.apps.cli import main
 from aftc_companion.research.forest_compiler import compile_forest, save_forest
-from aftc_companion.research.training import Dataset, _fit_forest, fit_classifier, fit_regressor, load_training_config
+from aftc_companion.research.training import (
+    PAPER_CLASS_FAULTS,
+    PAPER_FAULT_T_S,
+    PAPER_GAIN_SIZES,
+    PAPER_HARD_OVER_SIZES,
+    PAPER_PER_CLASS,
+    PAPER_PER_SIZE,
+    Dataset,
+    _fit_forest,
+    fit_classifier,
+    fit_regressor,
+    load_training_config,
+    train_default_models,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "models" / "training.toml"
 
 
-def test_the_committed_configuration_is_the_one_the_shipped_models_were_built_with():
+#: Our recipe's configuration keys (models/training.toml [witness]) by their manifest names.
+WITNESS_MANIFEST_KEYS = {
+    "runs_per_class": "runs_per_class",
+    "normal_runs": "normal_runs",
+    "normal_per_run": "normal_windows_per_run",
+    "early_extra": "early_extra_windows_per_run",
+    "onset_span": "onset_span_samples",
+    "duration_s": "duration_s",
+    "noise_scales": "noise_scales",
+    "nominal_noise_share": "nominal_noise_share",
+}
+
+
+def _recipe(name: str, cfg) -> dict:
+    """The manifest's training keys a model's recipe fixes (the configuration's, or Table 2's)."""
+    if name == "witness_classifier":
+        return {WITNESS_MANIFEST_KEYS[k]: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.witness.model_dump().items()}
+    if name == "paper_classifier":
+        return {"per_class": PAPER_PER_CLASS, "fault_t_s": PAPER_FAULT_T_S, "sizes": {k.label: v[1] for k, v in PAPER_CLASS_FAULTS.items()}}
+    sizes = PAPER_HARD_OVER_SIZES if name == "paper_hard_over" else PAPER_GAIN_SIZES
+    return {"sizes": list(sizes), "per_size": PAPER_PER_SIZE, "fault_t_s": PAPER_FAULT_T_S}
+
+
+def test_the_shipped_manifests_training_sections_are_what_the_committed_configuration_says():
     cfg = load_training_config(CONFIG)
+    assert set(WITNESS_MANIFEST_KEYS) == set(cfg.witness.model_dump())  # a new recipe key is checked too
     assert [m.name for m in cfg.models] == ["paper_classifier", "paper_hard_over", "paper_slow_varying", "witness_classifier"]
     for spec in cfg.models:
         manifest = json.loads((ROOT / "models" / f"{spec.name}.manifest.json").read_text())
         assert (manifest["n_estimators"], manifest["max_features"], manifest["task"]) == (spec.n_estimators, spec.max_features, spec.task)
-        assert manifest["training"]["seed"] == cfg.seed
-        assert manifest["training"].get("min_samples_leaf", 1) == spec.min_samples_leaf
-    wit = json.loads((ROOT / "models" / "witness_classifier.manifest.json").read_text())["training"]
-    assert (wit["runs_per_class"], wit["normal_runs"], wit["noise_scales"]) == (cfg.witness.runs_per_class, cfg.witness.normal_runs, list(cfg.witness.noise_scales))
+        assert datetime.fromisoformat(manifest["created_utc"]) == cfg.created_utc
+        training = dict(manifest["training"])
+        oob_key = "oob_error" if spec.task == "classifier" else "oob_mse"
+        oob, rows = training.pop(oob_key), training.pop("rows")
+        assert 0 <= oob < 1 and rows > 0
+        want = {"seed": cfg.seed, "n_estimators": spec.n_estimators, "max_features": spec.max_features, "min_samples_leaf": spec.min_samples_leaf, "sample_rate_hz": 1000.0, **_recipe(spec.name, cfg)}
+        assert training == want, spec.name  # every key, none missing, none left over from older code
     assert cfg.stamp(environ={}) == cfg.created_utc is not None
     assert cfg.stamp(environ={"SOURCE_DATE_EPOCH": "86400"}) == datetime(1970, 1, 2, tzinfo=timezone.utc)
+
+
+@pytest.mark.slow
+def test_aftc_train_from_the_committed_configuration_gives_the_shipped_models(tmp_path):
+    """The whole training (1-3 min on 2 cores): every file byte for byte the shipped one."""
+    cfg = load_training_config(CONFIG)
+    train_default_models(tmp_path, cfg, log=lambda *_: None)
+    shipped = sorted(p.name for p in (ROOT / "models").iterdir() if p.name.endswith((".onnx.gz", ".manifest.json")))
+    assert shipped == sorted(p.name for p in tmp_path.iterdir())
+    assert len(shipped) == 2 * len(cfg.models)
+    differ = [name for name in shipped if (tmp_path / name).read_bytes() != (ROOT / "models" / name).read_bytes()]
+    assert not differ, f"aftc train gives other bytes than the shipped {differ}: rebuild with aftc train --out models --overwrite-shipped"
 
 
 def _data(task):
