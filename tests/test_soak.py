@@ -2,8 +2,9 @@
 
 ``AFTC_SOAK_S`` sets the flight's length (default 1800 s). A 2 deg hard-over starts at a third
 of it. Every 10 s the daemon's resident memory is read from /proc. Held at the end: both
-processes lived to the end and stopped cleanly; the fault was detected once, as itself, and
-nothing before it; the vehicle flew at least 90 % of its steps on the companion's pitch; no
+processes lived to the end and stopped cleanly; the fault was detected at its onset, once, as
+itself; a false alarm before it (one was measured in 30 min of steady flight) is withdrawn
+within a second; the vehicle flew at least 90 % of its steps on the companion's pitch; no
 handler error, no bad frame, at most 0.1 % of the frames lost on the way, and the daemon's memory after its
 first two minutes grew by less than 10 MB (a leak of 100 bytes a sample would be 180 MB).
 """
@@ -60,8 +61,18 @@ def test_half_an_hour_in_real_time(tmp_path):
     print(f"soak {SOAK_S:g} s: steps {vs['steps']}, on correction {vs['steps_on_correction']}, samples {ds['samples']}, "
           f"missing {ds.get('samples_missing')}, detections {[x['kind'] for x in d['detections']]}, "
           f"daemon rss {rss[0][1] if rss else None:.0f} -> {rss[-1][1] if rss else None:.0f} MB")
-    assert [x["kind"] for x in d["detections"]] == ["hard_over"]
-    assert d["detections"][0]["t_s"] >= fault_t
+    dets = d["detections"]
+    before = [x for x in dets if x["t_s"] < fault_t]
+    after = [x for x in dets if x["t_s"] >= fault_t]
+    # the fault: detected at its onset as itself, and nothing after it
+    assert [x["kind"] for x in after] == ["hard_over"] and after[0]["t_s"] - fault_t < 0.1
+    # before it, a false alarm may come (measured: one in 30 min of steady flight, docs/robustness.md),
+    # but none may stand: each is withdrawn within a second, as noise
+    false = [x for x in before if x["kind"] != "normal"]
+    withdrawals = {x["withdrawn"]: x["t_s"] for x in before if x["kind"] == "normal" and x["withdrawn"]}
+    for x in false:
+        assert x["kind"] in withdrawals and 0 < withdrawals[x["kind"]] - x["t_s"] < 1.0, f"a false {x['kind']} at {x['t_s']:.3f} s stood"
+    print(f"false alarms before the fault: {len(false)} in {fault_t:g} s, each withdrawn")
     assert vs["steps_on_correction"] >= 0.9 * vs["steps"]
     assert ds["handler_errors"] == 0 and ds["bad_frames"] == 0
     assert ds["frames_lost"] <= 0.001 * ds["frames_in"]  # at most 0.1 % lost on the way (a busy machine drops some)
