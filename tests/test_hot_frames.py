@@ -170,3 +170,13 @@ def test_hot_message_has_the_fields_and_accessors_receivers_use():
     (h,) = rx.parse(imu)
     assert h.get_msgId() == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU and h.id == 3  # the field named id
     a.close()
+
+
+def test_without_fastcrc_the_crc_is_pymavlinks_python_one(monkeypatch):
+    import aftc_companion.io.hot_frames as hot
+
+    monkeypatch.setattr(hot, "_mcrf4xx", None)
+    rng = np.random.default_rng(5)
+    fast, ref = _pair(None)
+    datagrams = [_mutate(rng, d) if rng.random() < 0.5 else d for d in _datagrams(rng, None, 200)]
+    assert _same(fast, ref, datagrams) > 100

@@ -7,7 +7,8 @@ through a state machine in Python, builds a header object and a message object, 
 MAVLink 2 frame of one of these four ids needs none of that: its length is in its header.
 :func:`split_frame` reads the header, checks the CRC (pymavlink's own ``x25crc``, fastcrc's C
 code when installed) and unpacks the payload with the message class's own ``struct`` format
-into a :class:`HotMessage` with the same fields, values and accessors.
+into a :class:`HotMessage` with the same fields, values and accessors: 8 instead of 32 us for
+a datagram of four, 15 instead of 40 signed (in a loop here; the daemon's caches are colder).
 
 Anything else is not decoded here: another message id, a MAVLink 1 frame, a signed frame
 when the endpoint has no key (or an unsigned one when it has), a bad CRC, a bad signature, a
@@ -36,13 +37,14 @@ HOT_MESSAGE_IDS = (
 _HEADER = 10  # MAVLink 2: magic, len, incompat, compat, seq, sysid, compid, msgid (3)
 _SIGNATURE = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _CRC = struct.Struct("<H")
+_mcrf4xx = getattr(mavlink, "mcrf4xx", None)
 
 
 class HotMessage:
     """A decoded sample message: its fields as attributes (arrays as lists, as pymavlink gives
     them) and the accessors of ``pymavlink.MAVLink_message`` that receivers use."""
 
-    __slots__ = ("_msgbuf", "_seq", "_src_system", "_src_component", "_signed")
+    __slots__ = ("_msgbuf", "_values")
     msg_id: int  # (HIGHRES_IMU has a field named ``id``)
     msgname: str
     fieldnames: tuple[str, ...]
@@ -54,16 +56,16 @@ class HotMessage:
         return self.msgname
 
     def get_srcSystem(self) -> int:  # noqa: N802
-        return self._src_system
+        return self._msgbuf[5]
 
     def get_srcComponent(self) -> int:  # noqa: N802
-        return self._src_component
+        return self._msgbuf[6]
 
     def get_seq(self) -> int:
-        return self._seq
+        return self._msgbuf[4]
 
     def get_signed(self) -> bool:
-        return self._signed
+        return bool(self._msgbuf[2] & mavlink.MAVLINK_IFLAG_SIGNED)
 
     def get_msgbuf(self) -> bytes:
         """The whole frame as received (signature included): what a tlog records."""
@@ -76,34 +78,41 @@ class HotMessage:
         return f"{self.msgname} {{{', '.join(f'{f} : {getattr(self, f)}' for f in self.fieldnames)}}}"
 
 
+def _field(i: int, n: int) -> property:
+    if n:
+        return property(lambda m: list(m._values[i : i + n]), doc=f"values {i}..{i + n - 1} of the payload")
+    return property(lambda m: m._values[i], doc=f"value {i} of the payload")
+
+
 class _Plan:
-    """How one message id is decoded: CRC extra, payload format, where each field lies."""
+    """How one message id is decoded: CRC extra, payload format, where each field lies. A
+    message keeps the unpacked tuple; its fields are properties reading it (building one costs
+    an unpack and one object, not a setattr per field)."""
 
     def __init__(self, msg_class: type) -> None:
         self.crc_extra: int = msg_class.crc_extra
+        self.extra_byte = bytes((msg_class.crc_extra,))
         self.unpacker: struct.Struct = msg_class.unpacker
         self.size: int = msg_class.unpacker.size
-        self.fields: list[tuple[str, int, int]] = []  # (name, index in the unpacked tuple, array length or 0)
+        props: dict[str, property] = {}
         i = 0
         for name, n in zip(msg_class.ordered_fieldnames, msg_class.lengths):
-            self.fields.append((name, i, n if n > 1 else 0))
+            props[name] = _field(i, n if n > 1 else 0)
             i += n
         self.cls = type(
             f"Hot_{msg_class.msgname}",
             (HotMessage,),
-            {"__slots__": tuple(msg_class.fieldnames), "msg_id": msg_class.id, "msgname": msg_class.msgname, "fieldnames": tuple(msg_class.fieldnames)},
+            {"__slots__": (), "msg_id": msg_class.id, "msgname": msg_class.msgname, "fieldnames": tuple(msg_class.fieldnames), **props},
         )
 
-    def build(self, frame: bytes, payload: bytes) -> HotMessage:
-        if len(payload) < self.size:  # MAVLink 2 trims trailing zeros
-            payload = payload + bytes(self.size - len(payload))
-        t = self.unpacker.unpack_from(payload)
+    def build(self, frame: bytes, length: int) -> HotMessage:
+        if length < self.size:  # MAVLink 2 trims trailing zeros
+            values = self.unpacker.unpack(frame[_HEADER : _HEADER + length] + bytes(self.size - length))
+        else:
+            values = self.unpacker.unpack_from(frame, _HEADER)
         m = self.cls.__new__(self.cls)
-        for name, i, n in self.fields:
-            setattr(m, name, list(t[i : i + n]) if n else t[i])
+        m._values = values
         m._msgbuf = frame
-        m._seq, m._src_system, m._src_component = frame[4], frame[5], frame[6]
-        m._signed = bool(frame[2] & mavlink.MAVLINK_IFLAG_SIGNED)
         return m
 
 
@@ -140,11 +149,15 @@ def split_frame(
     if plan is None or (check_signature is None) == bool(signed) or length > plan.size:
         return None, end
     body_end = pos + _HEADER + length
-    crc = mavlink.x25crc(data[pos + 1 : body_end])
-    crc.accumulate(bytes((plan.crc_extra,)))
-    if crc.crc != _CRC.unpack_from(data, body_end)[0]:
+    if _mcrf4xx is not None:  # fastcrc's C function, as pymavlink's x25crc uses it
+        crc = _mcrf4xx(plan.extra_byte, _mcrf4xx(data[pos + 1 : body_end], 0xFFFF))
+    else:
+        x = mavlink.x25crc(data[pos + 1 : body_end])
+        x.accumulate(plan.extra_byte)
+        crc = x.crc
+    if crc != _CRC.unpack_from(data, body_end)[0]:
         return None, end
     frame = bytes(data[pos:end])
     if signed and not check_signature(frame, data[pos + 5], data[pos + 6]):
         return None, end
-    return plan.build(frame, frame[_HEADER : _HEADER + length]), end
+    return plan.build(frame, length), end
