@@ -16,12 +16,20 @@ class History:
     sample gives the fill value, as a buffer pre-filled at start would.
     """
 
-    def __init__(self, capacity: int, fill: float = 0.0) -> None:
+    def __init__(self, capacity: int, fill: float = 0.0, buffer: np.ndarray | None = None) -> None:
         if capacity < 1:
             raise ValueError("capacity must be >= 1")
         self.capacity = capacity
         self.fill = fill
-        self._buf = np.full(2 * capacity, fill)
+        if buffer is None:
+            self._buf = np.full(2 * capacity, fill)
+        else:
+            # a row of a bank of histories, written by a compiled kernel that pushes them all
+            # at once (the caller keeps ``count`` equal to the pushes)
+            if buffer.shape != (2 * capacity,) or buffer.dtype != np.float64:
+                raise ValueError(f"buffer must be float64 of shape ({2 * capacity},)")
+            self._buf = buffer
+            self._buf[:] = fill
         self.count = 0  # samples pushed so far; the newest has index count - 1
 
     def reset(self, fill: float | None = None) -> None:
@@ -74,4 +82,7 @@ class History:
         self._buf[idx + self.capacity] = values
 
     def __getitem__(self, k: int) -> float:
-        return float(self.range(k, k + 1)[0]) if k >= 0 else self.fill
+        if k < 0:
+            return self.fill
+        self._check(k, k + 1)
+        return float(self._buf[k % self.capacity])

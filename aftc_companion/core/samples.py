@@ -14,6 +14,7 @@ Frames and units follow PX4 (FRD body, NED world, radians, seconds).
 from __future__ import annotations
 
 import math
+import operator
 import struct
 from dataclasses import dataclass, fields
 
@@ -102,6 +103,13 @@ class ImuSample:
         """Why the sample is no measurement, or None: ``not finite`` (a required field not
         finite, or an infinity anywhere), or ``<field> beyond its physical bound``
         (:data:`PLAUSIBLE_LIMITS`). One pass over the fields."""
+        # fast path, one C-level pass: no field beyond its bound (an infinity is) and the
+        # required ones (the first seven) not NaN: the loop below would find nothing either
+        v = _GET_ALL(self)
+        if not any(map(_GT, map(abs, v), _LIMIT_VALUES)):
+            req = v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6]
+            if req == req:
+                return None
         for name, required, limit in _FIELD_KINDS:
             v = getattr(self, name)
             if v - v == 0.0:  # finite (inf - inf and nan - nan are nan)
@@ -137,6 +145,11 @@ class ImuSample:
 _F32_FORMATS: dict[int, struct.Struct] = {}
 _FIELD_KINDS = tuple((f.name, f.name in REQUIRED_FIELDS, PLAUSIBLE_LIMITS[f.name]) for f in fields(ImuSample))
 _LIMITS = tuple((f.name, PLAUSIBLE_LIMITS[f.name]) for f in fields(ImuSample))
+_GET_ALL = operator.attrgetter(*(f.name for f in fields(ImuSample)))
+_LIMIT_VALUES = tuple(PLAUSIBLE_LIMITS[f.name] for f in fields(ImuSample))
+_GT = operator.gt
+assert tuple(f.name for f in fields(ImuSample))[:7] == ("time_s", "pitch_rad", "roll_rad", "yaw_rad", "gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s")
+assert {f.name for f in fields(ImuSample)[:7]} == REQUIRED_FIELDS
 
 
 def quantize_sample(s: ImuSample) -> ImuSample:

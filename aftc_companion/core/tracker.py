@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from aftc_companion.core import nominal as N
 from aftc_companion.core.control import ladrc_control, leso3_update, leso_gains, pd_gains, second_order_lag_update, td_update
 
-__all__ = ["TrackerConfig", "ResidualTracker", "TrackerOutput", "track_arrays"]
+__all__ = ["TrackerConfig", "ResidualTracker", "TrackerOutput", "track_arrays", "tracker_step"]
 
 # --- kernel state -------------------------------------------------------------
 _S_ZS = 0  # LESO on the measured system: z1, z2, z3
@@ -254,14 +254,20 @@ class ResidualTracker:
 
     def update(self, pitch_rad: float, u_applied_nm: float, reference_rad: float, roll_rad: float, gyro_y_rad_s: float, gyro_z_rad_s: float) -> np.ndarray:
         """Feed one sample; returns the output vector (a view, overwritten next call)."""
-        if not self._started:
-            self.start(pitch_rad, gyro_y_rad_s * math.cos(roll_rad) - gyro_z_rad_s * math.sin(roll_rad))
-        p = self._p
-        if self._n < self._warm_n:
-            p = self._p_warm
-            self._n += 1
+        p = self.next_params(pitch_rad, roll_rad, gyro_y_rad_s, gyro_z_rad_s)
         tracker_step(self.state, p, pitch_rad, u_applied_nm, reference_rad, roll_rad, gyro_y_rad_s, gyro_z_rad_s, self.out)
         return self.out
+
+    def next_params(self, pitch_rad: float, roll_rad: float, gyro_y_rad_s: float, gyro_z_rad_s: float) -> np.ndarray:
+        """The kernel parameters of the next sample (the start's on the first ones), starting
+        the tracker on it if it has not started; for a caller that runs :func:`tracker_step`
+        itself (inside a larger kernel), then on ``state`` and ``out``, as :meth:`update` does."""
+        if not self._started:
+            self.start(pitch_rad, gyro_y_rad_s * math.cos(roll_rad) - gyro_z_rad_s * math.sin(roll_rad))
+        if self._n < self._warm_n:
+            self._n += 1
+            return self._p_warm
+        return self._p
 
     # --- witness control ---------------------------------------------------
     @property

@@ -33,8 +33,6 @@ from __future__ import annotations
 import collections
 import math
 from collections.abc import Sequence
-from dataclasses import replace
-
 import numpy as np
 
 from aftc_companion.core.diagnosis.compensation import Correction, compensated_fault
@@ -42,7 +40,7 @@ from aftc_companion.core.diagnosis.config import DiagnoserConfig
 from aftc_companion.core.diagnosis.methods import WINDOW
 from aftc_companion.core.diagnosis.model_free import ModelFreeDiagnosis
 from aftc_companion.core.diagnosis.nominal import DiagnoserModels, NominalDiagnosis
-from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus
+from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus, evolve_status
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.feature_sets import feature_names
 from aftc_companion.core.method import Method
@@ -103,6 +101,7 @@ class Diagnoser:
         self.first_failure: str | None = None
         self._phase: tuple[bool | None, bool | None] = (None, None)
         self._airborne_since = math.nan
+        self._free_key: tuple | None = None
         self._status = FaultStatus(0.0, FaultKind.NORMAL, None, 1.0, None, False, False, mode=MODE_OFF, diagnosing=False, reason=self._reason)
 
     # --- public ----------------------------------------------------------------
@@ -181,24 +180,23 @@ class Diagnoser:
             self._choose(sample)
         self._watch_rate()
         if self._engine is None:
-            self._status = replace(self._status, t_s=sample.time_s, mode=self._mode, diagnosing=False, reason=self._reason)
+            self._status = evolve_status(self._status, t_s=sample.time_s, mode=self._mode, diagnosing=False, reason=self._reason)
             return DiagnoserOutput(None, self._status)
         decide, reason = self._may_decide(sample.time_s)
         try:
-            out = self._step(sample, decide)
+            theta, status, events = self._step(sample, decide, reason)
         except (ArithmeticError, ValueError, FloatingPointError) as exc:  # a numerical failure, never the caller's problem
             return self._failed(sample.time_s, exc)
-        self._adopt(out.status, decide, reason)
-        theta = out.theta_aftc_rad
+        self._adopt(status, decide, reason)
         if theta is not None and not (math.isfinite(theta) and abs(theta) <= math.pi / 2):
             return self._failed(sample.time_s, FloatingPointError(f"the engine answered a pitch of {theta!r} rad"))
-        return DiagnoserOutput(theta, self._status, out.events)
+        return DiagnoserOutput(theta, self._status, events)
 
     # --- internals -------------------------------------------------------------
     def _adopt(self, st: FaultStatus, decide: bool, reason: str | None) -> None:
         """The engine's status, with the facade's mode, decision gate and reason."""
-        if (st.mode, st.diagnosing, st.reason) != (self._mode, decide, reason):
-            st = replace(st, mode=self._mode, diagnosing=decide, reason=reason)
+        if st.mode != self._mode or st.diagnosing != decide or st.reason != reason:
+            st = evolve_status(st, mode=self._mode, diagnosing=decide, reason=reason)
         self._status = st
 
     def _refusal(self, s: ImuSample) -> str | None:
@@ -280,6 +278,7 @@ class Diagnoser:
         self._mode = mode
         self._reason = None
         self._engine = NominalDiagnosis(self.models, self.config) if mode == MODE_NOMINAL else ModelFreeDiagnosis(self.config)
+        self._free_key = None  # what the model-free engine's last status was built from
         if self._restore:  # the first engine of a restored diagnosis starts compensating
             chain = self._engine.chain
             for c in self._restore:
@@ -323,16 +322,24 @@ class Diagnoser:
             return False, "settling after takeoff"
         return True, self._reason
 
-    def _step(self, s: ImuSample, decide: bool) -> DiagnoserOutput:
+    def _step(self, s: ImuSample, decide: bool, reason: str | None) -> tuple[float, FaultStatus, tuple[DiagnosisEvent, ...]]:
         engine = self._engine
         if isinstance(engine, NominalDiagnosis):
-            return engine.update(s, decide)
+            return engine.step(s, decide)
         theta, events, gated = engine.update(s, decide)
         if not math.isfinite(theta):
             raise FloatingPointError(f"the model-free witness gave {theta!r}")
-        kind, size = compensated_fault(engine.stuck, engine.active)
-        status = FaultStatus(s.time_s, kind, size, 1.0, None, gated, engine.compensating)
-        return DiagnoserOutput(theta, status, tuple(events))
+        stuck, active, comp = engine.stuck, engine.active, engine.compensating
+        key = (stuck, active, gated, comp, self._mode, decide, reason)
+        prev = self._free_key
+        if prev is not None and all(a is b for a, b in zip(key, prev)):
+            # nothing but the time changed (the correction objects are immutable)
+            status = evolve_status(self._status, t_s=s.time_s)
+        else:
+            kind, size = compensated_fault(stuck, active)
+            status = FaultStatus(s.time_s, kind, size, 1.0, None, gated, comp, mode=self._mode, diagnosing=decide, reason=reason)
+        self._free_key = key
+        return theta, status, tuple(events) if events else ()
 
     def _failed(self, t_s: float, exc: Exception) -> DiagnoserOutput:
         self.numerical_failures += 1
@@ -343,5 +350,5 @@ class Diagnoser:
         self._record.extend(self._engine.detections)
         self._start(mode)
         reason = f"numerical failure ({self.first_failure}); diagnosis restarted"
-        self._status = replace(self._status, t_s=t_s, diagnosing=False, reason=reason)
+        self._status = evolve_status(self._status, t_s=t_s, diagnosing=False, reason=reason)
         return DiagnoserOutput(None, self._status)

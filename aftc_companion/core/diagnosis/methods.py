@@ -60,8 +60,19 @@ class DiagnosisMethod(Protocol):
 
     def after_sample(self, st: DiagnosisState, pitch_rad: float, witness_rad: float, t_s: float) -> list[DiagnosisEvent]: ...
 
-    def change_statistic(self, st: DiagnosisState) -> tuple[float | None, bool]:
-        """(statistic for the decider, whether it has just crossed its threshold)."""
+    def change_statistic(self, st: DiagnosisState, z: float | None = None) -> tuple[float | None, bool]:
+        """(statistic for the decider, whether it has just crossed its threshold); ``z`` the
+        statistic when the sample's kernel computed it (:meth:`change_in_step`)."""
+        ...
+
+    def change_in_step(self, st: DiagnosisState) -> bool:
+        """Before a sample: its statistic can come from the sample's kernel (nothing between
+        the push and :meth:`change_statistic` will touch the histories)."""
+        ...
+
+    @property
+    def watches_samples(self) -> bool:
+        """:meth:`after_sample` has something to do."""
         ...
 
     def decide_while_stuck(self, st: DiagnosisState, k: int, t_s: float) -> list[DiagnosisEvent] | None:
@@ -84,11 +95,16 @@ class PaperMethod:
     def reset(self) -> None:
         pass
 
+    watches_samples = False
+
     def after_sample(self, st, pitch_rad, witness_rad, t_s):
         return []
 
-    def change_statistic(self, st):
+    def change_statistic(self, st, z=None):
         return None, False
+
+    def change_in_step(self, st):
+        return False
 
     def decide_while_stuck(self, st, k, t_s):
         return None
@@ -143,12 +159,20 @@ class OursMethod:
         self._ident: _Identification | None = None
 
     # --- every sample -------------------------------------------------------------------
+    @property
+    def watches_samples(self) -> bool:
+        return self._ident is not None
+
     def after_sample(self, st, pitch_rad, witness_rad, t_s):
         if self._ident is None:
             return []
         return self._refine(st, pitch_rad, witness_rad, t_s)
 
-    def change_statistic(self, st):
+    def change_in_step(self, st):
+        # the identification (after_sample) may rewrite nu, or withdraw, before the statistic
+        return self._ident is None and self.config.sequential.change_threshold is not None and not st.stuck and st.k + 1 >= HISTORY_SAMPLES
+
+    def change_statistic(self, st, z=None):
         """The witness GLR z-score of the newest sample (once the 1 s baseline holds real
         samples), and whether it has just reached the change threshold. Cheap (~2 us):
         it runs every sample, the forest only on the grid and on these crossings."""
@@ -156,7 +180,7 @@ class OursMethod:
         if threshold is None or st.stuck or st.k < HISTORY_SAMPLES:
             self._z_prev = -math.inf
             return None, False
-        z = float(witness_glr(st.signals.nu.view_last(HISTORY_SAMPLES)))
+        z = float(witness_glr(st.signals.nu.view_last(HISTORY_SAMPLES))) if z is None else float(z)
         rising = z >= threshold > self._z_prev
         self._z_prev = z
         return z, rising

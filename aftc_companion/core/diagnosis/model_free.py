@@ -55,6 +55,7 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numba import njit
 
 from aftc_companion.core.diagnosis.compensation import CompensationChain, Correction
 from aftc_companion.core.diagnosis.config import DiagnoserConfig, ModelFreeConfig
@@ -69,6 +70,18 @@ __all__ = ["ModelFreeDiagnosis", "MODEL_FREE_CAPACITY"]
 #: Samples each history keeps: the baseline and the identification at up to 1 kHz.
 MODEL_FREE_CAPACITY = 4096
 _STANDARD_MAD = 1.4826  # MAD to standard deviation for Gaussian noise
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _median_abs(d):  # pragma: no cover - compiled
+    """``np.median(np.abs(d))``, compiled (every sample: 40 us in NumPy at 250 samples, its
+    call overhead mostly): the middle value, or the mean of the two middle ones as
+    ``(a + b) / 2``, as NumPy forms it; NaN when any value is NaN, as NumPy gives."""
+    a = np.abs(d)
+    for v in a:
+        if v != v:
+            return np.nan
+    return np.median(a)
 
 
 @dataclass
@@ -143,8 +156,7 @@ class ModelFreeDiagnosis:
         n = self._window(self.cfg.baseline_s)
         if n < 8:
             return math.inf
-        d = self.d.view_last(n)
-        return max(_STANDARD_MAD * float(np.median(np.abs(d))), self.cfg.scale_floor_rad)
+        return max(_STANDARD_MAD * _median_abs(self.d.view_last(n)), self.cfg.scale_floor_rad)
 
     def _window(self, seconds: float) -> int:
         """How many of the newest samples lie within ``seconds`` of the newest, since the last gap."""
@@ -217,8 +229,9 @@ class ModelFreeDiagnosis:
             return self._check_recovery(k, t_s)
         n = cfg.stuck_repeats + 1
         if self.k >= n and self._since_gap >= n:
-            raw = self.raw.view_last(n)
-            if np.all(raw == raw[0]):
+            raw = self.raw.view_last(n).tolist()
+            r0 = raw[0]
+            if all(v == r0 for v in raw):
                 return self._confirm_stuck(k - cfg.stuck_repeats, t_s)
         cand = self._candidate
         if cand is not None:

@@ -31,19 +31,47 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from aftc_companion.core.diagnosis.compensation import compensated_fault
 from aftc_companion.core.diagnosis.config import DiagnoserConfig
 from aftc_companion.core.diagnosis.methods import WINDOW, method_for
 from aftc_companion.core.diagnosis.state import DiagnosisState
-from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus
+from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus, evolve_status
 from aftc_companion.core.fault_kind import CLASSES, FaultKind
 from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features_one, feature_names
 from aftc_companion.core.forest import ForestRegressorRuntime, ForestRuntime
 from aftc_companion.core.samples import ImuSample
-from aftc_companion.core.tracker import TrackerOutput
+from aftc_companion.core.tracker import O_CF, O_EL, O_NU, O_USED, TrackerOutput, tracker_step
+from aftc_companion.core.witness import witness_glr
 
 __all__ = ["WINDOW", "DiagnoserModels", "NominalDiagnosis"]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _sample_step(s, p, y_in, u, r, roll, gy, gz, raw, stuck, bank, k, glr_n, out):  # pragma: no cover - compiled
+    """One sample's per-sample work in one call: :func:`tracker_step` into ``out``, the
+    sample pushed as index ``k`` into the six rows of ``bank`` (:class:`~.state.Signals`:
+    e_l, the pitch the tracker saw, nu, the witness, the Euler pitch rate, the raw pitch),
+    and with ``glr_n`` > 0 the witness GLR of the newest ``glr_n`` nu (the change statistic,
+    :func:`~aftc_companion.core.witness.witness_glr`). Returns (the pitch the tracker saw: the
+    input, or the witness while ``stuck``; the statistic, NaN when not asked)."""
+    tracker_step(s, p, y_in, u, r, roll, gy, gz, out)
+    y = out[O_USED] if stuck else y_in
+    rate = gy * math.cos(roll) - gz * math.sin(roll)
+    cap = bank.shape[1] // 2
+    i = k % cap
+    j = i + cap
+    bank[0, i] = bank[0, j] = out[O_EL]
+    bank[1, i] = bank[1, j] = y
+    bank[2, i] = bank[2, j] = out[O_NU]
+    bank[3, i] = bank[3, j] = out[O_CF]
+    bank[4, i] = bank[4, j] = rate
+    bank[5, i] = bank[5, j] = raw
+    z = np.nan
+    if glr_n > 0:
+        z = witness_glr(bank[2, j + 1 - glr_n : j + 1])
+    return y, z
 
 
 @dataclass(frozen=True)
@@ -82,6 +110,7 @@ class NominalDiagnosis:
         self._features: np.ndarray | None = None
         self._pending: tuple[int, float, float | None, bool, bool] | None = None
         self._status = FaultStatus(0.0, FaultKind.NORMAL, None, 1.0, None, False, False)
+        self._snap_key: tuple[bool, object] = (False, None)  # (stuck, newest correction) of the last snapshot built
         self._prev: tuple[ImuSample, float] | None = None  # the last sample and the pitch the tracker took from it
         self.gaps = 0  # holes in the stream (one or more samples missing)
         self.samples_missing = 0  # samples bridged over them
@@ -115,6 +144,11 @@ class NominalDiagnosis:
         """Process one valid sample (finite, with control and setpoint, later than the last:
         the caller checks); ``decide`` False runs the tracker but takes no decision. A pending
         decision of the previous sample runs first; its events come with this output."""
+        return DiagnoserOutput(*self.step(sample, decide))
+
+    def step(self, sample: ImuSample, decide: bool = True) -> tuple[float, FaultStatus, tuple[DiagnosisEvent, ...]]:
+        """:meth:`update` as (theta_AFTC, status, events), without the output object (the
+        :class:`~aftc_companion.core.diagnosis.Diagnoser` builds its own)."""
         events: list[DiagnosisEvent] = list(self.run_pending()) if self._pending is not None else []
         t = sample.time_s
         st = self._state
@@ -128,25 +162,30 @@ class NominalDiagnosis:
             if missing > 0:
                 self._bridge(missing)
                 k = st.k
-        # 1. compensation (Eq. 26), 2. the tracker (Eq. 15) and the witness
+        # 1. compensation (Eq. 26), 2. the tracker (Eq. 15) and the witness, the six histories
+        # and the method's change statistic in one compiled call
+        method = self._method
         y_in = st.chain.apply(sample.pitch_rad)
-        out = st.tracker.update(y_in, sample.u_pitch_nm, sample.reference_pitch_rad, sample.roll_rad, sample.gyro_y_rad_s, sample.gyro_z_rad_s)
-        if st.stuck:
-            y_in = float(out[TrackerOutput.USED])
-        rate = sample.gyro_y_rad_s * math.cos(sample.roll_rad) - sample.gyro_z_rad_s * math.sin(sample.roll_rad)
-        sig.push(out[TrackerOutput.EL], y_in, out[TrackerOutput.NU], out[TrackerOutput.CF], rate, sample.pitch_rad)
+        tr = st.tracker
+        roll, gy, gz = sample.roll_rad, sample.gyro_y_rad_s, sample.gyro_z_rad_s
+        p = tr.next_params(y_in, roll, gy, gz)
+        glr_n = HISTORY_SAMPLES if method.change_in_step(st) else 0
+        y_in, z = _sample_step(tr.state, p, y_in, sample.u_pitch_nm, sample.reference_pitch_rad, roll, gy, gz, sample.pitch_rad, st.stuck, sig.bank, k, glr_n, tr.out)
+        sig.pushed()
         st.k += 1
+        out = tr.out.tolist()
         self._prev = (sample, y_in)
-        events += self._method.after_sample(st, sample.pitch_rad, float(out[TrackerOutput.CF]), t)
+        if method.watches_samples:
+            events += method.after_sample(st, sample.pitch_rad, out[TrackerOutput.CF], t)
         # 3. decisions: the hop grid, plus the samples where the method's change test crosses
-        change, rising = self._method.change_statistic(st)
+        change, rising = method.change_statistic(st, z if glr_n else None)
         on_grid = k >= WINDOW - 1 and (k - (WINDOW - 1)) % self.config.hop_samples == 0
-        theta = self._method.theta(st, out, y_in, k)
+        theta = method.theta(st, out, y_in, k)
         gated = bool(out[TrackerOutput.GATED])
         if decide and (on_grid or rising) and k >= st.holdoff_until:
             self._pending = (k, t, change, on_grid, gated)
-        self._status = self._snapshot(t, None, gated)
-        return DiagnoserOutput(theta, self._status, tuple(events))
+        self._status = self._sample_snapshot(t, gated)
+        return theta, self._status, tuple(events) if events else ()
 
     def run_pending(self) -> tuple[DiagnosisEvent, ...]:
         """Take the pending decision of the newest sample, if any (steps 3 and 4 of the module
@@ -211,6 +250,25 @@ class NominalDiagnosis:
 
     def _snapshot(self, t: float, probs, gated: bool) -> FaultStatus:
         st = self._state
-        kind, size = compensated_fault(st.stuck, st.chain.active)
+        active = st.chain.active
+        self._snap_key = (st.stuck, active)
+        kind, size = compensated_fault(st.stuck, active)
         conf = float(probs[int(kind)]) if probs is not None else self._status.confidence
         return FaultStatus(t, kind, size, conf, probs, gated, bool(st.chain) or st.stuck)
+
+    def _sample_snapshot(self, t: float, gated: bool) -> FaultStatus:
+        """:meth:`_snapshot` of a sample (no probabilities): the last status at the new time
+        when nothing else changed (the same stuck flag and newest correction object, which is
+        immutable, the same gate and compensation), built afresh otherwise."""
+        st = self._state
+        prev = self._status
+        key = self._snap_key
+        if (
+            prev.probabilities is None
+            and prev.gated is gated
+            and key[0] is st.stuck
+            and key[1] is st.chain.active
+            and prev.compensating is (bool(st.chain) or st.stuck)
+        ):
+            return evolve_status(prev, t_s=t)
+        return self._snapshot(t, None, gated)

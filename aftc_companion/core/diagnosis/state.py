@@ -30,13 +30,26 @@ class Signals:
     witness pitch, ``rate`` the Euler pitch rate from the gyro, ``raw`` the measured pitch.
     """
 
+    #: Rows of :attr:`bank`, in :meth:`push`'s order.
+    EL, Y, NU, CF, RATE, RAW = range(6)
+
     def __init__(self, capacity: int = HISTORY_CAPACITY) -> None:
-        self.el = History(capacity)
-        self.y = History(capacity)
-        self.nu = History(capacity)
-        self.cf = History(capacity)
-        self.rate = History(capacity)
-        self.raw = History(capacity)
+        #: the six histories' buffers as one array (one row each), so that one compiled call
+        #: pushes a sample into all of them (:meth:`pushed` then counts it)
+        self.bank = np.zeros((6, 2 * capacity))
+        self.el = History(capacity, buffer=self.bank[self.EL])
+        self.y = History(capacity, buffer=self.bank[self.Y])
+        self.nu = History(capacity, buffer=self.bank[self.NU])
+        self.cf = History(capacity, buffer=self.bank[self.CF])
+        self.rate = History(capacity, buffer=self.bank[self.RATE])
+        self.raw = History(capacity, buffer=self.bank[self.RAW])
+        self._all = (self.el, self.y, self.nu, self.cf, self.rate, self.raw)
+
+    def pushed(self) -> None:
+        """Count one sample that a kernel wrote into every row of :attr:`bank` at the next
+        index (``count % capacity`` and ``capacity`` further on, as :meth:`History.push`)."""
+        for h in self._all:
+            h.count += 1
 
     def push(self, el: float, y: float, nu: float, cf: float, rate: float, raw: float) -> None:
         self.el.push(el)

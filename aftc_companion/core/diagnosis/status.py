@@ -26,7 +26,7 @@ import numpy as np
 
 from aftc_companion.core.fault_kind import FaultKind
 
-__all__ = ["Detection", "Revision", "DiagnosisEvent", "FaultStatus", "DiagnoserOutput"]
+__all__ = ["Detection", "Revision", "DiagnosisEvent", "FaultStatus", "DiagnoserOutput", "evolve_status"]
 
 
 @dataclass(frozen=True)
@@ -107,6 +107,19 @@ class FaultStatus:
     mode: str = "nominal"
     diagnosing: bool = True
     reason: str | None = None
+
+
+def evolve_status(status: FaultStatus, **changes) -> FaultStatus:
+    """``dataclasses.replace(status, **changes)`` at a tenth of its cost (one dict copy, no
+    ``__init__``): the per-sample status, where mostly the time alone changes. FaultStatus has
+    no ``__post_init__`` and no init-only fields, so the two give equal objects."""
+    new = object.__new__(FaultStatus)
+    d = new.__dict__
+    d.update(status.__dict__)
+    if not changes.keys() <= d.keys():
+        raise TypeError(f"FaultStatus has no field {sorted(changes.keys() - d.keys())[0]!r}")
+    d.update(changes)
+    return new
 
 
 @dataclass(frozen=True)
