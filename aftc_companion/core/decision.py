@@ -488,6 +488,31 @@ def _validate_statistic(value: float | None) -> float | None:
     return v if math.isfinite(v) else None
 
 
+def _validated(probabilities: ArrayLike, sum_tolerance: float) -> NDArray[np.float64]:
+    """:func:`validate_probabilities` with its checks on Python floats (five values: the
+    NumPy calls cost more than the arithmetic); the same result and the same errors."""
+    try:
+        arr = np.array(probabilities, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"class probabilities must be numeric: {exc}") from exc
+    if arr.shape != (N_CLASSES,):
+        return validate_probabilities(arr, sum_tolerance=sum_tolerance)  # raises
+    vals = arr.tolist()
+    for v in vals:
+        if not (v - v == 0.0 and v >= 0.0):  # not finite, or negative
+            return validate_probabilities(arr, sum_tolerance=sum_tolerance)  # raises
+    total = float(arr.sum())  # NumPy's own order of summation
+    if abs(total - 1.0) > sum_tolerance:
+        return validate_probabilities(arr, sum_tolerance=sum_tolerance)  # raises
+    return arr / total
+
+
+def _frozen_list(values: list[float]) -> NDArray[np.float64]:
+    out = np.array(values, dtype=np.float64)
+    out.setflags(write=False)
+    return out
+
+
 def _frozen(arr: NDArray[np.float64]) -> NDArray[np.float64]:
     out = np.array(arr, dtype=np.float64, copy=True)
     out.setflags(write=False)
@@ -508,8 +533,9 @@ class SequentialDecider:
     def reset(self) -> None:
         """Algorithm 1 initialisation: LR = 0, Y_fin = 0 (normal)."""
         self._kind: FaultKind = FaultKind.NORMAL
-        # Index k - 1 holds the statistic of fault k (see DecisionStatus.llr).
-        self._llr: NDArray[np.float64] = np.zeros(N_FAULTS)
+        # Index k - 1 holds the statistic of fault k (see DecisionStatus.llr); Python floats:
+        # five-element arrays cost more in calls than in arithmetic
+        self._llr: list[float] = [0.0] * N_FAULTS
         self._llr_any = 0.0
         self._last_t_s: float | None = None
 
@@ -521,7 +547,7 @@ class SequentialDecider:
     @property
     def llr(self) -> NDArray[np.float64]:
         """Copy of the internal statistics (after any restart)."""
-        return self._llr.copy()
+        return np.array(self._llr, dtype=np.float64)
 
     def update(
         self,
@@ -542,17 +568,20 @@ class SequentialDecider:
         """
         cfg = self.config
         t = _validate_time(t_s, self._last_t_s)
-        h = validate_probabilities(probabilities, sum_tolerance=cfg.sum_tolerance)
+        h = _validated(probabilities, cfg.sum_tolerance)
         n = _validate_n_trees(n_trees, cfg.n_trees)
         change = _validate_statistic(change_statistic)
-        p = smooth_probabilities(h, n, cfg.smoothing_alpha)  # Eq. 22, smoothed
-        log_p = np.log(p)
+        p_arr = smooth_probabilities(h, n, cfg.smoothing_alpha)  # Eq. 22, smoothed
+        # the element-wise arithmetic below on Python floats is IEEE arithmetic as NumPy's on
+        # these arrays; the logarithms stay NumPy's (its vector log need not round as libm's)
+        log_p = np.log(p_arr).tolist()
+        p = p_arr.tolist()
 
         previous = self._kind
         llr_any = self._llr_any
         if not sprt:
             # an extra look between hops: the change test only, the SPRT statistics untouched
-            kind, tested, candidates = previous, self._llr.copy(), ()
+            kind, tested, candidates = previous, list(self._llr), ()
             fired = self._change_kind(p, change) if previous is FaultKind.NORMAL else None
             if fired is not None:
                 kind, candidates = fired, (fired,)
@@ -575,22 +604,23 @@ class SequentialDecider:
         self._kind = kind
         self._llr_any = llr_any if kind is previous else 0.0
         if kind is previous:
-            self._llr = tested.copy()
+            self._llr = list(tested)
         else:
             self._llr = self._restart(kind)
+        p_arr.setflags(write=False)  # a fresh array, held by the status alone
         return DecisionStatus(
             t_s=t,
             kind=kind,
             changed=kind is not previous,
-            llr=_frozen(tested),
-            probabilities=_frozen(p),
+            llr=_frozen_list(tested),
+            probabilities=p_arr,
             candidates=candidates,
             confidence=float(p[int(kind)]),
         )
 
     # -- internals ---------------------------------------------------------
 
-    def _change_kind(self, p: NDArray[np.float64], change: float | None) -> FaultKind | None:
+    def _change_kind(self, p: list[float], change: float | None) -> FaultKind | None:
         """The change test: the fault it confirms, or None. It fires when the statistic is at
         its threshold and the forest's majority is a fault, and confirms the forest's most
         probable fault if the test may confirm that one."""
@@ -600,29 +630,32 @@ class SequentialDecider:
         top = min(FAULT_KINDS, key=lambda k: (-p[int(k)], int(k)))
         return top if top in cfg.change_kinds else None
 
-    def _restart(self, kind: FaultKind) -> NDArray[np.float64]:
+    def _restart(self, kind: FaultKind) -> list[float]:
         """Statistics after a change of state.
 
         The terminated tests restart from 0 (Algorithm 1 initialisation); the
         newly confirmed fault's statistic starts at the cap A (Eq. 24 row 3,
         held at the upper threshold), so its lasting delay is bounded.
         """
-        llr = np.zeros(N_FAULTS)
+        llr = [0.0] * N_FAULTS
         if kind.is_fault:
             llr[int(kind) - 1] = self.config.upper_threshold
         return llr
 
     def _step_normal(
-        self, log_p: NDArray[np.float64]
-    ) -> tuple[FaultKind, NDArray[np.float64], tuple[FaultKind, ...]]:
+        self, log_p: list[float]
+    ) -> tuple[FaultKind, list[float], tuple[FaultKind, ...]]:
         upper = self.config.upper_threshold
-        increment = log_p[1:] - log_p[0]  # Eq. 23: ln(P_k / P_0), k = 1..K
-        llr = self._llr + increment  # Eq. 23: LR_k(t) = LR_k(t - t_s) + ln(P_k/P_0)
-        # Eq. 24 rows 1-2 (normal state): reset negative accumulation,
-        # LR_k = max(0, LR_k), so a long normal stretch cannot delay detection.
-        # (The SPRT "<= B -> normal" outcome is then never reached here: the
-        # state is already normal.)
-        llr = np.maximum(llr, 0.0)
+        l0 = log_p[0]
+        llr = []
+        for prev, lk in zip(self._llr, log_p[1:]):
+            # Eq. 23: LR_k(t) = LR_k(t - t_s) + ln(P_k/P_0), k = 1..K
+            v = prev + (lk - l0)
+            # Eq. 24 rows 1-2 (normal state): reset negative accumulation,
+            # LR_k = max(0, LR_k), so a long normal stretch cannot delay detection.
+            # (The SPRT "<= B -> normal" outcome is then never reached here: the
+            # state is already normal.) As np.maximum(v, 0.0): NaN and -0.0 kept.
+            llr.append(v if (v >= 0.0 or v != v) else 0.0)
         # SPRT upper test for every fault (Algorithm 1 lines 8-11).
         above = [k for k in FAULT_KINDS if llr[int(k) - 1] >= upper]
         candidates = tuple(sorted(above, key=lambda k: -llr[int(k) - 1]))
@@ -633,12 +666,12 @@ class SequentialDecider:
         return candidates[0], llr, candidates
 
     def _step_fault(
-        self, current: FaultKind, log_p: NDArray[np.float64]
-    ) -> tuple[FaultKind, NDArray[np.float64], tuple[FaultKind, ...]]:
+        self, current: FaultKind, log_p: list[float]
+    ) -> tuple[FaultKind, list[float], tuple[FaultKind, ...]]:
         cfg = self.config
         upper, lower = cfg.upper_threshold, cfg.lower_threshold
         c = int(current)
-        llr = self._llr.copy()
+        llr = list(self._llr)
         # Eq. 23 for the confirmed class, then Eq. 24 rows 3-4 read as a cap:
         # a positive increment cannot lift LR_c above A (at the cap this is
         # "LR_t = LR_{t-1}"), a negative one is applied, so the statistic can

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from aftc_companion.core.method import FeatureSet
-from aftc_companion.core.features import DEFAULT_CONFIG, FEATURE_NAMES, FeatureConfig, wavelet_packet_features, wavelet_packet_features_one
+from aftc_companion.core.features import DEFAULT_CONFIG, all_finite, FEATURE_NAMES, FeatureConfig, wavelet_packet_features, wavelet_packet_features_one
 from aftc_companion.core.witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_one
 
 __all__ = ["FeatureSet", "feature_names", "compute_features", "compute_features_one", "HISTORY_SAMPLES"]
@@ -56,7 +56,7 @@ def compute_features_one(feature_set: FeatureSet, el_window: np.ndarray, y_histo
         return wpt[None, :]
     if y_history is None or nu_history is None:
         raise ValueError("the witness feature set needs the y and nu histories")
-    if not (np.all(np.isfinite(y_history)) and np.all(np.isfinite(nu_history))):
+    if not (all_finite(y_history) and all_finite(nu_history)):
         raise ValueError("witness history contains NaN or inf")
     row = np.empty((1, wpt.size + len(WITNESS_FEATURE_NAMES)))
     row[0, : wpt.size] = wpt

@@ -359,8 +359,24 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     return np.divide(num, den, out=np.zeros_like(num), where=den > 0)
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _all_finite_1d(a):  # pragma: no cover - compiled
+    for v in a:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+def all_finite(a) -> bool:
+    """``np.isfinite(a).all()``; one compiled pass for a 1-D float64 array (the online path's
+    windows and rows: a tenth of NumPy's two calls), NumPy's otherwise."""
+    if type(a) is np.ndarray and a.ndim == 1 and a.dtype == np.float64:
+        return bool(_all_finite_1d(a))
+    return bool(np.isfinite(a).all())
+
+
 def _check_finite_output(features: np.ndarray) -> np.ndarray:
-    if not np.isfinite(features).all():
+    if not all_finite(features):
         raise ValueError(
             "wavelet-packet features overflowed (non-finite result); input "
             "magnitude is too large (|x|**4 must fit in float64)"

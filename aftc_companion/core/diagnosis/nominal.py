@@ -237,11 +237,11 @@ class NominalDiagnosis:
         """Class probabilities of the newest window (Eq. 22), indexed by FaultKind."""
         sig = self._state.signals
         fs = self.config.feature_set
-        el = sig.el.last(WINDOW)
+        el = sig.el.view_last(WINDOW)  # views: the features read them, keep nothing of them
         if fs is FeatureSet.PAPER:
             x = compute_features_one(fs, el)
         else:
-            x = compute_features_one(fs, el, sig.y.last(HISTORY_SAMPLES), sig.nu.last(HISTORY_SAMPLES))
+            x = compute_features_one(fs, el, sig.y.view_last(HISTORY_SAMPLES), sig.nu.view_last(HISTORY_SAMPLES))
         self._features = x
         p = self.models.classifier.predict_proba(x)[0]
         full = np.zeros(len(CLASSES))
