@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from aftc_companion.core.method import FeatureSet
-from aftc_companion.core.features import DEFAULT_CONFIG, all_finite, FEATURE_NAMES, FeatureConfig, wavelet_packet_features, wavelet_packet_features_one
+from aftc_companion.core.features import DEFAULT_CONFIG, FEATURE_NAMES, FeatureConfig, all_finite, wavelet_packet_features, wavelet_packet_features_one
 from aftc_companion.core.witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_one
 
 __all__ = ["FeatureSet", "feature_names", "compute_features", "compute_features_one", "HISTORY_SAMPLES"]

@@ -524,6 +524,64 @@ def _banded_operator(config: FeatureConfig = DEFAULT_CONFIG) -> tuple[np.ndarray
     return out
 
 
+#: Rows per group of :func:`_grouped_operator` (the lanes :func:`_grouped_apply` is written for).
+_LANES = 8
+
+
+@functools.lru_cache(maxsize=8)
+def _grouped_operator(config: FeatureConfig = DEFAULT_CONFIG) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`_banded_operator` by groups of :data:`_LANES` consecutive rows that share their
+    first column (a filter bank's phases: all 200 groups of db2 at level 3), each group's
+    coefficients stored once, lane by lane (40 distinct groups, the same 97 kB as the
+    distinct bands): (first column per group, group index per group, coefficients
+    (k, width, lanes)). One window sample then multiplies a vector of lanes, each lane still
+    summed over its band in its own order. None when the rows do not group so."""
+    first, index, coef = _banded_operator(config)
+    if first.size % _LANES:
+        return None
+    gfirst = first.reshape(-1, _LANES)
+    if not np.all(gfirst == gfirst[:, :1]):
+        return None
+    groups, ginv = np.unique(index.reshape(-1, _LANES), axis=0, return_inverse=True)
+    gcoef = np.ascontiguousarray(coef[groups].transpose(0, 2, 1))  # (k, width, lanes)
+    out = (np.ascontiguousarray(gfirst[:, 0]), ginv.reshape(-1).astype(np.int64), gcoef)
+    for a in out:
+        a.flags.writeable = False
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _grouped_apply(gfirst, gindex, gcoef, x, out):  # pragma: no cover - compiled
+    """:func:`_banded_apply` on :func:`_grouped_operator`'s groups of eight rows: each output
+    row the same sum in the same order, s = 0, s += coef[k] * x[first + k] for k = 0, 1, ...;
+    the eight lanes of a group run side by side in registers (13 us against 30 us a row at a
+    time), which changes no lane's arithmetic."""
+    width = gcoef.shape[1]
+    for g in range(gfirst.size):
+        f = gfirst[g]
+        c = gcoef[gindex[g]]
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+        for k in range(width):
+            xv = x[f + k]
+            s0 += c[k, 0] * xv
+            s1 += c[k, 1] * xv
+            s2 += c[k, 2] * xv
+            s3 += c[k, 3] * xv
+            s4 += c[k, 4] * xv
+            s5 += c[k, 5] * xv
+            s6 += c[k, 6] * xv
+            s7 += c[k, 7] * xv
+        o = g * 8
+        out[o] = s0
+        out[o + 1] = s1
+        out[o + 2] = s2
+        out[o + 3] = s3
+        out[o + 4] = s4
+        out[o + 5] = s5
+        out[o + 6] = s6
+        out[o + 7] = s7
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _banded_apply(first, index, coef, x, out):  # pragma: no cover - compiled
     """out[i] = sum_k coef[index[i], k] x[first[i] + k]: the node signals of one window."""
@@ -550,6 +608,22 @@ def _features_one(first, index, coef, x, n_nodes, zero_rtol, eps, out):  # pragm
             peak = a
     r = np.empty(first.size)
     _banded_apply(first, index, coef, x, r)
+    _stats_one(r.reshape(n_nodes, x.size), peak, zero_rtol, eps, out)
+    return True
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _features_one_grouped(gfirst, gindex, gcoef, x, n_nodes, zero_rtol, eps, out):  # pragma: no cover - compiled
+    """:func:`_features_one` with the node signals by :func:`_grouped_apply` (the same numbers)."""
+    peak = 0.0
+    for v in x:
+        if not math.isfinite(v):
+            return False
+        a = abs(v)
+        if a > peak:
+            peak = a
+    r = np.empty(gfirst.size * 8)
+    _grouped_apply(gfirst, gindex, gcoef, x, r)
     _stats_one(r.reshape(n_nodes, x.size), peak, zero_rtol, eps, out)
     return True
 
@@ -630,9 +704,14 @@ def wavelet_packet_features_one(window: np.ndarray, config: FeatureConfig = DEFA
     x = window if type(window) is np.ndarray and window.dtype == np.float64 and window.ndim == 1 and window.flags.c_contiguous else None
     if x is None or x.size != config.window_samples:
         x = _as_windows(window, config.window_samples, allow_2d=False)
-    first, index, coef = _banded_operator(config)
+    grouped = _grouped_operator(config)
     out = np.empty(config.n_features) if out is None else out
-    if not _features_one(first, index, coef, x, config.n_nodes, NODE_ZERO_RTOL, _EPS, out):
+    if grouped is not None:
+        ok = _features_one_grouped(*grouped, x, config.n_nodes, NODE_ZERO_RTOL, _EPS, out)
+    else:
+        first, index, coef = _banded_operator(config)
+        ok = _features_one(first, index, coef, x, config.n_nodes, NODE_ZERO_RTOL, _EPS, out)
+    if not ok:
         _as_windows(x, config.window_samples, allow_2d=False)  # raises with the details
     return _check_finite_output(out)
 
