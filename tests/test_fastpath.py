@@ -1,0 +1,169 @@
+"""The diagnoser's fast paths give the very numbers of the plain paths they replace (issue 10).
+
+Each fast path (one compiled call per sample for the tracker, the histories and the change
+statistic; the node signals by groups of eight rows; the sample's refusal in one pass; the
+status copied instead of rebuilt; the model-free scale compiled) is held here bit for bit
+against the plain computation it stands for, on inputs chosen to reach its edges. The closed
+loop's golden digests (tests/test_closed_loop_golden.py) hold the whole.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from aftc_companion.core import features as F
+from aftc_companion.core.diagnosis.model_free import _median_abs
+from aftc_companion.core.diagnosis.nominal import _sample_step
+from aftc_companion.core.diagnosis.state import Signals
+from aftc_companion.core.diagnosis.status import FaultStatus, evolve_status
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.history import History
+from aftc_companion.core.samples import _FIELD_KINDS, ImuSample
+from aftc_companion.core.tracker import ResidualTracker, TrackerConfig, TrackerOutput
+from aftc_companion.core.witness import HISTORY_SAMPLES, witness_glr
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)
+
+
+@pytest.mark.parametrize(
+    ("wavelet", "mode", "level", "window_s"),
+    [("db2", "symmetric", 3, 0.2), ("db4", "periodization", 4, 0.2), ("sym5", "zero", 3, 0.16)],
+)
+def test_grouped_node_signals_are_the_banded_ones_bit_for_bit(wavelet: str, mode: str, level: int, window_s: float) -> None:
+    cfg = F.FeatureConfig(window_s=window_s, wavelet=wavelet, mode=mode, level=level)
+    first, index, coef = F._banded_operator(cfg)
+    grouped = F._grouped_operator(cfg)
+    if (wavelet, level) == ("db2", 3):
+        assert grouped is not None  # the shipped configuration takes the fast path
+    if grouped is None:
+        pytest.skip("this configuration's rows do not group by eight")
+    rng = np.random.default_rng(5)
+    a, b = np.empty(first.size), np.empty(first.size)
+    n = cfg.window_samples
+    windows = [rng.standard_normal(n) * 10.0 ** rng.uniform(-12, 12) for _ in range(50)]
+    windows += [np.zeros(n), -np.zeros(n), np.where(np.arange(n) % 7 == 0, -1.0, 0.0)]
+    for x in windows:
+        F._banded_apply(first, index, coef, x, a)
+        F._grouped_apply(*grouped, x, b)
+        assert np.array_equal(_bits(a), _bits(b))
+    # and the whole row, through the one public entry
+    x = windows[0]
+    row = F.wavelet_packet_features_one(x, cfg)
+    plain = np.empty(cfg.n_features)
+    assert F._features_one(first, index, coef, x, cfg.n_nodes, F.NODE_ZERO_RTOL, F._EPS, plain)
+    assert np.array_equal(_bits(row), _bits(plain))
+
+
+def test_one_sample_kernel_is_the_tracker_the_pushes_and_the_statistic() -> None:
+    """The nominal engine's per-sample call against the calls it fuses, over a stream long
+    enough to wrap the histories, with the stuck substitution switched on midway."""
+    rng = np.random.default_rng(11)
+    cfg = TrackerConfig(innovation_gate_rad=0.025)
+    fused, plain = ResidualTracker(cfg), ResidualTracker(cfg)
+    cap = 1500
+    sig = Signals(cap)
+    ref = {name: History(cap) for name in ("el", "y", "nu", "cf", "rate", "raw")}
+    n = 4000
+    for k in range(n):
+        y = 0.1 * math.sin(k * 1e-3) + rng.normal(0, 3e-3) + (0.05 if k > 2500 else 0.0)
+        u, r = rng.normal(0, 0.05), 0.1 * math.sin(k * 1e-3)
+        roll, gy, gz = rng.normal(0, 0.3), rng.normal(0, 0.5), rng.normal(0, 0.5)
+        stuck = k >= 3000
+        if k == 3000:
+            for tr in (fused, plain):
+                tr.freeze()
+                tr.substitute(True)
+        glr_n = HISTORY_SAMPLES if k + 1 >= HISTORY_SAMPLES and k % 3 else 0
+        p = fused.next_params(y, roll, gy, gz)
+        y_used, z = _sample_step(fused.state, p, y, u, r, roll, gy, gz, y + 1e-3, stuck, sig.bank, k, glr_n, fused.out)
+        sig.pushed()
+        out = plain.update(y, u, r, roll, gy, gz)
+        y_ref = float(out[TrackerOutput.USED]) if stuck else y
+        rate = gy * math.cos(roll) - gz * math.sin(roll)
+        for name, v in zip(ref, (out[TrackerOutput.EL], y_ref, out[TrackerOutput.NU], out[TrackerOutput.CF], rate, y + 1e-3)):
+            ref[name].push(v)
+        assert y_used == y_ref
+        assert np.array_equal(_bits(fused.state), _bits(plain.state)) and np.array_equal(_bits(fused.out), _bits(out))
+        if glr_n:
+            assert z == float(witness_glr(ref["nu"].view_last(HISTORY_SAMPLES)))
+        else:
+            assert math.isnan(z)
+    for name, h in ref.items():
+        mine = getattr(sig, name)
+        assert mine.count == h.count == n
+        assert np.array_equal(_bits(mine.range(n - cap, n)), _bits(h.range(n - cap, n))), name
+        assert np.array_equal(_bits(mine._buf), _bits(h._buf)), name
+
+
+def _refusal_loop(s: ImuSample) -> str | None:
+    """ImuSample.refusal as it was, one field at a time."""
+    for name, required, limit in _FIELD_KINDS:
+        v = getattr(s, name)
+        if v - v == 0.0:
+            if abs(v) > limit:
+                return f"{name} beyond its physical bound"
+        elif required or v == v:
+            return "not finite"
+    return None
+
+
+def test_refusal_fast_path_says_what_the_field_loop_says() -> None:
+    rng = np.random.default_rng(3)
+    names = [f.name for f in dataclasses.fields(ImuSample)]
+    specials = [math.nan, math.inf, -math.inf, 1e300, -0.0, 0.0, 36.0, 1e9 + 1.0]
+    seen = set()
+    for i in range(3000):
+        vals = list(rng.normal(0, 0.3, len(names)))
+        vals[0] = abs(vals[0]) + 1.0
+        for _ in range(rng.integers(0, 3)):
+            vals[rng.integers(len(names))] = specials[rng.integers(len(specials))]
+        s = ImuSample(*vals)
+        got = s.refusal()
+        assert got == _refusal_loop(s), vals
+        seen.add(got)
+    # every kind of answer came up
+    assert None in seen and "not finite" in seen and any(w and w.endswith("physical bound") for w in seen)
+
+
+def test_evolved_status_equals_dataclasses_replace() -> None:
+    st = FaultStatus(1.0, FaultKind.HARD_OVER, 2.0, 0.9, np.arange(5.0), True, True, mode="model-free", diagnosing=False, reason="x")
+    for changes in ({"t_s": 2.0}, {"mode": "nominal", "diagnosing": True, "reason": None}, {}):
+        a, b = evolve_status(st, **changes), dataclasses.replace(st, **changes)
+        assert type(a) is FaultStatus and a is not st
+        for f in dataclasses.fields(FaultStatus):
+            assert getattr(a, f.name) is getattr(b, f.name) or getattr(a, f.name) == getattr(b, f.name)
+        assert repr(a) == repr(b)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        evolve_status(st, t_s=3.0).t_s = 4.0
+    with pytest.raises(TypeError, match="no field"):
+        evolve_status(st, time=1.0)
+
+
+def test_compiled_median_of_abs_is_numpys() -> None:
+    rng = np.random.default_rng(2)
+    for n in (1, 2, 3, 8, 249, 250):
+        for _ in range(20):
+            d = rng.standard_normal(n) * 10.0 ** rng.uniform(-9, 3)
+            d[rng.random(n) < 0.2] = 0.0  # ties
+            assert _median_abs(d) == float(np.median(np.abs(d)))
+    d = rng.standard_normal(9)
+    d[4] = math.nan
+    assert math.isnan(_median_abs(d)) and math.isnan(float(np.median(np.abs(d))))
+
+
+def test_history_item_reads_as_its_range() -> None:
+    h = History(8, fill=-1.0)
+    for k in range(20):
+        h.push(float(k))
+    assert h[-3] == -1.0
+    for k in range(12, 20):
+        assert h[k] == float(h.range(k, k + 1)[0]) == float(k)
+    for bad in (11, 20):
+        with pytest.raises(IndexError):
+            h[bad]
