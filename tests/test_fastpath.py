@@ -167,3 +167,24 @@ def test_history_item_reads_as_its_range() -> None:
     for bad in (11, 20):
         with pytest.raises(IndexError):
             h[bad]
+
+
+def test_model_free_scale_is_the_median_of_its_window() -> None:
+    """The compiled window and median of the model-free engine against the NumPy reading of
+    the same histories, sample by sample, across a gap that restarts the window."""
+    from aftc_companion.core.diagnosis.config import DiagnoserConfig
+    from aftc_companion.core.diagnosis.model_free import _STANDARD_MAD, ModelFreeDiagnosis
+
+    eng = ModelFreeDiagnosis(DiagnoserConfig())
+    rng = np.random.default_rng(9)
+    t = 0.0
+    checked = 0
+    for k in range(700):
+        t += 0.004 + rng.uniform(0, 0.002) + (0.5 if k == 400 else 0.0)
+        s = ImuSample(t, 0.05 + rng.normal(0, 1e-3), 0.01, 0.0, 0.0, rng.normal(0, 0.02), 0.0, math.nan, math.nan, math.nan, math.nan, math.nan)
+        eng.update(s, decide=False)
+        n = eng._window(eng.cfg.baseline_s)
+        plain = math.inf if n < 8 else max(_STANDARD_MAD * float(np.median(np.abs(eng.d.view_last(n)))), eng.cfg.scale_floor_rad)
+        assert eng.scale_rad() == plain
+        checked += n >= 8
+    assert eng.gaps == 1 and checked > 500

@@ -84,6 +84,36 @@ def _median_abs(d):  # pragma: no cover - compiled
     return np.median(a)
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _push_sample(bank, k, t, dt, raw, y, nu, d, cf, rate, acc):  # pragma: no cover - compiled
+    """Sample ``k`` into the nine history rows of ``bank`` (as :meth:`History.push` each)."""
+    cap = bank.shape[1] // 2
+    i = k % cap
+    j = i + cap
+    bank[0, i] = bank[0, j] = t
+    bank[1, i] = bank[1, j] = dt
+    bank[2, i] = bank[2, j] = raw
+    bank[3, i] = bank[3, j] = y
+    bank[4, i] = bank[4, j] = nu
+    bank[5, i] = bank[5, j] = d
+    bank[6, i] = bank[6, j] = cf
+    bank[7, i] = bank[7, j] = rate
+    bank[8, i] = bank[8, j] = acc
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _window_scale(bank, count, avail, seconds):  # pragma: no cover - compiled
+    """(n, median |d|) over the newest n of ``count`` samples within ``seconds`` of the newest,
+    of the newest ``avail``: ``_window`` and ``_median_abs`` in one call (NaN when n < 8)."""
+    cap = bank.shape[1] // 2
+    end = (count - 1) % cap + cap + 1
+    times = bank[0, end - avail : end]
+    n = avail - np.searchsorted(times, times[-1] - seconds)
+    if n < 8:
+        return n, np.nan
+    return n, _median_abs(bank[5, end - n : end])
+
+
 @dataclass
 class _Candidate:
     k: int  # sample of the step
@@ -118,15 +148,20 @@ class ModelFreeDiagnosis:
 
     def reset(self) -> None:
         cap = MODEL_FREE_CAPACITY
-        self.t = History(cap)
-        self.dt = History(cap)
-        self.raw = History(cap)  # measured pitch
-        self.y = History(cap)  # compensated pitch as the witness saw it
-        self.nu = History(cap)
-        self.d = History(cap)  # nu_k - nu_{k-1}
-        self.cf = History(cap)  # witness pitch after the update
-        self.rate = History(cap)
-        self.acc = History(cap)  # specific-force magnitude (NaN when not streamed)
+        # the nine histories' buffers as the rows of one array: one compiled call pushes a
+        # sample into all of them (_push_sample), one reads the robust scale (_window_scale)
+        self._bank = np.zeros((9, 2 * cap))
+        rows = iter(self._bank)
+        self.t = History(cap, buffer=next(rows))
+        self.dt = History(cap, buffer=next(rows))
+        self.raw = History(cap, buffer=next(rows))  # measured pitch
+        self.y = History(cap, buffer=next(rows))  # compensated pitch as the witness saw it
+        self.nu = History(cap, buffer=next(rows))
+        self.d = History(cap, buffer=next(rows))  # nu_k - nu_{k-1}
+        self.cf = History(cap, buffer=next(rows))  # witness pitch after the update
+        self.rate = History(cap, buffer=next(rows))
+        self.acc = History(cap, buffer=next(rows))  # specific-force magnitude (NaN when not streamed)
+        self._histories = (self.t, self.dt, self.raw, self.y, self.nu, self.d, self.cf, self.rate, self.acc)
         self.chain = CompensationChain()
         self.detections: list[Detection] = []
         self.k = 0
@@ -153,10 +188,13 @@ class ModelFreeDiagnosis:
     def scale_rad(self) -> float:
         """The innovation step's robust scale over the last ``baseline_s`` (rad); inf until
         the baseline holds a few samples."""
-        n = self._window(self.cfg.baseline_s)
+        avail = min(self._since_gap, self.k, MODEL_FREE_CAPACITY)
+        if avail <= 0:
+            return math.inf
+        n, med = _window_scale(self._bank, self.k, avail, self.cfg.baseline_s)
         if n < 8:
             return math.inf
-        return max(_STANDARD_MAD * _median_abs(self.d.view_last(n)), self.cfg.scale_floor_rad)
+        return max(_STANDARD_MAD * med, self.cfg.scale_floor_rad)
 
     def _window(self, seconds: float) -> int:
         """How many of the newest samples lie within ``seconds`` of the newest, since the last gap."""
@@ -203,8 +241,9 @@ class ModelFreeDiagnosis:
             else:
                 self._cf = pred + dt * cfg.cf_gain_rad_s * nu
                 self._bias -= dt * cfg.cf_bias_gain * nu
-        for h, v in ((self.t, s.time_s), (self.dt, dt), (self.raw, y_raw), (self.y, y_in), (self.nu, nu), (self.d, d), (self.cf, self._cf), (self.rate, rate), (self.acc, acc)):
-            h.push(v)
+        _push_sample(self._bank, k, s.time_s, dt, y_raw, y_in, nu, d, self._cf, rate, acc)
+        for h in self._histories:
+            h.count += 1
         self.k += 1
         self._since_gap += 1
         events: list[DiagnosisEvent] = []
