@@ -482,15 +482,18 @@ def _validate_statistic(value: float | None) -> float | None:
     """A change statistic as a float; None, NaN and inf mean no evidence."""
     if value is None:
         return None
+    if type(value) is float:  # the common case, without the ABC check
+        return value if math.isfinite(value) else None
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ValueError(f"change_statistic must be a real number or None, got {value!r}")
     v = float(value)
     return v if math.isfinite(v) else None
 
 
-def _validated(probabilities: ArrayLike, sum_tolerance: float) -> NDArray[np.float64]:
+def _validated(probabilities: ArrayLike, sum_tolerance: float) -> list[float]:
     """:func:`validate_probabilities` with its checks on Python floats (five values: the
-    NumPy calls cost more than the arithmetic); the same result and the same errors."""
+    NumPy calls cost more than the arithmetic); the same values, as a list, and the same
+    errors."""
     try:
         arr = np.array(probabilities, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -501,10 +504,13 @@ def _validated(probabilities: ArrayLike, sum_tolerance: float) -> NDArray[np.flo
     for v in vals:
         if not (v - v == 0.0 and v >= 0.0):  # not finite, or negative
             return validate_probabilities(arr, sum_tolerance=sum_tolerance)  # raises
-    total = float(arr.sum())  # NumPy's own order of summation
+    total = float(_ADD_REDUCE(arr))  # arr.sum() without its wrapper: NumPy's order of summation
     if abs(total - 1.0) > sum_tolerance:
         return validate_probabilities(arr, sum_tolerance=sum_tolerance)  # raises
-    return arr / total
+    return [v / total for v in vals]
+
+
+_ADD_REDUCE = np.add.reduce
 
 
 def _frozen_list(values: list[float]) -> NDArray[np.float64]:
@@ -571,11 +577,15 @@ class SequentialDecider:
         h = _validated(probabilities, cfg.sum_tolerance)
         n = _validate_n_trees(n_trees, cfg.n_trees)
         change = _validate_statistic(change_statistic)
-        p_arr = smooth_probabilities(h, n, cfg.smoothing_alpha)  # Eq. 22, smoothed
-        # the element-wise arithmetic below on Python floats is IEEE arithmetic as NumPy's on
-        # these arrays; the logarithms stay NumPy's (its vector log need not round as libm's)
+        # Eq. 22, smoothed: smooth_probabilities' arithmetic element by element on Python
+        # floats (IEEE, as NumPy's); the logarithms stay NumPy's (its vector log need not
+        # round as libm's does)
+        nf = float(n)
+        alpha = cfg.smoothing_alpha
+        den = nf + alpha * N_CLASSES
+        p = [(v * nf + alpha) / den for v in h]
+        p_arr = np.array(p)
         log_p = np.log(p_arr).tolist()
-        p = p_arr.tolist()
 
         previous = self._kind
         llr_any = self._llr_any
