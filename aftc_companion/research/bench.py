@@ -14,7 +14,8 @@ Sections (``aftc bench [SECTION] [--quick] [--json PATH] [--profile]``; all by d
     in real time as the daemon meets the samples (it sleeps between them; on this VM a sleep
     of a millisecond costs the caches, and the paced figures are 2-4 times the warm ones),
     with the decision after each answer, and the share of periods that answer and decision
-    overrun.
+    overrun; and the CPU time per sample of answer and decision together, paced (mean, p99,
+    and its share of one core at the stream's rate).
 ``daemon``
     The simulated vehicle and the daemon as processes over UDP loopback in real time, at 1 kHz
     and at 250 Hz: the daemon's share of one core while samples flowed, its resident memory at
@@ -189,15 +190,18 @@ def _flight_samples(profile: str, n_s: float) -> list:
     return out
 
 
-def _paced(d, samples: list, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+def _paced(d, samples: list, period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Feed ``samples`` one per period in real time, as a daemon meets them (the process sleeps
     between samples, and its caches go cold): the cost of each ``update`` (the answer) and of
-    the decision that follows it (``run_pending``, zero where none was due)."""
-    t_update, t_decide = np.zeros(len(samples)), np.zeros(len(samples))
+    the decision that follows it (``run_pending``, zero where none was due), in wall time, and
+    the CPU time of the two together (this thread's: not another process's turn on the core)."""
+    t_update, t_decide, t_cpu = np.zeros(len(samples)), np.zeros(len(samples)), np.zeros(len(samples))
     clock = time.perf_counter
+    cpu = time.thread_time
     nxt = clock()
     for i, s in enumerate(samples):
         nxt += period_s
+        c0 = cpu()
         t0 = clock()
         d.update(s)
         t1 = clock()
@@ -205,10 +209,11 @@ def _paced(d, samples: list, period_s: float) -> tuple[np.ndarray, np.ndarray]:
             d.run_pending()
             t_decide[i] = clock() - t1
         t_update[i] = t1 - t0
+        t_cpu[i] = cpu() - c0
         rest = nxt - clock()
         if rest > 0:
             time.sleep(rest)
-    return t_update, t_decide
+    return t_update, t_decide, t_cpu
 
 
 def bench_diagnoser(quick: bool = False, profile_run: bool = False) -> dict:
@@ -238,8 +243,9 @@ def bench_diagnoser(quick: bool = False, profile_run: bool = False) -> dict:
         period_ms = 1e3 / rate
         skip = int(len(ts) * 0.1)
         st = _stats_ms(ts[skip:])
-        t_up, t_dec = _paced(Diagnoser(models, DiagnoserConfig()), samples, period_ms * 1e-3)
+        t_up, t_dec, t_cpu = _paced(Diagnoser(models, DiagnoserConfig()), samples, period_ms * 1e-3)
         paced = _stats_ms(t_up[skip:])
+        cpu_st = _stats_ms(t_cpu[skip:])
         both = (t_up + t_dec)[skip:] * 1e3
         dec = t_dec[skip:][t_dec[skip:] > 0]
         dec_st = _stats_ms(dec) if dec.size else None
@@ -252,7 +258,10 @@ def bench_diagnoser(quick: bool = False, profile_run: bool = False) -> dict:
         if dec_st is not None:
             _say(f"  the decision after the answer: {dec.size} of them, median {dec_st['median_ms']:.3f} ms  p99 {dec_st['p99_ms']:.3f}  max {dec_st['max_ms']:.3f}; "
                  f"answer + decision over one period ({period_ms:g} ms) in {over:.2f} % of the periods")
-        doc[f"{rate:g}hz"] = {"back_to_back": st, "paced": paced, "decision": dec_st, "mode": mode, "over_period_pct": over, "period_ms": period_ms}
+        share = 100.0 * cpu_st["mean_ms"] / period_ms
+        _say(f"  CPU per sample (answer + decision), paced: mean {cpu_st['mean_ms'] * 1e3:.1f} us  p99 {cpu_st['p99_ms'] * 1e3:.1f} us: "
+             f"{share:.1f} % of one core at {rate:g} Hz (the diagnoser alone; the daemon adds the link)")
+        doc[f"{rate:g}hz"] = {"back_to_back": st, "paced": paced, "cpu_paced": cpu_st, "cpu_share_pct": share, "decision": dec_st, "mode": mode, "over_period_pct": over, "period_ms": period_ms}
     return doc
 
 
