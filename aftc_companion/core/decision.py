@@ -494,10 +494,13 @@ def _validated(probabilities: ArrayLike, sum_tolerance: float) -> list[float]:
     """:func:`validate_probabilities` with its checks on Python floats (five values: the
     NumPy calls cost more than the arithmetic); the same values, as a list, and the same
     errors."""
-    try:
-        arr = np.array(probabilities, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"class probabilities must be numeric: {exc}") from exc
+    if type(probabilities) is np.ndarray and probabilities.dtype == np.float64:
+        arr = probabilities  # only read: no copy needed
+    else:
+        try:
+            arr = np.array(probabilities, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"class probabilities must be numeric: {exc}") from exc
     if arr.shape != (N_CLASSES,):
         return validate_probabilities(arr, sum_tolerance=sum_tolerance)  # raises
     vals = arr.tolist()

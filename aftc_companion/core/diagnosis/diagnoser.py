@@ -57,6 +57,8 @@ _RATE_WINDOW = 64
 _RATE_JUDGED_AFTER = 32
 #: The rate is judged again every this many samples (a median of 64 periods costs ~50 us).
 _RATE_EVERY = 256
+#: The flight phase when the autopilot tells none.
+_NO_PHASE = (None, None)
 
 
 class Diagnoser:
@@ -99,7 +101,7 @@ class Diagnoser:
         self.refused: dict[str, int] = {}
         self.numerical_failures = 0
         self.first_failure: str | None = None
-        self._phase: tuple[bool | None, bool | None] = (None, None)
+        self._phase: tuple[bool | None, bool | None] = _NO_PHASE
         self._airborne_since = math.nan
         self._free_key: tuple | None = None
         self._status = FaultStatus(0.0, FaultKind.NORMAL, None, 1.0, None, False, False, mode=MODE_OFF, diagnosing=False, reason=self._reason)
@@ -176,18 +178,31 @@ class Diagnoser:
         self._last_t = sample.time_s
         self._last_gyro = (sample.gyro_x_rad_s, sample.gyro_y_rad_s, sample.gyro_z_rad_s)
         self._samples += 1
-        if self._engine is None and self._mode == MODE_OFF:
+        engine = self._engine
+        if engine is None and self._mode == MODE_OFF:
             self._choose(sample)
-        self._watch_rate()
-        if self._engine is None:
+        n = self._samples
+        if n >= _RATE_JUDGED_AFTER and not (n - _RATE_JUDGED_AFTER) % _RATE_EVERY:  # the per-sample path calls as few functions as it can
+            self._watch_rate()
+        engine = self._engine
+        if engine is None:
             self._status = evolve_status(self._status, t_s=sample.time_s, mode=self._mode, diagnosing=False, reason=self._reason)
             return DiagnoserOutput(None, self._status)
-        decide, reason = self._may_decide(sample.time_s)
+        if self._phase == _NO_PHASE:
+            decide, reason = True, self._reason  # as _may_decide
+        else:
+            decide, reason = self._may_decide(sample.time_s)
         try:
-            theta, status, events = self._step(sample, decide, reason)
+            if type(engine) is NominalDiagnosis:
+                theta, status, events = engine.step(sample, decide)
+            else:
+                theta, status, events = self._step(sample, decide, reason)
         except (ArithmeticError, ValueError, FloatingPointError) as exc:  # a numerical failure, never the caller's problem
             return self._failed(sample.time_s, exc)
-        self._adopt(status, decide, reason)
+        if status.mode != self._mode or status.diagnosing != decide or status.reason != reason:
+            self._adopt(status, decide, reason)
+        else:
+            self._status = status
         if theta is not None and not (math.isfinite(theta) and abs(theta) <= math.pi / 2):
             return self._failed(sample.time_s, FloatingPointError(f"the engine answered a pitch of {theta!r} rad"))
         return DiagnoserOutput(theta, self._status, events)
