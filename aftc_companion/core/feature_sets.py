@@ -19,7 +19,7 @@ import numpy as np
 
 from aftc_companion.core.method import FeatureSet
 from aftc_companion.core.features import DEFAULT_CONFIG, FEATURE_NAMES, FeatureConfig, all_finite, wavelet_packet_features, wavelet_packet_features_one
-from aftc_companion.core.witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_one
+from aftc_companion.core.witness import HISTORY_SAMPLES, WITNESS_FEATURE_NAMES, witness_features, witness_features_checked, witness_features_one
 
 __all__ = ["FeatureSet", "feature_names", "compute_features", "compute_features_one", "HISTORY_SAMPLES"]
 
@@ -50,15 +50,25 @@ def compute_features(
 
 def compute_features_one(feature_set: FeatureSet, el_window: np.ndarray, y_history=None, nu_history=None, config: FeatureConfig = DEFAULT_CONFIG) -> np.ndarray:
     """One feature row (1, n): the online path (:func:`wavelet_packet_features_one` and the
-    compiled witness features)."""
-    wpt = wavelet_packet_features_one(el_window, config)
-    if FeatureSet(feature_set) is FeatureSet.PAPER:
-        return wpt[None, :]
+    compiled witness features), written in place into the row."""
+    try:
+        fs = FeatureSet(feature_set)
+    except ValueError:
+        wavelet_packet_features_one(el_window, config)  # a bad window is told first, as always
+        raise
+    if fs is FeatureSet.PAPER:
+        return wavelet_packet_features_one(el_window, config)[None, :]
+    n = config.n_features
+    row = np.empty((1, n + len(WITNESS_FEATURE_NAMES)))
+    wavelet_packet_features_one(el_window, config, out=row[0, :n])
     if y_history is None or nu_history is None:
         raise ValueError("the witness feature set needs the y and nu histories")
+    y, nu = y_history, nu_history
+    if type(y) is np.ndarray and type(nu) is np.ndarray and y.dtype == np.float64 == nu.dtype and y.ndim == 1 == nu.ndim and y.shape == nu.shape:
+        if not witness_features_checked(y, nu, row[0, n:]):
+            raise ValueError("witness history contains NaN or inf")
+        return row
     if not (all_finite(y_history) and all_finite(nu_history)):
         raise ValueError("witness history contains NaN or inf")
-    row = np.empty((1, wpt.size + len(WITNESS_FEATURE_NAMES)))
-    row[0, : wpt.size] = wpt
-    witness_features_one(np.ascontiguousarray(y_history, dtype=np.float64), np.ascontiguousarray(nu_history, dtype=np.float64), row[0, wpt.size :])
+    witness_features_one(np.ascontiguousarray(y_history, dtype=np.float64), np.ascontiguousarray(nu_history, dtype=np.float64), row[0, n:])
     return row

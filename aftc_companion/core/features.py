@@ -614,18 +614,23 @@ def _features_one(first, index, coef, x, n_nodes, zero_rtol, eps, out):  # pragm
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _features_one_grouped(gfirst, gindex, gcoef, x, n_nodes, zero_rtol, eps, out):  # pragma: no cover - compiled
-    """:func:`_features_one` with the node signals by :func:`_grouped_apply` (the same numbers)."""
+    """:func:`_features_one` with the node signals by :func:`_grouped_apply` (the same
+    numbers), and the row's finiteness checked in the same call: 0 if the window is not
+    finite, 2 if the row is not (overflow), 1 otherwise."""
     peak = 0.0
     for v in x:
         if not math.isfinite(v):
-            return False
+            return 0
         a = abs(v)
         if a > peak:
             peak = a
     r = np.empty(gfirst.size * 8)
     _grouped_apply(gfirst, gindex, gcoef, x, r)
     _stats_one(r.reshape(n_nodes, x.size), peak, zero_rtol, eps, out)
-    return True
+    for v in out:
+        if not math.isfinite(v):
+            return 2
+    return 1
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -707,11 +712,14 @@ def wavelet_packet_features_one(window: np.ndarray, config: FeatureConfig = DEFA
     grouped = _grouped_operator(config)
     out = np.empty(config.n_features) if out is None else out
     if grouped is not None:
-        ok = _features_one_grouped(*grouped, x, config.n_nodes, NODE_ZERO_RTOL, _EPS, out)
-    else:
-        first, index, coef = _banded_operator(config)
-        ok = _features_one(first, index, coef, x, config.n_nodes, NODE_ZERO_RTOL, _EPS, out)
-    if not ok:
+        code = _features_one_grouped(*grouped, x, config.n_nodes, NODE_ZERO_RTOL, _EPS, out)
+        if code == 1:
+            return out
+        if code == 2:
+            return _check_finite_output(out)  # raises
+        _as_windows(x, config.window_samples, allow_2d=False)  # raises with the details
+    first, index, coef = _banded_operator(config)
+    if not _features_one(first, index, coef, x, config.n_nodes, NODE_ZERO_RTOL, _EPS, out):
         _as_windows(x, config.window_samples, allow_2d=False)  # raises with the details
     return _check_finite_output(out)
 

@@ -21,7 +21,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["HISTORY_SAMPLES", "NOISE_FLOOR_RAD", "WITNESS_FEATURE_NAMES", "witness_features", "witness_features_one", "witness_glr"]
+__all__ = ["HISTORY_SAMPLES", "NOISE_FLOOR_RAD", "WITNESS_FEATURE_NAMES", "witness_features", "witness_features_checked", "witness_features_one", "witness_glr"]
 
 HISTORY_SAMPLES = 1000  # 1 s baseline at 1 kHz
 _LONG = slice(0, HISTORY_SAMPLES - 200)  # baseline: older than the 0.2 s window
@@ -221,3 +221,14 @@ def witness_features_one(y, nu, out):  # pragma: no cover - compiled
     out[15] = level20 - np.mean(y[n - 200 : n - 180])
     out[16] = step20 / (sd / math.sqrt(20.0))
     out[17] = glr
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def witness_features_checked(y, nu, out):  # pragma: no cover - compiled
+    """:func:`witness_features_one` after checking that both histories are finite, in one
+    call (the online path); False, and ``out`` untouched, when one is not."""
+    for i in range(y.shape[0]):  # the caller holds the shapes equal
+        if not (math.isfinite(y[i]) and math.isfinite(nu[i])):
+            return False
+    witness_features_one(y, nu, out)
+    return True
