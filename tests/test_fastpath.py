@@ -188,3 +188,29 @@ def test_model_free_scale_is_the_median_of_its_window() -> None:
         assert eng.scale_rad() == plain
         checked += n >= 8
     assert eng.gaps == 1 and checked > 500
+
+
+def test_feature_row_in_one_pass_is_the_two_parts() -> None:
+    """compute_features_one's in-place row (finiteness checked inside the kernels) against its
+    two parts computed apart, and its errors for a history with NaN, from arrays and lists."""
+    from aftc_companion.core.feature_sets import FeatureSet, compute_features_one
+    from aftc_companion.core.witness import WITNESS_FEATURE_NAMES, witness_features_one
+
+    rng = np.random.default_rng(4)
+    el = rng.standard_normal(200) * 1e-3
+    y = np.cumsum(rng.standard_normal(HISTORY_SAMPLES)) * 1e-4
+    nu = rng.standard_normal(HISTORY_SAMPLES) * 1e-3
+    row = compute_features_one(FeatureSet.WITNESS, el, y, nu)
+    wit = np.empty(len(WITNESS_FEATURE_NAMES))
+    witness_features_one(y, nu, wit)
+    assert np.array_equal(_bits(row[0]), _bits(np.concatenate([F.wavelet_packet_features_one(el), wit])))
+    assert np.array_equal(_bits(compute_features_one(FeatureSet.WITNESS, el, list(y), list(nu))), _bits(row))
+    y_bad, nu_bad = y.copy(), nu.copy()
+    y_bad[500] = nu_bad[999] = math.nan
+    for args in ((y_bad, nu), (y, nu_bad)):
+        with pytest.raises(ValueError, match="NaN or inf"):
+            compute_features_one(FeatureSet.WITNESS, el, *args)
+        with pytest.raises(ValueError, match="NaN or inf"):
+            compute_features_one(FeatureSet.WITNESS, el, *(list(a) for a in args))
+    with pytest.raises(ValueError, match="overflowed"):
+        compute_features_one(FeatureSet.WITNESS, np.full(200, 1e200), y, nu)
