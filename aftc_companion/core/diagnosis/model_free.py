@@ -170,6 +170,8 @@ class ModelFreeDiagnosis:
         self._frozen = False
         self._stuck = False
         self._since_gap = 0  # samples since the start or the last gap
+        self._t_last = self._rate_last = self._raw_last = math.nan  # the newest sample's
+        self._raw_repeats = 0  # the newest raw pitch equals the one before it this many times in a row
         self._t_since_gap = math.nan
         self._holdoff_until_s = -math.inf
         self._candidate: _Candidate | None = None
@@ -216,7 +218,8 @@ class ModelFreeDiagnosis:
         y_in = self.chain.apply(y_raw)
         rate = s.gyro_y_rad_s * math.cos(s.roll_rad) - s.gyro_z_rad_s * math.sin(s.roll_rad)
         acc = math.sqrt(s.accel_x_m_s2**2 + s.accel_y_m_s2**2 + s.accel_z_m_s2**2) if s.has_accel else math.nan
-        dt = s.time_s - self.t[k - 1] if k else 0.0
+        # the newest time and rate as Python floats (those histories are never rewritten)
+        dt = s.time_s - self._t_last if k else 0.0
         gap = k > 0 and dt > cfg.gap_s
         if k == 0 or gap:
             # start, or a gap the witness cannot bridge: re-anchor on the measurement
@@ -228,12 +231,11 @@ class ModelFreeDiagnosis:
             self._t_since_gap = s.time_s
             self._candidate = None
         else:
-            r_prev = self.rate[k - 1]
-            r_int = rate if cfg.gyro_integration == "newest" else 0.5 * (rate + r_prev)
+            r_int = rate if cfg.gyro_integration == "newest" else 0.5 * (rate + self._rate_last)
             pred = self._cf + dt * (r_int - self._bias)
             nu = y_in - pred
         d = nu - (self.nu[k - 1] if k and not gap else 0.0)
-        threshold = self.scale_rad() * cfg.step_z + cfg.motion_factor * abs(rate - (self.rate[k - 1] if k else rate)) * dt
+        threshold = self.scale_rad() * cfg.step_z + cfg.motion_factor * abs(rate - (self._rate_last if k else rate)) * dt
         gated = bool(abs(d) > threshold or (self._candidate is not None and abs(nu) > threshold))
         if k and not gap:
             if self._frozen or self._stuck or gated:
@@ -244,6 +246,11 @@ class ModelFreeDiagnosis:
         _push_sample(self._bank, k, s.time_s, dt, y_raw, y_in, nu, d, self._cf, rate, acc)
         for h in self._histories:
             h.count += 1
+        self._t_last, self._rate_last = s.time_s, rate
+        # exact repeats of the raw pitch in a row (the raw history is never rewritten): the
+        # stuck test's "the newest stuck_repeats + 1 are equal", without reading them back
+        self._raw_repeats = self._raw_repeats + 1 if k and y_raw == self._raw_last else 0
+        self._raw_last = y_raw
         self.k += 1
         self._since_gap += 1
         events: list[DiagnosisEvent] = []
@@ -268,9 +275,7 @@ class ModelFreeDiagnosis:
             return self._check_recovery(k, t_s)
         n = cfg.stuck_repeats + 1
         if self.k >= n and self._since_gap >= n:
-            raw = self.raw.view_last(n).tolist()
-            r0 = raw[0]
-            if all(v == r0 for v in raw):
+            if self._raw_repeats >= cfg.stuck_repeats:  # the newest n raw pitches are equal
                 return self._confirm_stuck(k - cfg.stuck_repeats, t_s)
         cand = self._candidate
         if cand is not None:
