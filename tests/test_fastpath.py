@@ -214,3 +214,25 @@ def test_feature_row_in_one_pass_is_the_two_parts() -> None:
             compute_features_one(FeatureSet.WITNESS, el, *(list(a) for a in args))
     with pytest.raises(ValueError, match="overflowed"):
         compute_features_one(FeatureSet.WITNESS, np.full(200, 1e200), y, nu)
+
+
+def test_model_free_repeat_count_is_the_stuck_window() -> None:
+    """The counted repeats of the raw pitch against reading the newest samples back."""
+    from aftc_companion.core.diagnosis.config import DiagnoserConfig
+    from aftc_companion.core.diagnosis.model_free import ModelFreeDiagnosis
+
+    eng = ModelFreeDiagnosis(DiagnoserConfig())
+    n = eng.cfg.stuck_repeats + 1
+    rng = np.random.default_rng(8)
+    pitch, hits = 0.0, 0
+    for k in range(600):
+        if rng.random() > 0.4:  # else the same value again: runs of every length
+            pitch = float(rng.choice([0.0, -0.0, 0.02, 0.02 + rng.normal(0, 1e-3)]))
+        s = ImuSample(0.004 * (k + 1), pitch, 0.0, 0.0, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan, math.nan)
+        eng.update(s, decide=False)
+        if eng.k >= n:
+            raw = eng.raw.view_last(n)
+            same = bool(np.all(raw == raw[0]))
+            assert (eng._raw_repeats >= n - 1) is same
+            hits += same
+    assert 20 < hits < 500
