@@ -55,6 +55,7 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numba import njit
 
 from aftc_companion.core.diagnosis.compensation import CompensationChain, Correction
 from aftc_companion.core.diagnosis.config import DiagnoserConfig, ModelFreeConfig
@@ -69,6 +70,48 @@ __all__ = ["ModelFreeDiagnosis", "MODEL_FREE_CAPACITY"]
 #: Samples each history keeps: the baseline and the identification at up to 1 kHz.
 MODEL_FREE_CAPACITY = 4096
 _STANDARD_MAD = 1.4826  # MAD to standard deviation for Gaussian noise
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _median_abs(d):  # pragma: no cover - compiled
+    """``np.median(np.abs(d))``, compiled (every sample: 40 us in NumPy at 250 samples, its
+    call overhead mostly): the middle value, or the mean of the two middle ones as
+    ``(a + b) / 2``, as NumPy forms it; NaN when any value is NaN, as NumPy gives."""
+    a = np.abs(d)
+    for v in a:
+        if v != v:
+            return np.nan
+    return np.median(a)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _push_sample(bank, k, t, dt, raw, y, nu, d, cf, rate, acc):  # pragma: no cover - compiled
+    """Sample ``k`` into the nine history rows of ``bank`` (as :meth:`History.push` each)."""
+    cap = bank.shape[1] // 2
+    i = k % cap
+    j = i + cap
+    bank[0, i] = bank[0, j] = t
+    bank[1, i] = bank[1, j] = dt
+    bank[2, i] = bank[2, j] = raw
+    bank[3, i] = bank[3, j] = y
+    bank[4, i] = bank[4, j] = nu
+    bank[5, i] = bank[5, j] = d
+    bank[6, i] = bank[6, j] = cf
+    bank[7, i] = bank[7, j] = rate
+    bank[8, i] = bank[8, j] = acc
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _window_scale(bank, count, avail, seconds):  # pragma: no cover - compiled
+    """(n, median |d|) over the newest n of ``count`` samples within ``seconds`` of the newest,
+    of the newest ``avail``: ``_window`` and ``_median_abs`` in one call (NaN when n < 8)."""
+    cap = bank.shape[1] // 2
+    end = (count - 1) % cap + cap + 1
+    times = bank[0, end - avail : end]
+    n = avail - np.searchsorted(times, times[-1] - seconds)
+    if n < 8:
+        return n, np.nan
+    return n, _median_abs(bank[5, end - n : end])
 
 
 @dataclass
@@ -105,15 +148,20 @@ class ModelFreeDiagnosis:
 
     def reset(self) -> None:
         cap = MODEL_FREE_CAPACITY
-        self.t = History(cap)
-        self.dt = History(cap)
-        self.raw = History(cap)  # measured pitch
-        self.y = History(cap)  # compensated pitch as the witness saw it
-        self.nu = History(cap)
-        self.d = History(cap)  # nu_k - nu_{k-1}
-        self.cf = History(cap)  # witness pitch after the update
-        self.rate = History(cap)
-        self.acc = History(cap)  # specific-force magnitude (NaN when not streamed)
+        # the nine histories' buffers as the rows of one array: one compiled call pushes a
+        # sample into all of them (_push_sample), one reads the robust scale (_window_scale)
+        self._bank = np.zeros((9, 2 * cap))
+        rows = iter(self._bank)
+        self.t = History(cap, buffer=next(rows))
+        self.dt = History(cap, buffer=next(rows))
+        self.raw = History(cap, buffer=next(rows))  # measured pitch
+        self.y = History(cap, buffer=next(rows))  # compensated pitch as the witness saw it
+        self.nu = History(cap, buffer=next(rows))
+        self.d = History(cap, buffer=next(rows))  # nu_k - nu_{k-1}
+        self.cf = History(cap, buffer=next(rows))  # witness pitch after the update
+        self.rate = History(cap, buffer=next(rows))
+        self.acc = History(cap, buffer=next(rows))  # specific-force magnitude (NaN when not streamed)
+        self._histories = (self.t, self.dt, self.raw, self.y, self.nu, self.d, self.cf, self.rate, self.acc)
         self.chain = CompensationChain()
         self.detections: list[Detection] = []
         self.k = 0
@@ -122,6 +170,8 @@ class ModelFreeDiagnosis:
         self._frozen = False
         self._stuck = False
         self._since_gap = 0  # samples since the start or the last gap
+        self._t_last = self._rate_last = self._raw_last = math.nan  # the newest sample's
+        self._raw_repeats = 0  # the newest raw pitch equals the one before it this many times in a row
         self._t_since_gap = math.nan
         self._holdoff_until_s = -math.inf
         self._candidate: _Candidate | None = None
@@ -140,11 +190,13 @@ class ModelFreeDiagnosis:
     def scale_rad(self) -> float:
         """The innovation step's robust scale over the last ``baseline_s`` (rad); inf until
         the baseline holds a few samples."""
-        n = self._window(self.cfg.baseline_s)
+        avail = min(self._since_gap, self.k, MODEL_FREE_CAPACITY)
+        if avail <= 0:
+            return math.inf
+        n, med = _window_scale(self._bank, self.k, avail, self.cfg.baseline_s)
         if n < 8:
             return math.inf
-        d = self.d.view_last(n)
-        return max(_STANDARD_MAD * float(np.median(np.abs(d))), self.cfg.scale_floor_rad)
+        return max(_STANDARD_MAD * med, self.cfg.scale_floor_rad)
 
     def _window(self, seconds: float) -> int:
         """How many of the newest samples lie within ``seconds`` of the newest, since the last gap."""
@@ -166,7 +218,8 @@ class ModelFreeDiagnosis:
         y_in = self.chain.apply(y_raw)
         rate = s.gyro_y_rad_s * math.cos(s.roll_rad) - s.gyro_z_rad_s * math.sin(s.roll_rad)
         acc = math.sqrt(s.accel_x_m_s2**2 + s.accel_y_m_s2**2 + s.accel_z_m_s2**2) if s.has_accel else math.nan
-        dt = s.time_s - self.t[k - 1] if k else 0.0
+        # the newest time and rate as Python floats (those histories are never rewritten)
+        dt = s.time_s - self._t_last if k else 0.0
         gap = k > 0 and dt > cfg.gap_s
         if k == 0 or gap:
             # start, or a gap the witness cannot bridge: re-anchor on the measurement
@@ -178,12 +231,11 @@ class ModelFreeDiagnosis:
             self._t_since_gap = s.time_s
             self._candidate = None
         else:
-            r_prev = self.rate[k - 1]
-            r_int = rate if cfg.gyro_integration == "newest" else 0.5 * (rate + r_prev)
+            r_int = rate if cfg.gyro_integration == "newest" else 0.5 * (rate + self._rate_last)
             pred = self._cf + dt * (r_int - self._bias)
             nu = y_in - pred
         d = nu - (self.nu[k - 1] if k and not gap else 0.0)
-        threshold = self.scale_rad() * cfg.step_z + cfg.motion_factor * abs(rate - (self.rate[k - 1] if k else rate)) * dt
+        threshold = self.scale_rad() * cfg.step_z + cfg.motion_factor * abs(rate - (self._rate_last if k else rate)) * dt
         gated = bool(abs(d) > threshold or (self._candidate is not None and abs(nu) > threshold))
         if k and not gap:
             if self._frozen or self._stuck or gated:
@@ -191,8 +243,14 @@ class ModelFreeDiagnosis:
             else:
                 self._cf = pred + dt * cfg.cf_gain_rad_s * nu
                 self._bias -= dt * cfg.cf_bias_gain * nu
-        for h, v in ((self.t, s.time_s), (self.dt, dt), (self.raw, y_raw), (self.y, y_in), (self.nu, nu), (self.d, d), (self.cf, self._cf), (self.rate, rate), (self.acc, acc)):
-            h.push(v)
+        _push_sample(self._bank, k, s.time_s, dt, y_raw, y_in, nu, d, self._cf, rate, acc)
+        for h in self._histories:
+            h.count += 1
+        self._t_last, self._rate_last = s.time_s, rate
+        # exact repeats of the raw pitch in a row (the raw history is never rewritten): the
+        # stuck test's "the newest stuck_repeats + 1 are equal", without reading them back
+        self._raw_repeats = self._raw_repeats + 1 if k and y_raw == self._raw_last else 0
+        self._raw_last = y_raw
         self.k += 1
         self._since_gap += 1
         events: list[DiagnosisEvent] = []
@@ -217,8 +275,7 @@ class ModelFreeDiagnosis:
             return self._check_recovery(k, t_s)
         n = cfg.stuck_repeats + 1
         if self.k >= n and self._since_gap >= n:
-            raw = self.raw.view_last(n)
-            if np.all(raw == raw[0]):
+            if self._raw_repeats >= cfg.stuck_repeats:  # the newest n raw pitches are equal
                 return self._confirm_stuck(k - cfg.stuck_repeats, t_s)
         cand = self._candidate
         if cand is not None:
