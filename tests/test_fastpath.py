@@ -236,3 +236,22 @@ def test_model_free_repeat_count_is_the_stuck_window() -> None:
             assert (eng._raw_repeats >= n - 1) is same
             hits += same
     assert 20 < hits < 500
+
+
+def test_a_deep_copy_keeps_the_histories_rows_of_the_copied_bank():
+    """A forked diagnosis (copy.deepcopy, the Monte Carlo's shared prefix) must push into its own
+    bank and read it back through its own histories, and leave the original alone."""
+    import copy
+
+    from aftc_companion.core.diagnosis.state import Signals
+
+    sig = Signals(capacity=8)
+    for k in range(5):
+        sig.bank[:, k % 8] = sig.bank[:, k % 8 + 8] = float(k)
+        sig.pushed()
+    twin = copy.deepcopy(sig)
+    assert twin.bank is not sig.bank and twin.el._buf.base is twin.bank and twin.raw._buf.base is twin.bank
+    twin.bank[:, 5] = twin.bank[:, 13] = 99.0
+    twin.pushed()
+    assert twin.el.last(2).tolist() == [4.0, 99.0] and twin.raw.last(1).tolist() == [99.0]
+    assert sig.el.count == 5 and sig.el.last(1).tolist() == [4.0]

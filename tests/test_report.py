@@ -213,3 +213,21 @@ def test_figures_are_the_same_bytes_each_time(sim_runs, tmp_path):
     b = build_report([sim_runs / "pftc.json", sim_runs / "pftc.npz"], tmp_path / "b", say=lambda s: None)
     assert [f.file for f in a] == [f.file for f in b]
     assert all((tmp_path / "a" / f.file).read_bytes() == (tmp_path / "b" / f.file).read_bytes() for f in a)
+
+
+def test_optimize_curves_are_drawn_as_fig8b(tmp_path, capsys):
+    """The convergence curves ``aftc optimize --out`` saved (docs/optimize/) as Fig. 8b; a curve
+    whose lengths disagree is a corrupt input (exit 1)."""
+    from aftc_companion.research.figures import CURVES_FORMAT
+
+    curves = Path(__file__).parent.parent / "docs" / "optimize" / "paper_slow_varying" / "curves.json"
+    (fig,) = build_report([curves], tmp_path / "rep", say=lambda s: None)
+    assert fig.file == "fig08b_convergence_curves.png" and "SSA" in fig.caption and "LSSA" in fig.caption
+    _png_ok(tmp_path / "rep" / fig.file)
+    doc = json.loads(curves.read_text(encoding="utf-8"))
+    assert doc["format"] == CURVES_FORMAT
+    doc["models"]["paper_slow_varying"]["ssa"][0]["evaluations"].pop()
+    bad = tmp_path / "bad_curves.json"
+    bad.write_text(json.dumps(doc), encoding="utf-8")
+    code, _, err = _cli(["report", bad, "--out", tmp_path / "rep2"], capsys)
+    assert code == 1 and "curves" in err and len(err.strip().splitlines()) == 1

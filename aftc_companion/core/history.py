@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 __all__ = ["History"]
@@ -31,6 +33,22 @@ class History:
             self._buf = buffer
             self._buf[:] = fill
         self.count = 0  # samples pushed so far; the newest has index count - 1
+
+    def __deepcopy__(self, memo: dict) -> History:
+        """A copy whose buffer is still a row of its bank's copy (the bank copied once, through
+        ``memo``): numpy copies a view as a detached array, and a kernel writing the copied
+        bank would then write past the copied histories (a forked run, research/montecarlo.py)."""
+        new = History.__new__(History)
+        memo[id(self)] = new
+        for key, value in self.__dict__.items():
+            if key == "_buf" and value.base is not None:
+                base = value.base
+                row = (value.__array_interface__["data"][0] - base.__array_interface__["data"][0]) // base.strides[0]
+                value = copy.deepcopy(base, memo)[row]
+            else:
+                value = copy.deepcopy(value, memo)
+            setattr(new, key, value)
+        return new
 
     def reset(self, fill: float | None = None) -> None:
         if fill is not None:

@@ -188,6 +188,8 @@ def classify(path: str | Path) -> Input:
         return Input("simulate", path, doc=_valid(path, "aftc simulate document", doc, _check_simulate))
     if doc.get("suite") == "holdout" and "rows" in doc:
         return Input("holdout", path, doc=_valid(path, "aftc evaluate --suite holdout document", doc, _check_holdout))
+    if doc.get("format") == CURVES_FORMAT:
+        return Input("curves", path, doc=_valid(path, "aftc optimize curves document", doc, _check_curves))
     if doc.get("suite") == "harm":
         raise ReportInputError(f"{path}: an aftc evaluate --suite harm document: aftc report does not draw it (its table is what aftc evaluate printed)")
     if "suite" not in doc and _has(doc, "runs", "settle_runs", "methods", "rows", "summary"):
@@ -225,6 +227,51 @@ def _check_events(faults, detections) -> None:
     for d in detections:
         _num(d["t_s"])
         str(d["kind"])
+
+
+#: ``curves.json`` of ``aftc optimize --out`` (docs/optimize.md).
+CURVES_FORMAT = "aftc-optimize-curves/1"
+
+
+def _check_curves(doc: dict) -> None:
+    if not doc["models"]:
+        raise ValueError("no model's curves")
+    for model, variants in doc["models"].items():
+        for variant in ("ssa", "lssa"):
+            for run in variants[variant]:
+                f, e = run["fitness"], run["evaluations"]
+                if len(f) != len(e) or len(f) < 2 or not all(math.isfinite(_num(x)) for x in f):
+                    raise ValueError(f"{model} {variant} seed {run['seed']}: a curve of {len(f)} fitness and {len(e)} evaluation counts")
+
+
+def _curves(doc: dict, out_dir: Path, name: str) -> Figure:
+    """Fig. 8b: the best fitness against the iteration, SSA against LSSA, each seed thin and the
+    median over seeds thick, one panel per model; and against the evaluations spent."""
+    models = list(doc["models"])
+    fig, axes = _figure(len(models), 2, width=12.0, row_height=3.3)
+    lines = []
+    for r, model in enumerate(models):
+        for variant, colour, label in (("ssa", "C0", "SSA (vanilla)"), ("lssa", "C3", "LSSA (Levy flight, tournament)")):
+            runs = doc["models"][model][variant]
+            fit = np.array([run["fitness"] for run in runs], dtype=float)
+            ev = np.array([run["evaluations"] for run in runs], dtype=float)
+            it = np.arange(fit.shape[1])
+            for k in range(len(runs)):
+                axes[r, 0].plot(it, fit[k], color=colour, lw=0.7, alpha=0.35)
+                axes[r, 1].plot(ev[k], fit[k], color=colour, lw=0.7, alpha=0.35, drawstyle="steps-post")
+            axes[r, 0].plot(it, np.median(fit, axis=0), color=colour, lw=2.0, label=f"{label}: median of {len(runs)} seeds (thin: each seed)")
+            axes[r, 1].plot(np.median(ev, axis=0), np.median(fit, axis=0), color=colour, lw=2.0, drawstyle="steps-post")
+            lines.append(f"{model} {variant.upper()} final median {np.median(fit[:, -1]):.4g}")
+        axes[r, 0].set_title(f"{model}: best fitness by iteration", fontsize=10, loc="left")
+        axes[r, 1].set_title(f"{model}: best fitness by distinct points evaluated", fontsize=10, loc="left")
+        axes[r, 0].set_xlabel("iteration (0: the initial population)")
+        axes[r, 1].set_xlabel("distinct points evaluated")
+        for ax in axes[r]:
+            ax.set_ylabel("fitness (xi1 OOB error + xi2 time)")
+            ax.grid(True, alpha=0.3)
+    _shared_legend(fig, axes, ncols=2)
+    fig.suptitle(f"Fig. 8b: sparrow search convergence, population {doc['population']}, {doc['iterations']} iterations", fontsize=10)
+    return Figure(_save(fig, out_dir, name), "Sparrow search convergence (paper Fig. 8b): best fitness of SSA and LSSA by iteration and by points evaluated, each seed thin, the median thick; " + "; ".join(lines) + ".")
 
 
 def _check_simulate(doc: dict) -> None:
@@ -812,7 +859,7 @@ def _demo(run: Input, out_dir: Path, name: str) -> Figure:
 # --- the report --------------------------------------------------------------------------------
 
 
-KIND_TITLES = {"simulate": "aftc simulate", "trace": "aftc simulate trace", "suite": "aftc evaluate --suite paper", "holdout": "aftc evaluate --suite holdout", "replay": "aftc replay", "demo": "aftc demo"}
+KIND_TITLES = {"simulate": "aftc simulate", "trace": "aftc simulate trace", "suite": "aftc evaluate --suite paper", "holdout": "aftc evaluate --suite holdout", "replay": "aftc replay", "demo": "aftc demo", "curves": "aftc optimize curves"}
 
 
 def build_report(paths: Sequence[str | Path], out_dir: str | Path, *, rerun: bool = True, replayer=None, scenarios: Sequence[str] | None = None, say=print) -> list[Figure]:
@@ -850,6 +897,8 @@ def build_report(paths: Sequence[str | Path], out_dir: str | Path, *, rerun: boo
                 figs += _scenario_figures(i.doc, out, stem, say, scenarios)
         elif i.kind == "holdout":
             figs.append(_holdout(i.doc, out, f"holdout_{stem}.png"))
+        elif i.kind == "curves":
+            figs.append(_curves(i.doc, out, f"fig08b_convergence_{stem}.png"))
         elif i.kind == "replay":
             figs.append(_replay(i, out, f"replay_{stem}.png", replayer, say))
         elif i.kind == "demo":
