@@ -27,7 +27,7 @@ engines (``engine=``):
   reference the tests compare against; onnxruntime is a test dependency only.
 
 Why not onnxruntime in the daemon: its session held 126 MB for the 10.7 MB witness
-classifier (146 594 nodes), the arrays hold 6.5 MB, and a single row costs about the same
+classifier (146 594 nodes), the arrays hold 4.1 MB, and a single row costs about the same
 (measured here, warm: 14.5 against 17.6 us for the witness classifier, 41 against 54 us
 for the paper's; cold, both are dominated by the cache misses of walking the trees).
 

@@ -2,20 +2,22 @@
 
 onnxruntime held 126 MB for the 500-tree witness classifier (10.7 MB of ONNX, 146 594
 nodes), more than half the daemon's memory, for a graph that is one tree ensemble behind
-two casts. This module reads that one node into one array of node records (6.5 MB with
-the leaf weights for the same forest) and walks them in compiled code, with the semantics of the graph
+two casts. This module reads that one node into one array of 8-byte node records (4.1 MB
+with the leaf weights for the same forest) and walks them in compiled code, with the semantics of the graph
 :mod:`aftc_companion.research.forest_compiler` emits (``ai.onnx.ml`` TreeEnsemble, opset 3):
 
 * the input is rounded to float32 and back (the graph's ``Cast`` pair), then every branch
   compares ``x[feature] <= threshold`` in float64 (``BRANCH_LEQ``, the only branch mode
-  taken);
+  taken); the walk compares the float32 input with the largest float32 not above the
+  threshold, which is the same comparison (:data:`NODE`);
 * each tree adds its leaf's float64 weights to the scores, trees in order, as onnxruntime
   does on one thread; the result is rounded to float32, the schema's output type, and
   returned as float64. The outputs equal onnxruntime's bit for bit (``tests/test_forest.py``
   compares them on random rows and on rows placed on the split thresholds).
 
 A model cannot hang or crash the walk: every child must come after its parent within its
-own tree (sklearn numbers nodes in pre-order), so each walk ends; every index is checked
+own tree, the true child right after it (sklearn numbers nodes depth first), so each walk
+ends; every index is checked
 when the arrays are built, and anything else is a :class:`ValueError` for the loader to
 turn into ``ModelArtifactError``.
 """
@@ -30,19 +32,24 @@ from numba import njit
 __all__ = ["TreeArrays", "predict_rows"]
 
 
-#: One node, 24 bytes: a walk step reads one record (one cache line at most), not five arrays;
-#: from a cold cache this is 27 % faster per row (162 -> 119 us median, the witness classifier).
-NODE = np.dtype(
-    [("threshold", np.float64), ("feature", np.int32), ("true_child", np.int32), ("false_child", np.int32), ("leaf", np.int32)],
-    align=True,
-)
+#: One node, 8 bytes: the threshold as float32 and a link word (the split feature in the top 8
+#: bits, 255 for a leaf; below it, a branch's false child as an offset from the node, a leaf's
+#: row of ``values``). A branch's true child is the next node: sklearn numbers a tree's nodes
+#: depth first, left (``x <= threshold``) first, so the walk's usual step is to the next record,
+#: often in the same cache line. The input is float32, so ``x <= t`` in float64 is exactly
+#: ``x <= t32`` with ``t32`` the largest float32 not above ``t``. Against 24-byte records of
+#: float64 thresholds and explicit children: a third of the memory, and from a cold cache a row
+#: 162 -> 128 us median (witness classifier; before that, five separate arrays: 162 -> 119 us
+#: for the 24-byte records, another run), outputs identical.
+NODE = np.dtype([("threshold", np.float32), ("link", np.uint32)])
+LEAF_FEATURE = 255
+_LOW24 = (1 << 24) - 1
 
 
 @dataclass(frozen=True)
 class TreeArrays:
-    """One tree ensemble as flat arrays; node ``i`` is a leaf when ``nodes[i].leaf >= 0``
-    (the row of ``values``), a branch ``x[feature] <= threshold ? true_child : false_child``
-    otherwise (global node indices)."""
+    """One tree ensemble as flat arrays: :data:`NODE` records, each tree's root, the leaves'
+    weights."""
 
     nodes: np.ndarray  # NODE (n_nodes,)
     roots: np.ndarray  # int32 (n_trees,): each tree's node 0
@@ -145,12 +152,21 @@ class TreeArrays:
         if np.unique(flat).size != flat.size:
             raise ValueError("a leaf has two weights for one column")
         values.reshape(-1)[flat] = wv
+        rel = fc - n_sorted  # the false child's offset from its parent, within the tree
+        if np.any(tc[branch] != n_sorted[branch] + 1):
+            raise ValueError("a branch's true child is not the next node (not sklearn's depth-first numbering)")
+        if n_features > LEAF_FEATURE or np.any(rel[branch] > _LOW24) or leaf_row.max() > _LOW24:
+            raise ValueError("the forest is too large for 8-byte nodes (over 255 features or 2**24 leaves)")
+        t32 = thr.astype(np.float32)
+        above = t32.astype(np.float64) > thr  # rounded up: take the float32 below
+        t32[above] = np.nextafter(t32[above], np.float32(-np.inf))
         nodes = np.zeros(n, dtype=NODE)
-        nodes["threshold"] = np.where(branch, thr, 0.0)
-        nodes["feature"] = np.where(branch, feat, 0)
-        nodes["true_child"] = np.where(branch, offset + tc, 0)
-        nodes["false_child"] = np.where(branch, offset + fc, 0)
-        nodes["leaf"] = leaf_row
+        nodes["threshold"] = np.where(branch, t32, np.float32(0.0))
+        nodes["link"] = np.where(
+            branch,
+            (np.where(branch, feat, 0).astype(np.uint32) << 24) | np.where(branch, rel, 0).astype(np.uint32),
+            (np.uint32(LEAF_FEATURE) << 24) | np.maximum(leaf_row, 0).astype(np.uint32),
+        ).astype(np.uint32)
         return cls(nodes=nodes, roots=starts.astype(np.int32), values=values, binary=binary)
 
     def predict(self, X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -168,22 +184,25 @@ def predict_rows(X, nodes, roots, values, binary, out):  # pragma: no cover - co
     ``binary``: ``out[r] = float32(1 - p), float32(p)`` with p that sum (one column)."""
     width = values.shape[1]
     n_features = X.shape[1]
-    x = np.empty(n_features, dtype=np.float64)
+    x = np.empty(n_features, dtype=np.float32)
     acc = np.empty(width, dtype=np.float64)
     for r in range(X.shape[0]):
         for j in range(n_features):
-            x[j] = np.float64(np.float32(X[r, j]))
+            x[j] = np.float32(X[r, j])
         for c in range(width):
             acc[c] = 0.0
         for t in range(roots.size):
             i = roots[t]
-            while nodes[i].leaf < 0:
+            while True:
                 node = nodes[i]
-                if x[node.feature] <= node.threshold:
-                    i = node.true_child
+                feature = node.link >> 24
+                if feature == 255:
+                    break
+                if x[feature] <= node.threshold:
+                    i += 1
                 else:
-                    i = node.false_child
-            row = nodes[i].leaf
+                    i += node.link & 0xFFFFFF
+            row = nodes[i].link & 0xFFFFFF
             for c in range(width):
                 acc[c] += values[row, c]
         if binary:
