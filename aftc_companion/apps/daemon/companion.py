@@ -671,23 +671,31 @@ class Companion:
 
 
 def warm_up(models: DiagnoserModels, config) -> int:
-    """Run a throwaway diagnoser past its warm-up, its witness baseline and two decisions: the
-    first call of each kernel compiles it or loads it from numba's cache (0.1-2 s), which must
+    """Run a throwaway diagnoser past its warm-up, its witness baseline and two decisions, then
+    through a confirmed fault: the first call of each kernel compiles it or loads it from
+    numba's cache (0.1-2 s), which must
     not happen in flight (it did, when the warm-up held the decisions back: on a fresh install
     the first decision stalled the daemon and the samples lost in the stall cascaded into false
     detections). Returns the decisions it ran (RuntimeError if none)."""
     d = Diagnoser(models, config)
     cfg = d.config
     n = round(cfg.warmup_s * cfg.models_rate_hz) + HISTORY_SAMPLES + WINDOW + 2 * cfg.hop_samples
+    # then a 2 deg hard-over for 0.6 s: the confirmation, identification and compensation run
+    # their kernels too (on a fresh install the first real fault stalled the daemon 0.2 s in
+    # flight, compiling, and the vehicle flew those steps on its faulty sensor)
+    fault_at, n_fault = n, 600
     decisions = 0
-    for k in range(n):
+    for k in range(n + n_fault):
         w = 1e-4 * math.sin(0.1 * k)
-        d.update(ImuSample(k * 1e-3, 0.17 + w, 0.0, 0.0, 0.0, 1e-2 * math.cos(0.1 * k), 0.0, 0.0, 0.0, -9.81, 0.17, 0.0))
+        bias = math.radians(2.0) if k >= fault_at else 0.0
+        d.update(ImuSample(k * 1e-3, 0.17 + w + bias, 0.0, 0.0, 0.0, 1e-2 * math.cos(0.1 * k), 0.0, 0.0, 0.0, -9.81, 0.17, 0.0))
         if d.decision_pending:
             d.run_pending()
             decisions += d.status.probabilities is not None
     if decisions == 0:
         raise RuntimeError("the warm-up ran no decision: the kernels would compile in flight")
+    if not any(det.kind.is_fault for det in d.detections):
+        raise RuntimeError("the warm-up confirmed no fault: the confirmation's kernels would compile in flight")
     return decisions
 
 
