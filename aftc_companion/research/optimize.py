@@ -48,6 +48,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from aftc_companion.io.tomlfile import read_toml, validation_line
+
 __all__ = [
     "TABLE2",
     "OptimizeConfig",
@@ -143,24 +145,12 @@ QUICK = {"iterations": 5, "seeds": (0, 1), "classifier_rows_per_class": 20, "n_m
 def load_optimize_config(path: str | Path | None = None, **overrides) -> OptimizeConfig:
     """The configuration from a TOML file (or the defaults), then ``overrides``; ValueError
     with one line naming the key on a bad file."""
-    import tomllib
-
-    values: dict[str, Any] = {}
-    if path is not None:
-        try:
-            with open(path, "rb") as fh:
-                values = tomllib.load(fh)
-        except OSError as exc:
-            raise ValueError(f"config {path}: {exc.strerror or exc}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"config {path}: {exc}") from None
+    values: dict[str, Any] = read_toml(path, f"config {path}") if path is not None else {}
     values.update({k: v for k, v in overrides.items() if v is not None})
     try:
         return OptimizeConfig(**values)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        where = ".".join(str(p) for p in err["loc"]) or "config"
-        raise ValueError(f"{path or 'config'}: {where}: {err['msg']}") from None
+        raise ValueError(f"{path or 'config'}: {validation_line(exc)}") from None
 
 
 class ForestFitness:

@@ -436,24 +436,17 @@ def _training_config_model():
 def load_training_config(path: str | Path | None = None, **overrides):
     """The training configuration from TOML (default :func:`default_training_config`);
     ValueError with one line naming the key."""
-    import tomllib
-
     from pydantic import ValidationError
 
+    from aftc_companion.io.tomlfile import read_toml, validation_line
+
     path = Path(path) if path is not None else default_training_config()
-    try:
-        with open(path, "rb") as fh:
-            values = tomllib.load(fh)
-    except OSError as exc:
-        raise ValueError(f"{path}: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+    values = read_toml(path, str(path))
     values.update({k: v for k, v in overrides.items() if v is not None})
     try:
         return _training_config_model()(**values)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        raise ValueError(f"{path}: {'.'.join(str(p) for p in err['loc']) or 'config'}: {err['msg']}") from None
+        raise ValueError(f"{path}: {validation_line(exc)}") from None
 
 
 def train_default_models(directory: str | Path, config=None, *, seed: int | None = None, log=print, only: Sequence[str] | None = None, progress: bool | None = False, workers: int = 1, scheduler: str | None = None) -> dict:

@@ -110,7 +110,7 @@ def load_settings(config_path: str | Path | None = None, cli: Mapping[str, Any] 
     (default ``os.environ``) is consulted for the source of a refused value.
     Raises :class:`SettingsError` with one line naming the field.
     """
-    import tomllib
+    from aftc_companion.io.tomlfile import read_toml
 
     cli = dict(cli or {})
     environ = os.environ if environ is None else environ
@@ -118,12 +118,9 @@ def load_settings(config_path: str | Path | None = None, cli: Mapping[str, Any] 
     if config_path is not None:
         path = Path(config_path)
         try:
-            with open(path, "rb") as fh:
-                file_values = tomllib.load(fh)
-        except OSError as exc:
-            raise SettingsError(f"config {path}: {exc.strerror or exc}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise SettingsError(f"config {path}: {exc}") from None
+            file_values = read_toml(path, f"config {path}")
+        except ValueError as exc:
+            raise SettingsError(str(exc)) from None
     # one subclass per load carries the file's values to the source hook; the class itself stays pure
     bound = type("CompanionSettings", (CompanionSettings,), {"file_values": MappingProxyType(file_values), "__module__": __name__})
     try:
