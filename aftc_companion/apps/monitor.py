@@ -191,25 +191,22 @@ class Event:
             return f"{who}{text}" + (f" [{sev}]" if sev else "") + (" (repeat: heard late)" if f.get("late") else "")
         if self.event == "vehicle":
             return f"vehicle {self.system} heard"
-        if self.event == "link_lost":
-            return f"link lost: nothing for {f['silent_s']:.1f} s"
-        if self.event == "link_back":
-            return f"link back after {f['silent_s']:.1f} s"
-        if self.event == "stream_gap":
-            return f"{f['component']}:{f['message']} ({f['rate_hz']:g} Hz) silent for {f['silent_s']:.1f} s"
-        if self.event == "stream_back":
-            return f"{f['component']}:{f['message']} again"
-        if self.event == "companion":
-            return f"companion heard (component {f['component']}), {f['state']}"
-        if self.event == "companion_state":
-            return f"companion {f['was']} -> {f['state']}"
-        if self.event == "companion_lost":
-            return f"companion lost: no HEARTBEAT for {f['silent_s']:.1f} s"
-        if self.event == "companion_back":
-            return f"companion back after {f['silent_s']:.1f} s, {f['state']}"
-        if self.event == "companion_restart":
-            return f"companion restarted ({f['silent_s']:.1f} s silent, back in {f['state']})"
-        return self.event
+        template = _EVENT_TEXTS.get(self.event)
+        return self.event if template is None else template.format(**f)
+
+
+#: The dashboard's line of each link and companion event, from the event's fields.
+_EVENT_TEXTS = {
+    "link_lost": "link lost: nothing for {silent_s:.1f} s",
+    "link_back": "link back after {silent_s:.1f} s",
+    "stream_gap": "{component}:{message} ({rate_hz:g} Hz) silent for {silent_s:.1f} s",
+    "stream_back": "{component}:{message} again",
+    "companion": "companion heard (component {component}), {state}",
+    "companion_state": "companion {was} -> {state}",
+    "companion_lost": "companion lost: no HEARTBEAT for {silent_s:.1f} s",
+    "companion_back": "companion back after {silent_s:.1f} s, {state}",
+    "companion_restart": "companion restarted ({silent_s:.1f} s silent, back in {state})",
+}
 
 
 def _severity_name(sev: Any) -> str | None:
