@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -21,6 +22,38 @@ from pymavlink.dialects.v20 import common as mavlink
 LOCALHOST = "127.0.0.1"
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PROCESS_EXIT_TIMEOUT_S = 10.0
+
+
+class OutputLines:
+    """A child's output lines, read on a thread, each with its wall-clock arrival time."""
+
+    def __init__(self, stream) -> None:
+        self.lines: list[tuple[float, str]] = []
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self._thread.start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            with self._cond:
+                self.lines.append((time.time(), line.rstrip("\n")))
+                self._cond.notify_all()
+        stream.close()
+
+    def wait_for(self, text: str, timeout_s: float) -> str | None:
+        """The first line containing ``text`` once it has been read; None after ``timeout_s``."""
+        def found() -> str | None:
+            return next((l for _, l in self.lines if text in l), None)
+
+        with self._cond:
+            self._cond.wait_for(lambda: found() is not None, timeout_s)
+            return found()
+
+    def texts(self) -> list[str]:
+        return [l for _, l in self.lines]
+
+    def join(self, timeout_s: float = PROCESS_EXIT_TIMEOUT_S) -> None:
+        self._thread.join(timeout_s)
 
 
 def free_udp_port() -> int:

@@ -4,40 +4,25 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 
 import pytest
 
 from aftc_companion.io.mavlink_codec import mavlink
 
-from tests.mavlink_peers import LOCALHOST, PROCESS_EXIT_TIMEOUT_S, SitlProcess, UdpPeer, command_long, free_udp_port
+from tests.mavlink_peers import LOCALHOST, PROCESS_EXIT_TIMEOUT_S, OutputLines, SitlProcess, UdpPeer, command_long, free_udp_port
 
 pytest.importorskip("MAVProxy")
 
 LINE_TIMEOUT_S = 15.0  # MAVProxy loads some twenty modules before it connects
 
 
-class _Lines:
-    """Reads a child's output on a thread; waits for a line containing some text."""
-
-    def __init__(self, stream) -> None:
-        self.lines: list[str] = []
-        self._cond = threading.Condition()
-        self._thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
-        self._thread.start()
-
-    def _read(self, stream) -> None:
-        for line in stream:
-            with self._cond:
-                self.lines.append(line.rstrip("\n"))
-                self._cond.notify_all()
-        stream.close()
+class _Lines(OutputLines):
+    """MAVProxy's output; a line that does not come in time fails the test."""
 
     def wait_for(self, text: str, timeout_s: float = LINE_TIMEOUT_S) -> str:
-        with self._cond:
-            ok = self._cond.wait_for(lambda: any(text in l for l in self.lines), timeout_s)
-        assert ok, f"{text!r} not printed within {timeout_s} s; got {self.lines}"
-        return next(l for l in self.lines if text in l)
+        line = super().wait_for(text, timeout_s)
+        assert line is not None, f"{text!r} not printed within {timeout_s} s; got {self.texts()}"
+        return line
 
     def join(self) -> None:
         self._thread.join(PROCESS_EXIT_TIMEOUT_S)

@@ -15,7 +15,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
@@ -25,7 +24,7 @@ from aftc_companion.apps.monitor import Fleet, parse_report, render
 from aftc_companion.core.diagnosis import Detection
 from aftc_companion.core.fault_kind import FaultKind
 
-from tests.mavlink_peers import LOCALHOST, PROCESS_EXIT_TIMEOUT_S, REPO_ROOT, SitlProcess, free_udp_port
+from tests.mavlink_peers import LOCALHOST, PROCESS_EXIT_TIMEOUT_S, REPO_ROOT, OutputLines, SitlProcess, free_udp_port
 
 T0 = 1_800_000_000.0  # wall clock of the synthetic streams (s since the epoch)
 COMPANION = 191
@@ -258,32 +257,6 @@ TMUX_SIZE = ("200", "60")
 _DAEMON_DECISION = re.compile(r"^companion \| (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),(\d{3}) \w+ aftc_companion\.daemon: detection: (AFTC: (\w+) (\d+\.\d+) deg @[\d.]+s)$")
 
 
-class _Lines:
-    """A child's output lines on a thread, each with its wall-clock arrival time."""
-
-    def __init__(self, stream) -> None:
-        self.lines: list[tuple[float, str]] = []
-        self._cond = threading.Condition()
-        self._thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
-        self._thread.start()
-
-    def _read(self, stream) -> None:
-        for line in stream:
-            with self._cond:
-                self.lines.append((time.time(), line.rstrip("\n")))
-                self._cond.notify_all()
-        stream.close()
-
-    def wait_for(self, text: str, timeout_s: float) -> bool:
-        """True once a line containing ``text`` has been read, False after ``timeout_s``."""
-        with self._cond:
-            return self._cond.wait_for(lambda: any(text in l for _, l in self.lines), timeout_s)
-
-    def texts(self) -> list[str]:
-        return [l for _, l in self.lines]
-
-    def join(self) -> None:
-        self._thread.join(PROCESS_EXIT_TIMEOUT_S)
 
 
 def _popen(args: list[str], cwd) -> subprocess.Popen:
@@ -334,7 +307,7 @@ def dashboard(tmp_path_factory):
         second = SitlProcess(tmp / "second", "--system-id", 2, "--duration", 60, "--gcs-port", port, "--gcs-local-port", 0,
                              "--onboard-port", free_udp_port(), "--onboard-local-port", 0, "--log-level", "warning")
         demo = _demo(AFTC, port)
-        lines = _Lines(demo.stdout)
+        lines = OutputLines(demo.stdout)
         deadline = time.monotonic() + SCENARIO_TIMEOUT_S
         last = None
         while demo.poll() is None and time.monotonic() < deadline:
@@ -373,13 +346,13 @@ def fanout(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fanout")
     gcs, js = free_udp_port(), free_udp_port()
     procs: dict[str, subprocess.Popen] = {}
-    lines: dict[str, _Lines] = {}
+    lines: dict[str, OutputLines] = {}
     try:
         procs["json"] = _popen([*AFTC, "monitor", "--json", "--connect", f"udpin://{LOCALHOST}:{js}", "--timeout", "90"], REPO_ROOT)
         procs["mavproxy"] = _popen([sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpin:{LOCALHOST}:{gcs}", f"--out=udpout:{LOCALHOST}:{js}",
                                     "--non-interactive", f"--state-basedir={tmp}", "--target-system", "1", "--target-component", "0"], tmp)
         procs["demo"] = _demo(AFTC, gcs)
-        lines = {name: _Lines(p.stdout) for name, p in procs.items()}
+        lines = {name: OutputLines(p.stdout) for name, p in procs.items()}
         procs["demo"].wait(SCENARIO_TIMEOUT_S)
         lines["json"].wait_for('"event": "link_lost"', LINK_LOSS_WAIT_S)  # the vehicle is gone: said within the link timeout (3 s)
         codes = {name: _stop(p, signal.SIGINT if name == "json" else signal.SIGTERM) for name, p in procs.items()}
