@@ -11,29 +11,19 @@ first two minutes grew by less than 10 MB (a leak of 100 bytes a sample would be
 
 from __future__ import annotations
 
+import math
 import os
 import time
 
 import pytest
 
-from aftc_companion.io.processes import read_summary, start_pair
+from aftc_companion.io.processes import memory_mb, read_summary, start_pair
 
 from tests.mavlink_peers import free_udp_port
 
 pytestmark = pytest.mark.slow
 
 SOAK_S = float(os.environ.get("AFTC_SOAK_S", "1800"))
-
-
-def _rss_mb(pid: int) -> float | None:
-    try:
-        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        return None
-    return None
 
 
 def test_half_an_hour_in_real_time(tmp_path):
@@ -48,8 +38,8 @@ def test_half_an_hour_in_real_time(tmp_path):
     try:
         t0 = time.monotonic()
         while pair.vehicle.proc.poll() is None and time.monotonic() - t0 < SOAK_S + 120:
-            mb = _rss_mb(pair.daemon.proc.pid)
-            if mb is not None:
+            mb = memory_mb(pair.daemon.proc.pid)["rss"]
+            if math.isfinite(mb):
                 rss.append((time.monotonic() - t0, mb))
             time.sleep(10.0)
         assert pair.vehicle.wait(60) == 0

@@ -265,18 +265,25 @@ def sitl_summary_line(stats: Mapping) -> str:
     )
 
 
-def memory_mb() -> dict[str, float]:
-    """This process's memory in MB: ``rss`` (resident now), ``anon`` (its private part, the
-    rest being pages of shared libraries and files), ``peak`` (highest resident so far).
-    NaN where the OS does not tell (``/proc`` is Linux)."""
+def memory_mb(pid: int | None = None) -> dict[str, float]:
+    """The memory in MB of this process (or of process ``pid``): ``rss`` (resident now),
+    ``anon`` (its private part, the rest being pages of shared libraries and files), ``peak``
+    (highest resident so far). NaN where the OS does not tell (``/proc`` is Linux), or once
+    process ``pid`` is gone."""
     import resource
 
-    out = {"rss": math.nan, "anon": math.nan, "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    fields = {"VmRSS:": "rss", "RssAnon:": "anon"}
+    if pid is None:
+        out = {"rss": math.nan, "anon": math.nan, "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    else:
+        out = {"rss": math.nan, "anon": math.nan, "peak": math.nan}
+        fields["VmHWM:"] = "peak"
     with contextlib.suppress(OSError, ValueError, IndexError):
-        with open("/proc/self/status", encoding="ascii") as fh:
+        with open(f"/proc/{'self' if pid is None else pid}/status", encoding="ascii") as fh:
             for line in fh:
-                if line.startswith(("VmRSS:", "RssAnon:")):
-                    out["rss" if line.startswith("VmRSS") else "anon"] = int(line.split()[1]) / 1024
+                key = fields.get(line.split(None, 1)[0] if line.strip() else "")
+                if key is not None:
+                    out[key] = int(line.split()[1]) / 1024
     return out
 
 
