@@ -452,3 +452,18 @@ def test_a_gain_that_began_as_the_witness_settled_is_observed_not_compensated(ou
     with_, dets = _late_flight(ours, 500163, fault, 2.7)
     assert dets == ()
     assert with_ <= 1.01 * without
+
+
+@pytest.mark.parametrize("t0", [2.5, 2.55])
+def test_a_gain_the_witness_took_in_during_the_hold_off_is_not_sized_against_it(ours, t0):
+    """Started 0.25 or 0.20 s before a 0.9095 gain, just as the witness settled: no decision can
+    come before the hold-off ends, the slow witness takes the fault in meanwhile, and decisions
+    after the early window read gains of 1.014-1.036 against it, three to six stacked (1.21
+    and 1.49 x the error without a companion). The hold-off's end finds the innovation's level
+    moved since the witness settled; gains are observed, not compensated, until the witness
+    has forgotten the step."""
+    fault = "slow_varying:0.9095@2.752"
+    without, _ = _late_flight(ours, 500149, fault, None)
+    with_, dets = _late_flight(ours, 500149, fault, t0)
+    assert not any(d.kind is FaultKind.SLOW_VARYING for d in dets)
+    assert with_ <= 1.01 * without

@@ -60,6 +60,42 @@ _EARLY_BASELINE_SAMPLES = 100
 #: standard errors.
 _SHIFT_Z = 6.0
 _ANY_SAMPLE = -(1 << 62)  # no floor on the samples an onset's baseline may use
+#: A step the witness took in is forgotten after this many of its time constants (5 % left).
+_FORGET_TIME_CONSTANTS = 3.0
+#: A step in the hold-off is looked for at least this many samples from its ends.
+_EDGE_SAMPLES = 20
+
+
+def _moved_in_hold_off(nu, lo: int, m: int, end: int) -> tuple[bool, bool]:
+    """Whether the innovation's level moved (``_SHIFT_Z`` standard errors) as the start's witness
+    settled: within the ``m`` samples after it had (sample ``lo``), or before them (the witness
+    settles on the measurement, so the innovation's level starts at 0: a level away from it is
+    a step the witness has begun to take in); and whether it moved between them and the ``m``
+    samples before sample ``end``."""
+    early = nu.range(lo, lo + m)
+    late = nu.range(end - m, end)
+    noise = max(float(np.std(early)), NOISE_FLOOR_RAD)
+    h = m // 2
+    as_settled = abs(float(np.mean(early[h:])) - float(np.mean(early[:h]))) > _SHIFT_Z * noise * math.sqrt(2.0 / h)
+    as_settled = as_settled or abs(float(np.mean(early))) > _SHIFT_Z * noise / math.sqrt(m)
+    after = abs(float(np.mean(late)) - float(np.mean(early))) > _SHIFT_Z * noise * math.sqrt(2.0 / m)
+    return as_settled, after
+
+
+def _mean_shift(x: np.ndarray, edge: int) -> tuple[int, float]:
+    """The most likely split of ``x`` into two levels (the index of the second's first sample,
+    at least ``edge`` from either end) and its two-sample z: the difference of the two means
+    over its standard error from the pooled standard deviation."""
+    n = x.size
+    c, c2 = np.cumsum(x), np.cumsum(x * x)
+    j = np.arange(edge, n - edge + 1)
+    n1, n2 = j.astype(float), (n - j).astype(float)
+    m1, m2 = c[j - 1] / n1, (c[-1] - c[j - 1]) / n2
+    sd = np.sqrt(np.maximum(c2[-1] - n1 * m1 * m1 - n2 * m2 * m2, 0.0) / (n - 2))
+    z = np.abs(m2 - m1) / np.maximum(sd * np.sqrt(1.0 / n1 + 1.0 / n2), NOISE_FLOOR_RAD * 1e-3)
+    i = int(np.argmax(z))
+    return int(j[i]), float(z[i])
+
 
 class DiagnosisMethod(Protocol):
     """What differs between the paper's method and ours (see the module docstring)."""
@@ -67,6 +103,10 @@ class DiagnosisMethod(Protocol):
     def reset(self) -> None: ...
 
     def after_sample(self, st: DiagnosisState, pitch_rad: float, witness_rad: float, t_s: float) -> list[DiagnosisEvent]: ...
+
+    def hold_off_ended(self, st: DiagnosisState) -> None:
+        """The start's hold-off has just ended (before its first decision)."""
+        ...
 
     def change_statistic(self, st: DiagnosisState, z: float | None = None) -> tuple[float | None, bool]:
         """(statistic for the decider, whether it has just crossed its threshold); ``z`` the
@@ -107,6 +147,9 @@ class PaperMethod:
 
     def after_sample(self, st, pitch_rad, witness_rad, t_s):
         return []
+
+    def hold_off_ended(self, st):
+        pass
 
     def change_statistic(self, st, z=None):
         return None, False
@@ -165,6 +208,9 @@ class OursMethod:
     def reset(self) -> None:
         self._z_prev = -math.inf
         self._ident: _Identification | None = None
+        # (the first sample of a step the innovation made during the start's hold-off, the
+        # sample by which the witness will have forgotten it): see hold_off_ended
+        self._taken_in: tuple[int, int] | None = None
 
     # --- every sample -------------------------------------------------------------------
     @property
@@ -175,6 +221,34 @@ class OursMethod:
         if self._ident is None:
             return []
         return self._refine(st, pitch_rad, witness_rad, t_s)
+
+    def hold_off_ended(self, st):
+        """Did the innovation move during the start's hold-off (a fault began while no decision
+        could be taken)? Then the slow witness has been taking it in since, and goes on doing so
+        for about three of its time constants (1 / ``cf_gain_rad_s``): a gain sized in that time
+        against the witness is a ratio to an anchor on the faulty measurement, and reads near 1
+        or even the wrong way (0.97 for a 1.08 gain, 1.02 for a 0.91 one, stacked three to six
+        times: up to 1.6 x the error without a companion in a sweep of late starts). Until then
+        a gain is observed, not compensated, unless its onset comes within ``WINDOW`` samples
+        of the step's start (the step itself, caught as the hold-off ended, or placed back in
+        the hold-off by ``_onset``). The step is the level moving as the witness settled, or the
+        most likely split of the innovation since then into two levels, ``_SHIFT_Z`` standard
+        errors apart (healthy starts: at most 4.8 in 160, 8 seeds)."""
+        lo, m = st.tracker.settle_samples, _EARLY_BASELINE_SAMPLES
+        end = st.k
+        if lo + 2 * m > end:
+            return
+        nu = st.signals.nu
+        as_settled, _ = _moved_in_hold_off(nu, lo, m, end)
+        if as_settled:
+            start = lo
+        else:
+            j, z = _mean_shift(nu.range(lo, end), _EDGE_SAMPLES)
+            if z <= _SHIFT_Z:
+                return
+            start = lo + j
+        gain = self.config.tracker.cf_gain_rad_s
+        self._taken_in = (start, end + (math.ceil(_FORGET_TIME_CONSTANTS / (gain * st.dt_s)) if gain > 0 else 1 << 62))
 
     def change_in_step(self, st):
         # the identification (after_sample) may rewrite nu, or withdraw, before the statistic
@@ -229,7 +303,7 @@ class OursMethod:
     def confirm(self, st, kind, k, t_s, features):
         cfg = self.config
         sig = st.signals
-        onset, baseline_from, unplaceable = self._onset(st, kind, k)
+        onset, baseline_from = self._onset(st, kind, k)
         onset_t = t_s - (k - onset) * st.dt_s  # on the vehicle's clock: sample k is at t_s
         st.decider.reset()
         st.holdoff_until = k + WINDOW
@@ -249,10 +323,11 @@ class OursMethod:
         # roll the witness back to the onset and integrate the gyro alone since
         w = gyro_rollback(sig.cf[onset - 1], sig.rate.range(onset - 1, k + 1), st.dt_s, st.tracker.gyro_bias_rad_s)
         y_before = sig.y.range(onset, k + 1)
-        if unplaceable and kind is not FaultKind.STUCK and self._consistent(kind, y_before, w, base) is FaultKind.SLOW_VARYING:
-            # a gain that began as the witness settled: its size is a ratio of the measurement
-            # to a witness that took part of it in, off even in sign (harm run 163's seed):
-            # observed, not compensated (a bias's estimate is off in size only, and kept)
+        if self._taking_in(k, onset) and kind is not FaultKind.STUCK and self._consistent(kind, y_before, w, base) is FaultKind.SLOW_VARYING:
+            # a gain after a step of the hold-off, while the witness takes it in
+            # (hold_off_ended): its size is a ratio of the measurement to a witness that took
+            # part of it in, off even in sign (harm runs 149, 163): observed, not compensated
+            # (a bias's estimate is off in size only, and kept)
             return []
         st.tracker.freeze(float(w[-1]))
         events = self._supersede(st, t_s)
@@ -275,18 +350,18 @@ class OursMethod:
         return [*events, det]
 
     # --- internals ----------------------------------------------------------------------
-    def _onset(self, st: DiagnosisState, kind: FaultKind, k: int) -> tuple[int, int, bool]:
-        """(the onset's sample index, the oldest sample its baseline may use, whether it began
-        as the witness settled so that a gain cannot be sized)."""
+    def _onset(self, st: DiagnosisState, kind: FaultKind, k: int) -> tuple[int, int]:
+        """(the onset's sample index, the oldest sample its baseline may use: ``_ANY_SAMPLE``
+        unless it was placed from where the start's witness had settled)."""
         sig = st.signals
         n = min(self.config.onset_search_samples, k)
         if kind is FaultKind.STUCK:
             j = stuck_onset(sig.y.range(k - n, k + 1))
             if j is not None:
-                return k - n + j, _ANY_SAMPLE, False
+                return k - n + j, _ANY_SAMPLE
         nu = sig.nu.range(k - n, k + 1)
         if kind is FaultKind.OUTLIER:
-            return k - n + spike_onset(nu), _ANY_SAMPLE, False
+            return k - n + spike_onset(nu), _ANY_SAMPLE
         base = float(np.mean(sig.nu.range(k - n - self.config.baseline_samples, k - n)))
         j = change_onset(nu, base)
         lo = st.tracker.settle_samples
@@ -298,17 +373,19 @@ class OursMethod:
             # has been taking it in since; a rollback from the window sized it from a witness
             # already on the faulty measurement (gains off in sign: harm run 149). Then the onset
             # is looked for from where the witness had settled, on the level found there.
-            early = sig.nu.range(lo, lo + m)
-            late = sig.nu.range(k - n - m, k - n)
-            noise = max(float(np.std(early)), NOISE_FLOOR_RAD)
-            h = m // 2
-            if abs(float(np.mean(early[h:])) - float(np.mean(early[:h]))) > _SHIFT_Z * noise * math.sqrt(2.0 / h):
-                # the level itself moved as the witness settled: the fault began then, and no
-                # stretch of the stream tells the witness's truth from it (a gain is refused)
-                return k - n + j, _ANY_SAMPLE, True
-            if abs(float(np.mean(late)) - float(np.mean(early))) > _SHIFT_Z * noise * math.sqrt(2.0 / m):
-                return lo + m + change_onset(sig.nu.range(lo + m, k + 1), float(np.mean(early))), lo, False
-        return k - n + j, _ANY_SAMPLE, False
+            as_settled, after = _moved_in_hold_off(sig.nu, lo, m, k - n)
+            if after and not as_settled:
+                # (where the level itself moved as the witness settled, the fault began then,
+                # and no stretch of the stream tells the witness's truth from it)
+                early = float(np.mean(sig.nu.range(lo, lo + m)))
+                return lo + m + change_onset(sig.nu.range(lo + m, k + 1), early), lo
+        return k - n + j, _ANY_SAMPLE
+
+    def _taking_in(self, k: int, onset: int) -> bool:
+        """Sample ``k`` is in the time the witness takes in a step of the start's hold-off, and
+        ``onset`` is after that step's start (not the step itself)."""
+        t = self._taken_in
+        return t is not None and k < t[1] and onset > t[0] + WINDOW
 
     def _consistent(self, kind: FaultKind, y_before: np.ndarray, witness: np.ndarray, base: float) -> FaultKind:
         cfg = self.config

@@ -211,6 +211,9 @@ class NominalDiagnosis:
         self._prev = (sample, y_in)
         if method.watches_samples:
             events += method.after_sample(st, sample.pitch_rad, out[TrackerOutput.CF], t)
+        if k >= st.start_holdoff and not st.hold_off_checked:
+            st.hold_off_checked = True
+            method.hold_off_ended(st)
         # 3. decisions: the hop grid, plus the samples where the method's change test crosses
         change, rising = method.change_statistic(st, z if glr_n else None)
         on_grid = k >= WINDOW - 1 and (k - (WINDOW - 1)) % self.config.hop_samples == 0

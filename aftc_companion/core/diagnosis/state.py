@@ -73,6 +73,7 @@ class DiagnosisState:
         self.stuck = False  # the measurement is replaced by the gyro witness
         self.holdoff_until = 0  # no decision before this sample index
         self.start_holdoff = 0  # the start's hold-off (warmup_s of samples): holdoff_until at k = 0
+        self.hold_off_checked = False  # the method has looked back over the ended hold-off
         self.detections: list[Detection] = []  # the record, revisions applied
 
     def record(self, detection: Detection) -> int:
