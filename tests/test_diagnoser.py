@@ -467,3 +467,14 @@ def test_a_gain_the_witness_took_in_during_the_hold_off_is_not_sized_against_it(
     with_, dets = _late_flight(ours, 500149, fault, t0)
     assert not any(d.kind is FaultKind.SLOW_VARYING for d in dets)
     assert with_ <= 1.01 * without
+
+
+def test_the_hold_off_step_is_the_most_likely_split_into_two_levels():
+    from aftc_companion.core.diagnosis.methods import _mean_shift
+
+    rng = np.random.default_rng(3)
+    noise = rng.normal(0.0, 0.0045, 800)
+    j, z = _mean_shift(noise + np.where(np.arange(800) >= 300, 0.0045 * 0.6, 0.0), 20)
+    assert abs(j - 300) <= 40 and z > 6
+    zs = [_mean_shift(rng.normal(0.0, 0.0045, 800), 20)[1] for _ in range(50)]
+    assert max(zs) < 6  # pure noise: no step
