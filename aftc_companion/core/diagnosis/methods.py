@@ -66,20 +66,18 @@ _FORGET_TIME_CONSTANTS = 3.0
 _EDGE_SAMPLES = 20
 
 
-def _moved_in_hold_off(nu, lo: int, m: int, end: int) -> tuple[bool, bool]:
-    """Whether the innovation's level moved (``_SHIFT_Z`` standard errors) as the start's witness
-    settled: within the ``m`` samples after it had (sample ``lo``), or before them (the witness
-    settles on the measurement, so the innovation's level starts at 0: a level away from it is
-    a step the witness has begun to take in); and whether it moved between them and the ``m``
-    samples before sample ``end``."""
+def _early_level(nu, lo: int, m: int) -> tuple[float, float, bool]:
+    """The innovation's level over the ``m`` samples after the start's witness settled (sample
+    ``lo``), its noise there, and whether the level moved (``_SHIFT_Z`` standard errors) as the
+    witness settled: within those samples, or before them (the witness settles on the
+    measurement, so the innovation's level starts at 0: a level away from it is a step the
+    witness has begun to take in)."""
     early = nu.range(lo, lo + m)
-    late = nu.range(end - m, end)
+    level = float(np.mean(early))
     noise = max(float(np.std(early)), NOISE_FLOOR_RAD)
     h = m // 2
-    as_settled = abs(float(np.mean(early[h:])) - float(np.mean(early[:h]))) > _SHIFT_Z * noise * math.sqrt(2.0 / h)
-    as_settled = as_settled or abs(float(np.mean(early))) > _SHIFT_Z * noise / math.sqrt(m)
-    after = abs(float(np.mean(late)) - float(np.mean(early))) > _SHIFT_Z * noise * math.sqrt(2.0 / m)
-    return as_settled, after
+    moved = abs(float(np.mean(early[h:])) - float(np.mean(early[:h]))) > _SHIFT_Z * noise * math.sqrt(2.0 / h)
+    return level, noise, moved or abs(level) > _SHIFT_Z * noise / math.sqrt(m)
 
 
 def _mean_shift(x: np.ndarray, edge: int) -> tuple[int, float]:
@@ -239,7 +237,7 @@ class OursMethod:
         if lo + 2 * m > end:
             return
         nu = st.signals.nu
-        as_settled, _ = _moved_in_hold_off(nu, lo, m, end)
+        _, _, as_settled = _early_level(nu, lo, m)
         if as_settled:
             start = lo
         else:
@@ -323,12 +321,14 @@ class OursMethod:
         # roll the witness back to the onset and integrate the gyro alone since
         w = gyro_rollback(sig.cf[onset - 1], sig.rate.range(onset - 1, k + 1), st.dt_s, st.tracker.gyro_bias_rad_s)
         y_before = sig.y.range(onset, k + 1)
-        if self._taking_in(k, onset) and kind is not FaultKind.STUCK and self._consistent(kind, y_before, w, base) is FaultKind.SLOW_VARYING:
-            # a gain after a step of the hold-off, while the witness takes it in
-            # (hold_off_ended): its size is a ratio of the measurement to a witness that took
-            # part of it in, off even in sign (harm runs 149, 163): observed, not compensated
-            # (a bias's estimate is off in size only, and kept)
-            return []
+        if kind is not FaultKind.STUCK:
+            kind = self._consistent(kind, y_before, w, base)
+            if kind is FaultKind.SLOW_VARYING and self._taking_in(k, onset):
+                # a gain after a step of the hold-off, while the witness takes it in
+                # (hold_off_ended): its size is a ratio of the measurement to a witness that
+                # took part of it in, off even in sign (harm runs 149, 163): observed, not
+                # compensated (a bias's estimate is off in size only, and kept)
+                return []
         st.tracker.freeze(float(w[-1]))
         events = self._supersede(st, t_s)
         if kind is FaultKind.STUCK:
@@ -340,7 +340,6 @@ class OursMethod:
             det = Detection(t_s, kind, math.degrees(float(np.mean(y_before))), onset_t)
             st.record(det)
             return [*events, det]
-        kind = self._consistent(kind, y_before, w, base)
         corr = Correction(kind, estimate(kind, y_before, w, base))
         det = Detection(t_s, kind, corr.display(), onset_t)
         index = st.chain.append(corr)
@@ -372,13 +371,13 @@ class OursMethod:
             # settled), the fault began during the hold-off, before the window, and the witness
             # has been taking it in since; a rollback from the window sized it from a witness
             # already on the faulty measurement (gains off in sign: harm run 149). Then the onset
-            # is looked for from where the witness had settled, on the level found there.
-            as_settled, after = _moved_in_hold_off(sig.nu, lo, m, k - n)
-            if after and not as_settled:
-                # (where the level itself moved as the witness settled, the fault began then,
-                # and no stretch of the stream tells the witness's truth from it)
-                early = float(np.mean(sig.nu.range(lo, lo + m)))
-                return lo + m + change_onset(sig.nu.range(lo + m, k + 1), early), lo
+            # is looked for from where the witness had settled, on the level found there; not
+            # where the level itself moved as the witness settled (the fault began then, and no
+            # stretch of the stream tells the witness's truth from it).
+            level, noise, as_settled = _early_level(sig.nu, lo, m)
+            late = sig.nu.range(k - n - m, k - n)
+            if not as_settled and abs(float(np.mean(late)) - level) > _SHIFT_Z * noise * math.sqrt(2.0 / m):
+                return lo + m + change_onset(sig.nu.range(lo + m, k + 1), level), lo
         return k - n + j, _ANY_SAMPLE
 
     def _taking_in(self, k: int, onset: int) -> bool:
