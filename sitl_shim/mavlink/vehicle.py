@@ -40,6 +40,7 @@ import logging
 import math
 import time
 from collections.abc import Awaitable, Callable, Mapping
+from typing import NamedTuple
 
 import numpy as np
 
@@ -67,6 +68,17 @@ HOLD_MIN_OFFSET_RAD = 1e-4
 #: A measurement repeated exactly this many times running is frozen (a stuck sensor repeats its
 #: value bit for bit; two float32 samples in a row are equal by chance about once in 10^6).
 FROZEN_REPEATS = 3
+
+
+class _Hold(NamedTuple):
+    """The last compensation the firmware took, held while the companion is silent (``_held``)."""
+
+    time_usec: int  # its sample's time
+    on_gyro_rad: float  # its pitch minus the gyro's integral there (dead reckoning from it)
+    offset_rad: float  # its pitch minus that sample's measurement (kept on a live measurement)
+    measured_on_gyro_rad: float  # that measurement minus the gyro's integral (is the measurement alive?)
+    quality: int
+
 
 class MavlinkVehicle:
     """A :class:`Vehicle` served over MAVLink links; use ``async with`` and :meth:`run`.
@@ -108,10 +120,7 @@ class MavlinkVehicle:
         self._expect_usec: int | None = None
         self._answer: asyncio.Future | None = None
         self._latest: Correction | None = None
-        # the last compensation taken: (its sample time in us, its pitch minus the gyro's integral
-        # there, its offset from the measurement, that measurement minus the gyro's integral, its
-        # quality), held while the companion is silent (_held); None: none
-        self._hold: tuple[int, float, float, float, int] | None = None
+        self._hold: _Hold | None = None  # the last compensation taken; None: none
         self._repeats = 0  # consecutive published samples whose pitch repeated the one before exactly
         self._unsent: list[int] = []  # samples queued, not yet sent
         self._rx_wall = 0.0  # arrival of the datagram being handled
@@ -316,14 +325,14 @@ class MavlinkVehicle:
         if h is None:
             return None
         g_now = self._gyro_pitch.get(newest_us)
-        if g_now is None or (t_us - h[0]) * 1e-6 > self.config.correction_hold_s:
+        if g_now is None or (t_us - h.time_usec) * 1e-6 > self.config.correction_hold_s:
             return None
-        alive = self._repeats < FROZEN_REPEATS and abs(newest_pitch_rad - g_now - h[3]) <= self._carry_tolerance_rad
-        pitch = newest_pitch_rad + h[2] if alive else h[1] + g_now
+        alive = self._repeats < FROZEN_REPEATS and abs(newest_pitch_rad - g_now - h.measured_on_gyro_rad) <= self._carry_tolerance_rad
+        pitch = newest_pitch_rad + h.offset_rad if alive else h.on_gyro_rad + g_now
         if not abs(pitch - newest_pitch_rad) <= self._max_offset_rad:
             return None
         self.stats.steps_on_hold += 1
-        return Correction(time_usec=newest_us, pitch_rad=pitch, quality=h[4])
+        return Correction(time_usec=newest_us, pitch_rad=pitch, quality=h.quality)
 
     def _sense_and_publish(self) -> tuple[ImuSample | None, int]:
         """Sense step k and queue what it publishes; (the sample, or None on a px4 step without one; the step's time in us)."""
@@ -496,7 +505,7 @@ class MavlinkVehicle:
             # back ends it (the companion vouches for it again)
             if abs(corr.pitch_rad - measured) > HOLD_MIN_OFFSET_RAD and corr.time_usec in self._gyro_pitch:
                 g = self._gyro_pitch[corr.time_usec]
-                self._hold = (corr.time_usec, corr.pitch_rad - g, corr.pitch_rad - measured, measured - g, corr.quality)
+                self._hold = _Hold(corr.time_usec, corr.pitch_rad - g, corr.pitch_rad - measured, measured - g, corr.quality)
             else:
                 self._hold = None
         if self.config.lockstep:
