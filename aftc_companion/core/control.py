@@ -38,7 +38,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from aftc_companion.core.kernels import kernel
 
 __all__ = [
     "leso_gains",
@@ -65,7 +66,7 @@ def pd_gains(omega_c_rad_s: float) -> tuple[float, float]:
     return omega_c_rad_s**2, 2.0 * omega_c_rad_s
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(f8[::1], f8, f8, f8, f8, f8, f8, f8) -> f8")
 def leso3_update(z, y, u, dt_s, beta1, beta2, beta3, b0):  # pragma: no cover - compiled
     """One forward-Euler step of the third-order LESO (Eq. 8), in place.
 
@@ -83,7 +84,7 @@ def leso3_update(z, y, u, dt_s, beta1, beta2, beta3, b0):  # pragma: no cover - 
     return e
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def td_update(v, r, dt_s, speed_rad_s):  # pragma: no cover - compiled
     """One step of the linear tracking differentiator (Eq. 9, as read), in place."""
     v1 = v[0] + dt_s * v[1]  # Eq. 9, v1(k+1) = v1 + h v2
@@ -92,14 +93,14 @@ def td_update(v, r, dt_s, speed_rad_s):  # pragma: no cover - compiled
     v[1] = v2
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def ladrc_control(r, r_dot, z, kp, kd, b0):  # pragma: no cover - compiled
     """LADRC law: u0 = kp (r - z1) + kd (r_dot - z2) (Eq. 11); u = (u0 - z3) / b0."""
     u0 = kp * (r - z[0]) + kd * (r_dot - z[1])  # Eq. 11
     return (u0 - z[2]) / b0  # Fig. 2: disturbance cancellation
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def second_order_lag_update(a, u, omega_n_rad_s, zeta, dt_s):  # pragma: no cover - compiled
     """One step of the rotor model of Eq. 3, w_n^2 / (s^2 + 2 zeta w_n s + w_n^2), in place.
 

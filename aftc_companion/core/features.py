@@ -115,8 +115,9 @@ import math
 
 import numpy as np
 import pywt
-from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+
+from aftc_companion.core.kernels import kernel
 
 __all__ = [
     "DEFAULT_CONFIG",
@@ -359,7 +360,7 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     return np.divide(num, den, out=np.zeros_like(num), where=den > 0)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(f8[:]) -> b1")
 def _all_finite_1d(a):  # pragma: no cover - compiled
     for v in a:
         if not math.isfinite(v):
@@ -550,7 +551,7 @@ def _grouped_operator(config: FeatureConfig = DEFAULT_CONFIG) -> tuple[np.ndarra
     return out
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def _grouped_apply(gfirst, gindex, gcoef, x, out):  # pragma: no cover - compiled
     """:func:`_banded_apply` on :func:`_grouped_operator`'s groups of eight rows: each output
     row the same sum in the same order, s = 0, s += coef[k] * x[first + k] for k = 0, 1, ...;
@@ -582,7 +583,7 @@ def _grouped_apply(gfirst, gindex, gcoef, x, out):  # pragma: no cover - compile
         out[o + 7] = s7
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def _banded_apply(first, index, coef, x, out):  # pragma: no cover - compiled
     """out[i] = sum_k coef[index[i], k] x[first[i] + k]: the node signals of one window."""
     rows = first.size
@@ -596,7 +597,7 @@ def _banded_apply(first, index, coef, x, out):  # pragma: no cover - compiled
         out[i] = s
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(i8[::1], i8[::1], f8[:, ::1], f8[::1], i8, f8, f8, f8[::1]) -> b1")
 def _features_one(first, index, coef, x, n_nodes, zero_rtol, eps, out):  # pragma: no cover - compiled
     """The whole online feature row of one window: False if the window is not finite."""
     peak = 0.0
@@ -612,7 +613,7 @@ def _features_one(first, index, coef, x, n_nodes, zero_rtol, eps, out):  # pragm
     return True
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(i8[::1], i8[::1], f8[:, :, ::1], f8[::1], i8, f8, f8, f8[::1]) -> i8")
 def _features_one_grouped(gfirst, gindex, gcoef, x, n_nodes, zero_rtol, eps, out):  # pragma: no cover - compiled
     """:func:`_features_one` with the node signals by :func:`_grouped_apply` (the same
     numbers), and the row's finiteness checked in the same call: 0 if the window is not
@@ -633,7 +634,7 @@ def _features_one_grouped(gfirst, gindex, gcoef, x, n_nodes, zero_rtol, eps, out
     return 1
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def _stats_one(r, window_peak, zero_rtol, eps, out):  # pragma: no cover - compiled
     """The 9 Eq. 16 statistics of each node signal r[j] into out[j*9:(j+1)*9], one pass per
     node, with the degenerate-value rules of :func:`_stats`."""

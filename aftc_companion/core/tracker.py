@@ -29,11 +29,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
 from aftc_companion.core import nominal as N
 from aftc_companion.core.control import ladrc_control, leso3_update, leso_gains, pd_gains, second_order_lag_update, td_update
+from aftc_companion.core.kernels import kernel
 
 __all__ = ["TrackerConfig", "ResidualTracker", "TrackerOutput", "track_arrays", "tracker_step"]
 
@@ -113,7 +113,7 @@ class TrackerConfig(BaseModel):
         return p
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(f8[::1], f8[::1], f8, f8, f8, f8, f8, f8, f8[::1]) -> void")
 def tracker_step(s, p, y, u_applied, r, roll, gyro_y, gyro_z, out):  # pragma: no cover - compiled
     """One sample of the witness and the residual tracker (Eq. 15), in place.
 
@@ -167,7 +167,7 @@ def tracker_step(s, p, y, u_applied, r, roll, gyro_y, gyro_z, out):  # pragma: n
     out[O_GATED] = 1.0 if gated else 0.0
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def _track_loop(s, p, y, u, r, roll, gy, gz, out):  # pragma: no cover - compiled
     for k in range(y.shape[0]):
         tracker_step(s, p, y[k], u[k], r[k], roll[k], gy[k], gz[k], out[k])

@@ -27,7 +27,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+
+from aftc_companion.core.kernels import kernel
 
 __all__ = ["TreeArrays", "predict_rows"]
 
@@ -170,6 +171,39 @@ class TreeArrays:
         ).astype(np.uint32)
         return cls(nodes=nodes, roots=starts.astype(np.int32), values=values, binary=binary)
 
+    @classmethod
+    def from_arrays(cls, nodes: np.ndarray, roots: np.ndarray, values: np.ndarray, binary: bool, n_features: int) -> TreeArrays:
+        """Arrays that :meth:`from_attributes` built once and were stored (the forests' array
+        cache), checked again as the walk needs them, so that no stored file can send the walk
+        out of its arrays: ValueError when a record could. Every branch's true child is the
+        next node and its false child a later one, both within the branch's own tree; every
+        leaf's row is a row of ``values``; every split feature is an input; no threshold NaN."""
+        if not (isinstance(nodes, np.ndarray) and nodes.dtype == NODE and nodes.ndim == 1 and nodes.size > 0):
+            raise ValueError("nodes must be a non-empty 1-D array of NODE records")
+        if not (isinstance(roots, np.ndarray) and roots.dtype == np.int32 and roots.ndim == 1 and roots.size > 0):
+            raise ValueError("roots must be a non-empty 1-D int32 array")
+        if not (isinstance(values, np.ndarray) and values.dtype == np.float64 and values.ndim == 2 and values.shape[0] > 0):
+            raise ValueError("values must be a non-empty 2-D float64 array")
+        if (binary and values.shape[1] != 1) or not np.all(np.isfinite(values)):
+            raise ValueError("leaf weights: a binary forest has one column, every weight finite")
+        n = nodes.size
+        r = roots.astype(np.int64)
+        if r[0] != 0 or np.any(np.diff(r) <= 0) or r[-1] >= n:
+            raise ValueError("roots must start at 0 and increase within the nodes")
+        idx = np.arange(n, dtype=np.int64)
+        end = np.append(r[1:], n)[np.searchsorted(r, idx, side="right") - 1]  # each node's tree end
+        link = nodes["link"].astype(np.int64)
+        feature, low = link >> 24, link & _LOW24
+        leaf = feature == LEAF_FEATURE
+        branch = ~leaf
+        if np.any(low[leaf] >= values.shape[0]):
+            raise ValueError("a leaf's row is outside the leaf weights")
+        if np.any(feature[branch] >= n_features) or np.any(np.isnan(nodes["threshold"][branch])):
+            raise ValueError("a split feature is outside the inputs, or a threshold is NaN")
+        if np.any(low[branch] < 1) or np.any(idx[branch] + 1 >= end[branch]) or np.any(idx[branch] + low[branch] >= end[branch]):
+            raise ValueError("a branch's child lies outside its own tree")
+        return cls(nodes=nodes, roots=roots, values=values, binary=bool(binary))
+
     def predict(self, X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Scores of the float64 rows ``X`` (n, n_features), float32-rounded, as float64
         (n, width). ``X`` must be C-contiguous float64 and already checked (finite)."""
@@ -179,7 +213,7 @@ class TreeArrays:
         return out
 
 
-@njit(cache=True, nogil=True)
+@kernel("(f8[:, ::1], node[::1], i4[::1], f8[:, ::1], b1, f8[:, ::1]) -> void", records={"node": NODE})
 def predict_rows(X, nodes, roots, values, binary, out):  # pragma: no cover - compiled
     """``out[r] = float32(sum over trees of the leaf weights reached by float32(X[r]))``;
     ``binary``: ``out[r] = float32(1 - p), float32(p)`` with p that sum (one column)."""

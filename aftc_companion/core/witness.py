@@ -19,7 +19,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from aftc_companion.core.kernels import kernel
 
 __all__ = ["HISTORY_SAMPLES", "NOISE_FLOOR_RAD", "WITNESS_FEATURE_NAMES", "witness_features", "witness_features_checked", "witness_features_one", "witness_glr"]
 
@@ -113,12 +114,12 @@ def witness_features(y_hist: np.ndarray, nu_hist: np.ndarray) -> np.ndarray:
     return out[0] if single else out
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def _median(a):  # pragma: no cover - compiled
     return np.median(a)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def _baseline(nu):  # pragma: no cover - compiled
     """Mean and floored std of nu over the baseline (all but the newest 200 samples)."""
     nb = nu.shape[0] - 200
@@ -132,7 +133,7 @@ def _baseline(nu):  # pragma: no cover - compiled
     return base, max(math.sqrt(ss / nb), NOISE_FLOOR_RAD)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def _glr(nu, base, sd):  # pragma: no cover - compiled
     n = nu.shape[0]
     glr = 0.0
@@ -143,7 +144,7 @@ def _glr(nu, base, sd):  # pragma: no cover - compiled
     return glr / sd
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(f8[::1]) -> f8")
 def witness_glr(nu):  # pragma: no cover - compiled
     """The ``w_glr40`` feature alone, from a nu history of HISTORY_SAMPLES samples (the per-sample path).
 
@@ -155,7 +156,7 @@ def witness_glr(nu):  # pragma: no cover - compiled
     return _glr(nu, base, sd)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(f8[::1], f8[::1], f8[::1]) -> void")
 def witness_features_one(y, nu, out):  # pragma: no cover - compiled
     """:func:`witness_features` of one history, compiled (the online path), into ``out``.
 
@@ -223,7 +224,7 @@ def witness_features_one(y, nu, out):  # pragma: no cover - compiled
     out[17] = glr
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(f8[::1], f8[::1], f8[::1]) -> b1")
 def witness_features_checked(y, nu, out):  # pragma: no cover - compiled
     """:func:`witness_features_one` after checking that both histories are finite, in one
     call (the online path); False, and ``out`` untouched, when one is not."""

@@ -11,6 +11,7 @@ import argparse
 import asyncio
 import contextlib
 import gc
+import logging
 import signal
 import sys
 from collections.abc import Sequence
@@ -49,6 +50,15 @@ def run_daemon(args: argparse.Namespace) -> int:
     except SettingsError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    # the kernels' mode is fixed before the first kernel module is imported (next lines): the
+    # ahead-of-time build where there is one (no numba in this process), else numba's JIT
+    from aftc_companion.io.kernels import select as select_kernels
+
+    try:
+        kernels, kernels_why = select_kernels()
+    except (ValueError, RuntimeError) as exc:
+        print(f"{prog}: error: kernels: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     from aftc_companion.apps.daemon.logs import configure_logging
     from aftc_companion.core.forest import ModelArtifactError
     from aftc_companion.io.models import load_models
@@ -68,6 +78,11 @@ def run_daemon(args: argparse.Namespace) -> int:
             print(f"{prog}: error: signing_key_file: {exc}", file=sys.stderr)
             return EXIT_USAGE
     configure_logging(settings.log_format, settings.log_level)
+    log = logging.getLogger("aftc_companion.daemon")
+    if kernels == "jit" and kernels_why != "asked for":
+        log.warning("kernels: numba's JIT (%s); aftc warm-up builds them ahead of time", kernels_why, extra={"aftc": {"event": "kernels", "mode": kernels}})
+    else:
+        log.info("kernels: %s, %s", kernels, kernels_why, extra={"aftc": {"event": "kernels", "mode": kernels}})
     try:
         # numba's first compilation or cache load (the forest's, here) would import scipy.linalg
         # only to see whether np.dot could compile: 13 MB resident that no kernel here uses
@@ -95,8 +110,9 @@ def _loop_factory():
 
 
 async def _serve(settings: CompanionSettings, models, prog: str) -> int:
-    from aftc_companion.apps.daemon.companion import Companion, warm_up
+    from aftc_companion.apps.daemon.companion import Companion
     from aftc_companion.core.diagnosis import DiagnoserConfig
+    from aftc_companion.core.diagnosis.warmup import warm_up
     from aftc_companion.io.link import LinkError, open_link
     from aftc_companion.io.processes import release_freed_memory
 

@@ -33,8 +33,9 @@ from aftc_companion.apps.daemon.settings import CompanionSettings
 from aftc_companion.apps.daemon.stats import CompanionStats
 from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, DiagnoserConfig, DiagnoserModels, FaultStatus, Revision
 from aftc_companion.core.diagnosis.compensation import Correction
+from aftc_companion.core.diagnosis.warmup import warm_up
 from aftc_companion.core.fault_kind import FaultKind
-from aftc_companion.core.feature_sets import HISTORY_SAMPLES
+from aftc_companion.core.kernels import mode as kernel_mode
 from aftc_companion.core.samples import ImuSample
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
 from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, correction_payload, float32_or_nan, mavlink, time_usec_of
@@ -211,6 +212,7 @@ class Companion:
         s.off_timeline_samples = self._assembler.off_timeline
         s.restarts, s.time_jumps = self._assembler.restarts, self._assembler.jumps
         s.mode, s.rate_hz = self.diagnoser.mode, self.diagnoser.rate_hz
+        s.kernels = kernel_mode()
         s.refused = dict(self.diagnoser.refused)
         s.numerical_failures = self.diagnoser.numerical_failures
         gaps = self.diagnoser.gaps
@@ -695,35 +697,6 @@ class Companion:
             self.stats.commands_sent += 1
             log.warning("sent %s (command %d) for the confirmed %s", self.settings.on_fault_command, self._fault_command.command, det.kind.label,
                         extra={"aftc": {"event": "command", "command": self._fault_command.command}})
-
-
-def warm_up(models: DiagnoserModels, config) -> int:
-    """Run a throwaway diagnoser past its warm-up, its witness baseline and two decisions, then
-    through a confirmed fault: the first call of each kernel compiles it or loads it from
-    numba's cache (0.1-2 s), which must
-    not happen in flight (it did, when the warm-up held the decisions back: on a fresh install
-    the first decision stalled the daemon and the samples lost in the stall cascaded into false
-    detections). Returns the decisions it ran (RuntimeError if none)."""
-    d = Diagnoser(models, config)
-    cfg = d.config
-    n = round(cfg.warmup_s * cfg.models_rate_hz) + HISTORY_SAMPLES + WINDOW + 2 * cfg.hop_samples
-    # then a 2 deg hard-over for 0.6 s: the confirmation, identification and compensation run
-    # their kernels too (on a fresh install the first real fault stalled the daemon 0.2 s in
-    # flight, compiling, and the vehicle flew those steps on its faulty sensor)
-    fault_at, n_fault = n, 600
-    decisions = 0
-    for k in range(n + n_fault):
-        w = 1e-4 * math.sin(0.1 * k)
-        bias = math.radians(2.0) if k >= fault_at else 0.0
-        d.update(ImuSample(k * 1e-3, 0.17 + w + bias, 0.0, 0.0, 0.0, 1e-2 * math.cos(0.1 * k), 0.0, 0.0, 0.0, -9.81, 0.17, 0.0))
-        if d.decision_pending:
-            d.run_pending()
-            decisions += d.status.probabilities is not None
-    if decisions == 0:
-        raise RuntimeError("the warm-up ran no decision: the kernels would compile in flight")
-    if not any(det.kind.is_fault for det in d.detections):
-        raise RuntimeError("the warm-up confirmed no fault: the confirmation's kernels would compile in flight")
-    return decisions
 
 
 def correction_quality(status: FaultStatus, changed: bool) -> int:

@@ -31,6 +31,7 @@ class CompanionStats:
     restarts: int = 0  # the autopilot's clock went back, confirmed: the diagnosis restarted
     time_jumps: int = 0  # the stream resumed more than 1 s ahead, confirmed: the diagnosis restarted
     mode: str = "off"  # how the stream was diagnosed at the end: nominal, model-free, off
+    kernels: str | None = None  # how the core's kernels ran: aot (built ahead of time), aot-checked, jit (numba's)
     rate_hz: float | None = None  # the stream's rate, from its time stamps
     refused: dict[str, int] = field(default_factory=dict)  # samples the diagnoser refused, by reason
     numerical_failures: int = 0

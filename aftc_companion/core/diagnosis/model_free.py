@@ -55,7 +55,6 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-from numba import njit
 
 from aftc_companion.core.diagnosis.compensation import CompensationChain, Correction
 from aftc_companion.core.diagnosis.config import DiagnoserConfig, ModelFreeConfig
@@ -63,6 +62,7 @@ from aftc_companion.core.diagnosis.identification import consistent_kind, estima
 from aftc_companion.core.diagnosis.status import Detection, DiagnosisEvent, Revision
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.history import History
+from aftc_companion.core.kernels import kernel
 from aftc_companion.core.samples import ImuSample
 
 __all__ = ["ModelFreeDiagnosis", "MODEL_FREE_CAPACITY"]
@@ -72,7 +72,7 @@ MODEL_FREE_CAPACITY = 4096
 _STANDARD_MAD = 1.4826  # MAD to standard deviation for Gaussian noise
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def _median_abs(d):  # pragma: no cover - compiled
     """``np.median(np.abs(d))``, compiled (every sample: 40 us in NumPy at 250 samples, its
     call overhead mostly): the middle value, or the mean of the two middle ones as
@@ -84,7 +84,7 @@ def _median_abs(d):  # pragma: no cover - compiled
     return np.median(a)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(f8[:, ::1], i8, f8, f8, f8, f8, f8, f8, f8, f8, f8) -> void")
 def _push_sample(bank, k, t, dt, raw, y, nu, d, cf, rate, acc):  # pragma: no cover - compiled
     """Sample ``k`` into the nine history rows of ``bank`` (as :meth:`History.push` each)."""
     cap = bank.shape[1] // 2
@@ -101,7 +101,7 @@ def _push_sample(bank, k, t, dt, raw, y, nu, d, cf, rate, acc):  # pragma: no co
     bank[8, i] = bank[8, j] = acc
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(f8[:, ::1], i8, i8, f8) -> (i8, f8)")
 def _window_scale(bank, count, avail, seconds):  # pragma: no cover - compiled
     """(n, median |d|) over the newest n of ``count`` samples within ``seconds`` of the newest,
     of the newest ``avail``: ``_window`` and ``_median_abs`` in one call (NaN when n < 8)."""

@@ -31,7 +31,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from aftc_companion.core.diagnosis.compensation import compensated_fault
 from aftc_companion.core.diagnosis.config import DiagnoserConfig
@@ -41,6 +40,7 @@ from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, Dia
 from aftc_companion.core.fault_kind import CLASSES, FaultKind
 from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features_one, feature_names
 from aftc_companion.core.forest import ForestRegressorRuntime, ForestRuntime
+from aftc_companion.core.kernels import kernel
 from aftc_companion.core.samples import ImuSample
 from aftc_companion.core.tracker import O_CF, O_EL, O_NU, O_USED, TrackerOutput, tracker_step
 from aftc_companion.core.witness import witness_glr
@@ -48,7 +48,7 @@ from aftc_companion.core.witness import witness_glr
 __all__ = ["WINDOW", "DiagnoserModels", "NominalDiagnosis"]
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel("(f8[::1], f8[::1], f8, f8, f8, f8, f8, f8, f8, b1, f8[:, ::1], i8, i8, f8[::1]) -> (f8, f8)")
 def _sample_step(s, p, y_in, u, r, roll, gy, gz, raw, stuck, bank, k, glr_n, out):  # pragma: no cover - compiled
     """One sample's per-sample work in one call: :func:`tracker_step` into ``out``, the
     sample pushed as index ``k`` into the six rows of ``bank`` (:class:`~.state.Signals`:
