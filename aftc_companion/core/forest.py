@@ -63,6 +63,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 
+from aftc_companion.core.errors import ModelArtifactError
 from aftc_companion.core.trees import TreeArrays
 
 if TYPE_CHECKING:
@@ -118,10 +119,6 @@ TREE_OPS = {"classifier": "TreeEnsembleClassifier", "regressor": "TreeEnsembleRe
 # FLT_MAX + half an ulp (2**103). Any |x| >= this, or NaN/inf, is rejected, which is
 # the same set of rows that sklearn's float32 check_array rejects.
 _F32_OVERFLOW = float(np.finfo(np.float32).max) + 2.0**103
-
-
-class ModelArtifactError(ValueError):
-    """A model artifact is missing, malformed, corrupt, or does not match its manifest."""
 
 
 def attr_map(node: onnx.NodeProto) -> dict[str, onnx.AttributeProto]:
@@ -385,16 +382,19 @@ class _ForestSession:
 
     def __init__(
         self,
-        onnx_bytes: bytes,
+        onnx_bytes: bytes | None,
         *,
         feature_names: Sequence[str] | None = None,
         engine: str = "numba",
         _info: GraphInfo | None = None,
         _model: onnx.ModelProto | None = None,
+        _trees: TreeArrays | None = None,
     ) -> None:
         if engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
-        model = _model if _model is not None else (parse_onnx(bytes(onnx_bytes)) if _info is None or engine == "numba" else None)
+        if _trees is not None and (_info is None or engine != "numba"):
+            raise ValueError("prebuilt tree arrays need their graph's info and the numba engine")
+        model = _model if _model is not None or _trees is not None else (parse_onnx(bytes(onnx_bytes)) if _info is None or engine == "numba" else None)
         info = _info if _info is not None else inspect_graph(model)
         if info.task != self.task:
             raise ModelArtifactError(
@@ -419,8 +419,10 @@ class _ForestSession:
         self._trees: TreeArrays | None = None
         self._session = None
         if engine == "numba":
-            assert model is not None
-            self._trees = tree_arrays(model, info)
+            if _trees is None:
+                assert model is not None
+                _trees = tree_arrays(model, info)
+            self._trees = _trees
             self._row_out = np.zeros((1, self._width), dtype=np.float64)
             self._trees.predict(self._row_in, self._row_out)  # compiled (or loaded from cache) now, not in flight
             return
@@ -510,14 +512,15 @@ class ForestRuntime(_ForestSession):
 
     def __init__(
         self,
-        onnx_bytes: bytes,
+        onnx_bytes: bytes | None,
         *,
         feature_names: Sequence[str] | None = None,
         engine: str = "numba",
         _info: GraphInfo | None = None,
         _model: onnx.ModelProto | None = None,
+        _trees: TreeArrays | None = None,
     ) -> None:
-        super().__init__(onnx_bytes, feature_names=feature_names, engine=engine, _info=_info, _model=_model)
+        super().__init__(onnx_bytes, feature_names=feature_names, engine=engine, _info=_info, _model=_model, _trees=_trees)
         assert self._info.classes is not None
         self.classes: np.ndarray = np.asarray(self._info.classes, dtype=np.int64)
         self.n_classes: int = len(self.classes)

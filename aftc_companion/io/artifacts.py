@@ -32,6 +32,7 @@ from aftc_companion.core.forest import (
     METADATA_KEY,
     ForestRegressorRuntime,
     ForestRuntime,
+    GraphInfo,
     ModelArtifactError,
     inspect_graph,
     parse_onnx,
@@ -277,6 +278,7 @@ def load_artifact(
     *,
     expected_feature_names: Sequence[str] | None = None,
     engine: str = "numba",
+    cache: Literal["read", "write", "off"] = "read",
 ) -> tuple[ForestRuntime | ForestRegressorRuntime, ModelManifest]:
     """Load and verify ``<name>.onnx`` against ``<name>.manifest.json``.
 
@@ -285,6 +287,12 @@ def load_artifact(
     graph's task, input width, classes, tree count and opsets against the manifest;
     optionally the feature schema against ``expected_feature_names``; then the
     runtime (``engine``: numba's tree walk, or an onnxruntime session). Every failure raises :class:`ModelArtifactError`.
+
+    ``cache`` (numba engine): ``read`` takes the tree arrays of the forests' array cache when it
+    holds the very file stored here (:mod:`aftc_companion.io.forest_cache`: the file's SHA-256,
+    whose content was verified and parsed when the entry was written; the arrays and the graph
+    are checked again), instead of decompressing and parsing it; ``write`` also writes the entry
+    after a parse (``aftc warm-up``); ``off`` neither.
     """
     onnx_path, manifest_path = _paths(directory, name)
     try:
@@ -316,6 +324,18 @@ def load_artifact(
         raise ModelArtifactError(f"missing model file {onnx_path}") from exc
     except OSError as exc:
         raise ModelArtifactError(f"cannot read model file {onnx_path}: {exc}") from exc
+    cls_of = {"classifier": ForestRuntime, "regressor": ForestRegressorRuntime}
+    use_cache = engine == "numba" and cache != "off"
+    stored_sha = hashlib.sha256(data).hexdigest() if use_cache else None
+    if use_cache and cache == "read":
+        from aftc_companion.io.forest_cache import read_entry
+
+        entry = read_entry(stored_sha, manifest.onnx_sha256)
+        if entry is not None:
+            trees, info = entry
+            _check_graph(info, manifest, onnx_path, expected_feature_names)
+            runtime = cls_of[info.task](None, feature_names=manifest.feature_names, engine=engine, _info=info, _trees=trees)
+            return runtime, manifest
     if manifest.compression == "gzip":
         data = _gunzip(onnx_path, data, manifest.onnx_bytes)
     digest = hashlib.sha256(data).hexdigest()
@@ -327,6 +347,19 @@ def load_artifact(
 
     model = parse_onnx(data)
     info = inspect_graph(model)
+    _check_graph(info, manifest, onnx_path, expected_feature_names)
+    runtime = cls_of[info.task](data, feature_names=manifest.feature_names, engine=engine, _info=info, _model=model)
+    del model  # the protobuf (several times the file) is not kept
+    if use_cache and cache == "write" and runtime._trees is not None:
+        from aftc_companion.io.forest_cache import write_entry
+
+        write_entry(stored_sha, manifest.onnx_sha256, runtime._trees, info)
+    return runtime, manifest
+
+
+def _check_graph(info: GraphInfo, manifest: ModelManifest, onnx_path: Path, expected_feature_names: Sequence[str] | None) -> None:
+    """The graph (parsed, or as the array cache holds it) against its manifest and the expected
+    feature schema; ModelArtifactError naming every mismatch."""
     problems = []
     if info.task != manifest.task:
         problems.append(f"graph is a {info.task}, manifest says {manifest.task}")
@@ -354,13 +387,8 @@ def load_artifact(
             raise ModelArtifactError(f"invalid expected_feature_names: {exc}") from exc
         if want != manifest.feature_schema_hash:
             raise ModelArtifactError(
-                f"model {name!r} was trained on a different feature schema "
+                f"model {manifest.name!r} was trained on a different feature schema "
                 f"(manifest hash {manifest.feature_schema_hash}, expected {want})"
             )
-
-    cls = ForestRuntime if info.task == "classifier" else ForestRegressorRuntime
-    runtime = cls(data, feature_names=manifest.feature_names, engine=engine, _info=info, _model=model)
-    del model  # the protobuf (several times the file) is not kept
-    return runtime, manifest
 
 

@@ -39,11 +39,12 @@ def model_names(method: Method | str) -> dict[str, str]:
     return names
 
 
-def load_models(method: Method | str = Method.OURS, directory: str | Path | None = None) -> DiagnoserModels:
-    """Load a method's models (checked against their manifests and the method's feature schema)."""
+def load_models(method: Method | str = Method.OURS, directory: str | Path | None = None, *, cache: str = "read") -> DiagnoserModels:
+    """Load a method's models (checked against their manifests and the method's feature schema);
+    ``cache`` as :func:`~aftc_companion.io.artifacts.load_artifact`'s (``write``: the warm-up)."""
     directory = default_models_dir() if directory is None else Path(directory)
     names = feature_names(Method(method).feature_set)
     loaded, manifests = {}, {}
     for role, name in model_names(method).items():
-        loaded[role], manifests[role] = load_artifact(directory, name, expected_feature_names=list(names))
+        loaded[role], manifests[role] = load_artifact(directory, name, expected_feature_names=list(names), cache=cache)
     return DiagnoserModels(classifier=loaded["classifier"], feature_names=names, hard_over=loaded.get("hard_over"), slow_varying=loaded.get("slow_varying"), manifests=manifests)
