@@ -4,6 +4,7 @@ Sub-commands::
 
     aftc simulate   one seeded scenario in process (the contract in docs/simulate.md)
     aftc bench      speed benchmarks (prints what it measured)
+    aftc warm-up    compile and cache everything before anything flies (after an install)
     aftc run        the companion daemon over MAVLink (docs/daemon.md)
     aftc sitl       the simulated vehicle as a PX4-like MAVLink vehicle (docs/mavlink.md)
     aftc demo       vehicle and daemon as processes over UDP, with a fault (docs/daemon.md)
@@ -19,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from aftc_companion.io.argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
@@ -56,12 +57,7 @@ def _add_profile_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate-hz", type=bounded(50.0, 1000.0, "rate-hz"), default=None, metavar="HZ", help="rate of the attitude and IMU streams (px4 profile: 50-1000, default 250)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineParser(prog="aftc", description="Sensor-fault-tolerant attitude companion for quadrotors.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
-    sub.required = True
-
-    sim = sub.add_parser("simulate", help="run one seeded fault scenario in process", description="Run one seeded scenario of the simulated quadrotor (paper Sec. 4 defaults).")
+def _add_simulate(sim: argparse.ArgumentParser) -> None:
     sim.add_argument("--controller", choices=("pftc", "aftc"), default="pftc", help="pftc: LADRC alone (default); aftc: with diagnosis and compensation")
     sim.add_argument("--fault", action="append", default=[], type=arg_type(_parse_fault, "fault"), metavar="KIND:SIZE@T", help="hard_over:DEG@T, stuck:DEG@T or stuck:hold@T, slow_varying:GAIN@T, outlier:DEG@T; repeatable")
     sim.add_argument("--reference", type=arg_type(_parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default 10@0,8@2)")
@@ -75,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", metavar="PATH", help="write the result document (- for stdout)")
     sim.add_argument("--trace", metavar="PATH", help="write the per-step trace (.csv, or .npz)")
 
-    ev = sub.add_parser("evaluate", help="reproduce the paper's tables, ours beside theirs", description="Reproduce the paper's Tables 3-8 and Fig. 10-13 (docs/evaluation.md).")
+
+def _add_evaluate(ev: argparse.ArgumentParser) -> None:
     ev.add_argument("--suite", choices=("paper", "holdout", "harm", "monte-carlo"), default="paper", help="paper: the paper's setup; holdout: our own random held-out scenarios; harm: real-time flights as processes, perturbed, against the same flights without a companion (docs/robustness.md); monte-carlo: the paper's Fig. 9 campaign, 2950 runs a method and setup (docs/campaigns.md)")
     ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=None, metavar="N", help="noise seeds per fault size (paper, default 100; monte-carlo, default 5, at most 100), runs per class (holdout, default 100) or flights (harm, default 210)")
     # campaigns (docs/campaigns.md)
@@ -88,7 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", metavar="PATH", help="write rows and summary as JSON")
     _add_profile_arguments(ev)
 
-    tr = sub.add_parser("train", help="train the shipped models", description="Train the default models from a configuration (default the committed models/training.toml) into a directory; the same configuration and seed give the same bytes (docs/diagnosis.md).")
+
+def _add_train(tr: argparse.ArgumentParser) -> None:
     tr.add_argument("--out", required=True, metavar="DIR", help="output directory (the shipped models/ only with --overwrite-shipped)")
     tr.add_argument("--overwrite-shipped", action="store_true", help="allow --out to be the shipped models/ directory (rebuilding them)")
     tr.add_argument("--config", metavar="FILE", help="training configuration (TOML; default the shipped models/training.toml)")
@@ -97,12 +95,14 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--workers", type=bounded(1, 64, "workers", int), default=1, metavar="N", help="worker processes for the training data's simulated runs (default 1: in process); the same bytes")
     tr.add_argument("--scheduler", default=None, metavar="ADDRESS", help="fly the training data's runs on the Dask cluster at this scheduler (tcp://HOST:8786; the distributed extra); the forests are fitted here")
 
-    opt = sub.add_parser("optimize", help="forest hyperparameters by the sparrow searches SSA and LSSA (Table 2, Fig. 8)", description="Search Table 2's forests' trees and max_features by the vanilla sparrow search and the improved one (LSSA, paper Sec. 3.2.2); print the optima beside Table 2's and compare the curves (docs/optimize.md).")
+
+def _add_optimize(opt: argparse.ArgumentParser) -> None:
     from aftc_companion.research.optimize_cli import add_optimize_arguments
 
     add_optimize_arguments(opt)
 
-    bench = sub.add_parser("bench", help="speed and size, each beside a baseline (prints what it measured)", description="Benchmarks: decision, Diagnoser.update, the daemon over UDP, the simulator, models, the paper suite's pool, the CLI; each figure beside its baseline and goal (docs/evaluation.md).")
+
+def _add_bench(bench: argparse.ArgumentParser) -> None:
     bench.add_argument("suite", choices=("all", "decision", "diagnoser", "daemon", "sim", "models", "suite", "cli"), nargs="?", default="all", help="one section (default all)")
     bench.add_argument("--quick", action="store_true", help="shorter runs (CI): fails only on errors, never on timings")
     bench.add_argument("--json", metavar="PATH", help="write every figure as JSON")
@@ -111,29 +111,77 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--repeat", type=bounded(1, 1000, "repeat", int), default=20, metavar="N", help="sim: repetitions of the single run (default 20)")
     bench.add_argument("--duration", type=bounded(1.0, 3600.0, "duration"), default=None, metavar="S", help="daemon: seconds of real-time flight per rate (default 60; --quick 5)")
 
+
+def _add_run(run: argparse.ArgumentParser) -> None:
+    from aftc_companion.apps.daemon import add_run_arguments
+
+    add_run_arguments(run)
+
+
+def _add_sitl(sitl: argparse.ArgumentParser) -> None:
     from sitl_shim.mavlink.cli import add_sitl_arguments
 
-    from aftc_companion.apps.daemon import add_run_arguments
+    add_sitl_arguments(sitl)
+
+
+def _add_demo(demo: argparse.ArgumentParser) -> None:
     from aftc_companion.apps.demo import add_demo_arguments
 
-    run = sub.add_parser("run", help="the companion daemon over MAVLink", description="The AFTC companion daemon: diagnose pitch-sensor faults over MAVLink (docs/daemon.md).")
-    add_run_arguments(run)
-    sitl = sub.add_parser("sitl", help="the simulated vehicle over MAVLink", description="The simulated quadrotor as a PX4-like MAVLink vehicle (docs/mavlink.md).")
-    add_sitl_arguments(sitl)
-    demo = sub.add_parser("demo", help="vehicle and daemon over UDP with a fault", description="Start the simulated vehicle and the daemon as processes over UDP on PX4's ports, inject a fault, report (docs/daemon.md).")
     add_demo_arguments(demo)
-    rep = sub.add_parser("replay", help="a real flight log through the daemon's diagnosis", description="Replay a PX4 ULog or a MAVLink .tlog through the daemon's assembler and diagnoser at the log's timing (docs/replay.md).")
+
+
+def _add_replay(rep: argparse.ArgumentParser) -> None:
     from aftc_companion.apps.replay import add_replay_arguments
 
     add_replay_arguments(rep)
-    report = sub.add_parser("report", help="PNG figures and a Markdown page from runs' JSON and traces", description="Figures in the manner of the paper from the outputs of aftc simulate, evaluate, replay and demo, and report.md embedding them (docs/report.md).")
+
+
+def _add_report(report: argparse.ArgumentParser) -> None:
     from aftc_companion.research.report import add_report_arguments
 
     add_report_arguments(report)
-    mon = sub.add_parser("monitor", help="live ground-station dashboard of the companion's reports", description="Watch every vehicle on a ground-station link: the companion's state, faults, measured against corrected pitch, events (docs/monitor.md).")
+
+
+def _add_monitor(mon: argparse.ArgumentParser) -> None:
     from aftc_companion.apps.monitor import add_monitor_arguments
 
     add_monitor_arguments(mon)
+
+
+def _add_warmup(w: argparse.ArgumentParser) -> None:
+    w.add_argument("--models-dir", metavar="DIR", default=None, help="the models whose forests' arrays to cache (default the shipped ones, or $AFTC_MODELS_DIR)")
+    w.add_argument("--jit-only", action="store_true", help="only fill numba's caches and the forests' arrays; no ahead-of-time build")
+    w.add_argument("--require-aot", action="store_true", help="exit 1 unless the kernels were built ahead of time and checked (the Makefile's set-up)")
+
+
+#: Every sub-command: (name, help, description, the function adding its arguments). Only the
+#: command run has its arguments built (and their modules imported): ``aftc --help`` and
+#: ``aftc run`` import neither the simulator nor the research code.
+COMMANDS: tuple[tuple[str, str, str, Callable[[argparse.ArgumentParser], None]], ...] = (
+    ("simulate", "run one seeded fault scenario in process", "Run one seeded scenario of the simulated quadrotor (paper Sec. 4 defaults).", _add_simulate),
+    ("evaluate", "reproduce the paper's tables, ours beside theirs", "Reproduce the paper's Tables 3-8 and Fig. 10-13 (docs/evaluation.md).", _add_evaluate),
+    ("train", "train the shipped models", "Train the default models from a configuration (default the committed models/training.toml) into a directory; the same configuration and seed give the same bytes (docs/diagnosis.md).", _add_train),
+    ("optimize", "forest hyperparameters by the sparrow searches SSA and LSSA (Table 2, Fig. 8)", "Search Table 2's forests' trees and max_features by the vanilla sparrow search and the improved one (LSSA, paper Sec. 3.2.2); print the optima beside Table 2's and compare the curves (docs/optimize.md).", _add_optimize),
+    ("bench", "speed and size, each beside a baseline (prints what it measured)", "Benchmarks: decision, Diagnoser.update, the daemon over UDP, the simulator, models, the paper suite's pool, the CLI; each figure beside its baseline and goal (docs/evaluation.md).", _add_bench),
+    ("warm-up", "compile and cache everything before anything flies (after an install)", "Build the core's kernels ahead of time and check them against numba's JIT, fill numba's caches for the vehicle and the research code, cache the forests' arrays (docs/evaluation.md).", _add_warmup),
+    ("run", "the companion daemon over MAVLink", "The AFTC companion daemon: diagnose pitch-sensor faults over MAVLink (docs/daemon.md).", _add_run),
+    ("sitl", "the simulated vehicle over MAVLink", "The simulated quadrotor as a PX4-like MAVLink vehicle (docs/mavlink.md).", _add_sitl),
+    ("demo", "vehicle and daemon over UDP with a fault", "Start the simulated vehicle and the daemon as processes over UDP on PX4's ports, inject a fault, report (docs/daemon.md).", _add_demo),
+    ("replay", "a real flight log through the daemon's diagnosis", "Replay a PX4 ULog or a MAVLink .tlog through the daemon's assembler and diagnoser at the log's timing (docs/replay.md).", _add_replay),
+    ("report", "PNG figures and a Markdown page from runs' JSON and traces", "Figures in the manner of the paper from the outputs of aftc simulate, evaluate, replay and demo, and report.md embedding them (docs/report.md).", _add_report),
+    ("monitor", "live ground-station dashboard of the companion's reports", "Watch every vehicle on a ground-station link: the companion's state, faults, measured against corrected pitch, events (docs/monitor.md).", _add_monitor),
+)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``aftc`` parser with every sub-command's arguments, or (``only``) just that one's."""
+    parser = OneLineParser(prog="aftc", description="Sensor-fault-tolerant attitude companion for quadrotors.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
+    sub.required = True
+    for name, help_, description, add in COMMANDS:
+        p = sub.add_parser(name, help=help_, description=description)
+        if only is None or only == name:
+            add(p)
     return parser
 
 
@@ -208,10 +256,12 @@ def _check(sub: argparse.ArgumentParser, args: argparse.Namespace, extra: list[s
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(only=command if command in {c[0] for c in COMMANDS} else "")
     args, extra = parser.parse_known_args(argv)
     _check(_subparser(parser, args.command), args, extra)
-    from aftc_companion.core.forest import ModelArtifactError
+    from aftc_companion.core.errors import ModelArtifactError
 
     try:
         if args.command == "simulate":
@@ -233,6 +283,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from aftc_companion.research.optimize_cli import run_optimize_command
 
             return run_optimize_command(args, _subparser(parser, "optimize").error)
+        if args.command == "warm-up":
+            from aftc_companion.research.warmup import run_warmup
+
+            return run_warmup(args)
         if args.command == "bench":
             from aftc_companion.research.bench import run_bench
 

@@ -10,7 +10,6 @@ import argparse
 import math
 from collections.abc import Callable
 
-from aftc_companion.core.faults import finite
 
 __all__ = ["EXIT_USAGE", "OneLineParser", "finite", "parse_reference", "parse_gust", "arg_type", "bounded"]
 
@@ -26,6 +25,8 @@ class OneLineParser(argparse.ArgumentParser):
 
 def parse_reference(text: str, max_t_s: float = 1e6) -> tuple[tuple[float, float], ...]:
     """``DEG@T,DEG@T...`` -> ((t_s, pitch_rad), ...), sorted; degrees within +-60."""
+    from aftc_companion.core.faults import finite  # pydantic's import, only when parsing one
+
     steps = []
     for part in text.split(","):
         if "@" not in part:
@@ -47,6 +48,8 @@ def parse_gust(text: str, max_t_s: float = 1e6) -> tuple[float, float]:
     if "@" not in text:
         raise ValueError(f"expected NM@T, got {text!r}")
     nm_s, t_s = text.split("@", 1)
+    from aftc_companion.core.faults import finite
+
     nm, t = finite(nm_s.strip(), "NM"), finite(t_s.strip(), "T")
     if not -5.0 <= nm <= 5.0:
         raise ValueError(f"NM must be within +-5 N m, got {nm:g}")
