@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-__all__ = ["HOT_MESSAGE_IDS", "HotMessage", "split_frame", "frame_crc"]
+__all__ = ["HOT_MESSAGE_IDS", "HotMessage", "hot_message_class", "split_frame", "frame_crc"]
 
 #: The messages decoded here: every sample's four.
 HOT_MESSAGE_IDS = (
@@ -55,7 +55,10 @@ class HotMessage:
     """A decoded sample message: its fields as attributes (arrays as lists, as pymavlink gives
     them) and the accessors of ``pymavlink.MAVLink_message`` that receivers use."""
 
-    __slots__ = ("_msgbuf", "_values")
+    __slots__ = ("_msgbuf", "values")
+    #: the payload's fields as unpacked, in the class's wire order (an array's elements spread
+    #: out): what the sample assembler reads (``mavlink_codec.message_values``)
+    values: tuple
     msg_id: int  # (HIGHRES_IMU has a field named ``id``)
     msgname: str
     fieldnames: tuple[str, ...]
@@ -91,8 +94,8 @@ class HotMessage:
 
 def _field(i: int, n: int) -> property:
     if n:
-        return property(lambda m: list(m._values[i : i + n]), doc=f"values {i}..{i + n - 1} of the payload")
-    return property(lambda m: m._values[i], doc=f"value {i} of the payload")
+        return property(lambda m: list(m.values[i : i + n]), doc=f"values {i}..{i + n - 1} of the payload")
+    return property(lambda m: m.values[i], doc=f"value {i} of the payload")
 
 
 class _Plan:
@@ -122,12 +125,17 @@ class _Plan:
         else:
             values = self.unpacker.unpack_from(frame, _HEADER)
         m = self.cls.__new__(self.cls)
-        m._values = values
+        m.values = values
         m._msgbuf = frame
         return m
 
 
 _PLANS: dict[int, _Plan] = {mid: _Plan(mavlink.mavlink_map[mid]) for mid in HOT_MESSAGE_IDS}
+
+
+def hot_message_class(msg_id: int) -> type[HotMessage]:
+    """The :class:`HotMessage` subclass that a frame of ``msg_id`` (one of HOT_MESSAGE_IDS) decodes to."""
+    return _PLANS[msg_id].cls
 
 
 def split_frame(

@@ -50,6 +50,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink
 
 from aftc_companion.core.samples import PITCH_MOMENT_SCALE_NM, ImuSample, pitch_to_quaternion, quaternion_to_euler
+from aftc_companion.io.hot_frames import HotMessage
 
 __all__ = [
     "mavlink",
@@ -70,6 +71,7 @@ __all__ = [
     "correction_payload",
     "decode_correction",
     "SampleAssembler",
+    "message_values",
     "FlightPhase",
 ]
 
@@ -329,6 +331,44 @@ def decode_correction(msg: mavlink.MAVLink_odometry_message) -> Correction:
     return Correction(time_usec=int(msg.time_usec), pitch_rad=pitch, quality=int(msg.quality))
 
 
+def _field_index(msg_class: type[mavlink.MAVLink_message]) -> dict[str, int]:
+    """Each field's position in the message's flat value tuple (its payload's unpack order; an
+    array field's first element)."""
+    index, i = {}, 0
+    for name, n in zip(msg_class.ordered_fieldnames, msg_class.lengths):
+        index[name] = i
+        i += n
+    return index
+
+
+_ID_IMU, _ID_TARGET, _ID_CONTROL, _ID_ATTITUDE = SAMPLE_MESSAGE_IDS
+_IMU_FIELDS = _field_index(mavlink.MAVLink_highres_imu_message)
+_IMU_TIME, _IMU_ACC, _IMU_GYRO = _IMU_FIELDS["time_usec"], _IMU_FIELDS["xacc"], _IMU_FIELDS["xgyro"]
+_ATT_FIELDS = _field_index(mavlink.MAVLink_attitude_message)
+_ATT_TIME, _ATT_ANGLES, _ATT_RATES = _ATT_FIELDS["time_boot_ms"], _ATT_FIELDS["roll"], _ATT_FIELDS["rollspeed"]
+_TGT_Q = _field_index(mavlink.MAVLink_attitude_target_message)["q"]
+_CTL_FIELDS = _field_index(mavlink.MAVLink_actuator_control_target_message)
+_CTL_CONTROLS, _CTL_GROUP = _CTL_FIELDS["controls"], _CTL_FIELDS["group_mlx"]
+assert (_IMU_FIELDS["yacc"], _IMU_FIELDS["zacc"], _IMU_FIELDS["ygyro"], _IMU_FIELDS["zgyro"]) == (_IMU_ACC + 1, _IMU_ACC + 2, _IMU_GYRO + 1, _IMU_GYRO + 2)
+assert (_ATT_FIELDS["pitch"], _ATT_FIELDS["yaw"], _ATT_FIELDS["pitchspeed"], _ATT_FIELDS["yawspeed"]) == (_ATT_ANGLES + 1, _ATT_ANGLES + 2, _ATT_RATES + 1, _ATT_RATES + 2)
+
+
+def message_values(msg: mavlink.MAVLink_message) -> tuple:
+    """A message's fields as the flat tuple its payload unpacks to (in the order of the class's
+    ``ordered_fieldnames``, arrays spread out): what :mod:`.hot_frames` decodes a frame into, and
+    what :meth:`SampleAssembler.add_values` takes."""
+    if isinstance(msg, HotMessage):
+        return msg.values
+    out: list = []
+    for name, n in zip(msg.ordered_fieldnames, msg.lengths):
+        x = getattr(msg, name)
+        if n > 1:
+            out.extend(x)
+        else:
+            out.append(x)
+    return tuple(out)
+
+
 class SampleAssembler:
     """Companion side: one :class:`ImuSample` per ATTITUDE, joined causally with the latest
     HIGHRES_IMU, ATTITUDE_TARGET and ACTUATOR_CONTROL_TARGET.
@@ -409,7 +449,7 @@ class SampleAssembler:
         self._reset()
 
     def _reset(self) -> None:
-        self._latest: dict[int, tuple[float, mavlink.MAVLink_message]] = {}
+        self._latest: dict[int, tuple[float, tuple]] = {}  # stream -> (its time, its flat values)
         self._last_t = -math.inf
         self._chain: tuple[float, int] | None = None  # off the time line: the newest time, how many in a row
 
@@ -423,51 +463,67 @@ class SampleAssembler:
             return None
         if self.component_id is not None and msg.get_srcComponent() != self.component_id:
             return None
-        if mid != mavlink.MAVLINK_MSG_ID_ATTITUDE:
-            t = msg.time_usec * 1e-6 if mid != mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET else msg.time_boot_ms * 1e-3
-            self._latest[mid] = (t, msg)
+        return self.add_values(mid, message_values(msg))
+
+    def add_values(self, mid: int, v: tuple) -> ImuSample | None:
+        """:meth:`add` of a sample message (``mid`` one of SAMPLE_MESSAGE_IDS) from the configured
+        source, given as its flat field values (:func:`message_values`): the daemon's path, which
+        has checked both already and holds the values as the frame unpacked them."""
+        self.dropped_time_usec = None
+        if mid != _ID_ATTITUDE:
+            self._latest[mid] = (v[0] * 1e-3 if mid == _ID_TARGET else v[0] * 1e-6, v)
             return None
-        t_att = msg.time_boot_ms * 1e-3
-        imu = self._joined(mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, t_att)
+        t_att = v[_ATT_TIME] * 1e-3
+        imu = self._joined(_ID_IMU, t_att)
         t_s = t_att
-        gyro = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
         if imu is not None and abs(imu[0] - t_att) < 1e-3:
             # the estimate of this very IMU sample: its time to the microsecond, and its raw
             # gyro, which the estimator integrated (PX4's ATTITUDE rates are filtered)
-            t_s = int(imu[1].time_usec) * 1e-6
-            gyro = (float(imu[1].xgyro), float(imu[1].ygyro), float(imu[1].zgyro))
+            iv = imu[1]
+            t_s = int(iv[_IMU_TIME]) * 1e-6
+            gyro = (float(iv[_IMU_GYRO]), float(iv[_IMU_GYRO + 1]), float(iv[_IMU_GYRO + 2]))
+        else:
+            gyro = (float(v[_ATT_RATES]), float(v[_ATT_RATES + 1]), float(v[_ATT_RATES + 2]))
         if not self._on_timeline(t_s):
             return None
         self._last_t = t_s
-        target = self._joined(mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, t_att)
-        control = self._joined(mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET, t_att)
-        if control is not None and (control[1].group_mlx != 0 or not math.isfinite(control[1].controls[1])):
+        target = self._joined(_ID_TARGET, t_att)
+        control = self._joined(_ID_CONTROL, t_att)
+        if control is not None and (control[1][_CTL_GROUP] != 0 or not math.isfinite(control[1][_CTL_CONTROLS + 1])):
             control = None
         reference = math.nan
         if target is not None:
             try:
-                reference = quaternion_to_euler(tuple(target[1].q))[1]
+                reference = quaternion_to_euler(target[1][_TGT_Q : _TGT_Q + 4])[1]
             except ValueError:
                 target = None
-        for name, part in (("HIGHRES_IMU", imu), ("ATTITUDE_TARGET", target), ("ACTUATOR_CONTROL_TARGET", control)):
-            if part is None:
-                self.unjoined[name] += 1
+        unjoined = self.unjoined
+        if imu is None:
+            unjoined["HIGHRES_IMU"] += 1
+        if target is None:
+            unjoined["ATTITUDE_TARGET"] += 1
+        if control is None:
+            unjoined["ACTUATOR_CONTROL_TARGET"] += 1
         self.samples += 1
         nan = math.nan
-        acc = (float(imu[1].xacc), float(imu[1].yacc), float(imu[1].zacc)) if imu is not None else (nan, nan, nan)
+        if imu is not None:
+            iv = imu[1]
+            acc = (float(iv[_IMU_ACC]), float(iv[_IMU_ACC + 1]), float(iv[_IMU_ACC + 2]))
+        else:
+            acc = (nan, nan, nan)
         return ImuSample(
-            time_s=t_s,
-            pitch_rad=float(msg.pitch),
-            roll_rad=float(msg.roll),
-            yaw_rad=float(msg.yaw),
-            gyro_x_rad_s=gyro[0],
-            gyro_y_rad_s=gyro[1],
-            gyro_z_rad_s=gyro[2],
-            accel_x_m_s2=acc[0],
-            accel_y_m_s2=acc[1],
-            accel_z_m_s2=acc[2],
-            reference_pitch_rad=reference,
-            u_pitch_nm=float(control[1].controls[1]) * PITCH_MOMENT_SCALE_NM if control is not None else nan,
+            t_s,
+            float(v[_ATT_ANGLES + 1]),
+            float(v[_ATT_ANGLES]),
+            float(v[_ATT_ANGLES + 2]),
+            gyro[0],
+            gyro[1],
+            gyro[2],
+            acc[0],
+            acc[1],
+            acc[2],
+            reference,
+            float(control[1][_CTL_CONTROLS + 1]) * PITCH_MOMENT_SCALE_NM if control is not None else nan,
         )
 
     def _on_timeline(self, t_s: float) -> bool:
@@ -495,7 +551,7 @@ class SampleAssembler:
             self.jumps += 1
         return True
 
-    def _joined(self, mid: int, t_att: float) -> tuple[float, mavlink.MAVLink_message] | None:
+    def _joined(self, mid: int, t_att: float) -> tuple[float, tuple] | None:
         """The newest message of a stream if it is recent enough for an attitude at ``t_att``."""
         part = self._latest.get(mid)
         if part is None or t_att - part[0] > self.max_age_s[mid] or part[0] - t_att > 1e-3:

@@ -37,6 +37,7 @@ from aftc_companion.core.diagnosis.warmup import warm_up
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.kernels import mode as kernel_mode
 from aftc_companion.core.samples import ImuSample
+from aftc_companion.io.hot_frames import HOT_MESSAGE_IDS, HotMessage, hot_message_class
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
 from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, correction_payload, float32_or_nan, mavlink, time_usec_of
 from aftc_companion.io.models import load_models
@@ -61,6 +62,9 @@ OPTIONAL_STREAM_TRIES = 3
 #: The flight phase's stream (landed state) and its rate (Hz): PX4 may not stream it by default.
 PHASE_STREAM = (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)
 _ODOMETRY = mavlink.MAVLink_odometry_message
+#: The classes of the sample messages hot_frames decodes (the daemon's per-frame fast path).
+_HOT_TYPES = frozenset(hot_message_class(mid) for mid in HOT_MESSAGE_IDS)
+_ATT_PITCH = mavlink.MAVLink_attitude_message.ordered_fieldnames.index("pitch")  # in its flat values
 #: HEARTBEAT says STANDBY when no sample came for this long (s of wall time).
 SAMPLES_STALE_S = 2.0
 
@@ -372,15 +376,52 @@ class Companion:
             self._heard.set()
         for m in self.endpoint.parse(data):
             try:
-                answered = self._handle(m, t_rx)
+                # a sample frame that hot_frames decoded, from the autopilot: _handle's path for
+                # it, inline (four of these a step at 1 kHz)
+                answered = self._handle_hot(m, t_rx) if type(m) in _HOT_TYPES else self._handle(m, t_rx)
             except Exception:  # malformed content must never end the service
                 self.stats.handler_errors += 1
                 log.exception("error handling %s", m.get_type())
                 continue
             if answered:  # a datagram may carry several steps: each answer leaves at once,
-                self._flush()
-                self._decide()  # and the sample's decision runs after it
-        self._flush()
+                if self.endpoint.pending:
+                    self.endpoint.flush_nowait()
+                if self.diagnoser.decision_pending:
+                    self._decide()  # and the sample's decision runs after it
+        if self.endpoint.pending:
+            self.endpoint.flush_nowait()
+
+    def _handle_hot(self, m: HotMessage, t_rx: float) -> bool:
+        """:meth:`_handle` of a sample message decoded by :mod:`~aftc_companion.io.hot_frames`
+        (the same steps and counters), reading the frame's header bytes and the decoded values
+        directly; messages from anyone but the autopilot take the general path."""
+        buf = m.get_msgbuf()
+        if (buf[5], buf[6]) != self._autopilot:
+            return self._handle(m, t_rx)
+        if self._tlog is not None:
+            self._tlog.write(buf)
+        seq = buf[4]
+        last = self._ap_seq
+        if last is not None:
+            skipped = (seq - last - 1) & 0xFF
+            if skipped < 128:  # more is a duplicate or a reordered frame, not a loss
+                self.stats.frames_lost += skipped
+        self._ap_seq = seq
+        mid = m.msg_id
+        counts = self.stats.sample_messages
+        counts[m.msgname] = counts.get(m.msgname, 0) + 1
+        self._last_stream_wall[mid] = t_rx
+        sample = self._assembler.add_values(mid, m.values)
+        if sample is not None:
+            self._on_sample(sample, t_rx)
+            return True
+        dropped = self._assembler.dropped_time_usec
+        if dropped is not None and self.settings.send_correction:
+            v = m.values  # an ATTITUDE off the stream's time line: answered, with nothing to fly on
+            self._queue_correction(dropped, _finite_or_zero(v[_ATT_PITCH]), _finite_or_zero(v[_ATT_PITCH - 1]), _finite_or_zero(v[_ATT_PITCH + 1]), CORRECTION_QUALITY_FAILED)
+            self.stats.corrections_failed += 1
+            return True
+        return False
 
     def _decide(self) -> None:
         d = self.diagnoser
