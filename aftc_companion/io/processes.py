@@ -11,6 +11,10 @@ their text output: :func:`write_json_atomic` writes one (a reader never sees hal
 its work, and :func:`read_summary` reads one back with a one-line error. The vehicle's file
 is described in ``docs/mavlink.md``, the daemon's in ``docs/daemon.md``;
 :func:`sitl_summary_line` is the vehicle's human line, rendered from its ``stats``.
+
+:func:`start_pair` can run the daemon under a CPU quota (``daemon_cpu_quota``, a
+:class:`~aftc_companion.io.cpu_quota.CpuQuota`): the slow companion computer of
+``aftc bench daemon --cpu-quota``.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+from aftc_companion.io.cpu_quota import CpuQuota
 
 __all__ = [
     "ChildProcess",
@@ -153,11 +159,17 @@ class ProcessPair:
     daemon_summary_path: Path  # {detections: [...], stats: {...}} (docs/daemon.md)
     vehicle_summary_path: Path  # {stats, faults, metrics} (docs/mavlink.md)
     trace_path: Path | None
+    daemon_quota: CpuQuota | None = None  # the daemon's CPU quota (start_pair's daemon_cpu_quota); its counters stay readable after close()
 
     def close(self) -> None:
-        for child in (self.vehicle, self.daemon):
-            if child is not None:
-                child.close()
+        """Reap both processes, then remove the daemon's quota cgroup (if any)."""
+        try:
+            for child in (self.vehicle, self.daemon):
+                if child is not None:
+                    child.close()
+        finally:
+            if self.daemon_quota is not None:
+                self.daemon_quota.close()
 
 
 def start_pair(
@@ -172,6 +184,7 @@ def start_pair(
     trace: bool = True,
     wait_ready: bool = True,
     echo: bool = False,
+    daemon_cpu_quota: CpuQuota | float | None = None,
 ) -> ProcessPair:
     """Start the daemon, wait until it is ready (``wait_ready``), then the vehicle.
 
@@ -180,18 +193,37 @@ def start_pair(
     ``gcs_port`` from ``gcs_local_port``. Both write their summary JSON into
     ``workdir`` (``summary.json``, ``vehicle_summary.json``), the vehicle its
     trace too (``trace.npz``, with ``trace``). On any failure both are reaped.
+
+    ``daemon_cpu_quota`` (a :class:`~aftc_companion.io.cpu_quota.CpuQuota`, or a share of one
+    core to make one with its default period) runs the daemon as a slow computer: it goes under
+    the quota right after it is spawned, so it loads its models throttled too; the vehicle runs
+    free (the wait for the daemon's ready line is ``READY_TIMEOUT_S / share``). The quota is
+    opened here if it is not yet (``QuotaUnavailable`` before anything starts where no quota
+    can be set), kept as ``ProcessPair.daemon_quota`` and closed by :meth:`ProcessPair.close`
+    (its counters stay readable). Without it, nothing changes.
     """
     daemon_summary = workdir / "summary.json"
     vehicle_summary = workdir / "vehicle_summary.json"
     trace_path = workdir / "trace.npz" if trace else None
-    daemon = ChildProcess(
-        "companion",
-        ["-m", DAEMON_MODULE, "--connection", f"udpin://{LOCALHOST}:{onboard_port}", "--summary-json", str(daemon_summary), *daemon_args],
-        echo=echo,
-    )
-    pair = ProcessPair(daemon, None, workdir, daemon_summary, vehicle_summary, trace_path)
+    quota = None if daemon_cpu_quota is None else daemon_cpu_quota if isinstance(daemon_cpu_quota, CpuQuota) else CpuQuota(daemon_cpu_quota)
+    if quota is not None:
+        quota.open()
     try:
-        if wait_ready and daemon.wait_for_line("companion ready", READY_TIMEOUT_S) is None:
+        daemon = ChildProcess(
+            "companion",
+            ["-m", DAEMON_MODULE, "--connection", f"udpin://{LOCALHOST}:{onboard_port}", "--summary-json", str(daemon_summary), *daemon_args],
+            echo=echo,
+        )
+    except BaseException:
+        if quota is not None:
+            quota.close()
+        raise
+    pair = ProcessPair(daemon, None, workdir, daemon_summary, vehicle_summary, trace_path, quota)
+    try:
+        if quota is not None:
+            quota.add(daemon.proc.pid)
+        ready_timeout_s = READY_TIMEOUT_S / (quota.share if quota is not None else 1.0)  # a throttled daemon loads that much slower
+        if wait_ready and daemon.wait_for_line("companion ready", ready_timeout_s) is None:
             raise RuntimeError(f"the daemon did not get ready: {' / '.join(daemon.lines[-5:]) or 'no output'}")
         argv = [
             "-m", VEHICLE_MODULE,
