@@ -43,7 +43,6 @@ import errno
 import math
 import os
 import re
-import secrets
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,7 +77,8 @@ class QuotaCounters:
 
     ``nr_periods``: periods in which a process of the group wanted to run; ``nr_throttled``:
     those in which it spent the quota and was stopped until the period's end;
-    ``throttled_s``: the stopped time summed over them (seconds of wall time);
+    ``throttled_s``: the stopped time summed over them and over the CPUs the group's threads
+    waited on (seconds of wall time; with two busy threads it can exceed the wall time);
     ``usage_s``: CPU seconds the group used (None where the hierarchy does not count it:
     cgroup v1 without ``cpuacct`` mounted beside ``cpu``).
     """
@@ -336,7 +336,7 @@ class CpuQuota:
             return self
         found, why = _hierarchies()
         for h in found:
-            path = h.parent / f"{NAME_PREFIX}{os.getpid()}-{secrets.token_hex(4)}"
+            path = h.parent / f"{NAME_PREFIX}{os.getpid()}-{os.urandom(4).hex()}"
             try:
                 path.mkdir()
             except OSError as exc:
