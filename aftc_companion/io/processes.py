@@ -302,21 +302,24 @@ def memory_mb(pid: int | None = None) -> dict[str, float]:
     """The memory in MB of this process (or of process ``pid``): ``rss`` (resident now),
     ``anon`` (its private part, the rest being pages of shared libraries and files), ``peak``
     (highest resident so far). NaN where the OS does not tell (``/proc`` is Linux), or once
-    process ``pid`` is gone."""
+    process ``pid`` is gone.
+
+    ``peak`` is the kernel's high-water mark of the process's own address space (``VmHWM``),
+    not ``ru_maxrss``: a child started by ``subprocess`` (vfork, then exec) inherits in
+    ``ru_maxrss`` its parent's high-water mark at the exec, so a small daemon started by a big
+    bench would report the bench's peak. Where ``/proc`` is missing, ``ru_maxrss`` it is."""
     import resource
 
-    fields = {"VmRSS:": "rss", "RssAnon:": "anon"}
-    if pid is None:
-        out = {"rss": math.nan, "anon": math.nan, "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    else:
-        out = {"rss": math.nan, "anon": math.nan, "peak": math.nan}
-        fields["VmHWM:"] = "peak"
+    fields = {"VmRSS:": "rss", "RssAnon:": "anon", "VmHWM:": "peak"}
+    out = {"rss": math.nan, "anon": math.nan, "peak": math.nan}
     with contextlib.suppress(OSError, ValueError, IndexError):
         with open(f"/proc/{'self' if pid is None else pid}/status", encoding="ascii") as fh:
             for line in fh:
                 key = fields.get(line.split(None, 1)[0] if line.strip() else "")
                 if key is not None:
                     out[key] = int(line.split()[1]) / 1024
+    if pid is None and math.isnan(out["peak"]):
+        out["peak"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
 
 
