@@ -110,6 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--batch", type=bounded(1, 4096, "batch", int), default=256, metavar="N", help="sim: batch size (default 256)")
     bench.add_argument("--repeat", type=bounded(1, 1000, "repeat", int), default=20, metavar="N", help="sim: repetitions of the single run (default 20)")
     bench.add_argument("--duration", type=bounded(1.0, 3600.0, "duration"), default=None, metavar="S", help="daemon: seconds of real-time flight per rate (default 60; --quick 5)")
+    bench.add_argument("--rate-hz", type=bounded(50.0, 1000.0, "rate-hz"), default=None, metavar="HZ", help="daemon: the px4 run's stream rate (50-1000, default 250)")
+    bench.add_argument("--cpu-quota", type=bounded(0.001, 1.0, "cpu-quota"), default=None, metavar="SHARE", help="daemon: run the daemon as a slow computer, under a CPU quota of SHARE of one core (a cgroup's CPU bandwidth; root; skipped with a reason where the kernel offers none)")
+    bench.add_argument("--quota-period-ms", type=bounded(1.0, 1000.0, "quota-period-ms"), default=None, metavar="MS", help="with --cpu-quota: the quota's period (default 10 ms, longer below a share of 0.1 so the quota is the kernel's least, 1 ms); a throttled daemon stalls up to period x (1 - SHARE)")
+    bench.add_argument("--quota-runs", action="store_true", help="daemon: add the goal table's slow computers (px4 250 Hz under 0.10, paper 1 kHz under 0.25) to the free runs (the full bench does)")
 
     from sitl_shim.mavlink.cli import add_sitl_arguments
 
@@ -197,6 +201,21 @@ def _check(sub: argparse.ArgumentParser, args: argparse.Namespace, extra: list[s
             sub.error("argument --profile: the monte-carlo suite flies the paper's profile only")
         if args.suite == "monte-carlo" and (args.runs or 5) > 100:
             sub.error("argument --runs: the monte-carlo suite takes at most 100 noise seeds per size")
+    if args.command == "bench":
+        for opt in ("rate_hz", "cpu_quota", "quota_period_ms", "quota_runs"):
+            if getattr(args, opt) not in (None, False) and args.suite not in ("daemon", "all"):
+                sub.error(f"argument --{opt.replace('_', '-')}: only with the daemon section (or all)")
+        if args.quota_period_ms is not None and args.cpu_quota is None:
+            sub.error("argument --quota-period-ms: only with --cpu-quota")
+        if args.quota_runs and args.cpu_quota is not None:
+            sub.error("argument --quota-runs: not with --cpu-quota (which runs both rates under its own share)")
+        if args.cpu_quota is not None:
+            from aftc_companion.io.cpu_quota import CpuQuota
+
+            try:
+                CpuQuota(args.cpu_quota, args.quota_period_ms)
+            except ValueError as exc:
+                sub.error(f"argument --cpu-quota: {exc}")
     if args.command == "train":
         from aftc_companion.io.models import default_models_dir
 
