@@ -410,7 +410,7 @@ def bench_daemon(
     _say(f"  received {sum(received.values())} sample messages ({', '.join(f'{k} {v}' for k, v in sorted(received.items()))}); samples {st['samples']}, "
          f"dropped in the daemon's queue {st['link_dropped_in']}, by the kernel {st.get('kernel_drops')} (receive buffer {st.get('receive_buffer_bytes')} bytes), frames lost {st.get('frames_lost')}, samples missing {st.get('samples_missing')}, bad frames {st['bad_frames']}")
     fresh_goal = _verdict(f"quota_{tag}_fresh_pct", fresh_pct) if quota is not None and (profile, quota.share) in {(p, q) for p, _, q in QUOTA_RUNS} else ""
-    _say(f"  corrections sent {st['corrections_sent']} (quality -1: {st['corrections_failed']}); steps flown on a fresh correction {flown} of {steps} ({fresh_pct:.2f} %)" + fresh_goal)
+    _say(f"  corrections sent {st['corrections_sent']} (quality -1: {st['corrections_failed']}); steps flown on a fresh correction {flown} of {steps} ({fresh_pct:.3f} %)" + fresh_goal)
     _say(f"  daemon cpu {cpu:.1f} % of one core while samples flowed{cal.share_text(cpu / 100, rate)} ({st['stream_cpu_s']:.2f} s in {st['stream_wall_s']:.2f} s; "
          f"{st['cpu_time_s']:.1f} s over its {st['wall_time_s']:.1f} s of serving)" + (_verdict(f"daemon_{tag}_cpu_pct", cpu) if free else ""))
     _say(f"  daemon resident memory peak over its life {peak_mb:.0f} MB (loading the forest; its VmHWM)" + (_verdict("daemon_peak_rss_mb", peak_mb) if free else "")

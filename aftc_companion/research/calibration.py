@@ -5,7 +5,7 @@ machine. So every ``aftc bench`` run first times a *reference step*, and states 
 also as a multiple of it: figures from different days and machines then compare as ratios.
 
 The unit is the **cal**: the median wall time of one reference step in this run (about
-8.5 us on the project's idle 2-core VM, 2026-12-22: a few of a sample's interpreted
+8.5 us on the project's 2-core VM, 8.3-8.6 us on 2026-12-22: a few of a sample's interpreted
 operations). A time ``t`` is ``t / cal`` cal (``0.060 ms = 7.1 cal`` there); a share of one
 core at a stream's rate is the CPU time it implies per sample, in cal (``15 % of a core at
 1 kHz`` is 0.15 ms a sample, ``= 17.6 cal per sample`` there): how many reference steps'
