@@ -25,6 +25,7 @@ __all__ = [
     "quantize_sample",
     "pitch_to_quaternion",
     "quaternion_to_euler",
+    "quaternion_pitch",
     "correction_roundtrip",
     "PITCH_MOMENT_SCALE_NM",
     "REQUIRED_FIELDS",
@@ -201,6 +202,18 @@ def quaternion_to_euler(q: tuple[float, float, float, float]) -> tuple[float, fl
     pitch = math.asin(sinp)
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return roll, pitch, yaw
+
+
+def quaternion_pitch(q) -> float:
+    """The pitch of :func:`quaternion_to_euler` alone (the same arithmetic, bit for bit), for
+    the per-sample path, which needs no roll or yaw of the setpoint."""
+    w, x, y, z = q
+    w, x, y, z = float(w), float(x), float(y), float(z)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not (n > 0 and math.isfinite(n)):
+        raise ValueError("quaternion must be finite and non-zero")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
 
 
 def correction_roundtrip(pitch_rad: float, roll_rad: float = 0.0, yaw_rad: float = 0.0) -> float:

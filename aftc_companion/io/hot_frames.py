@@ -1,10 +1,10 @@
 """The four sample messages decoded in one pass per frame, beside pymavlink's parser.
 
 At 1 kHz the companion receives four frames a step (HIGHRES_IMU, ATTITUDE_TARGET,
-ACTUATOR_CONTROL_TARGET, ATTITUDE). pymavlink's ``parse_buffer`` walks each frame byte by byte
+ACTUATOR_CONTROL_TARGET, ATTITUDE), and ACTUATOR_OUTPUT_STATUS at 50 Hz. pymavlink's ``parse_buffer`` walks each frame byte by byte
 through a state machine in Python, builds a header object and a message object, and cost
 75-100 us per datagram inside the daemon (cold caches), about a fifth of its CPU. A well-formed
-MAVLink 2 frame of one of these four ids needs none of that: its length is in its header.
+MAVLink 2 frame of one of these ids needs none of that: its length is in its header.
 :func:`split_frame` reads the header, checks the CRC (pymavlink's own ``x25crc``, fastcrc's C
 code when installed) and unpacks the payload with the message class's own ``struct`` format
 into a :class:`HotMessage` with the same fields, values and accessors: 8 instead of 32 us for
@@ -26,12 +26,14 @@ from pymavlink.dialects.v20 import common as mavlink
 
 __all__ = ["HOT_MESSAGE_IDS", "HotMessage", "hot_message_class", "split_frame", "frame_crc"]
 
-#: The messages decoded here: every sample's four.
+#: The messages decoded here: every sample's four, and the vehicle's 50 Hz actuator outputs
+#: (which pymavlink's parser took 25-30 us a frame to decode, for a daemon that only counts them).
 HOT_MESSAGE_IDS = (
     mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
     mavlink.MAVLINK_MSG_ID_ATTITUDE,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET,
     mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
+    mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS,
 )
 
 _HEADER = 10  # MAVLink 2: magic, len, incompat, compat, seq, sysid, compid, msgid (3)

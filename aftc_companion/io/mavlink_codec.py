@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from aftc_companion.core.samples import PITCH_MOMENT_SCALE_NM, ImuSample, pitch_to_quaternion, quaternion_to_euler
+from aftc_companion.core.samples import PITCH_MOMENT_SCALE_NM, ImuSample, pitch_to_quaternion, quaternion_pitch, quaternion_to_euler
 from aftc_companion.io.hot_frames import HotMessage
 
 __all__ = [
@@ -494,7 +494,7 @@ class SampleAssembler:
         reference = math.nan
         if target is not None:
             try:
-                reference = quaternion_to_euler(target[1][_TGT_Q : _TGT_Q + 4])[1]
+                reference = quaternion_pitch(target[1][_TGT_Q : _TGT_Q + 4])
             except ValueError:
                 target = None
         unjoined = self.unjoined

@@ -37,7 +37,7 @@ from aftc_companion.core.diagnosis.warmup import warm_up
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.kernels import mode as kernel_mode
 from aftc_companion.core.samples import ImuSample
-from aftc_companion.io.hot_frames import HOT_MESSAGE_IDS, HotMessage, hot_message_class
+from aftc_companion.io.hot_frames import HotMessage, hot_message_class
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
 from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, correction_payload, float32_or_nan, mavlink, time_usec_of
 from aftc_companion.io.models import load_models
@@ -63,7 +63,7 @@ OPTIONAL_STREAM_TRIES = 3
 PHASE_STREAM = (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)
 _ODOMETRY = mavlink.MAVLink_odometry_message
 #: The classes of the sample messages hot_frames decodes (the daemon's per-frame fast path).
-_HOT_TYPES = frozenset(hot_message_class(mid) for mid in HOT_MESSAGE_IDS)
+_HOT_TYPES = frozenset(hot_message_class(mid) for mid in SAMPLE_MESSAGE_IDS)
 _ATT_PITCH = mavlink.MAVLink_attitude_message.ordered_fieldnames.index("pitch")  # in its flat values
 #: HEARTBEAT says STANDBY when no sample came for this long (s of wall time).
 SAMPLES_STALE_S = 2.0
