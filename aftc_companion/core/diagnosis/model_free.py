@@ -114,6 +114,72 @@ def _window_scale(bank, count, avail, seconds):  # pragma: no cover - compiled
     return n, _median_abs(bank[5, end - n : end])
 
 
+#: The engine's per-sample state (:func:`_free_step` reads and writes it): the witness's pitch and
+#: gyro bias, the newest sample's time, rate and raw pitch, the raw pitch's exact repeats in a
+#: row, samples and the time since the last gap, the gaps.
+(_S_CF, _S_BIAS, _S_T_LAST, _S_RATE_LAST, _S_RAW_LAST, _S_REPEATS, _S_SINCE_GAP, _S_T_SINCE_GAP, _S_GAPS) = range(9)
+_N_STATE = 9
+#: Its parameters (the configuration's, once): gap_s, step_z, motion_factor, cf_gain_rad_s,
+#: cf_bias_gain, baseline_s, scale_floor_rad, gyro_integration == "newest".
+(_P_GAP, _P_STEP_Z, _P_MOTION, _P_CF_GAIN, _P_CF_BIAS, _P_BASELINE, _P_FLOOR, _P_NEWEST) = range(8)
+
+
+@kernel("(f8[:, ::1], f8[::1], f8[::1], i8, f8, f8, f8, f8, f8, f8, f8, f8, f8, b1, b1, b1) -> (f8, f8, f8, f8, b1, b1)")
+def _free_step(bank, st, p, k, t, y_raw, y_in, roll, gy, gz, ax, ay, az, frozen, stuck, candidate):  # pragma: no cover - compiled
+    """One sample of the model-free engine's witness, step statistic and histories, in place
+    (:meth:`ModelFreeDiagnosis.update`'s arithmetic, line for line): the Euler pitch rate, the
+    witness's prediction and innovation nu, the step d_k, the robust threshold over the
+    histories before this sample, the gate, the witness's update, the push into the nine rows
+    of ``bank`` and the repeats of the raw pitch. Returns (the prediction, nu, d_k, the
+    threshold, gated, whether this sample (re)started the witness: the first one, or one after
+    a gap)."""
+    cap = bank.shape[1] // 2
+    rate = gy * math.cos(roll) - gz * math.sin(roll)
+    acc = math.sqrt(ax**2 + ay**2 + az**2) if (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)) else np.nan
+    dt = t - st[_S_T_LAST] if k else 0.0
+    gap = k > 0 and dt > p[_P_GAP]
+    restart = k == 0 or gap
+    if restart:  # start, or a gap the witness cannot bridge: re-anchor on the measurement
+        if gap:
+            st[_S_GAPS] += 1.0
+        if not stuck:
+            st[_S_CF] = y_in
+        pred = st[_S_CF]
+        nu = 0.0
+        st[_S_SINCE_GAP] = 0.0
+        st[_S_T_SINCE_GAP] = t
+    else:
+        r_int = rate if p[_P_NEWEST] != 0.0 else 0.5 * (rate + st[_S_RATE_LAST])
+        pred = st[_S_CF] + dt * (r_int - st[_S_BIAS])
+        nu = y_in - pred
+    d = nu - (bank[4, (k - 1) % cap] if not restart else 0.0)
+    # the robust scale of the step over the last baseline_s, of the samples before this one
+    avail = min(int(st[_S_SINCE_GAP]), k, cap)
+    scale = np.inf
+    if avail > 0:
+        n, med = _window_scale(bank, k, avail, p[_P_BASELINE])
+        if n >= 8:
+            v = _STANDARD_MAD * med
+            scale = p[_P_FLOOR] if p[_P_FLOOR] > v else v  # Python's max(v, floor): NaN stays NaN
+    threshold = scale * p[_P_STEP_Z] + p[_P_MOTION] * abs(rate - (st[_S_RATE_LAST] if k else rate)) * dt
+    gated = abs(d) > threshold or (candidate and not restart and abs(nu) > threshold)
+    if not restart:
+        if frozen or stuck or gated:
+            st[_S_CF] = pred
+        else:
+            st[_S_CF] = pred + dt * p[_P_CF_GAIN] * nu
+            st[_S_BIAS] -= dt * p[_P_CF_BIAS] * nu
+    _push_sample(bank, k, t, dt, y_raw, y_in, nu, d, st[_S_CF], rate, acc)
+    st[_S_T_LAST] = t
+    st[_S_RATE_LAST] = rate
+    # exact repeats of the raw pitch in a row: the stuck test's "the newest stuck_repeats + 1
+    # are equal", without reading them back
+    st[_S_REPEATS] = st[_S_REPEATS] + 1.0 if (k and y_raw == st[_S_RAW_LAST]) else 0.0
+    st[_S_RAW_LAST] = y_raw
+    st[_S_SINCE_GAP] += 1.0
+    return pred, nu, d, threshold, gated, restart
+
+
 @dataclass
 class _Candidate:
     k: int  # sample of the step
@@ -165,18 +231,38 @@ class ModelFreeDiagnosis:
         self.chain = CompensationChain()
         self.detections: list[Detection] = []
         self.k = 0
-        self._cf = 0.0
-        self._bias = 0.0
+        # the per-sample state, which _free_step reads and writes (the properties below name it):
+        # the witness's pitch and bias, the newest sample's time, rate and raw pitch, the raw
+        # pitch's repeats in a row, samples and time since the start or the last gap, the gaps
+        self._st = np.zeros(_N_STATE)
+        self._st[[_S_T_LAST, _S_RATE_LAST, _S_RAW_LAST, _S_T_SINCE_GAP]] = math.nan
+        cfg = self.cfg
+        self._p = np.array([cfg.gap_s, cfg.step_z, cfg.motion_factor, cfg.cf_gain_rad_s, cfg.cf_bias_gain, cfg.baseline_s, cfg.scale_floor_rad, 1.0 if cfg.gyro_integration == "newest" else 0.0])
         self._frozen = False
         self._stuck = False
-        self._since_gap = 0  # samples since the start or the last gap
-        self._t_last = self._rate_last = self._raw_last = math.nan  # the newest sample's
-        self._raw_repeats = 0  # the newest raw pitch equals the one before it this many times in a row
-        self._t_since_gap = math.nan
         self._holdoff_until_s = -math.inf
         self._candidate: _Candidate | None = None
         self._ident: _Identification | None = None
-        self.gaps = 0
+
+    def _state_slot(i: int, kind: type = float, doc: str = ""):  # noqa: N805 - a property factory
+        def get(self):
+            return kind(self._st[i])
+
+        def set_(self, value):
+            self._st[i] = value
+
+        return property(get, set_, doc=doc)
+
+    _cf = _state_slot(_S_CF, doc="the witness's pitch after the newest sample (rad)")
+    _bias = _state_slot(_S_BIAS, doc="the witness's gyro bias (rad/s)")
+    _t_last = _state_slot(_S_T_LAST, doc="the newest sample's time (s)")
+    _rate_last = _state_slot(_S_RATE_LAST, doc="the newest sample's Euler pitch rate (rad/s)")
+    _raw_last = _state_slot(_S_RAW_LAST, doc="the newest sample's raw pitch (rad)")
+    _raw_repeats = _state_slot(_S_REPEATS, int, "the newest raw pitch equals the one before it this many times in a row")
+    _since_gap = _state_slot(_S_SINCE_GAP, int, "samples since the start or the last gap")
+    _t_since_gap = _state_slot(_S_T_SINCE_GAP, doc="the time of the start or of the first sample after the last gap (s)")
+    gaps = _state_slot(_S_GAPS, int, "gaps in the stream the witness could not bridge (it re-anchored)")
+    del _state_slot
 
     # --- status ---------------------------------------------------------------------
     @property
@@ -212,47 +298,19 @@ class ModelFreeDiagnosis:
     # --- one sample ---------------------------------------------------------------------
     def update(self, s: ImuSample, decide: bool) -> tuple[float, list[DiagnosisEvent], bool]:
         """Process one sample: (pitch to fly on, events, gated)."""
-        cfg = self.cfg
         k = self.k
         y_raw = s.pitch_rad
         y_in = self.chain.apply(y_raw)
-        rate = s.gyro_y_rad_s * math.cos(s.roll_rad) - s.gyro_z_rad_s * math.sin(s.roll_rad)
-        acc = math.sqrt(s.accel_x_m_s2**2 + s.accel_y_m_s2**2 + s.accel_z_m_s2**2) if s.has_accel else math.nan
-        # the newest time and rate as Python floats (those histories are never rewritten)
-        dt = s.time_s - self._t_last if k else 0.0
-        gap = k > 0 and dt > cfg.gap_s
-        if k == 0 or gap:
-            # start, or a gap the witness cannot bridge: re-anchor on the measurement
-            if gap:
-                self.gaps += 1
-            pred = self._cf = y_in if not self._stuck else self._cf
-            nu = 0.0
-            self._since_gap = 0
-            self._t_since_gap = s.time_s
+        # the witness, the step statistic, the gate, the histories: one compiled call
+        pred, nu, d, threshold, gated, restarted = _free_step(
+            self._bank, self._st, self._p, k, s.time_s, y_raw, y_in, s.roll_rad, s.gyro_y_rad_s, s.gyro_z_rad_s,
+            s.accel_x_m_s2, s.accel_y_m_s2, s.accel_z_m_s2, self._frozen, self._stuck, self._candidate is not None,
+        )
+        if restarted:
             self._candidate = None
-        else:
-            r_int = rate if cfg.gyro_integration == "newest" else 0.5 * (rate + self._rate_last)
-            pred = self._cf + dt * (r_int - self._bias)
-            nu = y_in - pred
-        d = nu - (self.nu[k - 1] if k and not gap else 0.0)
-        threshold = self.scale_rad() * cfg.step_z + cfg.motion_factor * abs(rate - (self._rate_last if k else rate)) * dt
-        gated = bool(abs(d) > threshold or (self._candidate is not None and abs(nu) > threshold))
-        if k and not gap:
-            if self._frozen or self._stuck or gated:
-                self._cf = pred
-            else:
-                self._cf = pred + dt * cfg.cf_gain_rad_s * nu
-                self._bias -= dt * cfg.cf_bias_gain * nu
-        _push_sample(self._bank, k, s.time_s, dt, y_raw, y_in, nu, d, self._cf, rate, acc)
         for h in self._histories:
             h.count += 1
-        self._t_last, self._rate_last = s.time_s, rate
-        # exact repeats of the raw pitch in a row (the raw history is never rewritten): the
-        # stuck test's "the newest stuck_repeats + 1 are equal", without reading them back
-        self._raw_repeats = self._raw_repeats + 1 if k and y_raw == self._raw_last else 0
-        self._raw_last = y_raw
         self.k += 1
-        self._since_gap += 1
         events: list[DiagnosisEvent] = []
         if self._ident is not None:
             events += self._refine(y_raw, s.time_s)
