@@ -300,20 +300,13 @@ def sample_from_row(row: np.ndarray) -> ImuSample:
     A px4 row (its width tells) gives the published sample it holds, with ``u_pitch_nm``
     NaN: PX4 1.14 and later stream no applied control.
     """
-    return ImuSample(
-        time_s=float(row[K.T_TIME]),
-        pitch_rad=float(row[K.T_PITCH_MEAS]),
-        roll_rad=float(row[K.T_ROLL_MEAS]),
-        yaw_rad=float(row[K.T_YAW_MEAS]),
-        gyro_x_rad_s=float(row[K.T_GYRO_X]),
-        gyro_y_rad_s=float(row[K.T_GYRO_Y]),
-        gyro_z_rad_s=float(row[K.T_GYRO_Z]),
-        accel_x_m_s2=float(row[K.T_ACC_X]),
-        accel_y_m_s2=float(row[K.T_ACC_Y]),
-        accel_z_m_s2=float(row[K.T_ACC_Z]),
-        reference_pitch_rad=float(row[K.T_REF]),
-        u_pitch_nm=math.nan if row.shape[0] == K.N_TRACE_PX4 else float(row[K.T_U_APPLIED]),
-    )
+    values = row[_SAMPLE_COLUMNS].tolist()  # one NumPy call for the eleven floats (every step)
+    values.append(math.nan if row.shape[0] == K.N_TRACE_PX4 else float(row[K.T_U_APPLIED]))
+    return ImuSample(*values)
+
+
+#: The trace columns of ImuSample's fields in their order, up to the applied moment.
+_SAMPLE_COLUMNS = np.array([K.T_TIME, K.T_PITCH_MEAS, K.T_ROLL_MEAS, K.T_YAW_MEAS, K.T_GYRO_X, K.T_GYRO_Y, K.T_GYRO_Z, K.T_ACC_X, K.T_ACC_Y, K.T_ACC_Z, K.T_REF])
 
 
 class Vehicle:

@@ -185,6 +185,67 @@ def _answer_each(models, samples, **settings):
     return _run(scenario())
 
 
+def _answer_each_lazily(loader, samples, **settings):
+    """:func:`_answer_each` with the forests loaded only when the stream asks for them."""
+
+    async def scenario():
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        async with Companion(_settings(**settings), fa.companion_link, models_loader=loader) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            got, texts = [], []
+
+            def odometry_noting_texts(m) -> bool:
+                if m.get_type() == "STATUSTEXT":
+                    texts.append(m.text)
+                return m.get_type() == "ODOMETRY"
+
+            for s in samples:
+                await fa.autopilot.send(*codec.sample_messages(s))
+                got.append(codec.decode_correction(await fa.answer(odometry_noting_texts)))
+            stop.set()
+            return await task, got, texts, comp
+
+    return _run(scenario())
+
+
+def test_forests_load_off_the_sample_path_when_the_applied_control_comes_and_answers_stay_the_same(witness_models):
+    """Ours started without its forests: a stream with the applied control has them loaded once,
+    on a worker thread, before the first decision; every answer is the eager daemon's."""
+    import threading
+
+    threads = []
+
+    def loader():
+        threads.append(threading.current_thread())
+        return witness_models
+
+    samples = _samples(round(FLIGHT_S / DT_S), faults=[parse_fault(FAULT)])
+    stats, got, _, comp = _answer_each_lazily(loader, samples)
+    eager_stats, eager = _answer_each(witness_models, samples)
+    assert got == eager
+    assert len(threads) == 1 and threads[0] is not threading.main_thread()
+    assert stats.decisions == eager_stats.decisions > 0 and stats.decisions_without_models == 0
+    assert stats.detections == eager_stats.detections == 1 and stats.models_load_ms is not None
+    assert comp.models is witness_models
+
+
+def test_a_stream_without_the_applied_control_never_loads_the_forests():
+    calls = []
+    samples = [dataclasses.replace(s, u_pitch_nm=math.nan, reference_pitch_rad=math.nan) for s in _samples(300)]
+    stats, got, _, comp = _answer_each_lazily(lambda: calls.append(1), samples)
+    assert calls == [] and comp.models is None and stats.mode == "model-free" and len(got) == len(samples)
+
+
+def test_forests_that_fail_to_load_hand_the_stream_to_the_model_free_diagnosis():
+    def loader():
+        raise OSError("models/witness_classifier.onnx.gz: gone")
+
+    stats, got, texts, _ = _answer_each_lazily(loader, _samples(400))
+    assert "AFTC: models unusable, model-free diagnosis" in texts
+    assert stats.mode == "model-free" and stats.models_load_ms is None and len(got) == 400
+
+
 def test_samples_from_anyone_but_the_autopilot_are_counted_and_ignored(witness_models):
     samples = _samples(SPOOF_STEPS)
     reference = Diagnoser(witness_models, DiagnoserConfig.for_method("ours"))

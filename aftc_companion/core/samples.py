@@ -13,6 +13,7 @@ Frames and units follow PX4 (FRD body, NED world, radians, seconds).
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 import struct
@@ -161,8 +162,16 @@ def quantize_sample(s: ImuSample) -> ImuSample:
     """
     t_us = round(s.time_s * 1e6)
     v = _float32((s.pitch_rad, s.roll_rad, s.yaw_rad, s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s, s.accel_x_m_s2, s.accel_y_m_s2, s.accel_z_m_s2, s.u_pitch_nm / PITCH_MOMENT_SCALE_NM))
-    reference = quaternion_to_euler(pitch_to_quaternion(s.reference_pitch_rad))[1] if math.isfinite(s.reference_pitch_rad) else math.nan
+    ref = s.reference_pitch_rad
+    reference = _wire_reference(ref) if math.isfinite(ref) else math.nan
     return ImuSample(t_us * 1e-6, *v[:9], reference, v[9] * PITCH_MOMENT_SCALE_NM)
+
+
+@functools.lru_cache(maxsize=256)
+def _wire_reference(reference_pitch_rad: float) -> float:
+    """The setpoint's pitch through its float32 ATTITUDE_TARGET quaternion (a pure function of
+    it, kept for the few setpoints a flight holds: the closed loop asks every step)."""
+    return quaternion_pitch(pitch_to_quaternion(reference_pitch_rad))
 
 
 def _float32(values: tuple[float, ...]) -> tuple[float, ...]:
@@ -218,4 +227,4 @@ def quaternion_pitch(q) -> float:
 
 def correction_roundtrip(pitch_rad: float, roll_rad: float = 0.0, yaw_rad: float = 0.0) -> float:
     """The compensated pitch as the firmware decodes it from the ODOMETRY quaternion."""
-    return quaternion_to_euler(pitch_to_quaternion(pitch_rad, roll_rad, yaw_rad))[1]
+    return quaternion_pitch(pitch_to_quaternion(pitch_rad, roll_rad, yaw_rad))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import gc
 import logging
 import signal
@@ -61,6 +62,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     from aftc_companion.apps.daemon.logs import configure_logging
     from aftc_companion.core.forest import ModelArtifactError
+    from aftc_companion.core.method import Method
     from aftc_companion.io.models import load_models
     from aftc_companion.io.processes import numba_without_scipy_blas, output_path_problem
 
@@ -91,9 +93,16 @@ def run_daemon(args: argparse.Namespace) -> int:
     except (ModelArtifactError, OSError) as exc:
         print(f"{prog}: error: models_dir: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    loader = None
+    if kernels != "jit" and Method(settings.method) is Method.OURS:
+        # checked now (a bad file is a one-line error at the start, not in flight), held only once
+        # a stream with the applied control asks for them (never beside a PX4); on numba's JIT
+        # they are kept, the warm-up compiles the decisions' kernels on them
+        models = None
+        loader = functools.partial(load_models, settings.method, settings.models_dir)
     try:
         with asyncio.Runner(loop_factory=_loop_factory()) as runner:
-            return runner.run(_serve(settings, models, prog))
+            return runner.run(_serve(settings, models, loader, prog))
     except KeyboardInterrupt:  # a second Ctrl-C
         return 130
 
@@ -109,7 +118,7 @@ def _loop_factory():
     return uvloop.new_event_loop
 
 
-async def _serve(settings: CompanionSettings, models, prog: str) -> int:
+async def _serve(settings: CompanionSettings, models, loader, prog: str) -> int:
     from aftc_companion.apps.daemon.companion import Companion
     from aftc_companion.core.diagnosis import DiagnoserConfig
     from aftc_companion.core.diagnosis.warmup import warm_up
@@ -137,7 +146,7 @@ async def _serve(settings: CompanionSettings, models, prog: str) -> int:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(sig, stop.set)
     try:
-        async with Companion(settings, link, models=models, warm=False) as companion:
+        async with Companion(settings, link, models=models, models_loader=loader, warm=False) as companion:
             await companion.run(stop)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -76,7 +76,12 @@ class Companion:
     ----------
     settings : the daemon's settings (the link itself is injected, not opened here).
     link : the link to the autopilot (UDP, serial or in memory).
-    models : the diagnoser's forests; default: :func:`load_models` for ``settings.method``.
+    models : the diagnoser's forests; default: :func:`load_models` for ``settings.method``, now,
+        unless ``models_loader`` is given.
+    models_loader : for ours, load the forests only when a stream with the applied control
+        starts the nominal engine (none beside a PX4): called then on a worker thread, off the
+        sample path; the engine's decisions wait for them (the first comes ``warmup_s`` after the
+        stream's start); a failure hands the stream to the model-free diagnosis, and is reported.
     clock : monotonic wall clock (s) for heartbeats, stream requests and latencies.
     warm : run :func:`warm_up` now (False: the caller did, before opening the link).
     notifier : systemd notifications (READY once serving, WATCHDOG, STOPPING); default from
@@ -89,6 +94,7 @@ class Companion:
         link: Link,
         *,
         models: DiagnoserModels | None = None,
+        models_loader: Callable[[], DiagnoserModels] | None = None,
         clock: Callable[[], float] = time.perf_counter,
         warm: bool = True,
         notifier: Notifier | None = None,
@@ -96,8 +102,13 @@ class Companion:
         self.settings = settings
         self._clock = clock
         dcfg = DiagnoserConfig.for_method(settings.method)
-        self.models = load_models(settings.method, settings.models_dir) if models is None else models
+        if models is None and models_loader is None:
+            models = load_models(settings.method, settings.models_dir)
+        self.models = models
+        self._models_loader = models_loader
+        self._models_wanted_at: float | None = None  # wall time the nominal engine asked for them
         self.diagnoser = Diagnoser(self.models, dcfg)
+        self.diagnoser.on_models_wanted = self._want_models
         if warm:
             warm_up(self.models, dcfg)
         signing = Signing.from_file(settings.signing_key_file, accept_unsigned=settings.accept_unsigned) if settings.signing_key_file is not None else None
@@ -217,6 +228,7 @@ class Companion:
         s.restarts, s.time_jumps = self._assembler.restarts, self._assembler.jumps
         s.mode, s.rate_hz = self.diagnoser.mode, self.diagnoser.rate_hz
         s.kernels = kernel_mode()
+        s.decisions_without_models = self.diagnoser.decisions_without_models
         s.refused = dict(self.diagnoser.refused)
         s.numerical_failures = self.diagnoser.numerical_failures
         gaps = self.diagnoser.gaps
@@ -390,6 +402,31 @@ class Companion:
                     self._decide()  # and the sample's decision runs after it
         if self.endpoint.pending:
             self.endpoint.flush_nowait()
+
+    def _want_models(self) -> None:
+        """The nominal engine started without its forests: load them on a worker thread (once)."""
+        if self._models_wanted_at is not None or self._models_loader is None:
+            return
+        self._models_wanted_at = self._clock()
+        log.info("the stream carries the applied control: loading the forests", extra={"aftc": {"event": "models_loading"}})
+        loop = asyncio.get_running_loop()
+        loop.run_in_executor(None, self._models_loader).add_done_callback(self._models_arrived)
+
+    def _models_arrived(self, fut: asyncio.Future) -> None:
+        waited_ms = 1e3 * (self._clock() - (self._models_wanted_at or 0.0))
+        try:
+            models = fut.result()
+            self.diagnoser.provide_models(models)
+        except Exception as exc:  # a model file damaged since the start, a wrong set: model-free
+            why = f"{type(exc).__name__}: {exc}"
+            log.error("the forests cannot be loaded (%s): the stream is diagnosed model-free", why, extra={"aftc": {"event": "models_unusable", "error": why}})
+            self._statustext(mavlink.MAV_SEVERITY_ERROR, "AFTC: models unusable, model-free diagnosis")
+            self.diagnoser.models_unusable(why)
+            self._flush()
+            return
+        self.models = models
+        self.stats.models_load_ms = round(waited_ms, 1)
+        log.info("forests loaded in %.0f ms, off the sample path", waited_ms, extra={"aftc": {"event": "models_loaded", "ms": waited_ms}})
 
     def _handle_hot(self, m: HotMessage, t_rx: float) -> bool:
         """:meth:`_handle` of a sample message decoded by :mod:`~aftc_companion.io.hot_frames`

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import collections
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 import numpy as np
 
 from aftc_companion.core.diagnosis.compensation import Correction, compensated_fault
@@ -40,7 +40,7 @@ from aftc_companion.core.diagnosis.config import DiagnoserConfig
 from aftc_companion.core.diagnosis.methods import WINDOW
 from aftc_companion.core.diagnosis.model_free import ModelFreeDiagnosis
 from aftc_companion.core.diagnosis.nominal import DiagnoserModels, NominalDiagnosis
-from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus, evolve_status
+from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus, evolve_status, status_at
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.feature_sets import feature_names
 from aftc_companion.core.method import Method
@@ -66,17 +66,22 @@ class Diagnoser:
 
     Parameters
     ----------
-    models : the forests (:func:`aftc_companion.io.models.load_models`); the model-free
-        diagnosis needs none (None is accepted with ``config.model = "free"``).
+    models : the forests (:func:`aftc_companion.io.models.load_models`). Ours may start without
+        them (None): the model-free diagnosis needs none, and a stream that turns out to carry
+        the applied control starts the nominal engine without them, which then asks for them
+        (:attr:`wants_models`, ``on_models_wanted``) and takes its decisions once they are given
+        (:meth:`provide_models`); a daemon beside a PX4 never holds a forest it cannot use.
     config : method and tuning; defaults to ours.
     """
 
     def __init__(self, models: DiagnoserModels | None, config: DiagnoserConfig | None = None) -> None:
         self.config = DiagnoserConfig() if config is None else config
         cfg = self.config
+        #: called (no arguments) when an engine that needs the forests started without them
+        self.on_models_wanted: Callable[[], None] | None = None
         if models is None:
-            if cfg.method is not Method.OURS or cfg.model != "free":
-                raise ValueError("only ours, model-free (model = 'free'), runs without models")
+            if cfg.method is not Method.OURS:
+                raise ValueError(f"the {cfg.method} method needs its models from the start; only ours starts without them")
         else:
             if tuple(models.feature_names) != feature_names(cfg.feature_set):
                 raise ValueError(f"models were trained on another feature set than the '{cfg.method}' method uses")
@@ -292,6 +297,33 @@ class Diagnoser:
         own = (e.gaps, e.samples_missing) if isinstance(e, NominalDiagnosis) else (0, 0)
         return (self._gaps_before[0] + own[0], self._gaps_before[1] + own[1])
 
+    @property
+    def wants_models(self) -> bool:
+        """The nominal engine runs without its forests: its decisions wait for :meth:`provide_models`."""
+        return isinstance(self._engine, NominalDiagnosis) and self._engine.models is None
+
+    def provide_models(self, models: DiagnoserModels) -> None:
+        """The forests of a diagnosis started without them (ValueError for another feature set):
+        the nominal engine's decisions take them from its next decision point on."""
+        if tuple(models.feature_names) != feature_names(self.config.feature_set):
+            raise ValueError(f"models were trained on another feature set than the '{self.config.method}' method uses")
+        self.models = models
+        if isinstance(self._engine, NominalDiagnosis) and self._engine.models is None:
+            self._engine.attach_models(models)
+
+    def models_unusable(self, why: str) -> None:
+        """The forests asked for cannot be had (``why``): a nominal engine waiting for them hands
+        over to the model-free diagnosis, which needs none."""
+        if isinstance(self._engine, NominalDiagnosis) and self._engine.models is None:
+            self._record.extend(self._engine.detections)
+            self._start(MODE_FREE)
+            self._reason = f"models unusable ({why}): model-free"
+
+    @property
+    def decisions_without_models(self) -> int:
+        """Decision points the nominal engine passed while its forests were on their way."""
+        return self._engine.decisions_without_models if isinstance(self._engine, NominalDiagnosis) else 0
+
     def _start(self, mode: str) -> None:
         e = self._engine
         if isinstance(e, NominalDiagnosis):
@@ -299,6 +331,8 @@ class Diagnoser:
         self._mode = mode
         self._reason = None
         self._engine = NominalDiagnosis(self.models, self.config) if mode == MODE_NOMINAL else ModelFreeDiagnosis(self.config)
+        if mode == MODE_NOMINAL and self.models is None and self.on_models_wanted is not None:
+            self.on_models_wanted()
         self._free_key = None  # what the model-free engine's last status was built from
         if self._restore:  # the first engine of a restored diagnosis starts compensating
             chain = self._engine.chain
@@ -359,7 +393,7 @@ class Diagnoser:
         prev = self._free_key
         if prev is not None and all(a is b for a, b in zip(key, prev)):
             # nothing but the time changed (the correction objects are immutable)
-            status = evolve_status(self._status, t_s=s.time_s)
+            status = status_at(self._status, s.time_s)
         else:
             kind, size = compensated_fault(stuck, active)
             status = FaultStatus(s.time_s, kind, size, 1.0, None, gated, comp, mode=self._mode, diagnosing=decide, reason=reason)

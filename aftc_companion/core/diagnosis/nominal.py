@@ -33,10 +33,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from aftc_companion.core.diagnosis.compensation import compensated_fault
-from aftc_companion.core.diagnosis.config import DiagnoserConfig
+from aftc_companion.core.diagnosis.config import DiagnoserConfig, Method
 from aftc_companion.core.diagnosis.methods import WINDOW, method_for
 from aftc_companion.core.diagnosis.state import DiagnosisState
-from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus, evolve_status
+from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus, status_at
 from aftc_companion.core.fault_kind import CLASSES, FaultKind
 from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet, compute_features_one, feature_names
 from aftc_companion.core.forest import ForestRegressorRuntime, ForestRuntime
@@ -94,14 +94,24 @@ class NominalDiagnosis:
     config : method and tuning; defaults to ours.
     """
 
-    def __init__(self, models: DiagnoserModels, config: DiagnoserConfig | None = None) -> None:
+    def __init__(self, models: DiagnoserModels | None, config: DiagnoserConfig | None = None) -> None:
         self.config = DiagnoserConfig() if config is None else config
-        expected = feature_names(self.config.feature_set)
-        if tuple(models.feature_names) != expected:
+        if models is None and self.config.method is not Method.OURS:
+            raise ValueError(f"the {self.config.method} method needs its models from the start")
+        self.models: DiagnoserModels | None = None
+        if models is not None:
+            self.attach_models(models)
+        self._method = method_for(self.config, models)
+        #: decision points passed while the models were not there yet (none taken on them)
+        self.decisions_without_models = 0
+        self.reset()
+
+    def attach_models(self, models: DiagnoserModels) -> None:
+        """The forests of an engine started without them (ours only: its per-sample work needs
+        none; its decisions do, and are skipped until they come, :attr:`decisions_without_models`)."""
+        if tuple(models.feature_names) != feature_names(self.config.feature_set):
             raise ValueError(f"models were trained on another feature set than the '{self.config.method}' method uses")
         self.models = models
-        self._method = method_for(self.config, models)
-        self.reset()
 
     def reset(self) -> None:
         """Start afresh: no history, no compensation, an empty record."""
@@ -237,6 +247,8 @@ class NominalDiagnosis:
         handled = self._method.decide_while_stuck(st, k, t) if st.stuck else None
         if handled is not None:
             events += handled
+        elif self.models is None:  # the forests are still on their way (Diagnoser.provide_models)
+            self.decisions_without_models += 1
         else:
             probs = self._classify()
             dst = st.decider.update(probs, t, n_trees=self.models.classifier.n_estimators, change_statistic=change, sprt=on_grid)
@@ -311,5 +323,5 @@ class NominalDiagnosis:
             and key[1] is st.chain.active
             and prev.compensating is (bool(st.chain) or st.stuck)
         ):
-            return evolve_status(prev, t_s=t)
+            return status_at(prev, t)
         return self._snapshot(t, None, gated)

@@ -26,7 +26,7 @@ import numpy as np
 
 from aftc_companion.core.fault_kind import FaultKind
 
-__all__ = ["Detection", "Revision", "DiagnosisEvent", "FaultStatus", "DiagnoserOutput", "evolve_status"]
+__all__ = ["Detection", "Revision", "DiagnosisEvent", "FaultStatus", "DiagnoserOutput", "evolve_status", "status_at"]
 
 
 @dataclass(frozen=True)
@@ -119,6 +119,15 @@ def evolve_status(status: FaultStatus, **changes) -> FaultStatus:
     if not changes.keys() <= d.keys():
         raise TypeError(f"FaultStatus has no field {sorted(changes.keys() - d.keys())[0]!r}")
     d.update(changes)
+    return new
+
+
+def status_at(status: FaultStatus, t_s: float) -> FaultStatus:
+    """``evolve_status(status, t_s=t_s)``, the per-sample case, without its field check."""
+    new = object.__new__(FaultStatus)
+    d = new.__dict__
+    d.update(status.__dict__)
+    d["t_s"] = t_s
     return new
 
 

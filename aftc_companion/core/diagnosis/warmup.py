@@ -35,26 +35,28 @@ FREE_RATE_HZ = 250.0
 _FAULT_RAD = math.radians(2.0)
 
 
-def _streams(models: DiagnoserModels, config: DiagnoserConfig, on_output: Callable[[Diagnoser, DiagnoserOutput], None]) -> tuple[int, int]:
+def _streams(models: DiagnoserModels | None, config: DiagnoserConfig, on_output: Callable[[Diagnoser, DiagnoserOutput], None]) -> tuple[int, int]:
     """Both engines' streams through fresh diagnosers; (decisions run, faults confirmed)."""
     decisions = faults = 0
     ours = config.method.value == "ours"
     if ours and config.model != "auto":  # both engines, whichever this daemon's stream will pick
         config = config.model_copy(update={"model": "auto"})
     # the nominal engine: past its warm-up, its witness baseline and two decisions, then a
-    # 2 deg hard-over for 0.6 s (confirmation, identification, compensation)
-    d = Diagnoser(models, config)
-    cfg = d.config
-    n = round(cfg.warmup_s * cfg.models_rate_hz) + HISTORY_SAMPLES + 200 + 2 * cfg.hop_samples
-    for k in range(n + 600):
-        w = 1e-4 * math.sin(0.1 * k)
-        bias = _FAULT_RAD if k >= n else 0.0
-        out = d.update(ImuSample(k * 1e-3, 0.17 + w + bias, 0.0, 0.0, 0.0, 1e-2 * math.cos(0.1 * k), 0.0, 0.0, 0.0, -9.81, 0.17, 0.0))
-        on_output(d, out)
-        if d.decision_pending:
-            on_output(d, DiagnoserOutput(None, d.status, tuple(d.run_pending())))
-            decisions += d.status.probabilities is not None
-    faults += sum(det.kind.is_fault for det in d.detections)
+    # 2 deg hard-over for 0.6 s (confirmation, identification, compensation); not without the
+    # forests (a daemon that loads them when a stream with the applied control comes)
+    if models is not None:
+        d = Diagnoser(models, config)
+        cfg = d.config
+        n = round(cfg.warmup_s * cfg.models_rate_hz) + HISTORY_SAMPLES + 200 + 2 * cfg.hop_samples
+        for k in range(n + 600):
+            w = 1e-4 * math.sin(0.1 * k)
+            bias = _FAULT_RAD if k >= n else 0.0
+            out = d.update(ImuSample(k * 1e-3, 0.17 + w + bias, 0.0, 0.0, 0.0, 1e-2 * math.cos(0.1 * k), 0.0, 0.0, 0.0, -9.81, 0.17, 0.0))
+            on_output(d, out)
+            if d.decision_pending:
+                on_output(d, DiagnoserOutput(None, d.status, tuple(d.run_pending())))
+                decisions += d.status.probabilities is not None
+        faults += sum(det.kind.is_fault for det in d.detections)
     # the model-free engine (no applied control): past its baseline, then the same hard-over
     free = Diagnoser(models, config)
     dt = 1.0 / FREE_RATE_HZ
@@ -69,11 +71,15 @@ def _streams(models: DiagnoserModels, config: DiagnoserConfig, on_output: Callab
     return decisions, faults
 
 
-def warm_up(models: DiagnoserModels, config: DiagnoserConfig) -> int:
-    """Run both engines' streams once (see the module docstring); returns the nominal engine's
-    decisions. RuntimeError when no decision ran or a stream confirmed no fault: then some
-    kernel would still compile in flight."""
+def warm_up(models: DiagnoserModels | None, config: DiagnoserConfig) -> int:
+    """Run both engines' streams once (see the module docstring; without ``models`` the
+    model-free one only); returns the nominal engine's decisions. RuntimeError when no decision
+    ran or a stream confirmed no fault: then some kernel would still compile in flight."""
     decisions, faults = _streams(models, config, lambda d, out: None)
+    if models is None:
+        if faults < 1:
+            raise RuntimeError("the warm-up confirmed no fault: the confirmation's kernels would compile in flight")
+        return 0
     if decisions == 0:
         raise RuntimeError("the warm-up ran no decision: the kernels would compile in flight")
     if faults < 2 and config.method.value == "ours":
