@@ -95,10 +95,10 @@ def run_daemon(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     loader = None
     if kernels != "jit" and Method(settings.method) is Method.OURS:
-        # checked now (a bad file is a one-line error at the start, not in flight), held only once
-        # a stream with the applied control asks for them (never beside a PX4); on numba's JIT
-        # they are kept, the warm-up compiles the decisions' kernels on them
-        models = None
+        # checked now (a bad file is a one-line error at the start, not in flight) and run once by
+        # the warm-up (the decisions' Python paths, cold, took 16-21 ms on the first one), then
+        # dropped: held again only once a stream with the applied control asks for them (never
+        # beside a PX4); on numba's JIT they are kept (its kernels' memory dwarfs them)
         loader = functools.partial(load_models, settings.method, settings.models_dir)
     try:
         with asyncio.Runner(loop_factory=_loop_factory()) as runner:
@@ -129,6 +129,8 @@ async def _serve(settings: CompanionSettings, models, loader, prog: str) -> int:
     # fills with samples nobody reads, then drops the rest (measured: the first 130-280
     # samples of a late start were stale answers and a gap)
     warm_up(models, DiagnoserConfig.for_method(settings.method))
+    if loader is not None:
+        models = None  # loaded again when a stream needs them (Companion's models_loader)
     # everything built so far (modules, models, compiled kernels) lives as long as the
     # process: kept out of the cyclic collector, whose full passes over it took ~30 ms
     # and delayed the samples behind them

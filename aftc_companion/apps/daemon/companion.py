@@ -12,6 +12,7 @@ import asyncio
 import dataclasses
 import logging
 import math
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -65,6 +66,8 @@ _ODOMETRY = mavlink.MAVLink_odometry_message
 #: The classes of the sample messages hot_frames decodes (the daemon's per-frame fast path).
 _HOT_TYPES = frozenset(hot_message_class(mid) for mid in SAMPLE_MESSAGE_IDS)
 _ATT_PITCH = mavlink.MAVLink_attitude_message.ordered_fieldnames.index("pitch")  # in its flat values
+#: The interpreter's GIL switch interval while the forests load on a worker thread (s).
+MODELS_SWITCH_INTERVAL_S = 2e-4
 #: HEARTBEAT says STANDBY when no sample came for this long (s of wall time).
 SAMPLES_STALE_S = 2.0
 
@@ -409,11 +412,16 @@ class Companion:
             return
         self._models_wanted_at = self._clock()
         log.info("the stream carries the applied control: loading the forests", extra={"aftc": {"event": "models_loading"}})
+        # the loader holds the GIL in stretches; meanwhile the sample path asks for it back
+        # within MODELS_SWITCH_INTERVAL_S instead of the interpreter's 5 ms
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(MODELS_SWITCH_INTERVAL_S)
         loop = asyncio.get_running_loop()
         loop.run_in_executor(None, self._models_loader).add_done_callback(self._models_arrived)
 
     def _models_arrived(self, fut: asyncio.Future) -> None:
         waited_ms = 1e3 * (self._clock() - (self._models_wanted_at or 0.0))
+        sys.setswitchinterval(self._switch_interval)
         try:
             models = fut.result()
             self.diagnoser.provide_models(models)
