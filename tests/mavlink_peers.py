@@ -58,6 +58,20 @@ class OutputLines:
         self._thread.join(timeout_s)
 
 
+#: The share of one core the real-time process tests give the daemon, where the kernel offers a
+#: CPU quota (aftc_companion.io.cpu_quota): a companion computer twice as slow as this machine.
+#: A test asserting on steps, latencies or counters that passes so has the daemon's margin built
+#: in: on a day twice as slow it meets the same conditions unthrottled (docs/evaluation.md).
+REALTIME_DAEMON_SHARE = 0.5
+
+
+def realtime_daemon_quota() -> float | None:
+    """:data:`REALTIME_DAEMON_SHARE` where a quota can be set here, else None (unthrottled)."""
+    from aftc_companion.io.cpu_quota import quota_unavailable_reason
+
+    return REALTIME_DAEMON_SHARE if quota_unavailable_reason() is None else None
+
+
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that was free a moment ago (for peers that bind it themselves)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

@@ -5,6 +5,8 @@ The attacker listens on the vehicle's GCS link for the newest sample time (as an
 ground link can) and sends, to the daemon, forged sample sets from the autopilot's ids 100 s
 ahead, and to the vehicle, forged ODOMETRY from the companion's ids 30 deg off and stamped
 2^62, then a burst of random datagrams to the daemon. docs/robustness.md records a longer run.
+The daemon runs under half a core's CPU quota where the kernel offers one
+(``tests.mavlink_peers.realtime_daemon_quota``): its margin is part of what is tested.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from aftc_companion.core.samples import ImuSample
 from aftc_companion.io import mavlink_codec as codec
 from aftc_companion.io.processes import LOCALHOST, read_summary, start_pair
 
-from tests.mavlink_peers import free_udp_port
+from tests.mavlink_peers import free_udp_port, realtime_daemon_quota
 
 FLIGHT_S = 8.0
 FAULT = "hard_over:2@5"
@@ -82,7 +84,7 @@ def test_attacks_on_the_link_leave_the_flight_as_it_was(tmp_path):
     pair = start_pair(
         tmp_path, vehicle_args=["--duration", f"{FLIGHT_S:g}", "--fault", FAULT, "--log-level", "warning"],
         onboard_port=ports["onboard"], onboard_local_port=ports["onboard_local"],
-        gcs_port=ports["gcs"], gcs_local_port=0,
+        gcs_port=ports["gcs"], gcs_local_port=0, daemon_cpu_quota=realtime_daemon_quota(),
     )
     daemon, vehicle = (LOCALHOST, ports["onboard"]), (LOCALHOST, ports["onboard_local"])
     sent = {"ahead": 0, "odometry_30": 0, "odometry_2_62": 0, "random": 0}
@@ -135,7 +137,7 @@ def test_with_signing_forged_frames_within_the_bound_are_refused_unread(tmp_path
     pair = start_pair(
         tmp_path, vehicle_args=["--duration", "6", "--fault", FAULT, "--log-level", "warning", "--signing-key-file", str(key)],
         daemon_args=["--signing-key-file", str(key)], onboard_port=ports["onboard"], onboard_local_port=ports["onboard_local"],
-        gcs_port=ports["gcs"], gcs_local_port=0,
+        gcs_port=ports["gcs"], gcs_local_port=0, daemon_cpu_quota=realtime_daemon_quota(),
     )
     forged = 0
     try:

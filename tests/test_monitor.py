@@ -24,7 +24,7 @@ from aftc_companion.apps.monitor import Fleet, parse_report, render
 from aftc_companion.core.diagnosis import Detection
 from aftc_companion.core.fault_kind import FaultKind
 
-from tests.mavlink_peers import LOCALHOST, PROCESS_EXIT_TIMEOUT_S, REPO_ROOT, OutputLines, SitlProcess, free_udp_port
+from tests.mavlink_peers import LOCALHOST, PROCESS_EXIT_TIMEOUT_S, REPO_ROOT, OutputLines, SitlProcess, free_udp_port, realtime_daemon_quota
 
 T0 = 1_800_000_000.0  # wall clock of the synthetic streams (s since the epoch)
 COMPANION = 191
@@ -280,8 +280,10 @@ def _local_epoch(stamp: str, ms: str) -> float:
 
 
 def _demo(aftc: list[str], gcs_port: int) -> subprocess.Popen:
+    quota = realtime_daemon_quota()  # the companion as on a computer twice as slow, where the kernel can
     return _popen([*aftc, "demo", "--duration", f"{DEMO_DURATION_S:g}", "--fault", f"hard_over:2@{FAULT_ONSET_S:g}", "--gcs-port", str(gcs_port),
-                   "--gcs-local-port", "0", "--onboard-port", str(free_udp_port()), "--onboard-local-port", "0"], REPO_ROOT)
+                   "--gcs-local-port", "0", "--onboard-port", str(free_udp_port()), "--onboard-local-port", "0",
+                   *(["--cpu-quota", f"{quota:g}"] if quota is not None else [])], REPO_ROOT)
 
 
 AFTC = [sys.executable, "-m", "aftc_companion.apps.cli"]

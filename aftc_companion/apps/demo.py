@@ -69,6 +69,7 @@ def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate-hz", type=bounded(50.0, 1000.0, "rate-hz"), default=None, metavar="HZ", help="px4 profile: the attitude and IMU stream rate (default 250)")
     parser.add_argument("--workdir", metavar="DIR", default=None, help="keep the trace, summaries and tlog here (default: a temporary directory, removed)")
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's log lines")
+    parser.add_argument("--cpu-quota", type=bounded(0.01, 1.0, "cpu-quota"), default=None, metavar="SHARE", help="run the companion as on a slower computer: under a CPU quota of SHARE of one core (a cgroup's CPU bandwidth, docs/evaluation.md; root; a one-line error where the kernel offers none)")
     parser.add_argument("--no-signing", dest="signing", action="store_false", help="run the onboard link unsigned (default: MAVLink 2 signing with a fresh random key in the workdir)")
 
 
@@ -99,6 +100,15 @@ def run_demo(args: argparse.Namespace) -> int:
         daemon_args += ["--signing-key-file", str(key_path)]
     mode = "lockstep" if args.lockstep else "real time"
     mode += ", onboard link signed (MAVLink 2)" if signing else ", onboard link unsigned"
+    quota = getattr(args, "cpu_quota", None)
+    if quota is not None:
+        from aftc_companion.io.cpu_quota import quota_unavailable_reason
+
+        why = quota_unavailable_reason()
+        if why is not None:
+            print(f"{prog}: error: argument --cpu-quota: {why}", file=sys.stderr)
+            return EXIT_USAGE
+        mode += f", the companion under a CPU quota of {100 * quota:g} % of one core"
     print(f"aftc demo: vehicle and companion over UDP, {mode}, {args.duration:g} s, faults: {', '.join(_fault_arg(f.kind.label, f.display_size(), f.t_s) for f in faults)}")
     print(f"  vehicle GCS link -> udp {LOCALHOST}:{args.gcs_port} (QGroundControl / MAVProxy --master=udpin:{LOCALHOST}:{args.gcs_port}); "
           f"onboard {LOCALHOST}:{args.onboard_local_port} -> companion {LOCALHOST}:{args.onboard_port}", flush=True)
@@ -108,7 +118,7 @@ def run_demo(args: argparse.Namespace) -> int:
         pair = start_pair(
             workdir, vehicle_args=vehicle_args, daemon_args=daemon_args,
             onboard_port=args.onboard_port, onboard_local_port=args.onboard_local_port,
-            gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, echo=not args.quiet,
+            gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, echo=not args.quiet, daemon_cpu_quota=quota,
         )
         budget = (args.duration * 20 if args.lockstep else args.duration * 1.5) + 30.0
         code = pair.vehicle.wait(budget)
