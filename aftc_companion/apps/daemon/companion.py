@@ -40,7 +40,7 @@ from aftc_companion.core.kernels import mode as kernel_mode
 from aftc_companion.core.samples import ImuSample
 from aftc_companion.io.hot_frames import HotMessage, hot_message_class
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
-from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, correction_payload, float32_or_nan, mavlink, time_usec_of
+from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, correction_payload, float32_or_nan, mavlink
 from aftc_companion.io.models import load_models
 from aftc_companion.io.processes import memory_mb, write_json_atomic
 from aftc_companion.io.systemd import Notifier
@@ -121,6 +121,8 @@ class Companion:
         self._phase = FlightPhase(*self._autopilot)
         self._last_sample_t = 0.0
         self._mode_reported: tuple[str, str | None] | None = None
+        self._status_mode_seen: str | None = None  # the status mode and reason _report_mode last judged (by identity)
+        self._status_reason_seen: str | None = None
         self._failures_reported = 0
         self._timelines_seen = (0, 0)  # the assembler's restarts and jumps the diagnosis has seen
         self._invalid_before_restarts = 0
@@ -535,30 +537,33 @@ class Companion:
 
     def _on_sample(self, s: ImuSample, t_rx: float) -> None:
         st = self.stats
+        d = self.diagnoser
         st.samples += 1
         if st.samples & 63 == 1:  # CPU checkpoints of the stream, cheap enough to keep on
             if st.samples == 1:
                 self._stream0 = (t_rx, time.process_time())
+                self._diagnosis_t0 = s.time_s
+                self._maybe_restore(s)
             else:
                 st.stream_wall_s = t_rx - self._stream0[0]
                 st.stream_cpu_s = time.process_time() - self._stream0[1]
-        if st.samples == 1:
-            self._diagnosis_t0 = s.time_s
-            self._maybe_restore(s)
-        if (self._assembler.restarts, self._assembler.jumps) != self._timelines_seen:
+        asm = self._assembler
+        if asm.restarts != self._timelines_seen[0] or asm.jumps != self._timelines_seen[1]:
             self._restart_diagnosis(s)
-        gaps = self.diagnoser.gaps
-        out = self.diagnoser.update(s)
-        if self.diagnoser.gaps != gaps:
-            self._report_gap(s, self.diagnoser.gaps[1] - gaps[1])
+        missing = d.samples_missing
+        out = d.update(s)
+        if d.samples_missing != missing:
+            self._report_gap(s, d.samples_missing - missing)
         self._last_sample_t = s.time_s
-        self._report_mode(out.status)
-        t_us = time_usec_of(s)
+        status = out.status
+        if status.mode is not self._status_mode_seen or status.reason is not self._status_reason_seen or d.numerical_failures != self._failures_reported:
+            self._report_mode(status)  # a change (or not judged yet): the full check
+        t_us = round(s.time_s * 1e6)  # time_usec_of
         theta = out.theta_aftc_rad
         if self.settings.send_correction:
-            plausible = theta is not None and abs(theta - s.pitch_rad) <= self._max_offset_rad  # False for NaN
-            if plausible:
-                quality = correction_quality(out.status, theta != s.pitch_rad)
+            pitch = s.pitch_rad
+            if theta is not None and abs(theta - pitch) <= self._max_offset_rad:  # False for NaN
+                quality = CORRECTION_QUALITY_TRUSTED if theta == pitch else correction_quality(status, True)
                 self._queue_correction(t_us, theta, s.roll_rad, s.yaw_rad, quality)
                 st.corrections_sent += 1
                 if quality < CORRECTION_QUALITY_TRUSTED:
@@ -568,20 +573,22 @@ class Companion:
                     st.corrections_implausible += 1
                     if st.corrections_implausible == 1 or st.corrections_implausible % 1000 == 0:
                         log.warning("corrected pitch %.2f deg is %.2f deg from the measured one (at most %g): answered as failed (%d so far)",
-                                    math.degrees(theta), math.degrees(abs(theta - s.pitch_rad)), self.settings.correction_max_offset_deg, st.corrections_implausible)
-                self._queue_correction(t_us, _finite_or_zero(s.pitch_rad), _finite_or_zero(s.roll_rad), _finite_or_zero(s.yaw_rad), CORRECTION_QUALITY_FAILED)
+                                    math.degrees(theta), math.degrees(abs(theta - pitch)), self.settings.correction_max_offset_deg, st.corrections_implausible)
+                self._queue_correction(t_us, _finite_or_zero(pitch), _finite_or_zero(s.roll_rad), _finite_or_zero(s.yaw_rad), CORRECTION_QUALITY_FAILED)
                 st.corrections_failed += 1
         latency = self._clock() - t_rx
         self._latency_sum_s += latency
-        st.max_latency_ms = max(st.max_latency_ms, 1e3 * latency)
+        if 1e3 * latency > st.max_latency_ms:
+            st.max_latency_ms = 1e3 * latency
         if latency > 1e-3:
             st.samples_over_1ms += 1
-        self._report_events(out.events)
-        if out.status.kind is FaultKind.STUCK and self.settings.state_file is not None and s.time_s - self._stuck_saved_t >= STUCK_SAVE_INTERVAL_S:
+        if out.events:
+            self._report_events(out.events)
+        if status.kind is FaultKind.STUCK and self.settings.state_file is not None and s.time_s - self._stuck_saved_t >= STUCK_SAVE_INTERVAL_S:
             self._stuck_saved_t = s.time_s  # the witness moves with the vehicle: saved often while it stands in
             self._save_state()
         if self._named_interval_us and t_us >= self._next_named_us:
-            self._named_values(t_us, out.status, s.pitch_rad, theta)
+            self._named_values(t_us, status, s.pitch_rad, theta)
             nxt = self._next_named_us + self._named_interval_us
             self._next_named_us = nxt if nxt > t_us else t_us + self._named_interval_us
 
@@ -668,6 +675,7 @@ class Companion:
             self._failures_reported = d.numerical_failures
         if not d.rate_judged and status.mode != "off":
             return  # the engine may still hand over once the rate is known: one report, then
+        self._status_mode_seen, self._status_reason_seen = status.mode, status.reason  # _on_sample's fast check
         phase_reasons = ("disarmed", "landed", "settling after takeoff")
         key = (status.mode, None if status.reason in phase_reasons else status.reason)
         if key == self._mode_reported:

@@ -290,6 +290,12 @@ class Diagnoser:
         self._restore = list(corrections)
 
     @property
+    def samples_missing(self) -> int:
+        """:attr:`gaps`' second figure alone (the daemon reads it twice a sample)."""
+        e = self._engine
+        return self._gaps_before[1] + (e.samples_missing if type(e) is NominalDiagnosis else 0)
+
+    @property
     def gaps(self) -> tuple[int, int]:
         """(holes in the stream, samples missing in them) the nominal engine stepped over since
         the start or the last reset (see :class:`NominalDiagnosis`)."""
