@@ -198,14 +198,19 @@ def pitch_to_quaternion(pitch_rad: float, roll_rad: float = 0.0, yaw_rad: float 
     return _float32(q)  # type: ignore[return-value]
 
 
-def quaternion_to_euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
-    """(w, x, y, z) to ZYX Euler angles (roll, pitch, yaw) in radians, in float64."""
+def _unit(q) -> tuple[float, float, float, float]:
+    """(w, x, y, z) as float64, divided by its norm; ValueError for a zero or non-finite one."""
     w, x, y, z = q
     w, x, y, z = float(w), float(x), float(y), float(z)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not (n > 0 and math.isfinite(n)):
         raise ValueError("quaternion must be finite and non-zero")
-    w, x, y, z = w / n, x / n, y / n, z / n
+    return w / n, x / n, y / n, z / n
+
+
+def quaternion_to_euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
+    """(w, x, y, z) to ZYX Euler angles (roll, pitch, yaw) in radians, in float64."""
+    w, x, y, z = _unit(q)
     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     sinp = max(-1.0, min(1.0, 2 * (w * y - z * x)))
     pitch = math.asin(sinp)
@@ -216,12 +221,7 @@ def quaternion_to_euler(q: tuple[float, float, float, float]) -> tuple[float, fl
 def quaternion_pitch(q) -> float:
     """The pitch of :func:`quaternion_to_euler` alone (the same arithmetic, bit for bit), for
     the per-sample path, which needs no roll or yaw of the setpoint."""
-    w, x, y, z = q
-    w, x, y, z = float(w), float(x), float(y), float(z)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if not (n > 0 and math.isfinite(n)):
-        raise ValueError("quaternion must be finite and non-zero")
-    w, x, y, z = w / n, x / n, y / n, z / n
+    w, x, y, z = _unit(q)
     return math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
 
 

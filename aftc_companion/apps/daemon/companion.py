@@ -438,6 +438,15 @@ class Companion:
         self.stats.models_load_ms = round(waited_ms, 1)
         log.info("forests loaded in %.0f ms, off the sample path", waited_ms, extra={"aftc": {"event": "models_loaded", "ms": waited_ms}})
 
+    def _sequence(self, seq: int) -> None:
+        """An autopilot frame's sequence number: the frames lost on the way since the last one."""
+        last = self._ap_seq
+        if last is not None:
+            skipped = (seq - last - 1) & 0xFF
+            if skipped < 128:  # more is a duplicate or a reordered frame, not a loss
+                self.stats.frames_lost += skipped
+        self._ap_seq = seq
+
     def _handle_hot(self, m: HotMessage, t_rx: float) -> bool:
         """:meth:`_handle` of a sample message decoded by :mod:`~aftc_companion.io.hot_frames`
         (the same steps and counters), reading the frame's header bytes and the decoded values
@@ -447,13 +456,7 @@ class Companion:
             return self._handle(m, t_rx)
         if self._tlog is not None:
             self._tlog.write(buf)
-        seq = buf[4]
-        last = self._ap_seq
-        if last is not None:
-            skipped = (seq - last - 1) & 0xFF
-            if skipped < 128:  # more is a duplicate or a reordered frame, not a loss
-                self.stats.frames_lost += skipped
-        self._ap_seq = seq
+        self._sequence(buf[4])
         mid = m.msg_id
         counts = self.stats.sample_messages
         counts[m.msgname] = counts.get(m.msgname, 0) + 1
@@ -486,14 +489,8 @@ class Companion:
         src = (m.get_srcSystem(), m.get_srcComponent())
         if src == (self.settings.system_id, self.settings.component_id):
             return False  # our own frame echoed back
-        if src == self._autopilot:  # frames lost on the way, from the sender's sequence numbers
-            seq = m.get_seq()
-            last = self._ap_seq
-            if last is not None:
-                skipped = (seq - last - 1) & 0xFF
-                if skipped < 128:  # more is a duplicate or a reordered frame, not a loss
-                    self.stats.frames_lost += skipped
-            self._ap_seq = seq
+        if src == self._autopilot:
+            self._sequence(m.get_seq())
         mid = m.get_msgId()
         if mid in SAMPLE_MESSAGE_IDS:
             if src != self._autopilot:
