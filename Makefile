@@ -23,7 +23,7 @@ $(BIN)/.mavproxy: $(BIN)/.installed
 # built ahead of time and checked against numba's JIT (the daemon then runs without numba), numba's
 # caches for the vehicle and the research code, the forests' arrays; again whenever a core or
 # simulator source changed (the build is keyed to the core's sources).
-$(BIN)/.warm: $(BIN)/.installed $(shell find aftc_companion/core sitl_shim -name "*.py" 2>/dev/null)
+$(BIN)/.warm: $(BIN)/.installed $(shell find aftc_companion/core sitl_shim -name "*.py" 2>/dev/null) aftc_companion/io/sample_lane.py
 	$(BIN)/aftc warm-up --require-aot
 	touch $@
 

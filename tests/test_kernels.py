@@ -22,7 +22,7 @@ import pytest
 
 from aftc_companion.core import kernels as K
 from aftc_companion.io import kernels as io_kernels
-from aftc_companion.research.kernel_build import KERNEL_MODULES
+from aftc_companion.io.kernels import KERNEL_MODULES
 
 ROOT = Path(__file__).resolve().parent.parent
 CHILD_TIMEOUT_S = 300.0  # a cold numba cache compiles the JIT side
@@ -61,10 +61,10 @@ def test_malformed_signatures_are_refused_at_definition(bad):
         K.kernel(bad)
 
 
-def test_the_build_lists_every_kernel_module_of_the_core():
-    """KERNEL_MODULES (what the build imports) is every core module that defines a kernel."""
+def test_the_build_lists_every_kernel_module():
+    """KERNEL_MODULES (what the build imports, and its key hashes) is every module that defines a kernel."""
     found = set()
-    for path in (ROOT / "aftc_companion" / "core").rglob("*.py"):
+    for path in (ROOT / "aftc_companion").rglob("*.py"):
         tree = ast.parse(path.read_text(encoding="utf-8"))
         for node in ast.walk(tree):
             if isinstance(node, ast.FunctionDef) and any(isinstance(d, ast.Call) and getattr(d.func, "id", None) == "kernel" for d in node.decorator_list):
@@ -87,12 +87,18 @@ def test_exported_kernels_have_unique_names_and_valid_signatures():
 def test_build_key_changes_with_a_core_source(tmp_path, monkeypatch):
     key = io_kernels.build_key()
     assert key == io_kernels.build_key() and len(key) == 64
-    core = tmp_path / "core"
+    package = tmp_path / "aftc_companion"
+    core = package / "core"
     shutil.copytree(ROOT / "aftc_companion" / "core", core, ignore=shutil.ignore_patterns("__pycache__"))
+    (package / "io").mkdir()
+    shutil.copy(ROOT / "aftc_companion" / "io" / "sample_lane.py", package / "io" / "sample_lane.py")
     monkeypatch.setattr(io_kernels, "_core_dir", lambda: core)
     assert io_kernels.build_key() == key
     (core / "tracker.py").write_text((core / "tracker.py").read_text() + "\n# changed\n")
-    assert io_kernels.build_key() != key
+    changed = io_kernels.build_key()
+    assert changed != key
+    (package / "io" / "sample_lane.py").write_text((package / "io" / "sample_lane.py").read_text() + "\n# changed\n")
+    assert io_kernels.build_key() not in (key, changed)
 
 
 def test_a_stale_or_foreign_build_is_not_taken(tmp_path):

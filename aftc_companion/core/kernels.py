@@ -24,7 +24,7 @@ compiled into those that call them. The signature notation (:func:`parse_signatu
 
     (f8[:, ::1], i8, f8, b1, node[::1]) -> (i8, f8)
 
-scalars ``f8 f4 i8 i4 u4 u1 b1``; arrays ``<dtype>[<dims>]``, the last dimension ``::1`` for a
+scalars ``f8 f4 i8 i4 u8 u4 u1 b1``; arrays ``<dtype>[<dims>]``, the last dimension ``::1`` for a
 C-contiguous array (every other ``:``), all ``:`` for any layout; record dtypes by the names
 given in ``records``; results ``void``, a scalar or a tuple of scalars. This module imports
 nothing outside the standard library until a kernel is defined in ``jit`` mode.
@@ -61,7 +61,7 @@ class KernelModeError(RuntimeError):
     a kernel called from Python that is compiled only into others)."""
 
 
-_SCALARS = {"f8": "float64", "f4": "float32", "i8": "int64", "i4": "int32", "u4": "uint32", "u1": "uint8", "b1": "bool"}
+_SCALARS = {"f8": "float64", "f4": "float32", "i8": "int64", "i4": "int32", "u8": "uint64", "u4": "uint32", "u1": "uint8", "b1": "bool"}
 _ARRAY = re.compile(r"^(\w+)\[([:, 1]*)\]$")
 
 

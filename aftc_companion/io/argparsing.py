@@ -11,7 +11,7 @@ import math
 from collections.abc import Callable
 
 
-__all__ = ["EXIT_USAGE", "OneLineParser", "finite", "parse_reference", "parse_gust", "arg_type", "bounded"]
+__all__ = ["EXIT_USAGE", "OneLineParser", "parse_reference", "parse_gust", "arg_type", "bounded"]
 
 EXIT_USAGE = 2
 

@@ -33,6 +33,7 @@ from aftc_companion.core import kernels as K
 __all__ = [
     "MODULE_NAME",
     "BUILD_FORMAT",
+    "KERNEL_MODULES",
     "KERNELS_ENV",
     "BUILD_DIR_ENV",
     "KernelBuild",
@@ -47,6 +48,18 @@ __all__ = [
 MODULE_NAME = "_aftc_kernels"
 #: The manifest's layout and the build's conventions; a change makes every build stale.
 BUILD_FORMAT = 1
+#: The modules that define kernels (a test holds the list to the tree): the core's, and the
+#: link's sample lane.
+KERNEL_MODULES = (
+    "aftc_companion.core.control",
+    "aftc_companion.core.features",
+    "aftc_companion.core.trees",
+    "aftc_companion.core.witness",
+    "aftc_companion.core.tracker",
+    "aftc_companion.core.diagnosis.model_free",
+    "aftc_companion.core.diagnosis.nominal",
+    "aftc_companion.io.sample_lane",
+)
 #: How a process that calls :func:`select` runs its kernels: auto (default), aot, aot-checked, jit.
 KERNELS_ENV = "AFTC_KERNELS"
 #: A build folder searched first, and written by the warm-up when set.
@@ -82,8 +95,10 @@ def build_key() -> str:
     h.update(f"python {sys.implementation.cache_tag} {platform.machine()} {sys.platform}\n".encode())
     h.update(f"numpy {np.__version__} numba {_version('numba')} llvmlite {_version('llvmlite')}\n".encode())
     root = _core_dir()
-    for path in sorted(root.rglob("*.py")):
-        h.update(path.relative_to(root).as_posix().encode() + b"\0")
+    package = root.parent
+    outside = [package / Path(*name.split(".")[1:]).with_suffix(".py") for name in KERNEL_MODULES if not name.startswith("aftc_companion.core.")]
+    for path in [*sorted(root.rglob("*.py")), *outside]:
+        h.update(path.relative_to(package).as_posix().encode() + b"\0")
         h.update(path.read_bytes())
         h.update(b"\0")
     return h.hexdigest()

@@ -683,6 +683,12 @@ class MavlinkEndpoint:
         self._out.append(bytes(frame))
 
     @property
+    def parser_idle(self) -> bool:
+        """No frame of an earlier chunk waits in pymavlink's parser (always, on a datagram link:
+        a datagram's cut frame is dropped): a datagram can be walked from its first byte."""
+        return self._rx.buf_len() == 0
+
+    @property
     def pending(self) -> bool:
         """True when frames wait for :meth:`flush`."""
         return bool(self._out)

@@ -47,9 +47,11 @@ import math
 import struct
 from dataclasses import dataclass
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from aftc_companion.core.samples import PITCH_MOMENT_SCALE_NM, ImuSample, pitch_to_quaternion, quaternion_pitch, quaternion_to_euler
+from aftc_companion.core.samples import PITCH_MOMENT_SCALE_NM, ImuSample, pitch_to_quaternion, quaternion_to_euler
+from aftc_companion.io import sample_lane as lane
 from aftc_companion.io.hot_frames import HotMessage
 
 __all__ = [
@@ -86,6 +88,7 @@ SAMPLE_MESSAGE_IDS = (
     mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
     mavlink.MAVLINK_MSG_ID_ATTITUDE,
 )
+assert SAMPLE_MESSAGE_IDS == lane.KIND_IDS  # the compiled assembler's kinds, in this order
 #: Of those, the messages a sample cannot be made without.
 REQUIRED_MESSAGE_IDS = (mavlink.MAVLINK_MSG_ID_ATTITUDE,)
 
@@ -342,6 +345,8 @@ def _field_index(msg_class: type[mavlink.MAVLink_message]) -> dict[str, int]:
 
 
 _ID_IMU, _ID_TARGET, _ID_CONTROL, _ID_ATTITUDE = SAMPLE_MESSAGE_IDS
+#: each sample message's kind in the compiled assembler (its ids' order is SAMPLE_MESSAGE_IDS')
+_KIND = {_ID_IMU: lane.K_IMU, _ID_TARGET: lane.K_TARGET, _ID_CONTROL: lane.K_CONTROL, _ID_ATTITUDE: lane.K_ATTITUDE}
 _IMU_FIELDS = _field_index(mavlink.MAVLink_highres_imu_message)
 _IMU_TIME, _IMU_ACC, _IMU_GYRO = _IMU_FIELDS["time_usec"], _IMU_FIELDS["xacc"], _IMU_FIELDS["xgyro"]
 _ATT_FIELDS = _field_index(mavlink.MAVLink_attitude_message)
@@ -427,31 +432,51 @@ class SampleAssembler:
                 raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
         self.system_id = system_id
         self.component_id = component_id
-        self.max_age_s = {
-            mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: imu_max_age_s,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: target_max_age_s,
-            mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET: control_max_age_s,
-        }
         if not (isinstance(confirm_samples, int) and confirm_samples >= 1):
             raise ValueError(f"confirm_samples must be a whole number >= 1, got {confirm_samples!r}")
         self.restart_jump_s = restart_jump_s
         self.confirm_samples = confirm_samples
-        self.samples = 0
-        self.late = 0
-        self.restarts = 0
-        self.jumps = 0
-        self.off_timeline = 0
         #: the time (us) of the attitude just dropped as off the time line (its sender may await
         #: an answer for it), else None
         self.dropped_time_usec: int | None = None
-        #: samples that lacked a stream (message name -> count), by the stream joined
-        self.unjoined: dict[str, int] = {"HIGHRES_IMU": 0, "ATTITUDE_TARGET": 0, "ACTUATOR_CONTROL_TARGET": 0}
-        self._reset()
+        # the arithmetic is sample_lane.assemble's, on these arrays (the daemon's lane shares them)
+        self.params = np.array([imu_max_age_s, target_max_age_s, control_max_age_s, restart_jump_s, float(confirm_samples), PITCH_MOMENT_SCALE_NM])
+        self.counts = np.zeros(lane.N_COUNTS, dtype=np.int64)
+        self.state = lane.new_state()
+        self._v = np.zeros(8)
+        #: what the compiled assembler left: a sample's fields (ImuSample's order), or a dropped attitude's
+        self.out = np.zeros(lane.N_OUT)
 
-    def _reset(self) -> None:
-        self._latest: dict[int, tuple[float, tuple]] = {}  # stream -> (its time, its flat values)
-        self._last_t = -math.inf
-        self._chain: tuple[float, int] | None = None  # off the time line: the newest time, how many in a row
+    @property
+    def samples(self) -> int:
+        """Samples made."""
+        return int(self.counts[lane.C_SAMPLES])
+
+    @property
+    def late(self) -> int:
+        """Attitudes not newer than the last sample (dropped)."""
+        return int(self.counts[lane.C_LATE])
+
+    @property
+    def restarts(self) -> int:
+        """New time lines that began earlier (the autopilot's clock went back)."""
+        return int(self.counts[lane.C_RESTARTS])
+
+    @property
+    def jumps(self) -> int:
+        """New time lines that began later (the stream resumed after a gap)."""
+        return int(self.counts[lane.C_JUMPS])
+
+    @property
+    def off_timeline(self) -> int:
+        """Attitudes off the time line, not (yet) confirmed by the next ones (dropped)."""
+        return int(self.counts[lane.C_OFF_TIMELINE])
+
+    @property
+    def unjoined(self) -> dict[str, int]:
+        """Samples that lacked a stream (message name -> count), by the stream joined."""
+        c = self.counts
+        return {"HIGHRES_IMU": int(c[lane.C_UNJ_IMU]), "ATTITUDE_TARGET": int(c[lane.C_UNJ_TARGET]), "ACTUATOR_CONTROL_TARGET": int(c[lane.C_UNJ_CONTROL])}
 
     def add(self, msg: mavlink.MAVLink_message) -> ImuSample | None:
         """Take one message; returns the sample an ATTITUDE completes, or None."""
@@ -470,93 +495,27 @@ class SampleAssembler:
         source, given as its flat field values (:func:`message_values`): the daemon's path, which
         has checked both already and holds the values as the frame unpacked them."""
         self.dropped_time_usec = None
-        if mid != _ID_ATTITUDE:
-            self._latest[mid] = (v[0] * 1e-3 if mid == _ID_TARGET else v[0] * 1e-6, v)
-            return None
-        t_att = v[_ATT_TIME] * 1e-3
-        imu = self._joined(_ID_IMU, t_att)
-        t_s = t_att
-        if imu is not None and abs(imu[0] - t_att) < 1e-3:
-            # the estimate of this very IMU sample: its time to the microsecond, and its raw
-            # gyro, which the estimator integrated (PX4's ATTITUDE rates are filtered)
-            iv = imu[1]
-            t_s = int(iv[_IMU_TIME]) * 1e-6
-            gyro = (float(iv[_IMU_GYRO]), float(iv[_IMU_GYRO + 1]), float(iv[_IMU_GYRO + 2]))
+        kind = _KIND[mid]
+        x = self._v
+        if kind == lane.K_ATTITUDE:
+            x[:7] = v[_ATT_TIME], v[_ATT_ANGLES], v[_ATT_ANGLES + 1], v[_ATT_ANGLES + 2], v[_ATT_RATES], v[_ATT_RATES + 1], v[_ATT_RATES + 2]
+        elif kind == lane.K_IMU:
+            x[:7] = v[_IMU_TIME], v[_IMU_ACC], v[_IMU_ACC + 1], v[_IMU_ACC + 2], v[_IMU_GYRO], v[_IMU_GYRO + 1], v[_IMU_GYRO + 2]
+        elif kind == lane.K_TARGET:
+            x[:5] = v[0], v[_TGT_Q], v[_TGT_Q + 1], v[_TGT_Q + 2], v[_TGT_Q + 3]
         else:
-            gyro = (float(v[_ATT_RATES]), float(v[_ATT_RATES + 1]), float(v[_ATT_RATES + 2]))
-        if not self._on_timeline(t_s):
-            return None
-        self._last_t = t_s
-        target = self._joined(_ID_TARGET, t_att)
-        control = self._joined(_ID_CONTROL, t_att)
-        if control is not None and (control[1][_CTL_GROUP] != 0 or not math.isfinite(control[1][_CTL_CONTROLS + 1])):
-            control = None
-        reference = math.nan
-        if target is not None:
-            try:
-                reference = quaternion_pitch(target[1][_TGT_Q : _TGT_Q + 4])
-            except ValueError:
-                target = None
-        unjoined = self.unjoined
-        if imu is None:
-            unjoined["HIGHRES_IMU"] += 1
-        if target is None:
-            unjoined["ATTITUDE_TARGET"] += 1
-        if control is None:
-            unjoined["ACTUATOR_CONTROL_TARGET"] += 1
-        self.samples += 1
-        nan = math.nan
-        if imu is not None:
-            iv = imu[1]
-            acc = (float(iv[_IMU_ACC]), float(iv[_IMU_ACC + 1]), float(iv[_IMU_ACC + 2]))
-        else:
-            acc = (nan, nan, nan)
-        return ImuSample(
-            t_s,
-            float(v[_ATT_ANGLES + 1]),
-            float(v[_ATT_ANGLES]),
-            float(v[_ATT_ANGLES + 2]),
-            gyro[0],
-            gyro[1],
-            gyro[2],
-            acc[0],
-            acc[1],
-            acc[2],
-            reference,
-            float(control[1][_CTL_CONTROLS + 1]) * PITCH_MOMENT_SCALE_NM if control is not None else nan,
-        )
+            x[:3] = v[0], v[_CTL_GROUP], v[_CTL_CONTROLS + 1]
+        return self.taken(lane.assemble(self.state, self.counts, self.params, kind, x, self.out))
 
-    def _on_timeline(self, t_s: float) -> bool:
-        """Whether a sample at ``t_s`` is taken (see the class docstring); counts what is not."""
-        last, jump = self._last_t, self.restart_jump_s
-        if last < t_s <= last + jump or last == -math.inf:
-            self._chain = None  # the old time line goes on: whatever was off it was an outlier
-            return True
-        if last - jump <= t_s <= last:
-            self.late += 1
-            return False
-        chain = self._chain
-        n = chain[1] + 1 if chain is not None and chain[0] < t_s <= chain[0] + jump else 1
-        if n < self.confirm_samples:
-            self._chain = (t_s, n)
-            self.off_timeline += 1
+    def taken(self, code: int) -> ImuSample | None:
+        """What :func:`~aftc_companion.io.sample_lane.assemble` (or the lane) left in ``out``
+        for its code: the sample made, or the time of the attitude dropped off the time line."""
+        if code == lane.A_SAMPLE:
+            return ImuSample(*self.out.tolist())
+        if code == lane.A_DROPPED:
+            t_s = float(self.out[0])
             self.dropped_time_usec = round(t_s * 1e6) if 0.0 <= t_s < 1.8e13 else None
-            return False
-        # a new time line: the autopilot's boot clock began again, or the stream resumed after a
-        # gap; the parts kept from before lie outside the new time's joining window
-        self._chain = None
-        if t_s < last:
-            self.restarts += 1
-        else:
-            self.jumps += 1
-        return True
-
-    def _joined(self, mid: int, t_att: float) -> tuple[float, tuple] | None:
-        """The newest message of a stream if it is recent enough for an attitude at ``t_att``."""
-        part = self._latest.get(mid)
-        if part is None or t_att - part[0] > self.max_age_s[mid] or part[0] - t_att > 1e-3:
-            return None
-        return part
+        return None
 
 
 class FlightPhase:

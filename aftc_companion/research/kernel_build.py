@@ -2,7 +2,7 @@
 
 Run by ``aftc warm-up`` in a process of its own (its kernels must be numba's: the build compiles
 the very Python functions that :func:`aftc_companion.core.kernels.kernel` defines, whose calls to
-other kernels resolve to numba dispatchers). Every kernel module of the core is imported, every
+other kernels resolve to numba dispatchers). Every kernel module (the core's and the link's sample lane, ``io.kernels.KERNEL_MODULES``) is imported, every
 exported kernel (one with a signature) is compiled with its signature and the error model the
 JIT uses (``error_model="numpy"``: a division by zero gives inf or NaN, never an exception), for
 the generic CPU of this architecture (the extension must never meet an instruction its machine
@@ -29,24 +29,15 @@ import warnings
 from datetime import datetime, timezone
 from pathlib import Path
 
-__all__ = ["KERNEL_MODULES", "build", "main"]
+from aftc_companion.io.kernels import KERNEL_MODULES
 
-#: The core's modules that define kernels (a test holds the list to the tree).
-KERNEL_MODULES = (
-    "aftc_companion.core.control",
-    "aftc_companion.core.features",
-    "aftc_companion.core.trees",
-    "aftc_companion.core.witness",
-    "aftc_companion.core.tracker",
-    "aftc_companion.core.diagnosis.model_free",
-    "aftc_companion.core.diagnosis.nominal",
-)
+__all__ = ["build", "main"]
 
 
 def _numba_type(arg, records):
     from numba import from_dtype, types
 
-    scalars = {"f8": types.float64, "f4": types.float32, "i8": types.int64, "i4": types.int32, "u4": types.uint32, "u1": types.uint8, "b1": types.boolean}
+    scalars = {"f8": types.float64, "f4": types.float32, "i8": types.int64, "i4": types.int32, "u8": types.uint64, "u4": types.uint32, "u1": types.uint8, "b1": types.boolean}
     dtype = from_dtype(records[arg.dtype]) if arg.dtype in records else scalars[arg.dtype]
     if not arg.is_array:
         return dtype

@@ -17,6 +17,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from aftc_companion.apps.daemon.reports import (
     CORRECTION_QUALITY_FAILED,
     NAME_CONF,
@@ -38,6 +40,7 @@ from aftc_companion.core.diagnosis.warmup import warm_up
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.kernels import mode as kernel_mode
 from aftc_companion.core.samples import ImuSample
+from aftc_companion.io import sample_lane
 from aftc_companion.io.hot_frames import HotMessage, hot_message_class
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
 from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, correction_payload, float32_or_nan, mavlink
@@ -130,7 +133,12 @@ class Companion:
         self._gap_reported_at = -math.inf
         self._drops_reported = 0
         self._drops_said_at = -math.inf
-        self._ap_seq: int | None = None  # the autopilot's last MAVLink sequence number
+        # the link's state shared with the sample lane (io.sample_lane): the autopilot's last MAVLink
+        # sequence number, and what the lane counted (folded into the stats at the end)
+        self._link = sample_lane.new_link()
+        # the lane takes the autopilot's sample frames in one compiled call a datagram; not with
+        # signing (the signature is checked in Python) nor a tlog (every frame is recorded)
+        self._lane = sample_lane.Walk(self._assembler, self._link, *self._autopilot) if signing is None and settings.tlog is None else None
         self.stats = CompanionStats()
         self.detections: list[Detection] = []
         self._tlog: TlogWriter | None = None
@@ -219,6 +227,7 @@ class Companion:
             await asyncio.sleep(period_s / 3)
 
     def _finish(self) -> None:
+        self._fold_lane()
         s = self.stats
         s.wall_time_s = self._clock() - self._t0
         s.cpu_time_s = time.process_time() - self._cpu0
@@ -391,6 +400,68 @@ class Companion:
         self.stats.datagrams += 1
         if not self._heard.is_set():
             self._heard.set()
+        if self._lane is not None and self.endpoint.parser_idle:
+            self._through_lane(data, t_rx)
+        else:
+            self._messages(data, t_rx)
+        if self.endpoint.pending:
+            self.endpoint.flush_nowait()
+
+    def _through_lane(self, data: bytes, t_rx: float) -> None:
+        """A datagram through the sample lane: the autopilot's sample frames assembled in compiled
+        code, each sample and each attitude off the time line answered as it comes, any other
+        frame (and what cannot be framed) handled as :meth:`_messages` handles it."""
+        walk = self._lane
+        buf = np.frombuffer(data, dtype=np.uint8)
+        pos = 0
+        while True:
+            code, start, pos = walk.step(buf, pos)
+            if code == sample_lane.L_END:
+                break
+            if code == sample_lane.L_SAMPLE or code == sample_lane.L_DROPPED:
+                try:
+                    sample = self._assembler.taken(code)
+                    if sample is not None:
+                        self._on_sample(sample, t_rx)
+                    elif not self._answer_dropped(self._assembler.out[1:4].tolist()):
+                        continue
+                except Exception:  # malformed content must never end the service
+                    self.stats.handler_errors += 1
+                    log.exception("error handling a sample")
+                    continue
+                if self.endpoint.pending:
+                    self.endpoint.flush_nowait()
+                if self.diagnoser.decision_pending:
+                    self._decide()
+            else:
+                self._messages(data[start:pos], t_rx)
+                if code == sample_lane.L_REST:
+                    break
+        link = self._link
+        seen = int(link[sample_lane.L_SEEN])
+        if seen:
+            link[sample_lane.L_SEEN] = 0
+            for kind, mid in enumerate(SAMPLE_MESSAGE_IDS):
+                if seen >> kind & 1:
+                    self._last_stream_wall[mid] = t_rx
+
+    def _fold_lane(self) -> None:
+        """The lane's frame counters into the stats and the endpoint's (read at the end)."""
+        link = self._link
+        counts = self.stats.sample_messages
+        for kind, mid in enumerate(SAMPLE_MESSAGE_IDS):
+            n = int(link[sample_lane.L_BY_KIND + kind])
+            if n:
+                name = mavlink.mavlink_map[mid].msgname
+                counts[name] = counts.get(name, 0) + n
+                self.endpoint.stats.by_type[name] += n
+            link[sample_lane.L_BY_KIND + kind] = 0
+        self.endpoint.stats.frames_in += int(link[sample_lane.L_FRAMES_IN])
+        self.stats.frames_lost += int(link[sample_lane.L_FRAMES_LOST])
+        link[sample_lane.L_FRAMES_IN] = link[sample_lane.L_FRAMES_LOST] = 0
+
+    def _messages(self, data: bytes, t_rx: float) -> None:
+        """The messages of a datagram (or of a piece of one), each handled as it comes."""
         for m in self.endpoint.parse(data):
             try:
                 # a sample frame that hot_frames decoded, from the autopilot: _handle's path for
@@ -405,8 +476,6 @@ class Companion:
                     self.endpoint.flush_nowait()
                 if self.diagnoser.decision_pending:
                     self._decide()  # and the sample's decision runs after it
-        if self.endpoint.pending:
-            self.endpoint.flush_nowait()
 
     def _want_models(self) -> None:
         """The nominal engine started without its forests: load them on a worker thread (once)."""
@@ -439,13 +508,15 @@ class Companion:
         log.info("forests loaded in %.0f ms, off the sample path", waited_ms, extra={"aftc": {"event": "models_loaded", "ms": waited_ms}})
 
     def _sequence(self, seq: int) -> None:
-        """An autopilot frame's sequence number: the frames lost on the way since the last one."""
-        last = self._ap_seq
-        if last is not None:
+        """An autopilot frame's sequence number: the frames lost on the way since the last one
+        (the lane counts its own frames the same way, on the same number)."""
+        link = self._link
+        last = int(link[sample_lane.L_AP_SEQ])
+        if last >= 0:
             skipped = (seq - last - 1) & 0xFF
             if skipped < 128:  # more is a duplicate or a reordered frame, not a loss
                 self.stats.frames_lost += skipped
-        self._ap_seq = seq
+        link[sample_lane.L_AP_SEQ] = seq
 
     def _handle_hot(self, m: HotMessage, t_rx: float) -> bool:
         """:meth:`_handle` of a sample message decoded by :mod:`~aftc_companion.io.hot_frames`
@@ -465,13 +536,19 @@ class Companion:
         if sample is not None:
             self._on_sample(sample, t_rx)
             return True
+        v = m.values
+        return self._answer_dropped((v[_ATT_PITCH], v[_ATT_PITCH - 1], v[_ATT_PITCH + 1]))
+
+    def _answer_dropped(self, angles) -> bool:
+        """An ATTITUDE the assembler dropped off the stream's time line (its sender may await an
+        answer): answered as failed, with nothing to fly on; True when an answer was queued."""
         dropped = self._assembler.dropped_time_usec
-        if dropped is not None and self.settings.send_correction:
-            v = m.values  # an ATTITUDE off the stream's time line: answered, with nothing to fly on
-            self._queue_correction(dropped, _finite_or_zero(v[_ATT_PITCH]), _finite_or_zero(v[_ATT_PITCH - 1]), _finite_or_zero(v[_ATT_PITCH + 1]), CORRECTION_QUALITY_FAILED)
-            self.stats.corrections_failed += 1
-            return True
-        return False
+        if dropped is None or not self.settings.send_correction:
+            return False
+        pitch, roll, yaw = angles
+        self._queue_correction(dropped, _finite_or_zero(pitch), _finite_or_zero(roll), _finite_or_zero(yaw), CORRECTION_QUALITY_FAILED)
+        self.stats.corrections_failed += 1
+        return True
 
     def _decide(self) -> None:
         d = self.diagnoser
@@ -505,12 +582,8 @@ class Companion:
             if sample is not None:
                 self._on_sample(sample, t_rx)
                 return True
-            dropped = self._assembler.dropped_time_usec  # set by an ATTITUDE only
-            if dropped is not None and self.settings.send_correction:
-                # off the stream's time line (not yet a restart): answered, with nothing to fly on
-                self._queue_correction(dropped, _finite_or_zero(m.pitch), _finite_or_zero(m.roll), _finite_or_zero(m.yaw), CORRECTION_QUALITY_FAILED)
-                self.stats.corrections_failed += 1
-                return True
+            if self._assembler.dropped_time_usec is not None:  # an ATTITUDE off the time line (not yet a restart)
+                return self._answer_dropped((m.pitch, m.roll, m.yaw))
         elif mid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE):
             if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and src == self._autopilot and not self._autopilot_seen:
                 self._autopilot_seen = True

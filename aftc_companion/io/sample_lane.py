@@ -1,0 +1,305 @@
+"""The sample assembler's arithmetic, compiled, and the daemon's lane from a datagram to a sample.
+
+Two kernels, built ahead of time with the core's (:mod:`aftc_companion.io.kernels`):
+
+:func:`assemble`
+    One sample message into the assembler's state: the newest HIGHRES_IMU, ATTITUDE_TARGET
+    and ACTUATOR_CONTROL_TARGET kept, and an ATTITUDE joined with them into a sample, on the
+    stream's time line (:class:`~aftc_companion.io.mavlink_codec.SampleAssembler` is its Python
+    face and documents the rules; this is the one implementation of them).
+:func:`lane_step`
+    The daemon's datagram, frame by frame: a well-formed unsigned frame of a sample message
+    from the autopilot, its CRC checked, is decoded and assembled here; the walk stops at each
+    completed sample, at each attitude off the time line (both to be answered), and at any other
+    frame, which the daemon's Python handles as before (pymavlink, the counters). At 1 kHz the
+    four sample frames of a step had cost about 35 us of Python a sample between the socket and
+    the diagnoser; here it is one call.
+
+The state, counters and parameters are arrays whose layout the constants below name.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from aftc_companion.core.kernels import kernel
+
+__all__ = [
+    "assemble",
+    "lane_step",
+    "Walk",
+    "new_state",
+    "new_link",
+    "KIND_IDS",
+    "N_STATE",
+    "N_COUNTS",
+    "N_LINK",
+    "N_OUT",
+]
+
+# message kinds (the assembler's input) and the sample ids they come from, in this order
+K_IMU, K_TARGET, K_CONTROL, K_ATTITUDE = range(4)
+#: MAVLink's ids of the kinds: HIGHRES_IMU, ATTITUDE_TARGET, ACTUATOR_CONTROL_TARGET, ATTITUDE
+#: (mavlink_codec.SAMPLE_MESSAGE_IDS, in its order)
+KIND_IDS = (105, 83, 140, 30)
+#: assemble's codes: nothing to answer, a sample in ``out``, an attitude off the time line (its
+#: time in out[0], its pitch, roll, yaw in out[1:4]), a late attitude (dropped, not answered)
+A_NONE, A_SAMPLE, A_DROPPED, A_LATE = range(4)
+#: lane_step's codes: the datagram's end; a sample in ``out``; an attitude off the time line
+#: (as assemble's); a frame for the daemon's Python (its start and end returned); the rest of
+#: the datagram, from the start returned, for pymavlink (its boundaries cannot be trusted)
+L_END, L_SAMPLE, L_DROPPED, L_FRAME, L_REST = range(5)
+
+# the state: the newest of each joined stream (has, its time in s, its fields), then the time line
+(S_IMU_HAS, S_IMU_T, S_IMU_USEC, S_IMU_AX, S_IMU_AY, S_IMU_AZ, S_IMU_GX, S_IMU_GY, S_IMU_GZ,
+ S_TGT_HAS, S_TGT_T, S_TGT_Q0, S_TGT_Q1, S_TGT_Q2, S_TGT_Q3,
+ S_CTL_HAS, S_CTL_T, S_CTL_GROUP, S_CTL_U,
+ S_LAST_T, S_CHAIN_T, S_CHAIN_N) = range(22)
+N_STATE = 22
+# the counters
+(C_SAMPLES, C_LATE, C_RESTARTS, C_JUMPS, C_OFF_TIMELINE, C_UNJ_IMU, C_UNJ_TARGET, C_UNJ_CONTROL) = range(8)
+N_COUNTS = 8
+# the parameters: the joined streams' ages, the time line's jump, the samples that confirm one,
+# the applied moment's full scale
+(P_IMU_AGE, P_TGT_AGE, P_CTL_AGE, P_JUMP, P_CONFIRM, P_MOMENT_SCALE) = range(6)
+N_PARAMS = 6
+# the link's own state for the lane: the autopilot's last sequence number (-1: none yet), frames
+# lost, frames taken, a mask of the sample kinds seen in this datagram, frames taken by kind
+(L_AP_SEQ, L_FRAMES_LOST, L_FRAMES_IN, L_SEEN, L_BY_KIND) = range(5)
+N_LINK = L_BY_KIND + 4
+#: out: a sample's twelve fields in ImuSample's order
+N_OUT = 12
+
+_HEADER = 10
+_SIGNATURE = 13
+_MARKER_V2 = 0xFD
+
+
+def new_link() -> np.ndarray:
+    """A fresh link state for the lane: no sequence number seen, nothing counted."""
+    link = np.zeros(N_LINK, dtype=np.int64)
+    link[L_AP_SEQ] = -1
+    return link
+
+
+def new_state() -> np.ndarray:
+    """A fresh assembler state: nothing joined yet, no time line."""
+    st = np.zeros(N_STATE)
+    st[S_LAST_T] = -np.inf
+    return st
+
+
+@kernel()
+def _joined(st, has, t_index, age, t_att):  # pragma: no cover - compiled
+    """Whether the stream kept at ``has``/``t_index`` is recent enough for an attitude at ``t_att``."""
+    if st[has] == 0.0:
+        return False
+    t = st[t_index]
+    return not (t_att - t > age or t - t_att > 1e-3)
+
+
+@kernel("(f8[::1], i8[::1], f8[::1], i8, f8[::1], f8[::1]) -> i8")
+def assemble(st, cnt, prm, kind, v, out):  # pragma: no cover - compiled
+    """One sample message (``kind``; its fields in ``v``: IMU time_usec, xacc, yacc, zacc, xgyro,
+    ygyro, zgyro; TARGET time_boot_ms, q0..q3; CONTROL time_usec, group_mlx, controls[1];
+    ATTITUDE time_boot_ms, roll, pitch, yaw, rollspeed, pitchspeed, yawspeed) into the state;
+    returns an A_* code, the sample (or the dropped attitude) in ``out``."""
+    if kind == K_IMU:
+        st[S_IMU_HAS] = 1.0
+        st[S_IMU_T] = v[0] * 1e-6
+        st[S_IMU_USEC] = v[0]
+        for i in range(6):
+            st[S_IMU_AX + i] = v[1 + i]
+        return A_NONE
+    if kind == K_TARGET:
+        st[S_TGT_HAS] = 1.0
+        st[S_TGT_T] = v[0] * 1e-3
+        for i in range(4):
+            st[S_TGT_Q0 + i] = v[1 + i]
+        return A_NONE
+    if kind == K_CONTROL:
+        st[S_CTL_HAS] = 1.0
+        st[S_CTL_T] = v[0] * 1e-6
+        st[S_CTL_GROUP] = v[1]
+        st[S_CTL_U] = v[2]
+        return A_NONE
+    t_att = v[0] * 1e-3
+    imu = _joined(st, S_IMU_HAS, S_IMU_T, prm[P_IMU_AGE], t_att)
+    t_s = t_att
+    if imu and abs(st[S_IMU_T] - t_att) < 1e-3:
+        # the estimate of this very IMU sample: its time to the microsecond, and its raw gyro
+        t_s = math.floor(st[S_IMU_USEC]) * 1e-6
+        gx, gy, gz = st[S_IMU_GX], st[S_IMU_GY], st[S_IMU_GZ]
+    else:
+        gx, gy, gz = v[4], v[5], v[6]
+    # the stream's time line (SampleAssembler._on_timeline)
+    last = st[S_LAST_T]
+    jump = prm[P_JUMP]
+    if (last < t_s and t_s <= last + jump) or last == -np.inf:
+        st[S_CHAIN_N] = 0.0  # the old time line goes on: whatever was off it was an outlier
+    elif last - jump <= t_s and t_s <= last:
+        cnt[C_LATE] += 1
+        return A_LATE
+    else:
+        ct = st[S_CHAIN_T]
+        n = st[S_CHAIN_N] + 1.0 if (st[S_CHAIN_N] > 0.0 and ct < t_s and t_s <= ct + jump) else 1.0
+        if n < prm[P_CONFIRM]:
+            st[S_CHAIN_T] = t_s
+            st[S_CHAIN_N] = n
+            cnt[C_OFF_TIMELINE] += 1
+            out[0] = t_s
+            out[1] = v[2]
+            out[2] = v[1]
+            out[3] = v[3]
+            return A_DROPPED
+        st[S_CHAIN_N] = 0.0
+        if t_s < last:
+            cnt[C_RESTARTS] += 1
+        else:
+            cnt[C_JUMPS] += 1
+    st[S_LAST_T] = t_s
+    target = _joined(st, S_TGT_HAS, S_TGT_T, prm[P_TGT_AGE], t_att)
+    control = _joined(st, S_CTL_HAS, S_CTL_T, prm[P_CTL_AGE], t_att)
+    if control and (st[S_CTL_GROUP] != 0.0 or not math.isfinite(st[S_CTL_U])):
+        control = False
+    reference = np.nan
+    if target:  # the setpoint's pitch (samples.quaternion_pitch, the same arithmetic)
+        w, x, y, z = st[S_TGT_Q0], st[S_TGT_Q1], st[S_TGT_Q2], st[S_TGT_Q3]
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        if not (norm > 0 and math.isfinite(norm)):
+            target = False
+        else:
+            w, x, y, z = w / norm, x / norm, y / norm, z / norm
+            sinp = 2 * (w * y - z * x)
+            sinp = sinp if sinp < 1.0 else 1.0  # Python's min(1.0, sinp)
+            sinp = sinp if sinp > -1.0 else -1.0  # and max(-1.0, it)
+            reference = math.asin(sinp)
+    if not imu:
+        cnt[C_UNJ_IMU] += 1
+    if not target:
+        cnt[C_UNJ_TARGET] += 1
+    if not control:
+        cnt[C_UNJ_CONTROL] += 1
+    cnt[C_SAMPLES] += 1
+    out[0] = t_s
+    out[1] = v[2]
+    out[2] = v[1]
+    out[3] = v[3]
+    out[4] = gx
+    out[5] = gy
+    out[6] = gz
+    if imu:
+        out[7] = st[S_IMU_AX]
+        out[8] = st[S_IMU_AY]
+        out[9] = st[S_IMU_AZ]
+    else:
+        out[7] = out[8] = out[9] = np.nan
+    out[10] = reference
+    out[11] = st[S_CTL_U] * prm[P_MOMENT_SCALE] if control else np.nan
+    return A_SAMPLE
+
+
+@kernel("(u1[::1], i8, i8, i8, i8[::1], u1[::1], i8[::1], u1[::1], f4[::1], u4[::1], u8[::1], f8[::1], f8[::1], i8[::1], f8[::1], i8[::1], f8[::1]) -> (i8, i8, i8)")
+def lane_step(buf, pos, sysid, compid, ids, extras, sizes, pay, pay_f4, pay_u4, pay_u8, v, st, cnt, prm, link, out):  # pragma: no cover - compiled
+    """Walk ``buf`` from ``pos`` (see the module docstring); returns (an L_* code, the start of the
+    frame it stopped at, where the walk goes on: after that frame; for L_REST the datagram's end).
+    ``ids``, ``extras``,
+    ``sizes``: the four sample ids in kind order, their CRC extras and payload sizes; ``pay`` a
+    256-byte scratch (``pay_f4``, ``pay_u4``, ``pay_u8`` its views) and ``v`` one for the fields."""
+    n = buf.shape[0]
+    while pos < n:
+        start = pos
+        if n - pos < _HEADER + 2 or buf[pos] != _MARKER_V2:
+            return L_REST, start, n
+        length = buf[pos + 1]
+        incompat = buf[pos + 2]
+        if incompat != 0:  # signed, or flags unknown: not the lane's
+            if incompat & 0xFE:
+                return L_REST, start, n
+            end = pos + _HEADER + length + 2 + _SIGNATURE
+            return (L_FRAME, start, end) if end <= n else (L_REST, start, n)
+        end = pos + _HEADER + length + 2
+        if end > n:
+            return L_REST, start, n
+        mid = buf[pos + 7] | (buf[pos + 8] << 8) | (buf[pos + 9] << 16)
+        kind = -1
+        for i in range(4):
+            if ids[i] == mid:
+                kind = i
+        if kind < 0 or buf[pos + 5] != sysid or buf[pos + 6] != compid or length > sizes[kind]:
+            return L_FRAME, start, end
+        body_end = pos + _HEADER + length
+        crc = 0xFFFF
+        for i in range(pos + 1, body_end + 1):
+            b = buf[i] if i < body_end else extras[kind]  # the checked bytes, then the CRC extra
+            tmp = (b ^ (crc & 0xFF)) & 0xFF
+            tmp = (tmp ^ (tmp << 4)) & 0xFF
+            crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+        if crc != (buf[body_end] | (buf[body_end + 1] << 8)):
+            return L_FRAME, start, end  # pymavlink counts it bad
+        # the frame is the lane's: its sequence, its counters, its payload (zeros trimmed by
+        # MAVLink 2 put back) and its fields
+        seq = buf[pos + 4]
+        if link[L_AP_SEQ] >= 0:
+            skipped = (seq - link[L_AP_SEQ] - 1) & 0xFF
+            if skipped < 128:  # more is a duplicate or a reordered frame, not a loss
+                link[L_FRAMES_LOST] += skipped
+        link[L_AP_SEQ] = seq
+        link[L_FRAMES_IN] += 1
+        link[L_BY_KIND + kind] += 1
+        link[L_SEEN] |= 1 << kind
+        size = sizes[kind]
+        for i in range(size):
+            pay[i] = buf[pos + _HEADER + i] if i < length else 0
+        if kind == 0:  # HIGHRES_IMU: time_usec, xacc yacc zacc, xgyro ygyro zgyro
+            v[0] = np.float64(pay_u8[0])
+            for i in range(6):
+                v[1 + i] = np.float64(pay_f4[2 + i])
+        elif kind == 1:  # ATTITUDE_TARGET: time_boot_ms, q
+            v[0] = np.float64(pay_u4[0])
+            for i in range(4):
+                v[1 + i] = np.float64(pay_f4[1 + i])
+        elif kind == 2:  # ACTUATOR_CONTROL_TARGET: time_usec, group_mlx, controls[1]
+            v[0] = np.float64(pay_u8[0])
+            v[1] = np.float64(pay[40])
+            v[2] = np.float64(pay_f4[3])
+        else:  # ATTITUDE: time_boot_ms, roll pitch yaw, rollspeed pitchspeed yawspeed
+            v[0] = np.float64(pay_u4[0])
+            for i in range(6):
+                v[1 + i] = np.float64(pay_f4[1 + i])
+        code = assemble(st, cnt, prm, kind, v, out)  # the kinds are the ids' order
+        pos = end
+        if code == A_SAMPLE:
+            return L_SAMPLE, start, pos
+        if code == A_DROPPED:
+            return L_DROPPED, start, pos
+    return L_END, n, n
+
+
+assert (L_SAMPLE, L_DROPPED) == (A_SAMPLE, A_DROPPED)  # a lane's code is the assembler's for these two
+
+
+class Walk:
+    """:func:`lane_step` for one assembler (its arrays: state, counters, parameters, ``out``) and
+    one link state (:func:`new_link`), taking the sample messages of ``system_id``/``component_id``.
+
+    ``step(buf, pos)`` returns lane_step's (code, the frame's start, where to go on); for L_SAMPLE
+    and L_DROPPED the assembler's ``taken(code)`` reads what it left.
+    """
+
+    def __init__(self, assembler, link: np.ndarray, system_id: int, component_id: int) -> None:
+        from pymavlink.dialects.v20 import common as mavlink
+
+        classes = [mavlink.mavlink_map[m] for m in KIND_IDS]
+        self._ids = np.array(KIND_IDS, dtype=np.int64)
+        self._extras = np.array([c.crc_extra for c in classes], dtype=np.uint8)
+        self._sizes = np.array([c.unpacker.size for c in classes], dtype=np.int64)
+        self._pay = np.zeros(256, dtype=np.uint8)
+        self._v = np.zeros(8)
+        self._fixed = (system_id, component_id, self._ids, self._extras, self._sizes, self._pay, self._pay.view(np.float32), self._pay.view(np.uint32), self._pay.view(np.uint64), self._v)
+        self._arrays = (assembler.state, assembler.counts, assembler.params, link, assembler.out)
+
+    def step(self, buf: np.ndarray, pos: int) -> tuple[int, int, int]:
+        return lane_step(buf, pos, *self._fixed, *self._arrays)
