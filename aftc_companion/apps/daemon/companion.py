@@ -404,8 +404,7 @@ class Companion:
             self._through_lane(data, t_rx)
         else:
             self._messages(data, t_rx)
-        if self.endpoint.pending:
-            self.endpoint.flush_nowait()
+        self._flush()
 
     def _through_lane(self, data: bytes, t_rx: float) -> None:
         """A datagram through the sample lane: the autopilot's sample frames assembled in compiled
@@ -429,10 +428,8 @@ class Companion:
                     self.stats.handler_errors += 1
                     log.exception("error handling a sample")
                     continue
-                if self.endpoint.pending:
-                    self.endpoint.flush_nowait()
-                if self.diagnoser.decision_pending:
-                    self._decide()
+                self._flush()  # each answer leaves at once, and the sample's decision runs after it
+                self._decide()
             else:
                 self._messages(data[start:pos], t_rx)
                 if code == sample_lane.L_REST:
@@ -472,10 +469,8 @@ class Companion:
                 log.exception("error handling %s", m.get_type())
                 continue
             if answered:  # a datagram may carry several steps: each answer leaves at once,
-                if self.endpoint.pending:
-                    self.endpoint.flush_nowait()
-                if self.diagnoser.decision_pending:
-                    self._decide()  # and the sample's decision runs after it
+                self._flush()
+                self._decide()  # and the sample's decision runs after it
 
     def _want_models(self) -> None:
         """The nominal engine started without its forests: load them on a worker thread (once)."""
