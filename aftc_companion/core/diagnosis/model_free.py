@@ -101,17 +101,22 @@ def _push_sample(bank, k, t, dt, raw, y, nu, d, cf, rate, acc):  # pragma: no co
     bank[8, i] = bank[8, j] = acc
 
 
-@kernel("(f8[:, ::1], i8, i8, f8) -> (i8, f8)")
-def _window_scale(bank, count, avail, seconds):  # pragma: no cover - compiled
-    """(n, median |d|) over the newest n of ``count`` samples within ``seconds`` of the newest,
-    of the newest ``avail``: ``_window`` and ``_median_abs`` in one call (NaN when n < 8)."""
+@kernel("(f8[:, ::1], i8, i8, f8, f8) -> f8")
+def _step_scale(bank, count, since_gap, seconds, floor):  # pragma: no cover - compiled
+    """The step's robust scale over the newest ``seconds`` of ``count`` samples, of those since
+    the last gap (:meth:`ModelFreeDiagnosis.scale_rad`): ``_window`` and ``_median_abs`` in one
+    call, at least ``floor``; inf while fewer than 8 samples lie in the window."""
     cap = bank.shape[1] // 2
+    avail = min(since_gap, count, cap)
+    if avail <= 0:
+        return np.inf
     end = (count - 1) % cap + cap + 1
     times = bank[0, end - avail : end]
     n = avail - np.searchsorted(times, times[-1] - seconds)
     if n < 8:
-        return n, np.nan
-    return n, _median_abs(bank[5, end - n : end])
+        return np.inf
+    v = _STANDARD_MAD * _median_abs(bank[5, end - n : end])
+    return floor if floor > v else v  # Python's max(v, floor): NaN stays NaN
 
 
 #: The engine's per-sample state (:func:`_free_step` reads and writes it): the witness's pitch and
@@ -154,13 +159,7 @@ def _free_step(bank, st, p, k, t, y_raw, y_in, roll, gy, gz, ax, ay, az, frozen,
         nu = y_in - pred
     d = nu - (bank[4, (k - 1) % cap] if not restart else 0.0)
     # the robust scale of the step over the last baseline_s, of the samples before this one
-    avail = min(int(st[_S_SINCE_GAP]), k, cap)
-    scale = np.inf
-    if avail > 0:
-        n, med = _window_scale(bank, k, avail, p[_P_BASELINE])
-        if n >= 8:
-            v = _STANDARD_MAD * med
-            scale = p[_P_FLOOR] if p[_P_FLOOR] > v else v  # Python's max(v, floor): NaN stays NaN
+    scale = _step_scale(bank, k, int(st[_S_SINCE_GAP]), p[_P_BASELINE], p[_P_FLOOR])
     threshold = scale * p[_P_STEP_Z] + p[_P_MOTION] * abs(rate - (st[_S_RATE_LAST] if k else rate)) * dt
     gated = abs(d) > threshold or (candidate and not restart and abs(nu) > threshold)
     if not restart:
@@ -215,7 +214,7 @@ class ModelFreeDiagnosis:
     def reset(self) -> None:
         cap = MODEL_FREE_CAPACITY
         # the nine histories' buffers as the rows of one array: one compiled call pushes a
-        # sample into all of them (_push_sample), one reads the robust scale (_window_scale)
+        # sample into all of them (_push_sample), one reads the robust scale (_step_scale)
         self._bank = np.zeros((9, 2 * cap))
         rows = iter(self._bank)
         self.t = History(cap, buffer=next(rows))
@@ -276,13 +275,7 @@ class ModelFreeDiagnosis:
     def scale_rad(self) -> float:
         """The innovation step's robust scale over the last ``baseline_s`` (rad); inf until
         the baseline holds a few samples."""
-        avail = min(self._since_gap, self.k, MODEL_FREE_CAPACITY)
-        if avail <= 0:
-            return math.inf
-        n, med = _window_scale(self._bank, self.k, avail, self.cfg.baseline_s)
-        if n < 8:
-            return math.inf
-        return max(_STANDARD_MAD * med, self.cfg.scale_floor_rad)
+        return _step_scale(self._bank, self.k, self._since_gap, self.cfg.baseline_s, self.cfg.scale_floor_rad)
 
     def _window(self, seconds: float) -> int:
         """How many of the newest samples lie within ``seconds`` of the newest, since the last gap."""
