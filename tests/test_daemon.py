@@ -609,13 +609,17 @@ def test_a_state_file_with_a_compensation_out_of_range_is_counted_and_ignored(wi
     assert got[0].pitch_rad == pytest.approx(quantize_sample(samples[0]).pitch_rad, abs=1e-6)
 
 
-def test_frames_lost_on_the_way_are_counted_from_the_autopilots_sequence_numbers(witness_models):
+@pytest.mark.parametrize("path", ["lane", "python"])
+def test_frames_lost_on_the_way_are_counted_from_the_autopilots_sequence_numbers(witness_models, tmp_path, path):
     samples = _samples(12)
+    # a tlog takes every frame through pymavlink and the daemon's Python, not the sample lane
+    settings = _settings() if path == "lane" else _settings(tlog=str(tmp_path / "link.tlog"))
 
     async def scenario():
         fa = FakeAutopilot()
         stop = asyncio.Event()
-        async with Companion(_settings(), fa.companion_link, models=witness_models) as comp:
+        async with Companion(settings, fa.companion_link, models=witness_models) as comp:
+            assert (comp._lane is not None) == (path == "lane")
             task = asyncio.ensure_future(comp.run(stop))
             for k, s in enumerate(samples):
                 if k == 6:

@@ -1,6 +1,6 @@
 """The sample assembler's arithmetic, compiled, and the daemon's lane from a datagram to a sample.
 
-Two kernels, built ahead of time with the core's (:mod:`aftc_companion.io.kernels`):
+Three kernels, built ahead of time with the core's (:mod:`aftc_companion.io.kernels`):
 
 :func:`assemble`
     One sample message into the assembler's state: the newest HIGHRES_IMU, ATTITUDE_TARGET
@@ -14,6 +14,9 @@ Two kernels, built ahead of time with the core's (:mod:`aftc_companion.io.kernel
     frame, which the daemon's Python handles as before (pymavlink, the counters). At 1 kHz the
     four sample frames of a step had cost about 35 us of Python a sample between the socket and
     the diagnoser; here it is one call.
+:func:`sequence_gap`
+    The frames lost before one of the autopilot's, from its sequence number: the lane's count,
+    and the daemon's for the frames its Python handles (signed ones, a tlog's).
 
 The state, counters and parameters are arrays whose layout the constants below name.
 """
@@ -29,6 +32,7 @@ from aftc_companion.core.kernels import kernel
 __all__ = [
     "assemble",
     "lane_step",
+    "sequence_gap",
     "Walk",
     "new_state",
     "new_link",
@@ -201,6 +205,18 @@ def assemble(st, cnt, prm, kind, v, out):  # pragma: no cover - compiled
     return A_SAMPLE
 
 
+@kernel("(i8[::1], i8) -> i8")
+def sequence_gap(link, seq):  # pragma: no cover - compiled
+    """The autopilot's frame numbered ``seq`` into ``link``: the frames lost on the way since the
+    last one it numbered (0 for the first, for a duplicate and for a reordered frame)."""
+    last = link[L_AP_SEQ]
+    link[L_AP_SEQ] = seq
+    if last < 0:
+        return 0
+    skipped = (seq - last - 1) & 0xFF
+    return skipped if skipped < 128 else 0  # more is a duplicate or a reordered frame, not a loss
+
+
 @kernel("(u1[::1], i8, i8, i8, i8[::1], u1[::1], i8[::1], u1[::1], f4[::1], u4[::1], u8[::1], f8[::1], f8[::1], i8[::1], f8[::1], i8[::1], f8[::1]) -> (i8, i8, i8)")
 def lane_step(buf, pos, sysid, compid, ids, extras, sizes, pay, pay_f4, pay_u4, pay_u8, v, st, cnt, prm, link, out):  # pragma: no cover - compiled
     """Walk ``buf`` from ``pos`` (see the module docstring); returns (an L_* code, the start of the
@@ -241,12 +257,7 @@ def lane_step(buf, pos, sysid, compid, ids, extras, sizes, pay, pay_f4, pay_u4, 
             return L_FRAME, start, end  # pymavlink counts it bad
         # the frame is the lane's: its sequence, its counters, its payload (zeros trimmed by
         # MAVLink 2 put back) and its fields
-        seq = buf[pos + 4]
-        if link[L_AP_SEQ] >= 0:
-            skipped = (seq - link[L_AP_SEQ] - 1) & 0xFF
-            if skipped < 128:  # more is a duplicate or a reordered frame, not a loss
-                link[L_FRAMES_LOST] += skipped
-        link[L_AP_SEQ] = seq
+        link[L_FRAMES_LOST] += sequence_gap(link, np.int64(buf[pos + 4]))
         link[L_FRAMES_IN] += 1
         link[L_BY_KIND + kind] += 1
         link[L_SEEN] |= 1 << kind

@@ -504,14 +504,8 @@ class Companion:
 
     def _sequence(self, seq: int) -> None:
         """An autopilot frame's sequence number: the frames lost on the way since the last one
-        (the lane counts its own frames the same way, on the same number)."""
-        link = self._link
-        last = int(link[sample_lane.L_AP_SEQ])
-        if last >= 0:
-            skipped = (seq - last - 1) & 0xFF
-            if skipped < 128:  # more is a duplicate or a reordered frame, not a loss
-                self.stats.frames_lost += skipped
-        link[sample_lane.L_AP_SEQ] = seq
+        (the lane counts its own frames with the same kernel, on the same number)."""
+        self.stats.frames_lost += sample_lane.sequence_gap(self._link, seq)
 
     def _handle_hot(self, m: HotMessage, t_rx: float) -> bool:
         """:meth:`_handle` of a sample message decoded by :mod:`~aftc_companion.io.hot_frames`
