@@ -184,15 +184,10 @@ class _Inbox:
         if self.closed:
             return
         st = self._stats
-        receiver = self._receiver
-        if receiver is not None:
+        if self._receiver is not None:
             st.datagrams_in += 1
             st.bytes_in += len(data)
-            try:  # _deliver, inline: the daemon's every datagram comes this way
-                receiver(data)
-            except Exception:  # the receiver's bug must not end the transport
-                st.errors += 1
-                log.exception("link receiver failed on a datagram of %d bytes", len(data))
+            self._deliver(data)
             return
         if len(self._items) >= self._maxlen:
             st.dropped_in += 1
@@ -244,7 +239,6 @@ class _Inbox:
 class _UdpProtocol(asyncio.DatagramProtocol):
     def __init__(self, link: UdpLink) -> None:
         self._link = link
-        self.datagram_received = link._on_datagram  # the loop calls the link's own method: one frame less a datagram
 
     def datagram_received(self, data: bytes, addr) -> None:
         self._link._on_datagram(data, addr)
