@@ -76,13 +76,9 @@ def warm_up(models: DiagnoserModels | None, config: DiagnoserConfig) -> int:
     model-free one only); returns the nominal engine's decisions. RuntimeError when no decision
     ran or a stream confirmed no fault: then some kernel would still compile in flight."""
     decisions, faults = _streams(models, config, lambda d, out: None)
-    if models is None:
-        if faults < 1:
-            raise RuntimeError("the warm-up confirmed no fault: the confirmation's kernels would compile in flight")
-        return 0
-    if decisions == 0:
+    if models is not None and decisions == 0:
         raise RuntimeError("the warm-up ran no decision: the kernels would compile in flight")
-    if faults < 2 and config.method.value == "ours":
+    if models is not None and faults < 2 and config.method.value == "ours":
         raise RuntimeError("the warm-up confirmed a fault in fewer than both engines: the confirmation's kernels would compile in flight")
     if faults < 1:
         raise RuntimeError("the warm-up confirmed no fault: the confirmation's kernels would compile in flight")
