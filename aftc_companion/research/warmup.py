@@ -108,6 +108,11 @@ def _child(argv: list[str], mode: str, timeout_s: float = 1800.0) -> subprocess.
     return subprocess.run([sys.executable, "-m", *argv], env=env, capture_output=True, text=True, timeout=timeout_s)
 
 
+def _why(proc: subprocess.CompletedProcess) -> str:
+    """A failed child's last line of error output."""
+    return (proc.stderr.strip().splitlines() or ["no output"])[-1]
+
+
 def _remove_build(directory: Path) -> None:
     from aftc_companion.io.kernels import MODULE_NAME, extension_filename
 
@@ -132,7 +137,7 @@ def run_warmup(args: argparse.Namespace) -> int:
         t = time.perf_counter()
         r = _child(["aftc_companion.research.kernel_build", str(out)], "jit")
         if r.returncode != 0:
-            say(f"kernels ahead of time: FAILED ({(r.stderr.strip().splitlines() or ['no output'])[-1]}); the daemon will run numba's JIT")
+            say(f"kernels ahead of time: FAILED ({_why(r)}); the daemon will run numba's JIT")
         else:
             say(f"kernels ahead of time: {r.stdout.strip()} ({time.perf_counter() - t:.1f} s)")
             digests = {}
@@ -140,7 +145,7 @@ def run_warmup(args: argparse.Namespace) -> int:
                 p = _child(["aftc_companion.research.warmup", "probe", *extra], mode)
                 digests[mode] = json.loads(p.stdout) if p.returncode == 0 and p.stdout.strip() else None
                 if digests[mode] is None:
-                    say(f"  check with {mode} kernels failed: {(p.stderr.strip().splitlines() or ['no output'])[-1]}")
+                    say(f"  check with {mode} kernels failed: {_why(p)}")
             if digests["jit"] is not None and digests["jit"] == digests["aot-checked"]:
                 aot_ok = True
                 say(f"  checked: every method's warm-up streams give the same bytes as numba's JIT, every call as its signature says ({', '.join(_METHODS)})")
@@ -150,7 +155,7 @@ def run_warmup(args: argparse.Namespace) -> int:
     t = time.perf_counter()
     r = _child(["aftc_companion.research.warmup", "fill", *extra], "jit")
     if r.returncode != 0:
-        say(f"numba's caches: FAILED ({(r.stderr.strip().splitlines() or ['no output'])[-1]})")
+        say(f"numba's caches: FAILED ({_why(r)})")
         return 1
     took = json.loads(r.stdout)
     say(f"numba's caches and the forests' arrays: {time.perf_counter() - t:.1f} s ({', '.join(f'{k} {v:g} s' for k, v in took.items())})")
