@@ -4,10 +4,11 @@ this code's, and running a process on one (:func:`select`).
 A build is two files in one folder: the extension ``_aftc_kernels.<abi>.so`` (numba's pycc
 output, :mod:`aftc_companion.research.kernel_build`) and ``_aftc_kernels.json``, its manifest:
 the build key, the versions it was built with, the exported kernels and their signatures. The
-key is a SHA-256 over every source file of ``aftc_companion.core`` and the versions of Python,
-NumPy and numba: any change to the core, or an upgrade, makes the build stale, and a process
-asked for ``auto`` then runs numba's JIT instead (and says so) until ``aftc warm-up`` runs again
-(``make`` does it whenever a core file changed).
+key is a SHA-256 over every source file of ``aftc_companion.core``, the kernel modules outside
+it (``KERNEL_MODULES``) and the versions of Python, NumPy and numba: any change to those, or an
+upgrade, makes the build stale, and a process asked for ``auto`` then runs numba's JIT instead
+(and says so) until ``aftc warm-up`` runs again (``make`` does it whenever one of those files
+changed).
 
 The build folder (also the forests' array cache, :mod:`aftc_companion.io.forest_cache`) is,
 first match wins: ``$AFTC_BUILD_DIR``; ``aftc_companion/_build/`` beside the installed package
@@ -79,6 +80,11 @@ def _core_dir() -> Path:
     return Path(K.__file__).resolve().parent
 
 
+def _beside_package() -> Path:
+    """``aftc_companion/_build/`` of the package this module runs from."""
+    return _core_dir().parent / "_build"
+
+
 def _version(dist: str) -> str:
     try:
         return metadata.version(dist)
@@ -87,7 +93,8 @@ def _version(dist: str) -> str:
 
 
 def build_key() -> str:
-    """SHA-256 (hex) of the core's sources and the versions a build depends on."""
+    """SHA-256 (hex) of the core's sources, the other kernel modules' (``KERNEL_MODULES``) and
+    the versions a build depends on."""
     import numpy as np
 
     h = hashlib.sha256()
@@ -115,7 +122,7 @@ def search_dirs() -> list[Path]:
     env = os.environ.get(BUILD_DIR_ENV)
     if env:
         dirs.append(Path(env))
-    dirs.append(Path(K.__file__).resolve().parent.parent / "_build")
+    dirs.append(_beside_package())
     cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     dirs.append(Path(cache) / "aftc-companion")
     return dirs
@@ -127,7 +134,7 @@ def writable_dir() -> Path:
     env = os.environ.get(BUILD_DIR_ENV)
     if env:
         return Path(env)
-    beside = Path(K.__file__).resolve().parent.parent / "_build"
+    beside = _beside_package()
     parent = beside if beside.exists() else beside.parent
     if os.access(parent, os.W_OK | os.X_OK):
         return beside
