@@ -77,6 +77,12 @@ class ArgSpec:
     def is_array(self) -> bool:
         return self.dims > 0
 
+    def numpy_dtype(self, records: Mapping[str, Any]):
+        """Its (element) dtype as NumPy's: a scalar code's, or the record's of that name."""
+        import numpy as np
+
+        return np.dtype(records[self.dtype]) if self.dtype in records else np.dtype(_SCALARS[self.dtype])
+
 
 @dataclass(frozen=True)
 class Signature:
@@ -207,14 +213,10 @@ def _checker(spec: KernelSpec, records: Mapping[str, Any]) -> Callable[[tuple], 
     import numpy as np
 
     sig = spec.parsed()
-
-    def dtype_of(a: ArgSpec):
-        return np.dtype(records[a.dtype]) if a.dtype in records else np.dtype(_SCALARS[a.dtype])
-
     checks = []
     for i, a in enumerate(sig.args):
         if a.is_array:
-            want = dtype_of(a)
+            want = a.numpy_dtype(records)
 
             def check(x, i=i, a=a, want=want):
                 if type(x) is not np.ndarray:

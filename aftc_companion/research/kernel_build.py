@@ -37,8 +37,7 @@ __all__ = ["build", "main"]
 def _numba_type(arg, records):
     from numba import from_dtype, types
 
-    scalars = {"f8": types.float64, "f4": types.float32, "i8": types.int64, "i4": types.int32, "u8": types.uint64, "u4": types.uint32, "u1": types.uint8, "b1": types.boolean}
-    dtype = from_dtype(records[arg.dtype]) if arg.dtype in records else scalars[arg.dtype]
+    dtype = from_dtype(arg.numpy_dtype(records))
     if not arg.is_array:
         return dtype
     return types.Array(dtype, arg.dims, "C" if arg.contiguous else "A")
