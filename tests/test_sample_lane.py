@@ -141,13 +141,7 @@ def _general(endpoint: MavlinkEndpoint, asm, data: bytes) -> list:
 def _through_lane(endpoint: MavlinkEndpoint, asm: SampleAssembler, link: np.ndarray, data: bytes) -> list:
     """The lane's walk of a datagram, its foreign frames to the endpoint (as the daemon does)."""
     events = []
-    walk = lane.Walk(asm, link, 1, 1)
-    buf = np.frombuffer(data, dtype=np.uint8)
-    pos = 0
-    while True:
-        code, start, nxt = walk.step(buf, pos)
-        if code == lane.L_END:
-            break
+    for code, start, end in lane.Walk(asm, link, 1, 1).stops(data):
         if code in (lane.L_SAMPLE, lane.L_DROPPED):
             s = asm.taken(code)
             if s is not None:
@@ -155,11 +149,7 @@ def _through_lane(endpoint: MavlinkEndpoint, asm: SampleAssembler, link: np.ndar
             elif asm.dropped_time_usec is not None:
                 events.append(("dropped", asm.dropped_time_usec))
         else:
-            piece = data[start:nxt]
-            events += _general(endpoint, asm, piece)
-            if code == lane.L_REST:
-                break
-        pos = nxt
+            events += _general(endpoint, asm, data[start:end])
     return events
 
 

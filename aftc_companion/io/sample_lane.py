@@ -24,6 +24,7 @@ The state, counters and parameters are arrays whose layout the constants below n
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -296,8 +297,9 @@ class Walk:
     """:func:`lane_step` for one assembler (its arrays: state, counters, parameters, ``out``) and
     one link state (:func:`new_link`), taking the sample messages of ``system_id``/``component_id``.
 
-    ``step(buf, pos)`` returns lane_step's (code, the frame's start, where to go on); for L_SAMPLE
-    and L_DROPPED the assembler's ``taken(code)`` reads what it left.
+    ``step(buf, pos)`` returns lane_step's (code, the frame's start, where to go on), and
+    ``stops(data)`` walks a whole datagram; for L_SAMPLE and L_DROPPED the assembler's
+    ``taken(code)`` reads what it left.
     """
 
     def __init__(self, assembler, link: np.ndarray, system_id: int, component_id: int) -> None:
@@ -314,3 +316,17 @@ class Walk:
 
     def step(self, buf: np.ndarray, pos: int) -> tuple[int, int, int]:
         return lane_step(buf, pos, *self._fixed, *self._arrays)
+
+    def stops(self, data: bytes) -> Iterator[tuple[int, int, int]]:
+        """The walk of one datagram: each stop of :meth:`step` as (code, start, end), the frame
+        or the rest of the datagram being ``data[start:end]``; it ends at L_END (not yielded)
+        and after L_REST."""
+        buf = np.frombuffer(data, dtype=np.uint8)
+        pos = 0
+        while True:
+            code, start, pos = lane_step(buf, pos, *self._fixed, *self._arrays)
+            if code == L_END:
+                return
+            yield code, start, pos
+            if code == L_REST:
+                return

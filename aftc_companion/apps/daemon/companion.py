@@ -17,8 +17,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
 from aftc_companion.apps.daemon.reports import (
     CORRECTION_QUALITY_FAILED,
     NAME_CONF,
@@ -410,13 +408,7 @@ class Companion:
         """A datagram through the sample lane: the autopilot's sample frames assembled in compiled
         code, each sample and each attitude off the time line answered as it comes, any other
         frame (and what cannot be framed) handled as :meth:`_messages` handles it."""
-        walk = self._lane
-        buf = np.frombuffer(data, dtype=np.uint8)
-        pos = 0
-        while True:
-            code, start, pos = walk.step(buf, pos)
-            if code == sample_lane.L_END:
-                break
+        for code, start, end in self._lane.stops(data):
             if code == sample_lane.L_SAMPLE or code == sample_lane.L_DROPPED:
                 try:
                     sample = self._assembler.taken(code)
@@ -431,9 +423,7 @@ class Companion:
                 self._flush()  # each answer leaves at once, and the sample's decision runs after it
                 self._decide()
             else:
-                self._messages(data[start:pos], t_rx)
-                if code == sample_lane.L_REST:
-                    break
+                self._messages(data[start:end], t_rx)
         link = self._link
         seen = int(link[sample_lane.L_SEEN])
         if seen:
