@@ -56,6 +56,7 @@ from numba import njit, prange
 
 from aftc_companion.core.control import ladrc_control, leso3_update, second_order_lag_update, td_update
 from sitl_shim.estimator import N_E, estimator_update, quaternion_euler
+from sitl_shim.px4_control import N_LP, attitude_rate_setpoint, euler_quaternion, lowpass2p, lowpass2p_reset, rate_torque
 
 # --- parameter vector ---------------------------------------------------------
 P_MASS, P_JX, P_JY, P_JZ, P_JR, P_KF, P_KM, P_ARM, P_DX, P_DY, P_DZ = range(11)
@@ -77,7 +78,15 @@ P_PROFILE = 63  # 0: paper, 1: px4
 P_X_GYRO_WN, P_X_ACC_WN, P_X_VIB_A1, P_X_VIB_A2, P_X_GYRO_VIB, P_X_ACC_VIB_XY, P_X_ACC_VIB_Z = range(64, 71)
 P_X_TURB_PHI, P_X_TURB_G, P_X_AID_PHI, P_X_AID_G = range(71, 75)
 P_X_W_ACC, P_X_W_MAG, P_X_W_BIAS, P_X_BIAS_MAX, P_X_SPIN_MAX, P_X_HEAD_NOISE, P_X_LATENCY = range(75, 82)
-N_PARAMS = 82
+# px4 profile's firmware (sitl_shim.px4_control), three entries (roll, pitch, yaw) each unless
+# noted: MC_*_P; the rate limits (rad/s); MC_YAW_WEIGHT (one); the rate loop's P, I, D (times
+# MC_*RATE_K) and integrator limits; the moment of a unit torque setpoint (N m); the gyro's
+# and the angular acceleration's low-pass coefficients (N_LP each)
+P_MC_ATT_P, P_MC_RATE_MAX, P_MC_YAW_W = 82, 85, 88
+P_MC_RATE_P, P_MC_RATE_I, P_MC_RATE_D, P_MC_INT_LIM, P_MC_TORQUE_NM = 89, 92, 95, 98, 101
+P_MC_LP_GYRO = 104
+P_MC_LP_DGYRO = P_MC_LP_GYRO + N_LP
+N_PARAMS = P_MC_LP_DGYRO + N_LP
 
 # --- plant state ----------------------------------------------------------------
 # position NED (3), velocity NED (3), Euler angles (3), Euler rates (3),
@@ -97,7 +106,13 @@ FW_ACT = 24  # actuator-model filter: (value, rate) for pitch, roll, yaw, altitu
 # sample the external pitch refers to
 FW_TURB = 32
 FW_PUB_EST, FW_PUB_TIME, FW_EXT_EST = 34, 35, 36
-N_FW = 37
+# px4 profile's firmware: rate integrators (3), the allocator's saturation of last step (3:
+# +1, -1 or 0), the gyro's and the angular acceleration's low-pass delays (2 per axis), the
+# previous bias-corrected gyro (3)
+FW_MC_INT, FW_MC_SAT, FW_MC_GLP, FW_MC_DLP, FW_MC_GPREV = 37, 40, 43, 49, 55
+# px4 profile: the estimate's roll and yaw at the newest published sample (as FW_PUB_EST's pitch)
+FW_PUB_EST_ROLL, FW_PUB_EST_YAW = 58, 59
+N_FW = 60
 
 # --- sensor state -------------------------------------------------------------
 S_GYRO_BIAS = 0
@@ -132,8 +147,13 @@ NZ_GYRO_VIB, NZ_ACC_VIB, NZ_AID, NZ_TURB = 13, 16, 19, 22
 N_NOISE_PX4 = 24
 
 # --- fault table columns and kinds ----------------------------------------------
-F_KIND, F_SIZE, F_ONSET_STEP = 0, 1, 2
+# a row: kind, SI size, onset step, sensor code (core.faults.SENSORS: 0 pitch, 1 roll, 2 yaw,
+# 3-5 gyro x-z, 6-8 accelerometer x-z), IMU index. A table of 3 columns is all pitch faults.
+F_KIND, F_SIZE, F_ONSET_STEP, F_SENSOR, F_IMU = 0, 1, 2, 3, 4
+N_F = 5
 KIND_NONE, KIND_HARD_OVER, KIND_STUCK, KIND_SLOW_VARYING, KIND_OUTLIER = 0, 1, 2, 3, 4
+KIND_NOISE, KIND_DRIFT = 6, 7  # core.fault_kind's values; 5 (unknown) is never injected
+SENSOR_PITCH, SENSOR_ROLL, SENSOR_YAW, SENSOR_GYRO, SENSOR_ACCEL = 0, 1, 2, 3, 6
 
 # --- trace channels (one row per step) -----------------------------------------
 (
@@ -176,7 +196,12 @@ T_ACC_RAW = N_TRACE + 7
 T_BIAS_EST = N_TRACE + 10  # the estimator's gyro bias (3)
 T_TURB_PITCH, T_TURB_ROLL = N_TRACE + 13, N_TRACE + 14
 T_ATT_TIME = N_TRACE + 15  # publication time of the published estimate (s)
-N_TRACE_PX4 = N_TRACE + 16
+T_REF_ROLL = N_TRACE + 16  # the roll setpoint (rad)
+T_RATE_SP = N_TRACE + 17  # PX4's rate setpoint (3, rad/s), its filtered gyro (3), its normalised torque setpoint (3)
+T_RATE_FILT = N_TRACE + 20
+T_TORQUE_SP = N_TRACE + 23
+T_ACCEL_FILT = N_TRACE + 26  # its filtered angular acceleration (3, rad/s^2), the D term's input
+N_TRACE_PX4 = N_TRACE + 29
 TRACE_NAMES = (
     "time_s",
     "pitch_true_rad",
@@ -229,6 +254,19 @@ TRACE_NAMES_PX4 = TRACE_NAMES + (
     "turbulence_pitch_nm",
     "turbulence_roll_nm",
     "attitude_time_s",
+    "reference_roll_rad",
+    "rate_sp_x_rad_s",
+    "rate_sp_y_rad_s",
+    "rate_sp_z_rad_s",
+    "rate_filtered_x_rad_s",
+    "rate_filtered_y_rad_s",
+    "rate_filtered_z_rad_s",
+    "torque_sp_x",
+    "torque_sp_y",
+    "torque_sp_z",
+    "angular_accel_filtered_x_rad_s2",
+    "angular_accel_filtered_y_rad_s2",
+    "angular_accel_filtered_z_rad_s2",
 )
 assert len(TRACE_NAMES_PX4) == N_TRACE_PX4
 
@@ -338,17 +376,22 @@ def rk4_step(x, wcmd, gust_nm, roll_nm, p, dt_s, work):  # pragma: no cover - co
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def apply_faults(y, k, faults, fault_state, sampled):  # pragma: no cover - compiled
-    """Eq. 13-14: pass the sensor output through the active faults, in onset order.
+def apply_faults(y, k, faults, fault_state, sampled, sensor=SENSOR_PITCH, noise=0.0, dt=0.0):  # pragma: no cover - compiled
+    """Eq. 13-14: pass sensor ``sensor``'s output through its active faults, in onset order.
 
     ``sampled``: the output is a published sample that not every step carries (the px4
     profile); the outlier then hits the first sample at or after its onset (its
-    ``fault_state`` marks it done), rather than the onset step.
+    ``fault_state`` marks it done), rather than the onset step. The IMU's own kinds need
+    the output's white-noise part ``noise`` (a noise gain multiplies it) and the step ``dt``
+    (a drift grows by its rate times the time since onset).
     """
+    tagged = faults.shape[1] > F_SENSOR
     for i in range(faults.shape[0]):
         kind = int(faults[i, F_KIND])
         onset = faults[i, F_ONSET_STEP]
         if kind == KIND_NONE or k < onset:
+            continue
+        if (int(faults[i, F_SENSOR]) if tagged else SENSOR_PITCH) != sensor:
             continue
         size = faults[i, F_SIZE]
         if kind == KIND_HARD_OVER:
@@ -367,6 +410,10 @@ def apply_faults(y, k, faults, fault_state, sampled):  # pragma: no cover - comp
                     y = y + size  # Eq. 14, delta_o(t_f): the first published sample
             elif k == onset:
                 y = y + size  # Eq. 14, delta_o(t_f): one-sample impulse
+        elif kind == KIND_NOISE:
+            y = y + (size - 1.0) * noise  # the white noise's sd times the gain
+        elif kind == KIND_DRIFT:
+            y = y + size * (k - onset) * dt  # a bias growing at the rate from the onset step
     return y
 
 
@@ -377,6 +424,20 @@ def schedule_value(table, count, t_s, initial):  # pragma: no cover - compiled
     for i in range(count):
         if t_s + 1e-12 >= table[i, 0]:
             v = table[i, 1]
+        else:
+            break
+    return v
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def schedule_column(table, count, t_s, col, initial):  # pragma: no cover - compiled
+    """Column ``col`` of a piecewise-constant schedule whose rows are (t_s, values...); ``initial`` if it has no such column."""
+    if table.shape[1] <= col:
+        return initial
+    v = initial
+    for i in range(count):
+        if t_s + 1e-12 >= table[i, 0]:
+            v = table[i, col]
         else:
             break
     return v
@@ -449,17 +510,20 @@ def vehicle_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, o
     for a in range(3):
         sens[S_GYRO_BIAS + a] += p[P_N_GYRO_WALK] * noise[NZ_GYRO_WALK + a]
     rate_p, rate_q, rate_r, fx, fy, fz = body_rates_and_force(x, p)
-    out[T_GYRO_X] = rate_p + sens[S_GYRO_BIAS] + p[P_N_GYRO] * noise[NZ_GYRO]
-    out[T_GYRO_Y] = rate_q + sens[S_GYRO_BIAS + 1] + p[P_N_GYRO] * noise[NZ_GYRO + 1]
-    out[T_GYRO_Z] = rate_r + sens[S_GYRO_BIAS + 2] + p[P_N_GYRO] * noise[NZ_GYRO + 2]
-    out[T_ACC_X] = fx + p[P_N_ACC] * noise[NZ_ACC]
-    out[T_ACC_Y] = fy + p[P_N_ACC] * noise[NZ_ACC + 1]
-    out[T_ACC_Z] = fz + p[P_N_ACC] * noise[NZ_ACC + 2]
-    # attitude outputs; the pitch goes through the sensor-fault chain
+    # the IMU, each channel through its faults (the companion's witness reads the gyro)
+    rates = (rate_p, rate_q, rate_r)
+    force = (fx, fy, fz)
+    for a in range(3):
+        wn = p[P_N_GYRO] * noise[NZ_GYRO + a]
+        out[T_GYRO_X + a] = apply_faults(rates[a] + sens[S_GYRO_BIAS + a] + wn, k, faults, fault_state, False, SENSOR_GYRO + a, wn, dt)
+    for a in range(3):
+        wn = p[P_N_ACC] * noise[NZ_ACC + a]
+        out[T_ACC_X + a] = apply_faults(force[a] + wn, k, faults, fault_state, False, SENSOR_ACCEL + a, wn, dt)
+    # attitude outputs, each through the sensor-fault chain (the paper's: the pitch)
     y = theta + p[P_N_PITCH] * noise[NZ_PITCH]
     out[T_PITCH_MEAS] = apply_faults(y, k, faults, fault_state, False)
-    out[T_ROLL_MEAS] = phi + p[P_N_RY] * noise[NZ_ROLL]
-    out[T_YAW_MEAS] = psi + p[P_N_RY] * noise[NZ_YAW]
+    out[T_ROLL_MEAS] = apply_faults(phi + p[P_N_RY] * noise[NZ_ROLL], k, faults, fault_state, False, SENSOR_ROLL)
+    out[T_YAW_MEAS] = apply_faults(psi + p[P_N_RY] * noise[NZ_YAW], k, faults, fault_state, False, SENSOR_YAW)
     out[T_ALT_MEAS] = -x[X_POS + 2] + p[P_N_ALT] * noise[NZ_ALT]
     out[T_TIME] = t
     out[T_REF] = schedule_value(refs, n_refs, t, 0.0)
@@ -522,7 +586,8 @@ def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, publi
         vib = _resonance(sens, S_GVIB + 2 * a, a1, a2, p[P_X_GYRO_VIB], noise[NZ_GYRO_VIB + a])
         mean_rate = 0.5 * (rates[a] + sens[S_RATE_PREV + a])
         sens[S_RATE_PREV + a] = rates[a]
-        out[T_GYRO_RAW + a] = mean_rate + sens[S_GYRO_BIAS + a] + p[P_X_GYRO_WN] * noise[NZ_GYRO + a] + vib
+        wn = p[P_X_GYRO_WN] * noise[NZ_GYRO + a]
+        out[T_GYRO_RAW + a] = apply_faults(mean_rate + sens[S_GYRO_BIAS + a] + wn + vib, k, faults, fault_state, False, SENSOR_GYRO + a, wn, dt)
     force = (fx, fy, fz)
     if k == 0:
         for a in range(3):
@@ -531,7 +596,8 @@ def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, publi
         vib = _resonance(sens, S_AVIB + 2 * a, a1, a2, p[P_X_ACC_VIB_XY] if a < 2 else p[P_X_ACC_VIB_Z], noise[NZ_ACC_VIB + a])
         mean_force = 0.5 * (force[a] + sens[S_FORCE_PREV + a])  # the delta velocity's mean, as the gyro
         sens[S_FORCE_PREV + a] = force[a]
-        out[T_ACC_RAW + a] = mean_force + sens[S_ACC_BIAS + a] + p[P_X_ACC_WN] * noise[NZ_ACC + a] + vib
+        wn = p[P_X_ACC_WN] * noise[NZ_ACC + a]
+        out[T_ACC_RAW + a] = apply_faults(mean_force + sens[S_ACC_BIAS + a] + wn + vib, k, faults, fault_state, False, SENSOR_ACCEL + a, wn, dt)
     # velocity aiding: the motion acceleration over the same step, NED, with its error
     vn = x[X_VEL]
     ve = x[X_VEL + 1]
@@ -572,10 +638,12 @@ def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, publi
             sens[S_ASUM + a] = 0.0
         sens[S_NSUM] = 0.0
         pub[PUB_PITCH] = apply_faults(out[T_PITCH_EST], k, faults, fault_state, True)
-        pub[PUB_ROLL] = out[T_ROLL_EST]
-        pub[PUB_YAW] = out[T_YAW_EST]
+        pub[PUB_ROLL] = apply_faults(out[T_ROLL_EST], k, faults, fault_state, True, SENSOR_ROLL)
+        pub[PUB_YAW] = apply_faults(out[T_YAW_EST], k, faults, fault_state, True, SENSOR_YAW)
         pub[PUB_ATT_TIME] = t + p[P_X_LATENCY]
         fw[FW_PUB_EST] = out[T_PITCH_EST]
+        fw[FW_PUB_EST_ROLL] = out[T_ROLL_EST]
+        fw[FW_PUB_EST_YAW] = out[T_YAW_EST]
         fw[FW_PUB_TIME] = t
     out[T_PITCH_MEAS] = pub[PUB_PITCH]
     out[T_ROLL_MEAS] = pub[PUB_ROLL]
@@ -585,6 +653,7 @@ def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, publi
         out[T_ACC_X + a] = pub[PUB_ACC + a]
         out[T_BIAS_EST + a] = -est[4 + a]  # the sensor's bias; PX4 keeps the correction, its negative
     out[T_ATT_TIME] = pub[PUB_ATT_TIME]
+    out[T_REF_ROLL] = schedule_column(refs, n_refs, t, 2, 0.0)
     out[T_PUBLISHED] = 1.0 if published else 0.0
     out[T_TURB_PITCH] = fw[FW_TURB]
     out[T_TURB_ROLL] = fw[FW_TURB + 1]
@@ -647,6 +716,51 @@ def actuator_model(a, u, p, dt_s):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def px4_firmware(k, fw, p, out, y_roll, y_pitch, y_yaw, dt):  # pragma: no cover - compiled
+    """The px4 profile's attitude and rate loops for step k (:mod:`sitl_shim.px4_control`).
+
+    Flies the attitude ``y_*`` (rad) to the setpoint of the trace row (``T_REF`` pitch,
+    ``T_REF_ROLL`` roll, heading 0) on the bias-corrected 1 kHz gyro (the raw IMU minus the
+    estimator's bias) through PX4's gyro filters; returns the roll, pitch and yaw moments
+    (N m) of the normalised torque setpoint, which the trace row records with the rate
+    setpoint, the filtered gyro and angular acceleration.
+    """
+    for a in range(3):
+        g = out[T_GYRO_RAW + a] - out[T_BIAS_EST + a]
+        if k == 0:
+            lowpass2p_reset(fw, FW_MC_GLP + 2 * a, g, p, P_MC_LP_GYRO)
+            lowpass2p_reset(fw, FW_MC_DLP + 2 * a, 0.0, p, P_MC_LP_DGYRO)
+            fw[FW_MC_GPREV + a] = g
+        accel = (g - fw[FW_MC_GPREV + a]) / dt
+        fw[FW_MC_GPREV + a] = g
+        out[T_RATE_FILT + a] = lowpass2p(fw, FW_MC_GLP + 2 * a, g, p, P_MC_LP_GYRO)
+        out[T_ACCEL_FILT + a] = lowpass2p(fw, FW_MC_DLP + 2 * a, accel, p, P_MC_LP_DGYRO)
+    q = euler_quaternion(y_roll, y_pitch, y_yaw)
+    qd = euler_quaternion(out[T_REF_ROLL], out[T_REF], 0.0)
+    attitude_rate_setpoint(q, qd, p, P_MC_ATT_P, P_MC_RATE_MAX, P_MC_YAW_W, out[T_RATE_SP : T_RATE_SP + 3])
+    rate_torque(
+        out[T_RATE_FILT : T_RATE_FILT + 3], out[T_RATE_SP : T_RATE_SP + 3], out[T_ACCEL_FILT : T_ACCEL_FILT + 3],
+        fw, FW_MC_INT, FW_MC_SAT, p, P_MC_RATE_P, P_MC_RATE_I, P_MC_RATE_D, P_MC_INT_LIM, dt, out[T_TORQUE_SP : T_TORQUE_SP + 3],
+    )
+    return (
+        out[T_TORQUE_SP] * p[P_MC_TORQUE_NM],
+        out[T_TORQUE_SP + 1] * p[P_MC_TORQUE_NM + 1],
+        out[T_TORQUE_SP + 2] * p[P_MC_TORQUE_NM + 2],
+    )
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _saturation(torque_sp, commanded, realised):  # pragma: no cover - compiled
+    """+1 / -1 where the allocator gave less positive / negative moment than commanded (or the setpoint is at its limit), else 0."""
+    tol = 1e-9 * max(1.0, abs(commanded))
+    if torque_sp >= 1.0 or commanded - realised > tol:
+        return 1.0
+    if torque_sp <= -1.0 or realised - commanded > tol:
+        return -1.0
+    return 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_stamp_s, out, work):  # pragma: no cover - compiled
     """Phases 2-4 of step k: external-pitch hook, firmware, plant integration.
 
@@ -655,8 +769,8 @@ def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_st
     t_k - stamp <= the timeout (and not from the future). In the px4 profile the
     timeout is one publication period longer (``P_EXT_TIMEOUT`` packs it) and the
     pitch flown, the external one or the newest published sample, is carried
-    forward by the estimate's change since its sample; roll and yaw are the
-    estimate's.
+    forward by the estimate's change since its sample; roll and yaw likewise from
+    their newest published samples.
     """
     dt = p[P_DT]
     t = k * dt
@@ -677,16 +791,14 @@ def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_st
             y_pitch = fw[FW_EXT_VALUE] + (out[T_PITCH_EST] - fw[FW_EXT_EST])
         else:
             y_pitch = out[T_PITCH_MEAS] + (out[T_PITCH_EST] - fw[FW_PUB_EST])
-        y_roll = out[T_ROLL_EST]
-        y_yaw = out[T_YAW_EST]
+        y_roll = out[T_ROLL_MEAS] + (out[T_ROLL_EST] - fw[FW_PUB_EST_ROLL])
+        y_yaw = out[T_YAW_MEAS] + (out[T_YAW_EST] - fw[FW_PUB_EST_YAW])
     else:
         y_pitch = fw[FW_EXT_VALUE] if use_ext else out[T_PITCH_MEAS]
         y_roll = out[T_ROLL_MEAS]
         y_yaw = out[T_YAW_MEAS]
-    # --- pitch: TD (Eq. 9) + LESO (Eq. 8) + LADRC (Eq. 11) ---
     r = out[T_REF]  # written by vehicle_sense
     td = fw[FW_TD : FW_TD + 2]
-    td_update(td, r, dt, p[P_TD_SPEED])
     z_p = fw[FW_LESO_PITCH : FW_LESO_PITCH + 3]
     b0_pitch = p[P_B0_PITCH]
     gust = schedule_sum(gusts, n_gusts, t)
@@ -697,17 +809,25 @@ def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_st
         moment_roll = fw[FW_TURB + 1]
     # the total disturbance the pitch LESO should see (Eq. 6-7): f = theta'' - b0 u
     out[T_DIST_TRUE] = pitch_accel(x, moment_pitch, p) - b0_pitch * fw[FW_U_PITCH]
-    leso3_update(z_p, y_pitch, fw[FW_U_PITCH], dt, p[P_PITCH_B1], p[P_PITCH_B2], p[P_PITCH_B3], b0_pitch)
-    u_pitch = ladrc_control(td[0], td[1], z_p, p[P_PITCH_KP], p[P_PITCH_KD], b0_pitch)
-    # --- roll and yaw held at zero by the same LADRC structure ---
-    z_r = fw[FW_LESO_ROLL : FW_LESO_ROLL + 3]
-    b0_roll = p[P_B0_ROLL]
-    leso3_update(z_r, y_roll, fw[FW_U_ROLL], dt, p[P_ROLL_B1], p[P_ROLL_B2], p[P_ROLL_B3], b0_roll)
-    u_roll = ladrc_control(0.0, 0.0, z_r, p[P_ROLL_KP], p[P_ROLL_KD], b0_roll)
-    z_y = fw[FW_LESO_YAW : FW_LESO_YAW + 3]
-    b0_yaw = p[P_B0_YAW]
-    leso3_update(z_y, y_yaw, fw[FW_U_YAW], dt, p[P_YAW_B1], p[P_YAW_B2], p[P_YAW_B3], b0_yaw)
-    u_yaw = ladrc_control(0.0, 0.0, z_y, p[P_YAW_KP], p[P_YAW_KD], b0_yaw)
+    if px4:
+        # --- PX4's attitude and rate controllers on all three axes; no TD: the step is the setpoint ---
+        td[0] = r
+        td[1] = 0.0
+        u_roll, u_pitch, u_yaw = px4_firmware(k, fw, p, out, y_roll, y_pitch, y_yaw, dt)
+    else:
+        # --- pitch: TD (Eq. 9) + LESO (Eq. 8) + LADRC (Eq. 11) ---
+        td_update(td, r, dt, p[P_TD_SPEED])
+        leso3_update(z_p, y_pitch, fw[FW_U_PITCH], dt, p[P_PITCH_B1], p[P_PITCH_B2], p[P_PITCH_B3], b0_pitch)
+        u_pitch = ladrc_control(td[0], td[1], z_p, p[P_PITCH_KP], p[P_PITCH_KD], b0_pitch)
+        # --- roll and yaw held at zero by the same LADRC structure ---
+        z_r = fw[FW_LESO_ROLL : FW_LESO_ROLL + 3]
+        b0_roll = p[P_B0_ROLL]
+        leso3_update(z_r, y_roll, fw[FW_U_ROLL], dt, p[P_ROLL_B1], p[P_ROLL_B2], p[P_ROLL_B3], b0_roll)
+        u_roll = ladrc_control(0.0, 0.0, z_r, p[P_ROLL_KP], p[P_ROLL_KD], b0_roll)
+        z_y = fw[FW_LESO_YAW : FW_LESO_YAW + 3]
+        b0_yaw = p[P_B0_YAW]
+        leso3_update(z_y, y_yaw, fw[FW_U_YAW], dt, p[P_YAW_B1], p[P_YAW_B2], p[P_YAW_B3], b0_yaw)
+        u_yaw = ladrc_control(0.0, 0.0, z_y, p[P_YAW_KP], p[P_YAW_KD], b0_yaw)
     # --- altitude held at zero: u is the vertical force above hover, b0 = 1/m ---
     z_a = fw[FW_LESO_ALT : FW_LESO_ALT + 3]
     b0_alt = p[P_B0_ALT]
@@ -717,11 +837,18 @@ def vehicle_actuate(k, x, fw, p, refs, n_refs, gusts, n_gusts, ext_value, ext_st
     tilt = max(tilt, 0.5)
     thrust_cmd = (p[P_MASS_N] * p[P_G] + u_alt) / tilt
     thrust = mixer(fw, p, thrust_cmd, u_roll, u_pitch, u_yaw)
-    # what the LESOs take as the applied control next step: the realised
-    # (clipped) commands, through the nominal rotor lag when enabled
-    fw[FW_U_PITCH] = actuator_model(fw[FW_ACT : FW_ACT + 2], fw[FW_U_PITCH], p, dt)
-    fw[FW_U_ROLL] = actuator_model(fw[FW_ACT + 2 : FW_ACT + 4], fw[FW_U_ROLL], p, dt)
-    fw[FW_U_YAW] = actuator_model(fw[FW_ACT + 4 : FW_ACT + 6], fw[FW_U_YAW], p, dt)
+    if px4:
+        # the allocator's saturation, which holds the rate integrators (PX4's anti-windup); the
+        # applied moments stay the realised ones
+        fw[FW_MC_SAT] = _saturation(out[T_TORQUE_SP], u_roll, fw[FW_U_ROLL])
+        fw[FW_MC_SAT + 1] = _saturation(out[T_TORQUE_SP + 1], u_pitch, fw[FW_U_PITCH])
+        fw[FW_MC_SAT + 2] = _saturation(out[T_TORQUE_SP + 2], u_yaw, fw[FW_U_YAW])
+    else:
+        # what the LESOs take as the applied control next step: the realised
+        # (clipped) commands, through the nominal rotor lag when enabled
+        fw[FW_U_PITCH] = actuator_model(fw[FW_ACT : FW_ACT + 2], fw[FW_U_PITCH], p, dt)
+        fw[FW_U_ROLL] = actuator_model(fw[FW_ACT + 2 : FW_ACT + 4], fw[FW_U_ROLL], p, dt)
+        fw[FW_U_YAW] = actuator_model(fw[FW_ACT + 4 : FW_ACT + 6], fw[FW_U_YAW], p, dt)
     fw[FW_U_ALT] = actuator_model(fw[FW_ACT + 6 : FW_ACT + 8], thrust * tilt - p[P_MASS_N] * p[P_G], p, dt)
     # --- integrate the plant over dt ---
     rk4_step(x, fw[FW_WCMD : FW_WCMD + 4], moment_pitch, moment_roll, p, dt, work)

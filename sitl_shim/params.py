@@ -39,7 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, computed_field, model_validat
 
 from aftc_companion.core import nominal as N
 
-__all__ = ["PlantParams", "ImuParams", "FirmwareParams", "Px4SensingParams", "SimulationParams", "Profile", "PAPER_RATE_HZ", "PX4_DEFAULT_RATE_HZ", "PX4_RATE_RANGE_HZ"]
+__all__ = ["PlantParams", "ImuParams", "FirmwareParams", "Px4SensingParams", "Px4ControlParams", "SimulationParams", "Profile", "PAPER_RATE_HZ", "PX4_DEFAULT_RATE_HZ", "PX4_RATE_RANGE_HZ"]
 
 #: The sensing profiles: the paper's 1 kHz pitch sensor, or a PX4-like attitude estimate.
 Profile = Literal["paper", "px4"]
@@ -191,7 +191,7 @@ class Px4SensingParams(BaseModel):
     accel_bias_residual_m_s2: float = Field(0.005, ge=0, le=2, description="Error of the estimator's accelerometer bias, sd per axis from the seed (m/s^2); it tilts the estimate by about residual / g. Measured: EKF2's accel_bias_variance gives 0.005 m/s^2 (x, y) in the RflyMAD hover.")
     altitude_noise_m: float = Field(0.0005, ge=0, le=10, description="Noise of the altitude the firmware holds, per 1 kHz step, sd (m). Assumed: EKF2's altitude is smooth; the paper profile's 0.01 m shakes the vertical loop to 0.48 m/s^2 on the accelerometer's z, where the hover logs show 0.04 m/s^2 below 10 Hz (RflyMAD).")
     # --- the vehicle in hover -------------------------------------------------------------
-    turbulence_moment_nm: float = Field(0.0022, ge=0, le=1, description=f"Hover turbulence, sd of a random pitch and roll moment (N m), first-order correlated. Fitted so that the simulated hover moves as the real one: pitch change per sample 0.0021-0.0025 deg and gyro x/y sd 0.008-0.0095 rad/s at 221-227 Hz on the {_RFLY}, mostly 2-10 Hz motion (the CubeOrange hovered more quietly: 0.0007 deg, 0.0025 rad/s).")
+    turbulence_moment_nm: float = Field(0.0040, ge=0, le=1, description=f"Hover turbulence, sd of a random pitch and roll moment (N m), first-order correlated. Fitted (with PX4's attitude and rate controllers flying; 0.0022 with the LADRC, which rejects less of it) so that the simulated hover moves as the real one: pitch change per sample 0.0021-0.0025 deg and gyro x/y sd 0.008-0.0095 rad/s at 221-227 Hz on the {_RFLY}, mostly 2-10 Hz motion (the CubeOrange hovered more quietly: 0.0007 deg, 0.0025 rad/s).")
     turbulence_time_constant_s: float = Field(0.02, gt=0, le=10, description="Correlation time of the hover turbulence (s). Assumed: the real gyro's motion lies at 2-10 Hz (peak 4-9 Hz on the RflyMAD logs).")
     # --- the attitude estimator (PX4's attitude_estimator_q) --------------------------------
     accel_weight: float = Field(0.2, ge=0, le=10, description="Weight of the accelerometer tilt correction (rad/s per rad of tilt error). PX4's ATT_W_ACC default.")
@@ -214,6 +214,65 @@ class Px4SensingParams(BaseModel):
             "heading_noise_rad", "aiding_accel_noise_m_s2", "altitude_noise_m",
         )
         return self.model_copy(update={n: getattr(self, n) * factor for n in names})
+
+
+_ATT = "PX4 v1.12-v1.13 default, src/modules/mc_att_control/mc_att_control_params.c"
+_RATE = "PX4 default, src/modules/mc_rate_control/mc_rate_control_params.c (unchanged from v1.12 to main)"
+_GYRO = "PX4 v1.12-v1.13 default, src/modules/sensors/vehicle_angular_velocity/imu_gyro_parameters.c"
+#: PX4's x500 SITL airframe (Gazebo model x500_base: 2.0 kg, I_xx = I_yy = 0.02167 and
+#: I_zz = 0.04 kg m^2, rotors at +-0.174 m, motorConstant 8.54858e-6 N/(rad/s)^2 up to
+#: 1000 rad/s, momentConstant 0.016 m; PX4's gz bridge maps a motor output u in [0, 1] to
+#: u * 1000 rad/s). Near hover (u = 0.757) one output unit is dT/du = 12.94 N per rotor; the
+#: control allocator's normalisation (ControlAllocationPseudoInverse: roll and pitch columns
+#: scaled to +-0.707 per rotor on a quad X, yaw to +-1) makes a unit roll or pitch torque
+#: 4 * 0.174 * 0.707 * 12.94 N = 6.37 N m, 294 rad/s^2, and a unit yaw torque
+#: 4 * 0.016 * 12.94 = 0.83 N m, 20.7 rad/s^2.
+_X500 = "PX4's x500 SITL airframe near hover (see the module's notes)"
+
+
+class Px4ControlParams(BaseModel):
+    """The px4 profile's firmware: PX4's multicopter attitude and rate controllers, PX4's defaults.
+
+    The cascade of :mod:`sitl_shim.px4_control` with PX4's default gains for a generic
+    quadrotor. PX4's gains act on a normalised torque in [-1, 1] that the control allocator
+    maps to motors, so what a gain means depends on the airframe: the simulated vehicle
+    (450 mm, 1.44 kg, thrust to weight about 4.9) is given the authority per unit torque of
+    PX4's own simulated quadrotor (x500) near hover, so that the defaults fly it as they fly
+    the x500 in PX4's SITL. (The vehicle's own allocation, normalised as PX4 does, would give
+    about 800 rad/s^2 per unit roll: PX4's defaults then oscillate, as on a real airframe
+    that needs its gains lowered; docs/firmware.md.) PX4 main has since changed MC_ROLL_P
+    and MC_PITCH_P to 4.0 and the gyro filters; these are the defaults of the PX4 1.12
+    that flew the RflyMAD logs in ``../shared/data/real-flight/``.
+    """
+
+    model_config = _FROZEN
+
+    roll_p: float = Field(6.5, ge=0, le=12, description=f"MC_ROLL_P: roll rate setpoint per rad of attitude error (1/s). {_ATT}.")
+    pitch_p: float = Field(6.5, ge=0, le=12, description=f"MC_PITCH_P (1/s). {_ATT}.")
+    yaw_p: float = Field(2.8, ge=0, le=5, description=f"MC_YAW_P (1/s). {_ATT}.")
+    yaw_weight: float = Field(0.4, ge=0, le=1, description=f"MC_YAW_WEIGHT: share of the yaw error mixed into the attitude error. {_ATT}.")
+    roll_rate_max_deg_s: float = Field(220.0, gt=0, le=1800, description=f"MC_ROLLRATE_MAX (deg/s). {_ATT}.")
+    pitch_rate_max_deg_s: float = Field(220.0, gt=0, le=1800, description=f"MC_PITCHRATE_MAX (deg/s). {_ATT}.")
+    yaw_rate_max_deg_s: float = Field(200.0, gt=0, le=1800, description=f"MC_YAWRATE_MAX (deg/s). {_ATT}.")
+    roll_rate_p: float = Field(0.15, ge=0, le=0.5, description=f"MC_ROLLRATE_P (per rad/s). {_RATE}.")
+    roll_rate_i: float = Field(0.2, ge=0, le=10, description=f"MC_ROLLRATE_I (per rad). {_RATE}.")
+    roll_rate_d: float = Field(0.003, ge=0, le=0.01, description=f"MC_ROLLRATE_D (per rad/s^2). {_RATE}.")
+    roll_rate_k: float = Field(1.0, ge=0.01, le=5, description=f"MC_ROLLRATE_K: gain on P, I and D. {_RATE}.")
+    roll_int_lim: float = Field(0.30, ge=0, le=1, description=f"MC_RR_INT_LIM: integrator limit (normalised torque). {_RATE}.")
+    pitch_rate_p: float = Field(0.15, ge=0, le=0.6, description=f"MC_PITCHRATE_P. {_RATE}.")
+    pitch_rate_i: float = Field(0.2, ge=0, le=10, description=f"MC_PITCHRATE_I. {_RATE}.")
+    pitch_rate_d: float = Field(0.003, ge=0, le=0.01, description=f"MC_PITCHRATE_D. {_RATE}.")
+    pitch_rate_k: float = Field(1.0, ge=0.01, le=5, description=f"MC_PITCHRATE_K. {_RATE}.")
+    pitch_int_lim: float = Field(0.30, ge=0, le=1, description=f"MC_PR_INT_LIM. {_RATE}.")
+    yaw_rate_p: float = Field(0.2, ge=0, le=0.6, description=f"MC_YAWRATE_P. {_RATE}.")
+    yaw_rate_i: float = Field(0.1, ge=0, le=10, description=f"MC_YAWRATE_I. {_RATE}.")
+    yaw_rate_d: float = Field(0.0, ge=0, le=0.01, description=f"MC_YAWRATE_D. {_RATE}.")
+    yaw_rate_k: float = Field(1.0, ge=0.01, le=5, description=f"MC_YAWRATE_K. {_RATE}.")
+    yaw_int_lim: float = Field(0.30, ge=0, le=1, description=f"MC_YR_INT_LIM. {_RATE}.")
+    gyro_cutoff_hz: float = Field(30.0, ge=0, le=1000, description=f"IMU_GYRO_CUTOFF: second-order Butterworth on the gyro the rate loop flies on (Hz; 0 off). {_GYRO}.")
+    dgyro_cutoff_hz: float = Field(30.0, ge=0, le=1000, description=f"IMU_DGYRO_CUTOFF: second-order Butterworth on the angular acceleration of the D term (Hz; 0 off). {_GYRO}.")
+    roll_pitch_authority_rad_s2: float = Field(294.0, gt=0, le=5000, description=f"Angular acceleration of a unit roll or pitch torque setpoint (rad/s^2). {_X500}.")
+    yaw_authority_rad_s2: float = Field(20.7, gt=0, le=1000, description=f"Angular acceleration of a unit yaw torque setpoint (rad/s^2). {_X500}.")
 
 
 class SimulationParams(BaseModel):
@@ -252,6 +311,7 @@ class SimulationParams(BaseModel):
         ),
     )
     px4: Px4SensingParams = Field(default_factory=Px4SensingParams, description="The px4 profile's IMU, turbulence, estimator and timing (unused by 'paper').")
+    px4_control: Px4ControlParams = Field(default_factory=Px4ControlParams, description="The px4 profile's firmware: PX4's attitude and rate controllers (unused by 'paper', which flies the LADRC).")
 
     @model_validator(mode="after")
     def _check_rate(self) -> SimulationParams:

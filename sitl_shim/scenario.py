@@ -33,7 +33,7 @@ from sitl_shim import kernel as K
 from aftc_companion.core.faults import FaultSpec
 from sitl_shim.metrics import ScenarioMetrics, compute_metrics
 from sitl_shim.params import SimulationParams
-from sitl_shim.vehicle import build_vehicle_arrays, draw_noise, fault_table, noise_width, schedule_table, sensor_width, trace_names
+from sitl_shim.vehicle import build_vehicle_arrays, draw_noise, fault_table, noise_width, reference_table, schedule_table, sensor_width, trace_names
 
 __all__ = [
     "ReferenceStep",
@@ -44,6 +44,7 @@ __all__ = [
     "run_scenario",
     "run_batch",
     "DEFAULT_REFERENCE",
+    "merge_references",
     "scenario_metrics",
 ]
 
@@ -51,12 +52,17 @@ MAX_DURATION_S = 3600.0
 
 
 class ReferenceStep(BaseModel):
-    """The pitch reference takes ``pitch_rad`` from ``t_s`` on."""
+    """The attitude reference takes ``pitch_rad`` (and ``roll_rad``) from ``t_s`` on."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     t_s: float = Field(ge=0, le=MAX_DURATION_S, description="Step time (s).")
     pitch_rad: float = Field(ge=-math.radians(60), le=math.radians(60), description="Reference pitch (rad), within +-60 deg.")
+    roll_rad: float = Field(0.0, ge=-math.radians(60), le=math.radians(60), description="Reference roll (rad), within +-60 deg; flown by the px4 profile only (the paper's LADRC holds roll at 0).")
+
+    def row(self) -> tuple[float, float, float]:
+        """(t_s, pitch_rad, roll_rad): a row of the kernel's reference schedule."""
+        return (self.t_s, self.pitch_rad, self.roll_rad)
 
 
 class GustStep(BaseModel):
@@ -83,7 +89,7 @@ class ScenarioConfig(BaseModel):
     controller: Literal["pftc", "aftc"] = Field("pftc", description="pftc: LADRC alone; aftc: with the companion's diagnoser and compensation.")
     seed: int = Field(0, ge=0, lt=2**63, description="Seed of the model perturbation and the sensor noise.")
     duration_s: float = Field(3.0, gt=0, le=MAX_DURATION_S, description="Run length (s). Paper Sec. 4: 3 s.")
-    reference: tuple[ReferenceStep, ...] = Field(DEFAULT_REFERENCE, description="Pitch reference steps.")
+    reference: tuple[ReferenceStep, ...] = Field(DEFAULT_REFERENCE, description="Attitude reference steps (pitch; roll in the px4 profile).")
     faults: tuple[FaultSpec, ...] = Field((), description="Pitch-sensor faults, in any order.")
     gusts: tuple[GustStep, ...] = Field((), description="Pitch moment disturbance steps.")
     sim: SimulationParams = Field(default_factory=SimulationParams, description="Vehicle, IMU and firmware parameters.")
@@ -92,6 +98,8 @@ class ScenarioConfig(BaseModel):
     def _check(self) -> ScenarioConfig:
         if len(self.faults) > 16:
             raise ValueError("faults: at most 16 per scenario")
+        if self.sim.profile != "px4" and any(r.roll_rad != 0.0 for r in self.reference):
+            raise ValueError("reference: roll steps need profile='px4' (the paper profile's LADRC holds roll at 0)")
         return self
 
     @property
@@ -171,11 +179,36 @@ class ScenarioResult:
             "seed": self.config.seed,
             "duration_s": self.config.duration_s,
             "faults": [f.to_json() for f in sorted(self.config.faults, key=lambda f: f.t_s)],
-            "reference": [{"t_s": r.t_s, "pitch_deg": math.degrees(r.pitch_rad)} for r in self.config.reference],
+            "reference": [_reference_json(r) for r in self.config.reference],
             "gusts": [{"t_s": g.t_s, "moment_nm": g.moment_nm} for g in self.config.gusts],
             "detections": list(self.detections),
             "metrics": self.metrics.to_json(),
         }
+
+
+def merge_references(pitch: Sequence[tuple[float, float]], roll: Sequence[tuple[float, float]]) -> tuple[ReferenceStep, ...]:
+    """One schedule of attitude steps from a pitch and a roll schedule, (t_s, rad) each.
+
+    A step at every time either schedule changes, holding the other's value in force (0 before
+    its first step).
+    """
+    def held(steps, t):
+        value = 0.0
+        for ts, v in sorted(steps):
+            if ts <= t:
+                value = v
+        return value
+
+    times = sorted({t for t, _ in pitch} | {t for t, _ in roll})
+    return tuple(ReferenceStep(t_s=t, pitch_rad=held(pitch, t), roll_rad=held(roll, t)) for t in times)
+
+
+def _reference_json(r: ReferenceStep) -> dict:
+    """A reference step in the JSON: ``roll_deg`` only where a roll is commanded (the paper's documents stay as they were)."""
+    doc = {"t_s": r.t_s, "pitch_deg": math.degrees(r.pitch_rad)}
+    if r.roll_rad != 0.0:
+        doc["roll_deg"] = math.degrees(r.roll_rad)
+    return doc
 
 
 def scenario_metrics(config: ScenarioConfig, trace: Trace) -> ScenarioMetrics:
@@ -237,9 +270,9 @@ def _run_group(configs: list[ScenarioConfig], n_steps: int) -> list[ScenarioResu
     fw = np.empty((n, K.N_FW))
     sens = np.empty((n, sensor_width(sim0)))
     p = np.empty((n, K.N_PARAMS))
-    faults = np.empty((n, n_faults, 3))
+    faults = np.empty((n, n_faults, K.N_F))
     fault_state = np.full((n, n_faults), np.nan)
-    refs = np.empty((n, n_refs_max, 2))
+    refs = np.empty((n, n_refs_max, 3))
     gusts = np.empty((n, n_gusts_max, 2))
     n_refs = np.empty(n, dtype=np.int64)
     n_gusts = np.empty(n, dtype=np.int64)
@@ -253,7 +286,7 @@ def _run_group(configs: list[ScenarioConfig], n_steps: int) -> list[ScenarioResu
         x[i], fw[i], sens[i], p[i] = arr.x, arr.fw, arr.sens, arr.p
         factors.append(arr.factors)
         faults[i] = fault_table(c.faults, c.sim.firmware.dt_s, rows=n_faults)
-        refs[i] = schedule_table([(r.t_s, r.pitch_rad) for r in c.reference], rows=n_refs_max)
+        refs[i] = reference_table(c.sim, [r.row() for r in c.reference], rows=n_refs_max)
         gusts[i] = schedule_table([(g.t_s, g.moment_nm) for g in c.gusts], rows=n_gusts_max)
         n_refs[i] = len(c.reference)
         n_gusts[i] = len(c.gusts)

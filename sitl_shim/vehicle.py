@@ -34,9 +34,10 @@ import numpy as np
 from aftc_companion.core.control import leso_gains, pd_gains
 from aftc_companion.core.samples import ImuSample
 from sitl_shim import kernel as K
-from aftc_companion.core.faults import FaultSpec
+from aftc_companion.core.faults import SENSORS, FaultSpec
 from sitl_shim.params import SimulationParams
 from sitl_shim.publication import PublicationSchedule
+from sitl_shim.px4_control import N_LP, lowpass2p_coefficients
 
 __all__ = [
     "NOISE_BLOCK_STEPS",
@@ -45,6 +46,7 @@ __all__ = [
     "build_vehicle_arrays",
     "fault_table",
     "schedule_table",
+    "reference_table",
     "draw_noise",
     "Vehicle",
     "sample_from_row",
@@ -155,6 +157,29 @@ def _pack_px4(p: np.ndarray, sim: SimulationParams) -> None:
     p[K.P_N_ALT] = x.altitude_noise_m
     # samples are a period apart: a correction stays fresh one period longer than in the paper profile
     p[K.P_EXT_TIMEOUT] = sim.firmware.external_pitch_timeout_s + 1.0 / sim.stream_rate_hz
+    _pack_px4_control(p, sim)
+
+
+def _pack_px4_control(p: np.ndarray, sim: SimulationParams) -> None:
+    """The px4 profile's firmware: PX4's gains, rate limits, gyro filters and the moment of a unit torque."""
+    c = sim.px4_control
+    pl = sim.plant
+    p[K.P_MC_ATT_P : K.P_MC_ATT_P + 3] = (c.roll_p, c.pitch_p, c.yaw_p)
+    p[K.P_MC_RATE_MAX : K.P_MC_RATE_MAX + 3] = np.radians((c.roll_rate_max_deg_s, c.pitch_rate_max_deg_s, c.yaw_rate_max_deg_s))
+    p[K.P_MC_YAW_W] = c.yaw_weight
+    p[K.P_MC_RATE_P : K.P_MC_RATE_P + 3] = (c.roll_rate_k * c.roll_rate_p, c.pitch_rate_k * c.pitch_rate_p, c.yaw_rate_k * c.yaw_rate_p)
+    p[K.P_MC_RATE_I : K.P_MC_RATE_I + 3] = (c.roll_rate_k * c.roll_rate_i, c.pitch_rate_k * c.pitch_rate_i, c.yaw_rate_k * c.yaw_rate_i)
+    p[K.P_MC_RATE_D : K.P_MC_RATE_D + 3] = (c.roll_rate_k * c.roll_rate_d, c.pitch_rate_k * c.pitch_rate_d, c.yaw_rate_k * c.yaw_rate_d)
+    p[K.P_MC_INT_LIM : K.P_MC_INT_LIM + 3] = (c.roll_int_lim, c.pitch_int_lim, c.yaw_int_lim)
+    # the nominal inertia: the firmware's allocation is configured for the nominal airframe
+    p[K.P_MC_TORQUE_NM : K.P_MC_TORQUE_NM + 3] = (
+        c.roll_pitch_authority_rad_s2 * pl.inertia_x_kgm2,
+        c.roll_pitch_authority_rad_s2 * pl.inertia_y_kgm2,
+        c.yaw_authority_rad_s2 * pl.inertia_z_kgm2,
+    )
+    step_hz = 1.0 / sim.firmware.dt_s
+    p[K.P_MC_LP_GYRO : K.P_MC_LP_GYRO + N_LP] = lowpass2p_coefficients(step_hz, c.gyro_cutoff_hz)
+    p[K.P_MC_LP_DGYRO : K.P_MC_LP_DGYRO + N_LP] = lowpass2p_coefficients(step_hz, c.dgyro_cutoff_hz)
 
 
 def _first_order_coefficients(sd: float, tau_s: float, dt_s: float) -> tuple[float, float]:
@@ -193,17 +218,24 @@ def sensor_width(sim: SimulationParams) -> int:
     return K.N_S_PX4 if sim.profile == "px4" else K.N_S
 
 
-def fault_table(faults: Sequence[FaultSpec], dt_s: float, rows: int | None = None) -> np.ndarray:
-    """Kernel fault table (kind, SI size, onset step), sorted by onset, padded to ``rows``."""
+def fault_table(faults: Sequence[FaultSpec], dt_s: float, rows: int | None = None, imus: int = 1) -> np.ndarray:
+    """Kernel fault table (kind, SI size, onset step, sensor code, IMU), sorted by onset, padded to ``rows``.
+
+    A fault of an IMU the vehicle does not have (``imus``) is refused.
+    """
     rows = len(faults) if rows is None else rows
     if len(faults) > rows:
         raise ValueError(f"at most {rows} faults are supported, got {len(faults)}")
-    table = np.zeros((max(rows, 1), 3))
+    table = np.zeros((max(rows, 1), K.N_F))
     ordered = sorted(faults, key=lambda f: f.t_s)  # stable: equal onsets keep their order
     for i, f in enumerate(ordered):
+        if f.imu is not None and f.imu >= imus:
+            raise ValueError(f"{f.text()}: IMU {f.imu} needs a vehicle with {f.imu + 1} IMUs; this one has {imus}")
         table[i, K.F_KIND] = int(f.kind)
         table[i, K.F_SIZE] = np.nan if f.value is None else f.value
         table[i, K.F_ONSET_STEP] = onset_step(f.t_s, dt_s)
+        table[i, K.F_SENSOR] = SENSORS.index(f.sensor)
+        table[i, K.F_IMU] = f.imu or 0
     return table
 
 
@@ -212,14 +244,30 @@ def onset_step(t_s: float, dt_s: float) -> int:
     return int(math.ceil(t_s / dt_s - 1e-9))
 
 
-def schedule_table(steps: Sequence[tuple[float, float]], rows: int | None = None) -> np.ndarray:
-    """Rows of (t_s, value) sorted by time, padded with +inf times to ``rows``."""
+def schedule_table(steps: Sequence[tuple[float, ...]], rows: int | None = None, width: int = 2) -> np.ndarray:
+    """Rows of (t_s, values...) sorted by time, padded with +inf times to ``rows``.
+
+    ``width`` columns in all: a row shorter than that has zeros for the values it lacks
+    (a reference given as (t_s, pitch_rad) has roll 0 in a table of width 3).
+    """
     rows = len(steps) if rows is None else rows
-    table = np.full((max(rows, 1), 2), np.inf)
-    table[:, 1] = 0.0
-    for i, (t, v) in enumerate(sorted(steps, key=lambda s: s[0])):
-        table[i] = (t, v)
+    table = np.full((max(rows, 1), width), np.inf)
+    table[:, 1:] = 0.0
+    for i, row in enumerate(sorted(steps, key=lambda s: s[0])):
+        if len(row) > width:
+            raise ValueError(f"a schedule row has at most {width} values, got {row!r}")
+        table[i, : len(row)] = row
     return table
+
+
+def reference_table(sim: SimulationParams, reference: Sequence[tuple[float, ...]], rows: int | None = None) -> np.ndarray:
+    """The kernel's reference schedule: rows of (t_s, pitch_rad, roll_rad), roll 0 where not given.
+
+    Roll steps are flown by the px4 profile's firmware only: the paper's LADRC holds roll at 0.
+    """
+    if sim.profile != "px4" and any(len(r) > 2 and r[2] != 0.0 for r in reference):
+        raise ValueError("roll reference steps need profile='px4': the paper profile's LADRC holds roll at 0")
+    return schedule_table(reference, rows=rows, width=3)
 
 
 def draw_noise(rng: np.random.Generator, n_steps: int, out: np.ndarray | None = None, width: int = K.N_NOISE) -> np.ndarray:
@@ -323,7 +371,8 @@ class Vehicle:
     ----------
     sim : vehicle, IMU and firmware parameters.
     seed : scenario seed (model perturbation and noise).
-    reference : pitch reference steps, (t_s, pitch_rad) pairs.
+    reference : attitude reference steps, (t_s, pitch_rad) or (t_s, pitch_rad, roll_rad); roll
+        only in the px4 profile (the paper's LADRC holds roll at 0).
     faults : faults to inject at their onset times.
     gusts : pitch-moment steps, (t_s, moment_nm) pairs.
     """
@@ -332,7 +381,7 @@ class Vehicle:
         self,
         sim: SimulationParams | None = None,
         seed: int = 0,
-        reference: Sequence[tuple[float, float]] = (),
+        reference: Sequence[tuple[float, ...]] = (),
         faults: Sequence[FaultSpec] = (),
         gusts: Sequence[tuple[float, float]] = (),
     ) -> None:
@@ -348,13 +397,13 @@ class Vehicle:
         self._px4 = self.sim.profile == "px4"
         self._schedule = arrays.schedule
         self._pub_flags = np.empty(0, dtype=np.uint8)  # px4: publication flags of the current noise block
-        self._refs = schedule_table(reference)
+        self._refs = reference_table(self.sim, reference)
         self._n_refs = len(reference)
         self._gusts = schedule_table(gusts)
         self._n_gusts = len(gusts)
         self._faults: list[FaultSpec] = []
         self._ordered: list[FaultSpec] = []
-        self._fault_table = np.zeros((MAX_FAULTS, 3))
+        self._fault_table = np.zeros((MAX_FAULTS, K.N_F))
         self._fault_state = np.full(MAX_FAULTS, np.nan)
         self._work = np.empty((5, K.N_X))
         self._row = np.zeros(len(trace_names(self.sim)))
@@ -409,6 +458,7 @@ class Vehicle:
         """Add a fault; its onset may be now or later (a past onset acts from now)."""
         if len(self._faults) >= MAX_FAULTS:
             raise ValueError(f"at most {MAX_FAULTS} faults per vehicle")
+        fault_table([fault], self.dt_s)  # refused here, before it is held, if the vehicle cannot have it
         self._faults.append(fault)
         self._rebuild_fault_table()
 
@@ -425,9 +475,9 @@ class Vehicle:
         for i, f in enumerate(self._ordered):
             self._fault_state[i] = held.get(id(f), np.nan)
 
-    def set_reference(self, reference: Sequence[tuple[float, float]]) -> None:
-        """Replace the pitch reference schedule, (t_s, pitch_rad) pairs."""
-        self._refs = schedule_table(reference)
+    def set_reference(self, reference: Sequence[tuple[float, ...]]) -> None:
+        """Replace the reference schedule, (t_s, pitch_rad) or (t_s, pitch_rad, roll_rad) rows."""
+        self._refs = reference_table(self.sim, reference)
         self._n_refs = len(reference)
 
     def _noise_index(self, k: int) -> int:

@@ -22,7 +22,7 @@ def test_simulate_json_contract(tmp_path):
     assert doc["controller"] == "pftc"
     assert doc["seed"] == 3
     assert doc["duration_s"] == 3.0
-    assert doc["faults"] == [{"kind": "hard_over", "size": pytest.approx(2.0), "t_s": 1.5}, {"kind": "stuck", "size": None, "t_s": 2.5}]
+    assert doc["faults"] == [{"kind": "hard_over", "size": pytest.approx(2.0), "t_s": 1.5, "sensor": "pitch", "imu": None}, {"kind": "stuck", "size": None, "t_s": 2.5, "sensor": "pitch", "imu": None}]
     assert doc["detections"] == []
     assert REQUIRED_METRICS <= set(doc["metrics"])
     header = trace.read_text().splitlines()[0].split(",")

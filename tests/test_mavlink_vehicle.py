@@ -423,8 +423,8 @@ def test_summary_lists_every_fault_with_its_source_and_clear(lockstep_in_process
     doc = vehicle_summary(h.mv, REFERENCE)
     assert json.loads(json.dumps(doc, allow_nan=False)) == doc  # plain JSON, no NaN
     assert doc["faults"] == [
-        {"kind": "stuck", "size": None, "unit": "deg", "t_s": 0.1, "source": "scripted", "cleared_t_s": 0.201},
-        {"kind": "hard_over", "size": pytest.approx(3.0), "unit": "deg", "t_s": 0.101, "source": "command", "cleared_t_s": 0.201},
+        {"kind": "stuck", "size": None, "sensor": "pitch", "imu": None, "unit": "deg", "t_s": 0.1, "source": "scripted", "cleared_t_s": 0.201},
+        {"kind": "hard_over", "size": pytest.approx(3.0), "sensor": "pitch", "imu": None, "unit": "deg", "t_s": 0.101, "source": "command", "cleared_t_s": 0.201},
     ]
     assert doc["stats"] == {**dataclasses.asdict(stats), "real_time_factor": stats.real_time_factor, "cpu_fraction": stats.cpu_fraction}
 
@@ -451,7 +451,7 @@ def test_summary_has_no_metrics_without_a_trace():
     _run(scenario())
     doc = vehicle_summary(h.mv, REFERENCE)
     assert doc["metrics"] is None and doc["stats"]["steps"] == 3
-    assert doc["faults"] == [{"kind": "hard_over", "size": pytest.approx(2.0), "unit": "deg", "t_s": 0.0, "source": "scripted", "cleared_t_s": None}]
+    assert doc["faults"] == [{"kind": "hard_over", "size": pytest.approx(2.0), "sensor": "pitch", "imu": None, "unit": "deg", "t_s": 0.0, "source": "scripted", "cleared_t_s": None}]
 
 
 def test_fault_effect_settling_is_the_time_the_effect_leaves_the_band_for_good():
@@ -868,8 +868,8 @@ def test_process_summary_lists_the_faults_and_the_metrics(lockstep_run):
     doc = lockstep_run["summary"]
     injected_at = _injection_time(lockstep_run)
     assert doc["faults"] == [
-        {"kind": "hard_over", "size": pytest.approx(2.0), "unit": "deg", "t_s": pytest.approx(injected_at, abs=1e-12), "source": "command", "cleared_t_s": None},
-        {"kind": "stuck", "size": None, "unit": "deg", "t_s": 0.7, "source": "scripted", "cleared_t_s": None},
+        {"kind": "hard_over", "size": pytest.approx(2.0), "sensor": "pitch", "imu": None, "unit": "deg", "t_s": pytest.approx(injected_at, abs=1e-12), "source": "command", "cleared_t_s": None},
+        {"kind": "stuck", "size": None, "sensor": "pitch", "imu": None, "unit": "deg", "t_s": 0.7, "source": "scripted", "cleared_t_s": None},
     ]
     trace = lockstep_run["trace"]
     data = np.column_stack([trace[name] for name in K.TRACE_NAMES])

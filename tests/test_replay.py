@@ -102,7 +102,7 @@ def test_the_command_line_contract(tmp_path):
     assert doc["log"].endswith(name) and 150 < doc["attitude_rate_hz"] < 250 and doc["duration_s"] > 6
     (det,) = doc["detections"]
     assert {"t_s", "kind", "size_est"} <= set(det) and det["kind"] == "hard_over" and 2.9 <= det["t_s"] <= 2.95
-    assert doc["injected"] == [{"kind": "hard_over", "size": 2.0, "t_s": 2.9}]
+    assert doc["injected"] == [{"kind": "hard_over", "size": 2.0, "t_s": 2.9, "sensor": "pitch", "imu": None}]
     assert "detected hard_over" in proc.stdout
 
 

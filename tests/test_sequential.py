@@ -10,7 +10,7 @@ import numpy as np
 import pydantic
 import pytest
 
-from aftc_companion.core.fault_kind import CLASSES, FAULT_KINDS, FaultKind
+from aftc_companion.core.fault_kind import CLASSES, FAULT_KINDS, IMU_FAULT_KINDS, FaultKind
 from aftc_companion.core.decision import (
     N_CLASSES,
     N_FAULTS,
@@ -105,7 +105,7 @@ def rng() -> np.random.Generator:
 
 
 def test_fault_kind_values_and_labels() -> None:
-    assert [int(k) for k in FaultKind] == [0, 1, 2, 3, 4, 5]
+    assert [int(k) for k in FaultKind] == [0, 1, 2, 3, 4, 5, 6, 7]
     assert [k.label for k in FaultKind] == [
         "normal",
         "hard_over",
@@ -113,12 +113,15 @@ def test_fault_kind_values_and_labels() -> None:
         "slow_varying",
         "outlier",
         "unknown",
+        "noise",  # an IMU's own kinds, no forest's classes
+        "drift",
     ]
     assert [int(k) for k in CLASSES] == [0, 1, 2, 3, 4]  # the forest's columns, the paper's labels
     for k in FaultKind:
         assert FaultKind.from_label(k.label) is k
     assert FaultKind.from_label(" Hard_Over ") is FaultKind.HARD_OVER
     assert FAULT_KINDS == (1, 2, 3, 4)
+    assert IMU_FAULT_KINDS == (1, 2, 3, 4, 6, 7)
     assert not FaultKind.NORMAL.is_fault and not FaultKind.UNKNOWN.is_fault
 
 

@@ -23,7 +23,7 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from aftc_companion.io.argparsing import EXIT_USAGE, OneLineParser, arg_type, bounded, parse_gust, parse_reference
+from aftc_companion.io.argparsing import EXIT_USAGE, FAULT_HELP, OneLineParser, arg_type, bounded, parse_gust, parse_reference
 
 __all__ = ["main", "build_parser"]
 
@@ -59,8 +59,9 @@ def _add_profile_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _add_simulate(sim: argparse.ArgumentParser) -> None:
     sim.add_argument("--controller", choices=("pftc", "aftc"), default="pftc", help="pftc: LADRC alone (default); aftc: with diagnosis and compensation")
-    sim.add_argument("--fault", action="append", default=[], type=arg_type(_parse_fault, "fault"), metavar="KIND:SIZE@T", help="hard_over:DEG@T, stuck:DEG@T or stuck:hold@T, slow_varying:GAIN@T, outlier:DEG@T; repeatable")
+    sim.add_argument("--fault", action="append", default=[], type=arg_type(_parse_fault, "fault"), metavar="[SENSOR=]KIND:SIZE@T", help=FAULT_HELP)
     sim.add_argument("--reference", type=arg_type(_parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default 10@0,8@2)")
+    sim.add_argument("--roll-reference", type=arg_type(_parse_reference, "roll-reference"), default=None, metavar="DEG@T,DEG@T...", help="roll reference steps (px4 profile; default none: roll held at 0)")
     sim.add_argument("--gust", action="append", default=[], type=arg_type(_parse_gust, "gust"), metavar="NM@T", help="pitch moment step from T on (Fig. 5b: 0.01@1.5); repeatable")
     sim.add_argument("--duration", type=bounded(0.05, 3600.0, "duration"), default=3.0, metavar="S", help="run length in seconds (default 3)")
     sim.add_argument("--seed", type=bounded(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from aftc_companion.core.faults import parse_fault
+from aftc_companion.core.faults import FaultSpec, parse_fault
 from aftc_companion.io.argparsing import EXIT_USAGE, arg_type, bounded, parse_reference
 from aftc_companion.io.processes import LOCALHOST, ProcessPair, read_summary, sitl_summary_line, start_pair
 
@@ -55,7 +55,7 @@ MIN_FLOWN_SHARE = 0.9
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``aftc demo`` options to ``parser``."""
-    parser.add_argument("--fault", action="append", default=[], type=arg_type(parse_fault, "fault"), metavar="KIND:SIZE@T", help=f"fault to inject, as aftc simulate; repeatable (default {DEFAULT_FAULT}: the paper's 2 deg hard-over)")
+    parser.add_argument("--fault", action="append", default=[], type=arg_type(parse_fault, "fault"), metavar="[SENSOR=]KIND:SIZE@T", help=f"fault to inject, as aftc simulate; repeatable (default {DEFAULT_FAULT}: the paper's 2 deg hard-over)")
     parser.add_argument("--reference", type=arg_type(parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default the paper's 10@0,8@2)")
     parser.add_argument("--duration", type=bounded(0.5, 3600, "duration"), default=DEFAULT_DURATION_S, metavar="S", help=f"simulated seconds to fly (default {DEFAULT_DURATION_S:g})")
     parser.add_argument("--lockstep", "--fast", dest="lockstep", action="store_true", help="lockstep: the vehicle waits for each correction, as fast as the machine allows (default: real time; --fast is the old name)")
@@ -86,7 +86,7 @@ def run_demo(args: argparse.Namespace) -> int:
     vehicle_args += ["--lockstep", "--lockstep-timeout-ms", "5000"] if args.lockstep else []
     vehicle_args += ["--profile", args.profile] + (["--rate-hz", f"{args.rate_hz:g}"] if args.rate_hz is not None else [])
     for f in faults:
-        vehicle_args += ["--fault", _fault_arg(f.kind.label, f.display_size(), f.t_s)]
+        vehicle_args += ["--fault", f.text()]
     if args.reference is not None:
         vehicle_args += ["--reference", ",".join(f"{math.degrees(r):.9g}@{t:g}" for t, r in args.reference)]
     daemon_args = ["--method", args.method, "--tlog", str(workdir / "companion.tlog"), "--log-level", "info"]
@@ -109,7 +109,7 @@ def run_demo(args: argparse.Namespace) -> int:
             print(f"{prog}: error: argument --cpu-quota: {why}", file=sys.stderr)
             return EXIT_USAGE
         mode += f", the companion under a CPU quota of {100 * quota:g} % of one core"
-    print(f"aftc demo: vehicle and companion over UDP, {mode}, {args.duration:g} s, faults: {', '.join(_fault_arg(f.kind.label, f.display_size(), f.t_s) for f in faults)}")
+    print(f"aftc demo: vehicle and companion over UDP, {mode}, {args.duration:g} s, faults: {', '.join(f.text() for f in faults)}")
     print(f"  vehicle GCS link -> udp {LOCALHOST}:{args.gcs_port} (QGroundControl / MAVProxy --master=udpin:{LOCALHOST}:{args.gcs_port}); "
           f"onboard {LOCALHOST}:{args.onboard_local_port} -> companion {LOCALHOST}:{args.onboard_port}", flush=True)
     pair: ProcessPair | None = None
@@ -161,11 +161,6 @@ def _sigterm_as_interrupt():
     if threading.current_thread() is not threading.main_thread():
         return None
     return signal.signal(signal.SIGTERM, _raise_interrupt)
-
-
-def _fault_arg(kind: str, size: float | None, t_s: float) -> str:
-    """``KIND:SIZE@T`` as ``--fault`` takes it (size in display units, ``hold`` for a stuck hold)."""
-    return f"{kind}:{'hold' if size is None else format(size, 'g')}@{t_s:g}"
 
 
 def _fmt(v: float | None, unit: str, digits: int = 3) -> str:
@@ -223,7 +218,7 @@ def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> Verd
         t_next = ordered[i + 1]["t_s"] if i + 1 < len(ordered) else math.inf
         hits = [d for d in detections if f["t_s"] - ONSET_TOLERANCE_S <= d["t_s"] < t_next]
         right = [d for d in hits if d["kind"] == f["kind"]]
-        print(f"fault:     {_fault_arg(f['kind'], f['size'], f['t_s'])} ({f['source']})", file=out)
+        print(f"fault:     {FaultSpec.from_json(f).text()} ({f['source']})", file=out)
         if not hits:
             print("  NOT DETECTED", file=out)
             failures.append(f"{f['kind']} at {f['t_s']:g} s not detected")

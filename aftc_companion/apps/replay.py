@@ -46,7 +46,7 @@ EXIT_OK = 0
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", metavar="LOG", help="PX4 ULog (.ulg) or MAVLink telemetry log (.tlog)")
     parser.add_argument("--json", metavar="PATH", help="write the replay document (- for stdout)")
-    parser.add_argument("--inject", action="append", default=[], type=arg_type(parse_fault, "inject"), metavar="KIND:SIZE@T", help="add a pitch-sensor fault to the logged attitude from T (s on the log's clock); repeatable")
+    parser.add_argument("--inject", action="append", default=[], type=arg_type(parse_fault, "inject"), metavar="[SENSOR=]KIND:SIZE@T", help="add a fault of the logged attitude's pitch (default), roll or yaw from T (s on the log's clock); repeatable")
     parser.add_argument("--from", dest="t_from", type=bounded(0.0, 1e7, "from"), default=0.0, metavar="S", help="start at S seconds of the log's clock (default 0)")
     parser.add_argument("--to", dest="t_to", type=bounded(0.0, 1e7, "to"), default=math.inf, metavar="S", help="stop at S seconds of the log's clock (default: the end)")
     parser.add_argument("--method", choices=[m.value for m in Method], default="ours", help="diagnosis method (default ours); the paper's needs the applied control at 1 kHz")
@@ -140,7 +140,7 @@ def replay_again(doc: dict, base_dir: Path | None = None) -> tuple[dict, dict]:
     if not path.is_file():
         raise FlightLogError(f"{doc['log']}: the replayed log is not there (nor beside the replay document)")
     log = read_flight_log(path)
-    inject_faults(log, [FaultSpec.from_display(f["kind"], f["size"], f["t_s"]) for f in doc.get("injected", [])])
+    inject_faults(log, [FaultSpec.from_json(f) for f in doc.get("injected", [])])
     rows: list[tuple[float, float, float, float]] = []
 
     def record(sample, output, diag) -> None:
@@ -182,6 +182,10 @@ def run_replay(args: argparse.Namespace) -> int:
     if late:
         print(f"{prog}: error: argument --inject: {late[0].kind.label} at {late[0].t_s:g} s is after the log's end ({log.duration_s:.3f} s)", file=sys.stderr)
         return EXIT_USAGE
+    on_imu = [f for f in args.inject if f.on_imu]
+    if on_imu:
+        print(f"{prog}: error: argument --inject: {on_imu[0].text()}: a fault of an IMU channel must be replayed through the estimator (re-estimating the attitude from the faulted IMU), which aftc replay does not do yet; inject pitch=, roll= or yaw= faults of the attitude output", file=sys.stderr)
+        return EXIT_USAGE
     inject_faults(log, args.inject)
     from aftc_companion.core.forest import ModelArtifactError
     from aftc_companion.io.models import load_models
@@ -197,7 +201,7 @@ def run_replay(args: argparse.Namespace) -> int:
         print(f"replay {log.path} ({log.format}, {log.software or 'unknown software'}, {log.hardware or 'unknown board'}): "
               f"{log.duration_s:.3f} s, attitude {log.attitude_rate_hz:.0f} Hz, imu {_hz(log.imu_rate_hz)}, setpoint {_hz(log.setpoint_rate_hz)}, control {_hz(log.control_rate_hz)}")
         for f in args.inject:
-            print(f"  injected {_fault_text(f)}")
+            print(f"  injected {f.text()}")
     doc = replay(log, config, models, t_from=args.t_from, t_to=args.t_to, out=say)
     doc["injected"] = [f.to_json() for f in args.inject]
     if say is not None:
@@ -213,7 +217,3 @@ def run_replay(args: argparse.Namespace) -> int:
 def _hz(v: float | None) -> str:
     return "none" if v is None else f"{v:.0f} Hz"
 
-
-def _fault_text(f: FaultSpec) -> str:
-    size = f.display_size()
-    return f"{f.kind.label}:{'hold' if size is None else format(size, 'g')}@{f.t_s:g}"

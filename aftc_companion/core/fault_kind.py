@@ -5,16 +5,18 @@ The integer values 0-4 are the paper's labels (Sec. 2.3 / Sec. 3.2: 0 normal,
 the random forest's class-probability vector (Eq. 22, :data:`CLASSES`). 5,
 ``unknown``, is ours: evidence of something wrong that fits none of the four
 sensor faults (a motor failure, vibration, a noisier gyro); it is reported,
-never compensated, and no forest has it as a class. The lowercase labels
-("normal", "hard_over", "stuck", "slow_varying", "outlier", "unknown") are a
-CLI/JSON contract: do not rename them.
+never compensated, and no forest has it as a class. 6, ``noise`` (the white noise's
+standard deviation multiplied), and 7, ``drift`` (a bias growing at a constant rate), are the
+two kinds an IMU has beyond the paper's four; no forest has them as classes either. The
+lowercase labels ("normal", "hard_over", "stuck", "slow_varying", "outlier", "unknown",
+"noise", "drift") are a CLI/JSON contract: do not rename them.
 """
 
 from __future__ import annotations
 
 import enum
 
-__all__ = ["CLASSES", "FAULT_KINDS", "FaultKind"]
+__all__ = ["CLASSES", "FAULT_KINDS", "IMU_FAULT_KINDS", "FaultKind"]
 
 
 class FaultKind(enum.IntEnum):
@@ -26,6 +28,8 @@ class FaultKind(enum.IntEnum):
     SLOW_VARYING = 3
     OUTLIER = 4
     UNKNOWN = 5
+    NOISE = 6
+    DRIFT = 7
 
     @property
     def label(self) -> str:
@@ -34,7 +38,7 @@ class FaultKind(enum.IntEnum):
 
     @property
     def is_fault(self) -> bool:
-        """True for the four sensor faults (not :attr:`NORMAL`, not :attr:`UNKNOWN`)."""
+        """True for the sensor faults (not :attr:`NORMAL`, not :attr:`UNKNOWN`)."""
         return self not in (FaultKind.NORMAL, FaultKind.UNKNOWN)
 
     @classmethod
@@ -58,3 +62,5 @@ class FaultKind(enum.IntEnum):
 CLASSES: tuple[FaultKind, ...] = (FaultKind.NORMAL, FaultKind.HARD_OVER, FaultKind.STUCK, FaultKind.SLOW_VARYING, FaultKind.OUTLIER)
 #: The K sensor-fault classes (the paper's, without normal), in label order.
 FAULT_KINDS: tuple[FaultKind, ...] = tuple(k for k in CLASSES if k.is_fault)
+#: The kinds an IMU channel can have: the paper's four and the IMU's own two.
+IMU_FAULT_KINDS: tuple[FaultKind, ...] = FAULT_KINDS + (FaultKind.NOISE, FaultKind.DRIFT)

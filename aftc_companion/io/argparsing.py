@@ -23,6 +23,15 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
+#: The ``--fault`` / ``--inject`` help: the fault syntax of core.faults.parse_fault (docs/simulate.md).
+FAULT_HELP = (
+    "[SENSOR=]KIND:SIZE@T. SENSOR: pitch (the default), roll, yaw: the attitude output, SIZE in deg; "
+    "[imuN.]gyro_x|gyro_y|gyro_z (deg/s) or [imuN.]accel_x|accel_y|accel_z (m/s^2) of IMU N (0 by default). "
+    "KIND: hard_over, stuck (SIZE, or hold), slow_varying (SIZE a gain), outlier; on an IMU also noise "
+    "(SIZE a gain on its white noise) and drift (SIZE per second); repeatable"
+)
+
+
 def parse_reference(text: str, max_t_s: float = 1e6) -> tuple[tuple[float, float], ...]:
     """``DEG@T,DEG@T...`` -> ((t_s, pitch_rad), ...), sorted; degrees within +-60."""
     from aftc_companion.core.faults import finite  # pydantic's import, only when parsing one

@@ -321,21 +321,29 @@ def _shift_tlog_clock(msgs: list[tuple[float, mavlink.MAVLink_message]], t0: flo
 
 
 def inject_faults(log: FlightLog, faults: Sequence[FaultSpec]) -> int:
-    """Add pitch-sensor faults (Eq. 14) to the log's attitude output, in place, at its own
-    rate: from its onset every ATTITUDE pitch is biased, scaled or held; an outlier is one
-    sample. Returns the number of messages changed."""
+    """Add attitude-output faults (Eq. 14) to the log's ATTITUDE, in place, at its own rate.
+
+    Each fault acts on the angle it names (pitch, roll or yaw): from its onset every sample of
+    that angle is biased, scaled or held; an outlier is one sample. Returns the number of
+    messages changed. A fault of an IMU channel is refused here: it must reach the attitude
+    through a re-run of the estimator on the faulty IMU, not as an edit of the logged attitude.
+    """
+    on_imu = [f for f in faults if f.on_imu]
+    if on_imu:
+        raise FlightLogError(f"{on_imu[0].text()}: a fault of an IMU channel acts through the estimator; inject_faults edits the logged attitude only")
     changed = 0
     held: dict[int, float] = {}
     spiked: set[int] = set()
+    ordered = sorted(faults, key=lambda f: f.t_s)
     for _, m in log.messages:
         if m.get_type() != "ATTITUDE":
             continue
         t = m.time_boot_ms * 1e-3
-        y = float(m.pitch)
-        y0 = y
-        for i, f in enumerate(sorted(faults, key=lambda f: f.t_s)):
+        before = (m.roll, m.pitch, m.yaw)
+        for i, f in enumerate(ordered):
             if t + 1e-9 < f.t_s:
                 continue
+            y = float(getattr(m, f.sensor))
             if f.kind.label == "hard_over":
                 y = y + f.value
             elif f.kind.label == "slow_varying":
@@ -343,10 +351,12 @@ def inject_faults(log: FlightLog, faults: Sequence[FaultSpec]) -> int:
             elif f.kind.label == "stuck":
                 held.setdefault(i, y if f.value is None else f.value)
                 y = held[i]
-            elif f.kind.label == "outlier" and i not in spiked:
+            elif f.kind.label == "outlier":
+                if i in spiked:
+                    continue
                 spiked.add(i)
                 y = y + f.value
-        if y != y0:
-            m.pitch = y
+            setattr(m, f.sensor, y)
+        if (m.roll, m.pitch, m.yaw) != before:
             changed += 1
     return changed

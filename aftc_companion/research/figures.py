@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aftc_companion.core.faults import FaultSpec
 from aftc_companion.io.argparsing import EXIT_USAGE
 
 __all__ = ["build_report", "classify", "ReportInputError", "Figure", "EXIT_CORRUPT"]
@@ -340,10 +341,12 @@ def _save(fig, out_dir: Path, name: str) -> str:
 
 
 def _fault_label(f: dict) -> str:
+    spec = FaultSpec.from_json(f)
+    sensor = "" if spec.sensor == "pitch" else f"{spec.sensor_label} "
     size = f.get("size")
     if size is None:
-        return f"{f['kind']} hold"
-    return f"{f['kind']} {size:g}" + ("" if f["kind"] == "slow_varying" else " deg")
+        return f"{sensor}{f['kind']} hold"
+    return f"{sensor}{f['kind']} {size:g}" + ("" if spec.unit == "gain" else f" {spec.unit}")
 
 
 def _detection_label(d: dict) -> str:

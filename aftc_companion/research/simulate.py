@@ -10,12 +10,13 @@ import json
 import sys
 
 from aftc_companion.core.diagnosis import DiagnoserConfig
+from aftc_companion.core.faults import FaultSpec
 from aftc_companion.core.forest import ModelArtifactError
 from aftc_companion.io.argparsing import EXIT_USAGE
 from aftc_companion.io.models import load_models
 from aftc_companion.research.closed_loop import run_aftc
 from sitl_shim.params import ImuParams, Px4SensingParams, SimulationParams
-from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, ScenarioConfig, run_scenario
+from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, ScenarioConfig, merge_references, run_scenario
 
 __all__ = ["run_simulate", "simulation_params", "airborne_at"]
 
@@ -47,7 +48,12 @@ def run_simulate(args: argparse.Namespace) -> int:
     except ValueError as exc:  # pydantic's ValidationError is a ValueError
         print(f"aftc simulate: error: argument --rate-hz: {exc.errors()[0]['msg'] if hasattr(exc, 'errors') else exc}", file=sys.stderr)
         return EXIT_USAGE
-    reference = DEFAULT_REFERENCE if args.reference is None else tuple(ReferenceStep(t_s=t, pitch_rad=r) for t, r in args.reference)
+    pitch = [(r.t_s, r.pitch_rad) for r in DEFAULT_REFERENCE] if args.reference is None else list(args.reference)
+    roll = list(getattr(args, "roll_reference", None) or ())
+    if roll and args.profile != "px4":
+        print("aftc simulate: error: argument --roll-reference: roll steps need --profile px4 (the paper profile's LADRC holds roll at 0)", file=sys.stderr)
+        return EXIT_USAGE
+    reference = merge_references(pitch, roll) if roll else tuple(ReferenceStep(t_s=t, pitch_rad=r) for t, r in pitch)
     config = ScenarioConfig(
         controller=args.controller,
         seed=args.seed,
@@ -86,8 +92,16 @@ def _fmt(v, unit: str = "", digits: int = 3) -> str:
     return "null" if v is None else f"{v:.{digits}f}{unit}"
 
 
+def _fault_words(f: dict) -> str:
+    """``hard_over 2 @ 1.5 s``, with the sensor in front when it is not the pitch (``gyro_y hard_over 20 @ 3 s``)."""
+    spec = FaultSpec.from_json(f)
+    size = "hold" if f["size"] is None else format(f["size"], "g")
+    sensor = "" if spec.sensor == "pitch" else f"{spec.sensor_label} "
+    return f"{sensor}{f['kind']} {size} @ {f['t_s']:g} s"
+
+
 def _print_summary(doc: dict) -> None:
-    faults = ", ".join(f"{f['kind']} {('hold' if f['size'] is None else format(f['size'], 'g'))} @ {f['t_s']:g} s" for f in doc["faults"]) or "none"
+    faults = ", ".join(_fault_words(f) for f in doc["faults"]) or "none"
     m = doc["metrics"]
     print(f"controller {doc['controller']}  seed {doc['seed']}  duration {doc['duration_s']:g} s  faults: {faults}")
     for d in doc["detections"]:

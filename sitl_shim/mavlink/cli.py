@@ -56,7 +56,7 @@ def add_sitl_arguments(parser: argparse.ArgumentParser) -> None:
     sc = parser.add_argument_group("scenario")
     sc.add_argument("--seed", type=bounded(0, 2**63 - 1, "seed", int), default=0, metavar="N", help="seed of model perturbation and noise (default 0)")
     sc.add_argument("--reference", type=arg_type(parse_reference, "reference"), default=None, metavar="DEG@T,DEG@T...", help="pitch reference steps (default 10@0,8@2)")
-    sc.add_argument("--fault", action="append", default=[], type=arg_type(parse_fault, "fault"), metavar="KIND:SIZE@T", help="scripted fault, as aftc simulate; repeatable")
+    sc.add_argument("--fault", action="append", default=[], type=arg_type(parse_fault, "fault"), metavar="[SENSOR=]KIND:SIZE@T", help="scripted fault, as aftc simulate ([SENSOR=]KIND:SIZE@T); repeatable")
     sc.add_argument("--gust", action="append", default=[], type=arg_type(parse_gust, "gust"), metavar="NM@T", help="pitch moment step from T on; repeatable")
     sc.add_argument("--noise-scale", type=bounded(0.0, 100.0, "noise-scale"), default=1.0, metavar="X", help="scale every IMU noise figure (default 1; 0 = noise-free)")
     sec = parser.add_argument_group("MAVLink 2 signing (onboard link)")

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from aftc_companion.core.fault_kind import FaultKind
-from aftc_companion.core.faults import SIZE_UNITS, FaultSpec
+from aftc_companion.core.faults import FaultSpec
 from aftc_companion.io.mavlink_codec import mavlink
 from sitl_shim.mavlink.config import param_int
 from sitl_shim.vehicle import MAX_FAULTS, Vehicle, onset_step
@@ -83,15 +83,19 @@ def fault_from_failure(failure_unit: float, failure_type: float, instance: float
 
 
 def fault_text(spec: FaultSpec, t_s: float) -> str:
-    """The STATUSTEXT announcing ``spec`` at ``t_s``, e.g. ``Pitch fault: hard_over 2 deg @ 1.177 s``."""
+    """The STATUSTEXT announcing ``spec`` at ``t_s``, e.g. ``Pitch fault: hard_over 2 deg @ 1.177 s``.
+
+    Other sensors name themselves: ``imu0.gyro_y fault: drift 0.5 deg/s/s @ 3.000 s``.
+    """
     size = spec.display_size()
     if size is None:
         what = "hold"
-    elif spec.kind is FaultKind.SLOW_VARYING:
+    elif spec.unit == "gain":
         what = f"x{size:g}"
     else:
-        what = f"{size:g} deg"
-    return f"Pitch fault: {spec.kind.label} {what} @ {t_s:.3f} s"[:50]
+        what = f"{size:g} {spec.unit}"
+    who = "Pitch" if spec.sensor == "pitch" else spec.sensor.capitalize() if not spec.on_imu else f"imu{spec.imu}.{spec.sensor}"
+    return f"{who} fault: {spec.kind.label} {what} @ {t_s:.3f} s"[:50]
 
 
 @dataclass(frozen=True)
@@ -103,8 +107,8 @@ class InjectedFault:
     cleared_t_s: float | None = None  # FAILURE_TYPE_OK; None: active to the end
 
     def to_json(self) -> dict:
-        """``{kind, size, unit, t_s, source, cleared_t_s}``; size in display units (deg or the gain; None = stuck hold)."""
-        return {**self.spec.to_json(), "unit": SIZE_UNITS[self.spec.kind], "source": self.source, "cleared_t_s": self.cleared_t_s}
+        """``{kind, size, t_s, sensor, imu, unit, source, cleared_t_s}``; size in the display unit ``unit`` (None = stuck hold)."""
+        return {**self.spec.to_json(), "unit": self.spec.unit, "source": self.source, "cleared_t_s": self.cleared_t_s}
 
 
 class FaultInjector:
