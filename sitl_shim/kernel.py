@@ -56,6 +56,7 @@ from numba import njit, prange
 
 from aftc_companion.core.control import ladrc_control, leso3_update, second_order_lag_update, td_update
 from sitl_shim.estimator import N_E, estimator_update, quaternion_euler
+from sitl_shim.imu_selection import N_V, V_FLAGS, accumulate_errors, faulty_imu, inconsistency, validator_confidence, validator_put, vote
 from sitl_shim.px4_control import N_LP, attitude_rate_setpoint, euler_quaternion, lowpass2p, lowpass2p_reset, rate_torque
 
 # --- parameter vector ---------------------------------------------------------
@@ -86,7 +87,14 @@ P_MC_ATT_P, P_MC_RATE_MAX, P_MC_YAW_W = 82, 85, 88
 P_MC_RATE_P, P_MC_RATE_I, P_MC_RATE_D, P_MC_INT_LIM, P_MC_TORQUE_NM = 89, 92, 95, 98, 101
 P_MC_LP_GYRO = 104
 P_MC_LP_DGYRO = P_MC_LP_GYRO + N_LP
-N_PARAMS = P_MC_LP_DGYRO + N_LP
+# px4 profile's IMUs (sitl_shim.imu_selection): how many; the DataValidator's timeout (s) and
+# its run of equal axis values; the EKF2 selector's EKF2_SEL_IMU_RAT (rad/s), _ANG (rad), _ACC
+# (m/s^2), _VEL (m/s); the voter's priority of each IMU (3)
+P_N_IMUS = P_MC_LP_DGYRO + N_LP
+P_DV_TIMEOUT, P_DV_EQUAL = P_N_IMUS + 1, P_N_IMUS + 2
+P_SEL_RAT, P_SEL_ANG, P_SEL_ACC, P_SEL_VEL = P_N_IMUS + 3, P_N_IMUS + 4, P_N_IMUS + 5, P_N_IMUS + 6
+P_IMU_PRIO = P_N_IMUS + 7
+N_PARAMS = P_IMU_PRIO + 3
 
 # --- plant state ----------------------------------------------------------------
 # position NED (3), velocity NED (3), Euler angles (3), Euler rates (3),
@@ -117,26 +125,43 @@ N_FW = 60
 # --- sensor state -------------------------------------------------------------
 S_GYRO_BIAS = 0
 N_S = 3
-# px4 profile, after the paper's: estimator (quaternion, bias correction), accelerometer bias
-# and the estimator's value of it, vibration filters (two lags per axis, gyro then
-# accelerometer), aiding error, turbulence, previous velocity, the IMU integrator's sums and
-# count, the published sample (pitch, roll, yaw, gyro, accelerometer, attitude time)
+# px4 profile, after the paper's (whose S_GYRO_BIAS it leaves unused): estimator (quaternion,
+# bias correction), the estimator's accelerometer bias, aiding error, turbulence, previous
+# velocity, the published sample (pitch, roll, yaw, gyro, accelerometer, attitude time), the
+# true body rates and specific force of the previous step, the selected gyro's and
+# accelerometer's IMU, the time of the previous IMU sample; then one block per IMU
 S_EST = 3
-S_ACC_BIAS = S_EST + N_E
-S_ACC_BIAS_EST = S_ACC_BIAS + 3
-S_GVIB = S_ACC_BIAS_EST + 3
-S_AVIB = S_GVIB + 6
-S_AID = S_AVIB + 6
+S_ACC_BIAS_EST = S_EST + N_E
+S_AID = S_ACC_BIAS_EST + 3
 S_TURB = S_AID + 3
 S_VPREV = S_TURB + 2
-S_GSUM = S_VPREV + 3
-S_ASUM = S_GSUM + 3
-S_NSUM = S_ASUM + 3
-S_PUB = S_NSUM + 1
+S_PUB = S_VPREV + 3
 PUB_PITCH, PUB_ROLL, PUB_YAW, PUB_GYRO, PUB_ACC, PUB_ATT_TIME = 0, 1, 2, 3, 6, 9
 S_RATE_PREV = S_PUB + 10  # the body rates and specific force of the previous step
 S_FORCE_PREV = S_RATE_PREV + 3
-N_S_PX4 = S_FORCE_PREV + 3
+S_SEL_GYRO, S_SEL_ACC, S_SEL_TPREV = S_FORCE_PREV + 3, S_FORCE_PREV + 4, S_FORCE_PREV + 5
+S_SEL_GFAULTY, S_SEL_AFAULTY = S_FORCE_PREV + 6, S_FORCE_PREV + 7  # the EKF2 selector's newest verdicts
+S_IMU = S_FORCE_PREV + 8
+# an IMU's block: gyro and accelerometer bias (3 each), the biases learnt on the ground (what the
+# estimator starts from when it flies on this IMU), vibration filters (two lags per axis, gyro
+# then accelerometer), the integrator's sums and count, the newest integrated sample (gyro,
+# accelerometer), the newest raw sample (gyro, accelerometer: held while the IMU is off), the
+# gyro's and the accelerometer's validator (imu_selection.N_V each), the inconsistency filters
+# (3 each), the EKF2 selector's accumulated errors (gyro, accelerometer), off flags (gyro, accelerometer)
+SI_GBIAS, SI_ABIAS, SI_GBIAS_LEARNT, SI_ABIAS_LEARNT = 0, 3, 6, 9
+SI_GVIB, SI_AVIB = 12, 18
+SI_GSUM, SI_ASUM, SI_NSUM = 24, 27, 30
+SI_GPUB, SI_APUB = 31, 34
+SI_GRAW, SI_ARAW = 37, 40
+SI_VG = 43
+SI_VA = SI_VG + N_V
+SI_GDIFF = SI_VA + N_V
+SI_ADIFF = SI_GDIFF + 3
+SI_GERR, SI_AERR = SI_ADIFF + 3, SI_ADIFF + 4
+SI_GOFF, SI_AOFF = SI_ADIFF + 5, SI_ADIFF + 6
+N_SI = SI_ADIFF + 7
+MAX_IMUS = 3
+N_S_PX4 = S_IMU + MAX_IMUS * N_SI
 
 # --- noise channels, standard normal draws per step --------------------------
 NZ_PITCH, NZ_ROLL, NZ_YAW, NZ_GYRO, NZ_GYRO_WALK, NZ_ACC, NZ_ALT = 0, 1, 2, 3, 6, 9, 12
@@ -144,7 +169,9 @@ N_NOISE = 13
 # px4 profile, after the paper's (it reads NZ_YAW as the heading noise and leaves NZ_PITCH,
 # NZ_ROLL unused): vibration drives of gyro and accelerometer, aiding error, turbulence
 NZ_GYRO_VIB, NZ_ACC_VIB, NZ_AID, NZ_TURB = 13, 16, 19, 22
-N_NOISE_PX4 = 24
+N_NOISE_PX4 = 24  # with one IMU; each further IMU draws its own gyro white noise, bias walk,
+# accelerometer white noise, gyro and accelerometer vibration (3 each) after these
+NZ_PER_IMU = 15
 
 # --- fault table columns and kinds ----------------------------------------------
 # a row: kind, SI size, onset step, sensor code (core.faults.SENSORS: 0 pitch, 1 roll, 2 yaw,
@@ -201,7 +228,18 @@ T_RATE_SP = N_TRACE + 17  # PX4's rate setpoint (3, rad/s), its filtered gyro (3
 T_RATE_FILT = N_TRACE + 20
 T_TORQUE_SP = N_TRACE + 23
 T_ACCEL_FILT = N_TRACE + 26  # its filtered angular acceleration (3, rad/s^2), the D term's input
-N_TRACE_PX4 = N_TRACE + 29
+# the IMUs: each one's newest integrated sample (gyro 3, accelerometer 3; SCALED_IMU, _IMU2,
+# _IMU3), the selected gyro's and accelerometer's IMU, each IMU's gyro and accelerometer
+# validator flags, the EKF2 selector's accumulated errors (gyro rad, accelerometer m/s), the IMU
+# whose gyro / accelerometer failed over on this step (-1: none), the selector's verdict on the
+# gyros / accelerometers (an IMU, -2: a fault of unknown IMU, -1: none)
+T_IMU_PUB = N_TRACE + 29
+T_SEL_GYRO, T_SEL_ACC = N_TRACE + 47, N_TRACE + 48
+T_GYRO_FLAGS, T_ACC_FLAGS = N_TRACE + 49, N_TRACE + 52
+T_GYRO_ERR, T_ACC_ERR = N_TRACE + 55, N_TRACE + 58
+T_GYRO_FAILOVER, T_ACC_FAILOVER = N_TRACE + 61, N_TRACE + 62
+T_GYRO_FAULTY, T_ACC_FAULTY = N_TRACE + 63, N_TRACE + 64
+N_TRACE_PX4 = N_TRACE + 65
 TRACE_NAMES = (
     "time_s",
     "pitch_true_rad",
@@ -267,6 +305,17 @@ TRACE_NAMES_PX4 = TRACE_NAMES + (
     "angular_accel_filtered_x_rad_s2",
     "angular_accel_filtered_y_rad_s2",
     "angular_accel_filtered_z_rad_s2",
+    *(f"imu{i}_{c}" for i in range(3) for c in ("gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s", "accel_x_m_s2", "accel_y_m_s2", "accel_z_m_s2")),
+    "selected_gyro_imu",
+    "selected_accel_imu",
+    "imu0_gyro_flags", "imu1_gyro_flags", "imu2_gyro_flags",
+    "imu0_accel_flags", "imu1_accel_flags", "imu2_accel_flags",
+    "imu0_gyro_error_rad", "imu1_gyro_error_rad", "imu2_gyro_error_rad",
+    "imu0_accel_error_m_s", "imu1_accel_error_m_s", "imu2_accel_error_m_s",
+    "gyro_failover_imu",
+    "accel_failover_imu",
+    "gyro_faulty_imu",
+    "accel_faulty_imu",
 )
 assert len(TRACE_NAMES_PX4) == N_TRACE_PX4
 
@@ -376,14 +425,15 @@ def rk4_step(x, wcmd, gust_nm, roll_nm, p, dt_s, work):  # pragma: no cover - co
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def apply_faults(y, k, faults, fault_state, sampled, sensor=SENSOR_PITCH, noise=0.0, dt=0.0):  # pragma: no cover - compiled
+def apply_faults(y, k, faults, fault_state, sampled, sensor=SENSOR_PITCH, noise=0.0, dt=0.0, imu=0):  # pragma: no cover - compiled
     """Eq. 13-14: pass sensor ``sensor``'s output through its active faults, in onset order.
 
     ``sampled``: the output is a published sample that not every step carries (the px4
     profile); the outlier then hits the first sample at or after its onset (its
     ``fault_state`` marks it done), rather than the onset step. The IMU's own kinds need
     the output's white-noise part ``noise`` (a noise gain multiplies it) and the step ``dt``
-    (a drift grows by its rate times the time since onset).
+    (a drift grows by its rate times the time since onset); an IMU channel's faults are those
+    of its IMU ``imu``.
     """
     tagged = faults.shape[1] > F_SENSOR
     for i in range(faults.shape[0]):
@@ -391,7 +441,10 @@ def apply_faults(y, k, faults, fault_state, sampled, sensor=SENSOR_PITCH, noise=
         onset = faults[i, F_ONSET_STEP]
         if kind == KIND_NONE or k < onset:
             continue
-        if (int(faults[i, F_SENSOR]) if tagged else SENSOR_PITCH) != sensor:
+        if tagged:
+            if int(faults[i, F_SENSOR]) != sensor or int(faults[i, F_IMU]) != imu:
+                continue
+        elif sensor != SENSOR_PITCH:
             continue
         size = faults[i, F_SIZE]
         if kind == KIND_HARD_OVER:
@@ -552,17 +605,155 @@ def _resonance(state, i, a1, a2, gain, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, published, out):  # pragma: no cover - compiled
-    """Phase 1 of step k in the px4 profile: IMU, estimator and, if ``published``, a new sample.
+def _imu_noise(i):  # pragma: no cover - compiled
+    """Columns of IMU i's draws in a px4 noise row: gyro white noise, bias walk, accelerometer white noise, gyro and accelerometer vibration."""
+    if i == 0:
+        return NZ_GYRO, NZ_GYRO_WALK, NZ_ACC, NZ_GYRO_VIB, NZ_ACC_VIB
+    b = N_NOISE_PX4 + (i - 1) * NZ_PER_IMU
+    return b, b + 3, b + 6, b + 9, b + 12
 
-    The 1 kHz IMU (gyro: rate + bias + white noise + vibration; accelerometer: specific force
-    + bias + white noise + vibration) feeds the attitude estimator
-    (:func:`sitl_shim.estimator.estimator_update`) and the IMU integrator. A published step
-    turns the integrated IMU (the mean since the previous published step, PX4's
-    sensor_combined) and the estimate (its pitch through the fault chain, Eq. 13-14, the
-    outlier on that sample) into the published sample. The attitude columns of the trace hold
-    the newest published sample, which :func:`vehicle_actuate` carries forward by the
-    estimate's change; the estimate at every step is in ``T_ROLL_EST`` .. ``T_YAW_EST``.
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _sense_imu(i, k, sens, faults, fault_state, p, noise, rates, force, dt):  # pragma: no cover - compiled
+    """IMU i's 1 kHz raw sample (gyro, accelerometer, through their faults) into its block; summed unless off."""
+    b = S_IMU + i * N_SI
+    nz_g, nz_walk, nz_a, nz_gvib, nz_avib = _imu_noise(i)
+    a1 = p[P_X_VIB_A1]
+    a2 = p[P_X_VIB_A2]
+    for a in range(3):
+        sens[b + SI_GBIAS + a] += p[P_N_GYRO_WALK] * noise[nz_walk + a]
+        vib = _resonance(sens, b + SI_GVIB + 2 * a, a1, a2, p[P_X_GYRO_VIB], noise[nz_gvib + a])
+        wn = p[P_X_GYRO_WN] * noise[nz_g + a]
+        g = apply_faults(rates[a] + sens[b + SI_GBIAS + a] + wn + vib, k, faults, fault_state, False, SENSOR_GYRO + a, wn, dt, i)
+        vib = _resonance(sens, b + SI_AVIB + 2 * a, a1, a2, p[P_X_ACC_VIB_XY] if a < 2 else p[P_X_ACC_VIB_Z], noise[nz_avib + a])
+        wn = p[P_X_ACC_WN] * noise[nz_a + a]
+        f = apply_faults(force[a] + sens[b + SI_ABIAS + a] + wn + vib, k, faults, fault_state, False, SENSOR_ACCEL + a, wn, dt, i)
+        if sens[b + SI_GOFF] == 0.0:  # an IMU that is off gives nothing new: its consumers keep the last sample
+            sens[b + SI_GRAW + a] = g
+            sens[b + SI_GSUM + a] += g
+        if sens[b + SI_AOFF] == 0.0:
+            sens[b + SI_ARAW + a] = f
+            sens[b + SI_ASUM + a] += f
+    sens[b + SI_NSUM] += 1.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _select_imus(sens, p, t, out):  # pragma: no cover - compiled
+    """On a published step: each IMU's integrated sample, its validators, the EKF2 selector's check, the vote.
+
+    The selector's verdict is measured only (PX4's hardware default runs one estimator on the
+    voted IMU, and no selector: :mod:`sitl_shim.imu_selection`).
+
+    Returns (gyro IMU, accelerometer IMU) selected from the next step on; records the IMUs'
+    samples, flags, accumulated errors, failovers and the selector's verdicts in ``out``.
+    """
+    n = int(p[P_N_IMUS])
+    gsample = np.zeros(3 * MAX_IMUS)
+    asample = np.zeros(3 * MAX_IMUS)
+    for i in range(n):
+        b = S_IMU + i * N_SI
+        n_sum = sens[b + SI_NSUM]
+        if sens[b + SI_GOFF] == 0.0:
+            for a in range(3):
+                sens[b + SI_GPUB + a] = sens[b + SI_GSUM + a] / n_sum
+            validator_put(sens, b + SI_VG, t, sens[b + SI_GPUB], sens[b + SI_GPUB + 1], sens[b + SI_GPUB + 2])
+        if sens[b + SI_AOFF] == 0.0:
+            for a in range(3):
+                sens[b + SI_APUB + a] = sens[b + SI_ASUM + a] / n_sum
+            validator_put(sens, b + SI_VA, t, sens[b + SI_APUB], sens[b + SI_APUB + 1], sens[b + SI_APUB + 2])
+        for a in range(3):
+            sens[b + SI_GSUM + a] = 0.0
+            sens[b + SI_ASUM + a] = 0.0
+            gsample[3 * i + a] = sens[b + SI_GPUB + a]
+            asample[3 * i + a] = sens[b + SI_APUB + a]
+        sens[b + SI_NSUM] = 0.0
+    # the EKF2 selector's IMU check on the inconsistency of each IMU with their mean
+    step = t - sens[S_SEL_TPREV]
+    sens[S_SEL_TPREV] = t
+    g_faulty = -1
+    a_faulty = -1
+    if n >= 2:
+        gdiff = np.empty(3 * n)
+        adiff = np.empty(3 * n)
+        gerr = np.empty(n)
+        aerr = np.empty(n)
+        for i in range(n):
+            b = S_IMU + i * N_SI
+            for a in range(3):
+                gdiff[3 * i + a] = sens[b + SI_GDIFF + a]
+                adiff[3 * i + a] = sens[b + SI_ADIFF + a]
+            gerr[i] = sens[b + SI_GERR]
+            aerr[i] = sens[b + SI_AERR]
+        incons = np.empty(n)
+        inconsistency(gsample, gdiff, n, incons)
+        accumulate_errors(incons, gerr, n, p[P_SEL_RAT], step)
+        inconsistency(asample, adiff, n, incons)
+        accumulate_errors(incons, aerr, n, p[P_SEL_ACC], step)
+        g_faulty = faulty_imu(gerr, n, p[P_SEL_ANG])
+        a_faulty = faulty_imu(aerr, n, p[P_SEL_VEL])
+        for i in range(n):
+            b = S_IMU + i * N_SI
+            for a in range(3):
+                sens[b + SI_GDIFF + a] = gdiff[3 * i + a]
+                sens[b + SI_ADIFF + a] = adiff[3 * i + a]
+            sens[b + SI_GERR] = gerr[i]
+            sens[b + SI_AERR] = aerr[i]
+    # the voters: each validator's confidence now, then the best gyro and accelerometer
+    for i in range(n):
+        b = S_IMU + i * N_SI
+        validator_confidence(sens, b + SI_VG, t, p[P_DV_TIMEOUT], p[P_DV_EQUAL])
+        validator_confidence(sens, b + SI_VA, t, p[P_DV_TIMEOUT], p[P_DV_EQUAL])
+    g_now = int(sens[S_SEL_GYRO])
+    a_now = int(sens[S_SEL_ACC])
+    g_best, g_failed = vote(sens, S_IMU + SI_VG, N_SI, n, g_now)
+    a_best, a_failed = vote(sens, S_IMU + SI_VA, N_SI, n, a_now)
+    if g_best != g_now or a_best != a_now:  # PX4 zeroes the inconsistency filters on a change of selection
+        for i in range(n):
+            b = S_IMU + i * N_SI
+            for a in range(6):
+                sens[b + SI_GDIFF + a] = 0.0
+    sens[S_SEL_GFAULTY] = g_faulty
+    sens[S_SEL_AFAULTY] = a_faulty
+    out[T_GYRO_FAILOVER] = g_failed
+    out[T_ACC_FAILOVER] = a_failed
+    return g_best, a_best
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _record_imus(sens, p, out):  # pragma: no cover - compiled
+    """The IMUs' state into the trace row, every step: samples, selection, flags, errors, verdicts (unused IMUs 0)."""
+    n = int(p[P_N_IMUS])
+    for i in range(MAX_IMUS):
+        b = S_IMU + i * N_SI
+        used = i < n
+        for a in range(3):
+            out[T_IMU_PUB + 6 * i + a] = sens[b + SI_GPUB + a] if used else 0.0
+            out[T_IMU_PUB + 6 * i + 3 + a] = sens[b + SI_APUB + a] if used else 0.0
+        out[T_GYRO_FLAGS + i] = sens[b + SI_VG + V_FLAGS] if used else 0.0
+        out[T_ACC_FLAGS + i] = sens[b + SI_VA + V_FLAGS] if used else 0.0
+        out[T_GYRO_ERR + i] = sens[b + SI_GERR] if used else 0.0
+        out[T_ACC_ERR + i] = sens[b + SI_AERR] if used else 0.0
+    out[T_SEL_GYRO] = sens[S_SEL_GYRO]
+    out[T_SEL_ACC] = sens[S_SEL_ACC]
+    out[T_GYRO_FAULTY] = sens[S_SEL_GFAULTY]
+    out[T_ACC_FAULTY] = sens[S_SEL_AFAULTY]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, published, out):  # pragma: no cover - compiled
+    """Phase 1 of step k in the px4 profile: the IMUs, the estimator and, if ``published``, a new sample.
+
+    Each of the one to three 1 kHz IMUs (gyro: rate + bias + white noise + vibration;
+    accelerometer: specific force + bias + white noise + vibration; each channel through its
+    own faults) is integrated since the previous published step (PX4's vehicle_imu). The
+    attitude estimator (:func:`sitl_shim.estimator.estimator_update`) and the firmware's rate
+    loop read the selected IMUs' raw samples (``T_GYRO_RAW``, ``T_ACC_RAW``). A published step
+    turns the selected IMUs' integrated samples (PX4's sensor_combined) and the estimate (each
+    angle through its fault chain, Eq. 13-14) into the published sample, and runs PX4's
+    selection (:func:`_select_imus`): a change of IMU takes effect from the next step, the
+    estimator then starting from the biases learnt for the new IMU. The attitude columns of the
+    trace hold the newest published sample, which :func:`vehicle_actuate` carries forward by
+    the estimate's change; the estimate at every step is in ``T_ROLL_EST`` .. ``T_YAW_EST``.
     """
     dt = p[P_DT]
     t = k * dt
@@ -570,34 +761,27 @@ def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, publi
     theta = x[X_EUL + 1]
     psi = x[X_EUL + 2]
     dtheta = x[X_RATE + 1]
-    for a in range(3):
-        sens[S_GYRO_BIAS + a] += p[P_N_GYRO_WALK] * noise[NZ_GYRO_WALK + a]
-    # gyro: body rates, bias, white noise, vibration. A raw sample is the mean over the step it
-    # closes, (t_{k-1}, t_k], as an IMU's delta angle: the mean of the two ends (the first
-    # sample has no previous step); the accelerometer likewise
-    a1 = p[P_X_VIB_A1]
-    a2 = p[P_X_VIB_A2]
+    # the truth over the step a raw sample closes, (t_{k-1}, t_k], as an IMU's delta angle and
+    # delta velocity: the mean of the two ends (the first sample has no previous step)
     rate_p, rate_q, rate_r, fx, fy, fz = body_rates_and_force(x, p)
     rates = (rate_p, rate_q, rate_r)
-    if k == 0:
-        for a in range(3):
-            sens[S_RATE_PREV + a] = rates[a]
-    for a in range(3):
-        vib = _resonance(sens, S_GVIB + 2 * a, a1, a2, p[P_X_GYRO_VIB], noise[NZ_GYRO_VIB + a])
-        mean_rate = 0.5 * (rates[a] + sens[S_RATE_PREV + a])
-        sens[S_RATE_PREV + a] = rates[a]
-        wn = p[P_X_GYRO_WN] * noise[NZ_GYRO + a]
-        out[T_GYRO_RAW + a] = apply_faults(mean_rate + sens[S_GYRO_BIAS + a] + wn + vib, k, faults, fault_state, False, SENSOR_GYRO + a, wn, dt)
     force = (fx, fy, fz)
     if k == 0:
         for a in range(3):
+            sens[S_RATE_PREV + a] = rates[a]
             sens[S_FORCE_PREV + a] = force[a]
+    mean_rates = (0.5 * (rates[0] + sens[S_RATE_PREV]), 0.5 * (rates[1] + sens[S_RATE_PREV + 1]), 0.5 * (rates[2] + sens[S_RATE_PREV + 2]))
+    mean_force = (0.5 * (force[0] + sens[S_FORCE_PREV]), 0.5 * (force[1] + sens[S_FORCE_PREV + 1]), 0.5 * (force[2] + sens[S_FORCE_PREV + 2]))
     for a in range(3):
-        vib = _resonance(sens, S_AVIB + 2 * a, a1, a2, p[P_X_ACC_VIB_XY] if a < 2 else p[P_X_ACC_VIB_Z], noise[NZ_ACC_VIB + a])
-        mean_force = 0.5 * (force[a] + sens[S_FORCE_PREV + a])  # the delta velocity's mean, as the gyro
+        sens[S_RATE_PREV + a] = rates[a]
         sens[S_FORCE_PREV + a] = force[a]
-        wn = p[P_X_ACC_WN] * noise[NZ_ACC + a]
-        out[T_ACC_RAW + a] = apply_faults(mean_force + sens[S_ACC_BIAS + a] + wn + vib, k, faults, fault_state, False, SENSOR_ACCEL + a, wn, dt)
+    for i in range(int(p[P_N_IMUS])):
+        _sense_imu(i, k, sens, faults, fault_state, p, noise, mean_rates, mean_force, dt)
+    bg = S_IMU + int(sens[S_SEL_GYRO]) * N_SI
+    ba = S_IMU + int(sens[S_SEL_ACC]) * N_SI
+    for a in range(3):
+        out[T_GYRO_RAW + a] = sens[bg + SI_GRAW + a]
+        out[T_ACC_RAW + a] = sens[ba + SI_ARAW + a]
     # velocity aiding: the motion acceleration over the same step, NED, with its error
     vn = x[X_VEL]
     ve = x[X_VEL + 1]
@@ -611,7 +795,7 @@ def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, publi
     # hover turbulence on pitch and roll, applied by vehicle_actuate
     fw[FW_TURB] = _first_order(sens, S_TURB, p[P_X_TURB_PHI], p[P_X_TURB_G], noise[NZ_TURB])
     fw[FW_TURB + 1] = _first_order(sens, S_TURB + 1, p[P_X_TURB_PHI], p[P_X_TURB_G], noise[NZ_TURB + 1])
-    # the estimator on this IMU sample
+    # the estimator on the selected IMUs' sample
     est = sens[S_EST : S_EST + N_E]
     estimator_update(
         est,
@@ -623,20 +807,14 @@ def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, publi
         p[P_X_W_ACC], p[P_X_W_MAG], p[P_X_W_BIAS], p[P_X_BIAS_MAX], p[P_X_SPIN_MAX],
     )
     quaternion_euler(est, out[T_ROLL_EST : T_ROLL_EST + 3])
-    # the IMU integrator (sensor_combined): sums since the last published sample
     for a in range(3):
-        sens[S_GSUM + a] += out[T_GYRO_RAW + a]
-        sens[S_ASUM + a] += out[T_ACC_RAW + a]
-    sens[S_NSUM] += 1.0
+        out[T_BIAS_EST + a] = -est[4 + a]  # the sensor's bias; PX4 keeps the correction, its negative
     pub = sens[S_PUB : S_PUB + 10]
     if published:
-        n_sum = sens[S_NSUM]
+        g_best, a_best = _select_imus(sens, p, t, out)
         for a in range(3):
-            pub[PUB_GYRO + a] = sens[S_GSUM + a] / n_sum
-            pub[PUB_ACC + a] = sens[S_ASUM + a] / n_sum
-            sens[S_GSUM + a] = 0.0
-            sens[S_ASUM + a] = 0.0
-        sens[S_NSUM] = 0.0
+            pub[PUB_GYRO + a] = sens[bg + SI_GPUB + a]
+            pub[PUB_ACC + a] = sens[ba + SI_APUB + a]
         pub[PUB_PITCH] = apply_faults(out[T_PITCH_EST], k, faults, fault_state, True)
         pub[PUB_ROLL] = apply_faults(out[T_ROLL_EST], k, faults, fault_state, True, SENSOR_ROLL)
         pub[PUB_YAW] = apply_faults(out[T_YAW_EST], k, faults, fault_state, True, SENSOR_YAW)
@@ -645,13 +823,24 @@ def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, publi
         fw[FW_PUB_EST_ROLL] = out[T_ROLL_EST]
         fw[FW_PUB_EST_YAW] = out[T_YAW_EST]
         fw[FW_PUB_TIME] = t
+        if g_best != int(sens[S_SEL_GYRO]):  # the estimator flies the new gyro with the bias learnt for it
+            for a in range(3):
+                est[4 + a] = -sens[S_IMU + g_best * N_SI + SI_GBIAS_LEARNT + a]
+            sens[S_SEL_GYRO] = g_best
+        if a_best != int(sens[S_SEL_ACC]):
+            for a in range(3):
+                sens[S_ACC_BIAS_EST + a] = sens[S_IMU + a_best * N_SI + SI_ABIAS_LEARNT + a]
+            sens[S_SEL_ACC] = a_best
+    else:
+        out[T_GYRO_FAILOVER] = -1.0
+        out[T_ACC_FAILOVER] = -1.0
+    _record_imus(sens, p, out)
     out[T_PITCH_MEAS] = pub[PUB_PITCH]
     out[T_ROLL_MEAS] = pub[PUB_ROLL]
     out[T_YAW_MEAS] = pub[PUB_YAW]
     for a in range(3):
         out[T_GYRO_X + a] = pub[PUB_GYRO + a]
         out[T_ACC_X + a] = pub[PUB_ACC + a]
-        out[T_BIAS_EST + a] = -est[4 + a]  # the sensor's bias; PX4 keeps the correction, its negative
     out[T_ATT_TIME] = pub[PUB_ATT_TIME]
     out[T_REF_ROLL] = schedule_column(refs, n_refs, t, 2, 0.0)
     out[T_PUBLISHED] = 1.0 if published else 0.0

@@ -39,7 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, computed_field, model_validat
 
 from aftc_companion.core import nominal as N
 
-__all__ = ["PlantParams", "ImuParams", "FirmwareParams", "Px4SensingParams", "Px4ControlParams", "SimulationParams", "Profile", "PAPER_RATE_HZ", "PX4_DEFAULT_RATE_HZ", "PX4_RATE_RANGE_HZ"]
+__all__ = ["PlantParams", "ImuParams", "FirmwareParams", "Px4SensingParams", "Px4ControlParams", "SimulationParams", "Profile", "PAPER_RATE_HZ", "PX4_DEFAULT_IMUS", "PX4_DEFAULT_RATE_HZ", "PX4_RATE_RANGE_HZ"]
 
 #: The sensing profiles: the paper's 1 kHz pitch sensor, or a PX4-like attitude estimate.
 Profile = Literal["paper", "px4"]
@@ -49,6 +49,8 @@ PAPER_RATE_HZ = 1000.0
 #: sensor_combined run at 200-255 Hz in the real logs (CubeOrange 204.6 Hz, RflyMAD 222-227 Hz
 #: on average, 253 Hz between dropped samples).
 PX4_DEFAULT_RATE_HZ = 250.0
+#: The px4 profile's IMUs when none is given: two, as on Pixhawk-class boards.
+PX4_DEFAULT_IMUS = 2
 #: Rates the px4 profile serves (Hz): the 50 Hz default of PX4's HIGHRES_IMU stream up to the step rate.
 PX4_RATE_RANGE_HZ = (50.0, 1000.0)
 
@@ -202,6 +204,20 @@ class Px4SensingParams(BaseModel):
     heading_noise_rad: float = Field(0.01, ge=0, le=1, description="Noise of the heading reference per 1 kHz step, sd (rad). Assumed (a magnetometer heading after PX4's filtering).")
     aiding_accel_noise_m_s2: float = Field(0.015, ge=0, le=10, description=f"Error of the motion acceleration that the estimator removes from the accelerometer before using it as tilt reference (velocity aiding, as EKF2 fuses GNSS velocity and PX4's ATT_ACC_COMP does), sd per NED axis, first-order correlated (m/s^2). Fitted so that the witness innovation (the pitch minus a 0.5 rad/s complementary filter on the gyro, as core.tracker, started at the hover) in the simulated hover is the measured 0.010-0.012 deg on the {_RFLY}, at 55-227 Hz alike.")
     aiding_time_constant_s: float = Field(0.2, gt=0, le=10, description="Correlation time of the aiding error (s). Assumed: a 5 Hz GNSS velocity.")
+    # --- the IMUs' selection (PX4's sensors module and EKF2 selector; docs/px4.md, "IMU selection") ---
+    validator_timeout_s: float = Field(0.040, gt=0, le=1, description="DataValidator timeout: an IMU whose newest sample is older is bad (s). PX4's since v1.13 (v1.12: 0.020), DataValidator.hpp _timeout_interval.")
+    validator_equal_max: int = Field(100, ge=1, le=100000, description="DataValidator: more axis values in a row equal to the previous sample's (within 1e-6) than this and the IMU is stale (34 samples of three frozen axes). PX4's VALUE_EQUAL_COUNT_DEFAULT.")
+    selector_rate_deg_s: float = Field(7.0, gt=0, le=1000, description="EKF2_SEL_IMU_RAT: gyro inconsistency above which the selector accumulates error (deg/s). PX4's default, ekf2_params_selector.c.")
+    selector_angle_deg: float = Field(15.0, gt=0, le=1000, description="EKF2_SEL_IMU_ANG: accumulated gyro error at which an IMU's gyro is faulty (deg). PX4's default.")
+    selector_accel_m_s2: float = Field(1.0, gt=0, le=100, description="EKF2_SEL_IMU_ACC: accelerometer inconsistency above which the selector accumulates error (m/s^2). PX4's default.")
+    selector_velocity_m_s: float = Field(2.0, gt=0, le=100, description="EKF2_SEL_IMU_VEL: accumulated accelerometer error at which an IMU's accelerometer is faulty (m/s). PX4's default.")
+    imu_priorities: tuple[int, int, int] = Field((50, 50, 50), description="The voter's priority of IMU 0, 1, 2 (CAL_GYROn_PRIO / CAL_ACCn_PRIO; 0 disables, 1-100). PX4's default for an internal IMU: 50 (an uncalibrated -1 reads as 50); equal priorities leave IMU 0 primary.")
+
+    @model_validator(mode="after")
+    def _check_priorities(self) -> Px4SensingParams:
+        if any(not 0 <= q <= 100 for q in self.imu_priorities):
+            raise ValueError(f"imu_priorities: each is 0 (disabled) to 100, got {self.imu_priorities}")
+        return self
 
     def scaled(self, factor: float) -> Px4SensingParams:
         """A copy with every noise, bias, vibration and turbulence figure multiplied by ``factor`` (0: noise-free)."""
@@ -218,7 +234,7 @@ class Px4SensingParams(BaseModel):
 
 _ATT = "PX4 v1.12-v1.13 default, src/modules/mc_att_control/mc_att_control_params.c"
 _RATE = "PX4 default, src/modules/mc_rate_control/mc_rate_control_params.c (unchanged from v1.12 to main)"
-_GYRO = "PX4 v1.12-v1.13 default, src/modules/sensors/vehicle_angular_velocity/imu_gyro_parameters.c"
+_GYRO = "PX4 default at the v1.12.3 and v1.14.3 tags, src/modules/sensors/vehicle_angular_velocity/imu_gyro_parameters.c"
 #: PX4's x500 SITL airframe (Gazebo model x500_base: 2.0 kg, I_xx = I_yy = 0.02167 and
 #: I_zz = 0.04 kg m^2, rotors at +-0.174 m, motorConstant 8.54858e-6 N/(rad/s)^2 up to
 #: 1000 rad/s, momentConstant 0.016 m; PX4's gz bridge maps a motor output u in [0, 1] to
@@ -269,7 +285,7 @@ class Px4ControlParams(BaseModel):
     yaw_rate_d: float = Field(0.0, ge=0, le=0.01, description=f"MC_YAWRATE_D. {_RATE}.")
     yaw_rate_k: float = Field(1.0, ge=0.01, le=5, description=f"MC_YAWRATE_K. {_RATE}.")
     yaw_int_lim: float = Field(0.30, ge=0, le=1, description=f"MC_YR_INT_LIM. {_RATE}.")
-    gyro_cutoff_hz: float = Field(30.0, ge=0, le=1000, description=f"IMU_GYRO_CUTOFF: second-order Butterworth on the gyro the rate loop flies on (Hz; 0 off). {_GYRO}.")
+    gyro_cutoff_hz: float = Field(40.0, ge=0, le=1000, description=f"IMU_GYRO_CUTOFF: second-order Butterworth on the gyro the rate loop flies on (Hz; 0 off). {_GYRO}.")
     dgyro_cutoff_hz: float = Field(30.0, ge=0, le=1000, description=f"IMU_DGYRO_CUTOFF: second-order Butterworth on the angular acceleration of the D term (Hz; 0 off). {_GYRO}.")
     roll_pitch_authority_rad_s2: float = Field(294.0, gt=0, le=5000, description=f"Angular acceleration of a unit roll or pitch torque setpoint (rad/s^2). {_X500}.")
     yaw_authority_rad_s2: float = Field(20.7, gt=0, le=1000, description=f"Angular acceleration of a unit yaw torque setpoint (rad/s^2). {_X500}.")
@@ -310,6 +326,15 @@ class SimulationParams(BaseModel):
             "1000 Hz, non-integer ratios to the 1 kHz step included; the paper profile only 1000."
         ),
     )
+    imus: int | None = Field(
+        None,
+        ge=1,
+        le=3,
+        description=(
+            "Number of IMUs (1 to 3); None: the profile's default, 2 for 'px4' (as on Pixhawk-class "
+            "boards), 1 for 'paper', which has only one."
+        ),
+    )
     px4: Px4SensingParams = Field(default_factory=Px4SensingParams, description="The px4 profile's IMU, turbulence, estimator and timing (unused by 'paper').")
     px4_control: Px4ControlParams = Field(default_factory=Px4ControlParams, description="The px4 profile's firmware: PX4's attitude and rate controllers (unused by 'paper', which flies the LADRC).")
 
@@ -322,11 +347,20 @@ class SimulationParams(BaseModel):
                     f"rate_hz: the paper profile streams every firmware step ({step_rate:g} Hz), got {self.rate_hz:g}; "
                     "use profile='px4' for another rate"
                 )
+            if self.imus is not None and self.imus != 1:
+                raise ValueError(f"imus: the paper profile has one IMU, got {self.imus}; use profile='px4' for more")
         elif self.rate_hz is not None:
             lo, hi = PX4_RATE_RANGE_HZ
             if not (lo <= self.rate_hz <= min(hi, step_rate)) or not math.isfinite(self.rate_hz):
                 raise ValueError(f"rate_hz: the px4 profile serves {lo:g} to {min(hi, step_rate):g} Hz, got {self.rate_hz:g}")
         return self
+
+    @property
+    def imu_count(self) -> int:
+        """The IMUs in force: ``imus``, or the profile's default."""
+        if self.imus is not None:
+            return int(self.imus)
+        return PX4_DEFAULT_IMUS if self.profile == "px4" else 1
 
     @property
     def stream_rate_hz(self) -> float:

@@ -31,6 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sitl_shim import kernel as K
 from aftc_companion.core.faults import FaultSpec
+from sitl_shim.imu_events import imu_events
 from sitl_shim.metrics import ScenarioMetrics, compute_metrics
 from sitl_shim.params import SimulationParams
 from sitl_shim.vehicle import build_vehicle_arrays, draw_noise, fault_table, noise_width, reference_table, schedule_table, sensor_width, trace_names
@@ -183,7 +184,14 @@ class ScenarioResult:
             "gusts": [{"t_s": g.t_s, "moment_nm": g.moment_nm} for g in self.config.gusts],
             "detections": list(self.detections),
             "metrics": self.metrics.to_json(),
+            **self._px4_json(),
         }
+
+    def _px4_json(self) -> dict:
+        """The px4 profile's IMUs and what their selection did (the paper profile's document has neither)."""
+        if self.config.sim.profile != "px4":
+            return {}
+        return {"imus": self.config.sim.imu_count, "imu_events": [e.to_json() for e in imu_events(self.trace.names, self.trace.data)]}
 
 
 def merge_references(pitch: Sequence[tuple[float, float]], roll: Sequence[tuple[float, float]]) -> tuple[ReferenceStep, ...]:
@@ -238,7 +246,7 @@ def run_batch(configs: Sequence[ScenarioConfig]) -> list[ScenarioResult]:
     """Run N passive-controller scenarios together; same results as one by one.
 
     All scenarios must share one step count (duration and dt). Scenarios of different
-    profiles run as separate kernel calls (their arrays differ in width); the results come
+    profiles (and px4 vehicles with different numbers of IMUs) run as separate kernel calls (their arrays differ in width); the results come
     back in the order of ``configs``.
     """
     configs = list(configs)
@@ -249,8 +257,8 @@ def run_batch(configs: Sequence[ScenarioConfig]) -> list[ScenarioResult]:
     if any(c.n_steps != n_steps for c in configs):
         raise ValueError("run_batch: every scenario must have the same number of steps")
     results: list[ScenarioResult | None] = [None] * len(configs)
-    for profile in dict.fromkeys(c.sim.profile for c in configs):
-        index = [i for i, c in enumerate(configs) if c.sim.profile == profile]
+    for group in dict.fromkeys((c.sim.profile, noise_width(c.sim)) for c in configs):
+        index = [i for i, c in enumerate(configs) if (c.sim.profile, noise_width(c.sim)) == group]
         for i, res in zip(index, _run_group([configs[i] for i in index], n_steps), strict=True):
             results[i] = res
     return results  # type: ignore[return-value]
@@ -285,7 +293,7 @@ def _run_group(configs: list[ScenarioConfig], n_steps: int) -> list[ScenarioResu
         noise_rngs.append(arr.noise_rng)
         x[i], fw[i], sens[i], p[i] = arr.x, arr.fw, arr.sens, arr.p
         factors.append(arr.factors)
-        faults[i] = fault_table(c.faults, c.sim.firmware.dt_s, rows=n_faults)
+        faults[i] = fault_table(c.faults, c.sim.firmware.dt_s, rows=n_faults, imus=c.sim.imu_count)
         refs[i] = reference_table(c.sim, [r.row() for r in c.reference], rows=n_refs_max)
         gusts[i] = schedule_table([(g.t_s, g.moment_nm) for g in c.gusts], rows=n_gusts_max)
         n_refs[i] = len(c.reference)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +37,7 @@ from sitl_shim import kernel as K
 from aftc_companion.core.faults import SENSORS, FaultSpec
 from sitl_shim.params import SimulationParams
 from sitl_shim.publication import PublicationSchedule
+from sitl_shim.imu_selection import validator_reset
 from sitl_shim.px4_control import N_LP, lowpass2p_coefficients
 
 __all__ = [
@@ -158,6 +159,14 @@ def _pack_px4(p: np.ndarray, sim: SimulationParams) -> None:
     # samples are a period apart: a correction stays fresh one period longer than in the paper profile
     p[K.P_EXT_TIMEOUT] = sim.firmware.external_pitch_timeout_s + 1.0 / sim.stream_rate_hz
     _pack_px4_control(p, sim)
+    p[K.P_N_IMUS] = sim.imu_count
+    p[K.P_DV_TIMEOUT] = x.validator_timeout_s
+    p[K.P_DV_EQUAL] = x.validator_equal_max
+    p[K.P_SEL_RAT] = math.radians(x.selector_rate_deg_s)
+    p[K.P_SEL_ANG] = math.radians(x.selector_angle_deg)
+    p[K.P_SEL_ACC] = x.selector_accel_m_s2
+    p[K.P_SEL_VEL] = x.selector_velocity_m_s
+    p[K.P_IMU_PRIO : K.P_IMU_PRIO + 3] = x.imu_priorities
 
 
 def _pack_px4_control(p: np.ndarray, sim: SimulationParams) -> None:
@@ -209,8 +218,8 @@ def trace_names(sim: SimulationParams) -> tuple[str, ...]:
 
 
 def noise_width(sim: SimulationParams) -> int:
-    """Standard-normal draws per step of ``sim``'s profile."""
-    return K.N_NOISE_PX4 if sim.profile == "px4" else K.N_NOISE
+    """Standard-normal draws per step of ``sim``'s profile (the px4 profile's grow with its IMUs)."""
+    return K.N_NOISE_PX4 + K.NZ_PER_IMU * (sim.imu_count - 1) if sim.profile == "px4" else K.N_NOISE
 
 
 def sensor_width(sim: SimulationParams) -> int:
@@ -331,9 +340,25 @@ def build_vehicle_arrays(sim: SimulationParams, seed: int) -> VehicleArrays:
         accel_bias = prng.normal(0.0, 1.0, size=3) * x4.accel_bias_m_s2
         gyro_residual = prng.normal(0.0, 1.0, size=3) * x4.gyro_bias_residual_rad_s
         accel_residual = prng.normal(0.0, 1.0, size=3) * x4.accel_bias_residual_m_s2
+        imus = [(gyro_bias, accel_bias, gyro_residual, accel_residual)]
+        for _ in range(1, sim.imu_count):  # the further IMUs draw theirs after IMU 0's, which stay as with one IMU
+            imus.append((
+                prng.normal(0.0, 1.0, size=3) * x4.gyro_bias_rad_s,
+                prng.normal(0.0, 1.0, size=3) * x4.accel_bias_m_s2,
+                prng.normal(0.0, 1.0, size=3) * x4.gyro_bias_residual_rad_s,
+                prng.normal(0.0, 1.0, size=3) * x4.accel_bias_residual_m_s2,
+            ))
+        for i, (gb, ab, gr, ar) in enumerate(imus):
+            b = K.S_IMU + i * K.N_SI
+            sens[b + K.SI_GBIAS : b + K.SI_GBIAS + 3] = gb
+            sens[b + K.SI_ABIAS : b + K.SI_ABIAS + 3] = ab
+            sens[b + K.SI_GBIAS_LEARNT : b + K.SI_GBIAS_LEARNT + 3] = gb + gr  # learnt on the ground, up to a residual
+            sens[b + K.SI_ABIAS_LEARNT : b + K.SI_ABIAS_LEARNT + 3] = ab + ar
+            validator_reset(sens, b + K.SI_VG, float(x4.imu_priorities[i]))
+            validator_reset(sens, b + K.SI_VA, float(x4.imu_priorities[i]))
+        sens[K.S_SEL_GFAULTY] = sens[K.S_SEL_AFAULTY] = -1.0  # the selector has found nothing
         sens[K.S_EST] = 1.0  # the true initial attitude: level, yaw 0
         sens[K.S_EST + 4 : K.S_EST + 7] = -(gyro_bias + gyro_residual)  # learnt on the ground; PX4 keeps the correction
-        sens[K.S_ACC_BIAS : K.S_ACC_BIAS + 3] = accel_bias
         sens[K.S_ACC_BIAS_EST : K.S_ACC_BIAS_EST + 3] = accel_bias + accel_residual
         sens[K.S_VPREV : K.S_VPREV + 3] = x[K.X_VEL : K.X_VEL + 3]
         sens[K.S_PUB + K.PUB_ACC + 2] = -p[K.P_G]  # before the first sample: at rest
@@ -458,22 +483,47 @@ class Vehicle:
         """Add a fault; its onset may be now or later (a past onset acts from now)."""
         if len(self._faults) >= MAX_FAULTS:
             raise ValueError(f"at most {MAX_FAULTS} faults per vehicle")
-        fault_table([fault], self.dt_s)  # refused here, before it is held, if the vehicle cannot have it
+        fault_table([fault], self.dt_s, imus=self.sim.imu_count)  # refused here, before it is held, if the vehicle cannot have it
         self._faults.append(fault)
         self._rebuild_fault_table()
 
-    def clear_faults(self) -> None:
-        """Remove every fault: the sensor is healthy again from the next sample."""
-        self._faults.clear()
+    def clear_faults(self, sensors: Collection[tuple[str, int | None]] | None = None) -> list[FaultSpec]:
+        """Remove the faults of ``sensors`` ((sensor, imu) pairs; None: every fault): healthy again from the next sample.
+
+        Returns the faults removed.
+        """
+        gone = [f for f in self._faults if sensors is None or (f.sensor, f.imu) in sensors]
+        self._faults = [f for f in self._faults if f not in gone]
         self._rebuild_fault_table()
+        return gone
 
     def _rebuild_fault_table(self) -> None:
         held = {id(f): s for f, s in zip(self._ordered, self._fault_state)}
         self._ordered = sorted(self._faults, key=lambda f: f.t_s)
-        self._fault_table[:] = fault_table(self._ordered, self.dt_s, rows=MAX_FAULTS)
+        self._fault_table[:] = fault_table(self._ordered, self.dt_s, rows=MAX_FAULTS, imus=self.sim.imu_count)
         self._fault_state[:] = np.nan
         for i, f in enumerate(self._ordered):
             self._fault_state[i] = held.get(id(f), np.nan)
+
+    def set_imu_off(self, imu: int, gyro: bool = True, accel: bool = True, off: bool = True) -> None:
+        """Turn IMU ``imu``'s gyro and/or accelerometer off (no new data: PX4's validator times it out) or on again.
+
+        The px4 profile only (its IMUs are PX4's); MAV_CMD_INJECT_FAILURE's FAILURE_TYPE_OFF.
+        """
+        if not self._px4:
+            raise ValueError("IMUs are turned off in the px4 profile only")
+        if not 0 <= imu < self.sim.imu_count:
+            raise ValueError(f"IMU {imu}: this vehicle has {self.sim.imu_count}")
+        b = K.S_IMU + imu * K.N_SI
+        if gyro:
+            self._sens[b + K.SI_GOFF] = 1.0 if off else 0.0
+        if accel:
+            self._sens[b + K.SI_AOFF] = 1.0 if off else 0.0
+
+    def imu_off(self, imu: int) -> tuple[bool, bool]:
+        """(gyro off, accelerometer off) of IMU ``imu``."""
+        b = K.S_IMU + imu * K.N_SI
+        return bool(self._sens[b + K.SI_GOFF]), bool(self._sens[b + K.SI_AOFF])
 
     def set_reference(self, reference: Sequence[tuple[float, ...]]) -> None:
         """Replace the reference schedule, (t_s, pitch_rad) or (t_s, pitch_rad, roll_rad) rows."""

@@ -87,10 +87,16 @@ def test_every_sensor_name_has_its_kernel_code():
 
 
 def test_a_vehicle_refuses_a_fault_of_an_imu_it_does_not_have():
-    veh = Vehicle(PX4, seed=0)
-    with pytest.raises(ValueError, match="IMU 1 needs a vehicle with 2 IMUs"):
-        veh.inject_fault(parse_fault("imu1.gyro_y=hard_over:5@1"))
-    assert veh.faults == ()  # nothing held
+    veh = Vehicle(PX4, seed=0)  # two IMUs, the px4 profile's default
+    with pytest.raises(ValueError, match="IMU 2 needs a vehicle with 3 IMUs; this one has 2"):
+        veh.inject_fault(parse_fault("imu2.gyro_y=hard_over:5@1"))
+    veh.inject_fault(parse_fault("imu1.gyro_y=hard_over:5@1"))
+    one = Vehicle(SimulationParams(profile="px4", imus=1), seed=0)
+    with pytest.raises(ValueError, match="IMU 1 needs a vehicle with 2 IMUs; this one has 1"):
+        one.inject_fault(parse_fault("imu1.gyro_y=hard_over:5@1"))
+    assert one.faults == ()  # nothing held
+    with pytest.raises(ValueError, match="one IMU"):
+        SimulationParams(imus=2)  # the paper profile
 
 
 # --- each kind on the raw IMU, against a healthy twin ---------------------------------------------

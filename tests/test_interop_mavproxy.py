@@ -58,7 +58,7 @@ def test_mavproxy_routes_and_prints_the_fault_announcement(tmp_path):
         lines.wait_for("Mode STABILIZED")  # PX4 custom mode decoded from our HEARTBEAT
         hb = peer.wait_type("HEARTBEAT", LINE_TIMEOUT_S)
         assert (hb.get_srcSystem(), hb.get_srcComponent(), hb.autopilot) == (1, 1, mavlink.MAV_AUTOPILOT_PX4)
-        peer.send(command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SENSOR_ACCEL, mavlink.FAILURE_TYPE_SLOW, 0, 0.9))
+        peer.send(command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SENSOR_VIO, mavlink.FAILURE_TYPE_SLOW, 0, 0.9))
         assert peer.wait_type("COMMAND_ACK", command=mavlink.MAV_CMD_INJECT_FAILURE).result == mavlink.MAV_RESULT_ACCEPTED
         assert "ACCEPTED" in lines.wait_for("Got COMMAND_ACK: INJECT_FAILURE")
         assert lines.wait_for("Pitch fault: slow_varying x0.9 @").startswith("AP: ")
@@ -95,7 +95,7 @@ def test_mavproxy_prints_the_daemon_fault_statustext(tmp_path):
         lines.wait_for("Detected vehicle 1:1")
         # once a second of lockstep flight has passed (the daemon loaded and answering), inject the hard-over
         peer.wait_for(lambda m: m.get_type() == "ATTITUDE" and m.time_boot_ms > 1000, 60.0)
-        peer.send(command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SENSOR_ACCEL, mavlink.FAILURE_TYPE_WRONG, 0, 2.0))
+        peer.send(command_long(mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SENSOR_VIO, mavlink.FAILURE_TYPE_WRONG, 0, 2.0))
         text = peer.wait_for(lambda m: m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191, 20.0)
         assert text.text.startswith("AFTC: hard_over") and text.severity == mavlink.MAV_SEVERITY_ERROR
         assert "AFTC: hard_over" in lines.wait_for("AFTC: hard_over")

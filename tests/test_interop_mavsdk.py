@@ -14,7 +14,7 @@ from tests.mavlink_peers import LOCALHOST, SitlProcess, free_udp_port
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.failure.failure import FailureAsync, FailureType, FailureUnit  # noqa: E402
+from mavsdk.asyncio.plugins.failure.failure import FailureAsync, FailureError, FailureResult, FailureType, FailureUnit  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry.telemetry import StatusTextType, TelemetryAsync  # noqa: E402
 
 REFERENCE_DEG = 10.0
@@ -53,7 +53,7 @@ async def _flight(port: int) -> dict:
         try:
             await asyncio.wait_for(settled.wait(), 10.0)
             settled_pitch = attitudes[-1].pitch_deg
-            result = await FailureAsync(system).inject(FailureUnit.SENSOR_ACCEL, FailureType.WRONG, 0)
+            result = await FailureAsync(system).inject(FailureUnit.SENSOR_VIO, FailureType.WRONG, 0)
             status = await asyncio.wait_for(texts, 5.0)
             t_fault_s = float(re.search(r"@ ([0-9.]+) s", status.text).group(1))
             watch_until_us[0] = (t_fault_s + 0.1) * 1e6  # 100 ms of simulated time past the fault
@@ -116,7 +116,7 @@ async def _watch_daemon_report(port: int) -> dict:
         texts = asyncio.ensure_future(daemon_text())
         try:
             await asyncio.wait_for(flying.wait(), DAEMON_TIMEOUT_S)
-            result = await FailureAsync(system).inject(FailureUnit.SENSOR_ACCEL, FailureType.WRONG, 0)
+            result = await FailureAsync(system).inject(FailureUnit.SENSOR_VIO, FailureType.WRONG, 0)
             status = await asyncio.wait_for(texts, 20.0)
         finally:
             watcher.cancel()
@@ -141,3 +141,54 @@ def test_mavsdk_sees_the_daemon_fault_statustext(tmp_path):
         daemon.close()
     assert got["status"].type == StatusTextType.ERROR  # QGroundControl pops it up
     assert re.fullmatch(r"AFTC: hard_over \d\.\d\d deg @\d+\.\d{3}s", got["status"].text), got["status"].text
+
+
+# --- an IMU failure on the px4 profile, as a PX4 user injects it --------------------------------
+
+
+async def _fail_a_gyro(port: int) -> dict:
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as sdk:
+        await sdk.add_any_connection(f"udpin://{LOCALHOST}:{port}")
+        system = await sdk.first_autopilot(timeout_s=10.0)
+        assert system is not None, "MAVSDK found no autopilot"
+        telemetry = TelemetryAsync(system)
+        texts: list = []
+        failover = asyncio.Event()
+
+        async def watch_texts():
+            async for st in telemetry.subscribe_status_text():
+                texts.append(st)
+                if "fail:" in st.text:
+                    failover.set()
+
+        watcher = asyncio.ensure_future(watch_texts())
+        try:
+            await asyncio.sleep(1.0)  # flying
+            stuck = await FailureAsync(system).inject(FailureUnit.SENSOR_GYRO, FailureType.STUCK, 1)  # IMU 0, as PX4 counts
+            await asyncio.wait_for(failover.wait(), 10.0)
+            try:
+                beyond = await FailureAsync(system).inject(FailureUnit.SENSOR_ACCEL, FailureType.OFF, 3)
+            except FailureError as exc:
+                beyond = exc.result
+        finally:
+            watcher.cancel()
+            await asyncio.gather(watcher, return_exceptions=True)
+    return {"stuck": stuck, "beyond": beyond, "texts": texts}
+
+
+def test_mavsdk_fails_a_gyro_of_a_px4_vehicle_with_two_imus_and_sees_the_failover(tmp_path):
+    port = free_udp_port()
+    proc = SitlProcess(
+        tmp_path, "--profile", "px4", "--imus", 2, "--duration", 60, "--gcs-port", port, "--gcs-local-port", 0,
+        "--onboard-port", free_udp_port(), "--onboard-local-port", 0, "--log-level", "warning",
+    )
+    try:
+        got = asyncio.run(asyncio.wait_for(_fail_a_gyro(port), SCENARIO_TIMEOUT_S))
+    finally:
+        proc.close()
+    assert got["stuck"] == FailureResult.SUCCESS and got["beyond"] == FailureResult.DENIED  # IMU 2 of two: DENIED (PX4 would accept and do nothing)
+    announced = [t for t in got["texts"] if t.text.startswith("imu0.gyro_")]
+    assert [t.text.split(" fault: ")[0] for t in announced] == ["imu0.gyro_x", "imu0.gyro_y", "imu0.gyro_z"]
+    (fail,) = [t for t in got["texts"] if "fail:" in t.text]
+    assert (fail.type, fail.text.strip()) == (StatusTextType.EMERGENCY, "Gyro #0 fail:  STALE!")

@@ -24,7 +24,9 @@ from sitl_shim import kernel as K
 from aftc_companion.core.faults import FaultSpec, parse_fault
 from sitl_shim.mavlink import (
     DEFAULT_FAULT_SIZES,
+    DEFAULT_IMU_FAULT_SIZES,
     ClearFaults,
+    ImuOff,
     LinkRole,
     MavlinkVehicle,
     MavlinkVehicleConfig,
@@ -47,6 +49,8 @@ RUN_TIMEOUT_S = 20.0  # bound on any one in-process run
 REFERENCE = tuple((r.t_s, r.pitch_rad) for r in DEFAULT_REFERENCE)
 NAN = math.nan
 ACCEL = mavlink.FAILURE_UNIT_SENSOR_ACCEL
+GYRO = mavlink.FAILURE_UNIT_SENSOR_GYRO
+ATT = mavlink.FAILURE_UNIT_SENSOR_VIO  # the attitude output (our mapping)
 CORRECTION_OFFSET_RAD = 1e-3  # the test companion's "compensation": measured pitch + 1 mrad
 LONG_TIMEOUT_MS = 5000  # lockstep wait where a timeout would be a test failure, not the behaviour under test
 
@@ -59,7 +63,7 @@ def _heartbeat(mav_type=mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
     return mavlink.MAVLink_heartbeat_message(mav_type, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3)
 
 
-def _inject(ftype, size=0.0, unit=ACCEL, as_int=False, target=(1, 1)):
+def _inject(ftype, size=0.0, unit=ATT, as_int=False, target=(1, 1)):
     if as_int:
         return mavlink.MAVLink_command_int_message(target[0], target[1], 0, mavlink.MAV_CMD_INJECT_FAILURE, 0, 0, unit, ftype, 0, size, 0, 0, 0.0)
     return command_long(mavlink.MAV_CMD_INJECT_FAILURE, unit, ftype, 0, size, target=target)
@@ -705,34 +709,75 @@ def test_commands_params_ping_and_timesync_in_process():
 @pytest.mark.parametrize(
     "unit, ftype, instance, size, result, kind, value",
     [
-        (ACCEL, mavlink.FAILURE_TYPE_WRONG, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "hard_over", 2.0),
-        (ACCEL, mavlink.FAILURE_TYPE_WRONG, 1, -1.5, mavlink.MAV_RESULT_ACCEPTED, "hard_over", -1.5),
-        (ACCEL, mavlink.FAILURE_TYPE_STUCK, 0, NAN, mavlink.MAV_RESULT_ACCEPTED, "stuck", None),
-        (ACCEL, mavlink.FAILURE_TYPE_STUCK, 0, 5.0, mavlink.MAV_RESULT_ACCEPTED, "stuck", 5.0),
-        (ACCEL, mavlink.FAILURE_TYPE_SLOW, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "slow_varying", 0.94),
-        (ACCEL, mavlink.FAILURE_TYPE_GARBAGE, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "outlier", 40.0),
-        (ACCEL, mavlink.FAILURE_TYPE_OK, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "clear", None),
-        (ACCEL, mavlink.FAILURE_TYPE_OFF, 0, 0.0, mavlink.MAV_RESULT_UNSUPPORTED, None, None),
-        (ACCEL, mavlink.FAILURE_TYPE_INTERMITTENT, 0, 0.0, mavlink.MAV_RESULT_UNSUPPORTED, None, None),
+        (ATT, mavlink.FAILURE_TYPE_WRONG, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "hard_over", 2.0),
+        (ATT, mavlink.FAILURE_TYPE_WRONG, 1, -1.5, mavlink.MAV_RESULT_ACCEPTED, "hard_over", -1.5),
+        (ATT, mavlink.FAILURE_TYPE_STUCK, 0, NAN, mavlink.MAV_RESULT_ACCEPTED, "stuck", None),
+        (ATT, mavlink.FAILURE_TYPE_STUCK, 0, 5.0, mavlink.MAV_RESULT_ACCEPTED, "stuck", 5.0),
+        (ATT, mavlink.FAILURE_TYPE_SLOW, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "slow_varying", 0.94),
+        (ATT, mavlink.FAILURE_TYPE_GARBAGE, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "outlier", 40.0),
+        (ATT, mavlink.FAILURE_TYPE_OK, 0, 0.0, mavlink.MAV_RESULT_ACCEPTED, "clear", None),
+        (ATT, mavlink.FAILURE_TYPE_OFF, 0, 0.0, mavlink.MAV_RESULT_UNSUPPORTED, None, None),
+        (ATT, mavlink.FAILURE_TYPE_INTERMITTENT, 0, 0.0, mavlink.MAV_RESULT_UNSUPPORTED, None, None),
         (mavlink.FAILURE_UNIT_SENSOR_GPS, mavlink.FAILURE_TYPE_WRONG, 0, 0.0, mavlink.MAV_RESULT_UNSUPPORTED, None, None),
-        (ACCEL, mavlink.FAILURE_TYPE_WRONG, 2, 0.0, mavlink.MAV_RESULT_DENIED, None, None),
-        (ACCEL, mavlink.FAILURE_TYPE_SLOW, 0, 11.0, mavlink.MAV_RESULT_DENIED, None, None),
+        (ATT, mavlink.FAILURE_TYPE_WRONG, 4, 0.0, mavlink.MAV_RESULT_DENIED, None, None),
+        (ATT, mavlink.FAILURE_TYPE_SLOW, 0, 11.0, mavlink.MAV_RESULT_DENIED, None, None),
         (NAN, mavlink.FAILURE_TYPE_WRONG, 0, 0.0, mavlink.MAV_RESULT_DENIED, None, None),
     ],
 )
 def test_failure_injection_mapping(unit, ftype, instance, size, result, kind, value):
-    got, action = fault_from_failure(unit, ftype, instance, size)
+    got, actions = fault_from_failure(unit, ftype, instance, size)
     assert got == result
     if kind is None:
-        assert action is None
-    elif kind == "clear":
-        assert isinstance(action, ClearFaults)
+        assert actions == ()
+        return
+    (action,) = actions
+    if kind == "clear":
+        assert isinstance(action, ClearFaults) and action.sensors == {("pitch", None), ("roll", None), ("yaw", None)}
     else:
-        assert action.kind.label == kind and action.display_size() == pytest.approx(value) if value is not None else action.value is None
+        assert action.sensor == "pitch" and action.kind.label == kind
+        assert action.display_size() == pytest.approx(value) if value is not None else action.value is None
+
+
+@pytest.mark.parametrize("instance, sensor", [(2, "roll"), (3, "yaw")])
+def test_the_attitude_units_instance_names_the_angle(instance, sensor):
+    _, (action,) = fault_from_failure(ATT, mavlink.FAILURE_TYPE_WRONG, instance, 3.0)
+    assert (action.sensor, action.imu, action.display_size()) == (sensor, None, pytest.approx(3.0))
+
+
+@pytest.mark.parametrize(
+    "unit, ftype, instance, size, axis, result, kinds",
+    [
+        (GYRO, mavlink.FAILURE_TYPE_STUCK, 1, 0.0, 0, mavlink.MAV_RESULT_ACCEPTED, [("gyro_x", 0, "stuck", None), ("gyro_y", 0, "stuck", None), ("gyro_z", 0, "stuck", None)]),
+        (ACCEL, mavlink.FAILURE_TYPE_WRONG, 2, 0.0, 3, mavlink.MAV_RESULT_ACCEPTED, [("accel_z", 1, "hard_over", 1.5)]),
+        (GYRO, mavlink.FAILURE_TYPE_WRONG, 0, 5.0, 2, mavlink.MAV_RESULT_ACCEPTED, [("gyro_y", 0, "hard_over", 5.0), ("gyro_y", 1, "hard_over", 5.0)]),  # 0: every IMU
+        (GYRO, mavlink.FAILURE_TYPE_SLOW, 1, 0.0, 1, mavlink.MAV_RESULT_ACCEPTED, [("gyro_x", 0, "drift", 1.0)]),
+        (ACCEL, mavlink.FAILURE_TYPE_GARBAGE, 1, 0.0, 2, mavlink.MAV_RESULT_ACCEPTED, [("accel_y", 0, "noise", 20.0)]),
+        (GYRO, mavlink.FAILURE_TYPE_INTERMITTENT, 1, 0.0, 1, mavlink.MAV_RESULT_ACCEPTED, [("gyro_x", 0, "outlier", 200.0)]),
+        (GYRO, mavlink.FAILURE_TYPE_DELAYED, 1, 0.0, 0, mavlink.MAV_RESULT_UNSUPPORTED, []),
+        (GYRO, mavlink.FAILURE_TYPE_WRONG, 3, 0.0, 0, mavlink.MAV_RESULT_DENIED, []),  # IMU 2 of a vehicle with 2
+        (GYRO, mavlink.FAILURE_TYPE_WRONG, 1, 0.0, 4, mavlink.MAV_RESULT_DENIED, []),  # no fourth axis
+    ],
+)
+def test_imu_failures_map_to_faults_of_the_instance_and_axis(unit, ftype, instance, size, axis, result, kinds):
+    got, actions = fault_from_failure(unit, ftype, instance, size, axis, imus=2)
+    assert got == result
+    assert [(a.sensor, a.imu, a.kind.label, a.display_size()) for a in actions] == [(s, i, k, v if v is None else pytest.approx(v)) for s, i, k, v in kinds]
+
+
+def test_imu_off_and_ok_act_on_the_instance_as_px4s_sitl_does():
+    _, (off,) = fault_from_failure(GYRO, mavlink.FAILURE_TYPE_OFF, 2, 0.0, imus=2)
+    assert isinstance(off, ImuOff) and (off.sensor, off.imus) == ("gyro", (1,))
+    _, (ok,) = fault_from_failure(ACCEL, mavlink.FAILURE_TYPE_OK, 0, 0.0, imus=2)
+    assert isinstance(ok, ClearFaults) and ok.imus_on == ((0, "accel"), (1, "accel"))
+    assert ok.sensors == {(f"accel_{a}", i) for a in "xyz" for i in (0, 1)}
 
 
 def test_default_sizes_are_documented_values():
     assert {k.label: v for k, v in DEFAULT_FAULT_SIZES.items()} == {"hard_over": 2.0, "stuck": None, "slow_varying": 0.94, "outlier": 40.0}
+    assert {s: {k.label: v for k, v in d.items()} for s, d in DEFAULT_IMU_FAULT_SIZES.items()} == {
+        "gyro": {"hard_over": 20.0, "stuck": None, "drift": 1.0, "noise": 20.0, "outlier": 200.0},
+        "accel": {"hard_over": 1.5, "stuck": None, "drift": 0.1, "noise": 20.0, "outlier": 30.0},
+    }
 
 
 def test_vehicle_refuses_steps_below_a_millisecond():

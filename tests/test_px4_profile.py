@@ -294,7 +294,9 @@ def test_the_firmware_settles_on_the_reference_flying_on_the_estimate(rate_hz):
     results = run_batch([ScenarioConfig(seed=s, sim=_px4(rate_hz)) for s in range(8)])
     for res in results:
         m = res.metrics
-        assert m.settling_time_s is not None and m.settling_time_s < 0.5, m  # the paper's Fig. 5a: 0.49 s
+        # PX4's cascade: an attitude loop of time constant 1 / MC_PITCH_P = 0.15 s over a fast rate loop settles
+        # to 2 % in about 4 of them (the paper's LADRC in Fig. 5a: 0.49 s)
+        assert m.settling_time_s is not None and m.settling_time_s < 0.6, m
         assert m.overshoot_pct < 2.0 and m.steady_state_error_deg < 0.15
         tr = res.trace
         # between samples the firmware carries the newest sample forward by the estimate's change

@@ -69,6 +69,7 @@ def _add_simulate(sim: argparse.ArgumentParser) -> None:
     sim.add_argument("--noise-scale", type=bounded(0.0, 100.0, "noise-scale"), default=1.0, metavar="X", help="scale every IMU noise figure (default 1; 0 = noise-free)")
     sim.add_argument("--method", choices=("ours", "paper", "contrast"), default="ours", help="with --controller aftc: ours (default), the paper's method, or the paper's sliding-window contrast")
     _add_profile_arguments(sim)
+    sim.add_argument("--imus", type=bounded(1, 3, "imus", int), default=None, metavar="N", help="IMUs of the px4 profile's vehicle, 1-3 (default 2, as on Pixhawk-class boards; the paper profile has 1)")
     sim.add_argument("--json", metavar="PATH", help="write the result document (- for stdout)")
     sim.add_argument("--trace", metavar="PATH", help="write the per-step trace (.csv, or .npz)")
 

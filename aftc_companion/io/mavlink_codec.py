@@ -64,6 +64,8 @@ __all__ = [
     "float32_or_nan",
     "attitude_message",
     "highres_imu_message",
+    "scaled_imu_message",
+    "SCALED_IMU_IDS",
     "attitude_target_message",
     "actuator_control_target_message",
     "actuator_output_status_message",
@@ -154,13 +156,14 @@ def attitude_message(sample: ImuSample) -> mavlink.MAVLink_attitude_message:
     )
 
 
-def highres_imu_message(sample: ImuSample, altitude_m: float | None = None) -> mavlink.MAVLink_highres_imu_message:
-    """HIGHRES_IMU: accelerometer and gyro of the sample, baro from ``altitude_m``.
+def highres_imu_message(sample: ImuSample, altitude_m: float | None = None, imu_id: int = 0) -> mavlink.MAVLink_highres_imu_message:
+    """HIGHRES_IMU: accelerometer and gyro of the sample, baro from ``altitude_m``, ``id`` the IMU.
 
     With ``altitude_m`` the pressure altitude is that value and the absolute
     pressure follows the ISA troposphere (hPa); without it both are sea-level
     constants and their ``fields_updated`` bits stay clear. Magnetic field and
-    temperature are fixed values with clear bits.
+    temperature are fixed values with clear bits. (PX4, v1.12 to v1.16, leaves ``id`` at 0
+    whatever IMU it streams: a companion must not rely on it.)
     """
     bits = _ACC_GYRO_BITS
     if altitude_m is None or not math.isfinite(altitude_m):
@@ -183,8 +186,31 @@ def highres_imu_message(sample: ImuSample, altitude_m: float | None = None) -> m
         _wire(alt),
         _TEMPERATURE_DEGC,
         bits,
-        0,
+        int(imu_id),
     )
+
+
+#: SCALED_IMU, SCALED_IMU2, SCALED_IMU3: IMU 0, 1, 2 (PX4's vehicle_imu instances).
+SCALED_IMU_IDS = (mavlink.MAVLINK_MSG_ID_SCALED_IMU, mavlink.MAVLINK_MSG_ID_SCALED_IMU2, mavlink.MAVLINK_MSG_ID_SCALED_IMU3)
+_SCALED_IMU_CLASSES = (mavlink.MAVLink_scaled_imu_message, mavlink.MAVLink_scaled_imu2_message, mavlink.MAVLink_scaled_imu3_message)
+_G = 9.80665  # PX4's CONSTANTS_ONE_G
+
+
+def _int16(x: float) -> int:
+    """A value as PX4's implicit float-to-int16 conversion gives it (truncated), clamped to int16's range."""
+    return int(max(-32768.0, min(32767.0, x))) if math.isfinite(x) else 0
+
+
+def scaled_imu_message(instance: int, time_s: float, gyro_rad_s, accel_m_s2) -> mavlink.MAVLink_message:
+    """SCALED_IMU (instance 0), SCALED_IMU2 (1) or SCALED_IMU3 (2): one IMU's integrated sample, as PX4 streams it.
+
+    Accelerometer in mG, gyro in mrad/s (int16, truncated as PX4's conversion does), no
+    magnetometer (0), the temperature in cdegC; ``time_boot_ms`` the sample's time.
+    """
+    cls = _SCALED_IMU_CLASSES[instance]
+    acc = [_int16(a * 1000.0 / _G) for a in accel_m_s2]
+    gyr = [_int16(g * 1000.0) for g in gyro_rad_s]
+    return cls(int(time_s * 1000.0), *acc, *gyr, 0, 0, 0, int(_TEMPERATURE_DEGC * 100))
 
 
 def attitude_target_message(sample: ImuSample) -> mavlink.MAVLink_attitude_target_message:

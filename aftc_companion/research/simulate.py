@@ -21,10 +21,10 @@ from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, Scena
 __all__ = ["run_simulate", "simulation_params", "airborne_at"]
 
 
-def simulation_params(noise_scale: float = 1.0, uncertainty: float | None = None, profile: str = "paper", rate_hz: float | None = None) -> SimulationParams:
+def simulation_params(noise_scale: float = 1.0, uncertainty: float | None = None, profile: str = "paper", rate_hz: float | None = None, imus: int | None = None) -> SimulationParams:
     """The simulation parameters of the command-line options (every noise figure scaled)."""
     imu = ImuParams()
-    kwargs: dict = {"profile": profile, "rate_hz": rate_hz}
+    kwargs: dict = {"profile": profile, "rate_hz": rate_hz, "imus": imus}
     if noise_scale != 1.0:
         imu = ImuParams(**{k: v * noise_scale for k, v in imu.model_dump().items()})
         kwargs["px4"] = Px4SensingParams().scaled(noise_scale)
@@ -44,9 +44,11 @@ def airborne_at(config: ScenarioConfig) -> float | None:
 def run_simulate(args: argparse.Namespace) -> int:
     """Run ``aftc simulate`` from its parsed options; returns the exit code."""
     try:
-        sim = simulation_params(args.noise_scale, args.uncertainty, args.profile, args.rate_hz)
+        sim = simulation_params(args.noise_scale, args.uncertainty, args.profile, args.rate_hz, getattr(args, "imus", None))
     except ValueError as exc:  # pydantic's ValidationError is a ValueError
-        print(f"aftc simulate: error: argument --rate-hz: {exc.errors()[0]['msg'] if hasattr(exc, 'errors') else exc}", file=sys.stderr)
+        msg = exc.errors()[0]["msg"] if hasattr(exc, "errors") else str(exc)
+        which = "--imus" if "imus" in msg else "--rate-hz"
+        print(f"aftc simulate: error: argument {which}: {msg.removeprefix('Value error, ')}", file=sys.stderr)
         return EXIT_USAGE
     pitch = [(r.t_s, r.pitch_rad) for r in DEFAULT_REFERENCE] if args.reference is None else list(args.reference)
     roll = list(getattr(args, "roll_reference", None) or ())
@@ -104,6 +106,8 @@ def _print_summary(doc: dict) -> None:
     faults = ", ".join(_fault_words(f) for f in doc["faults"]) or "none"
     m = doc["metrics"]
     print(f"controller {doc['controller']}  seed {doc['seed']}  duration {doc['duration_s']:g} s  faults: {faults}")
+    for e in doc.get("imu_events", ()):
+        print(f"  PX4 {e['kind']}: {e['sensor']} of IMU {e['imu'] if e['imu'] >= 0 else '(unknown)'} at {e['t_s']:.3f} s ({e['reason']}), {e['sensor']} of IMU {e['selected']} selected")
     for d in doc["detections"]:
         size = "" if d.get("size_est") is None else f" size {d['size_est']:.4g}"
         print(f"  detected {d['kind']} at {d['t_s']:.3f} s{size}")

@@ -23,7 +23,7 @@ from sitl_shim.mavlink.cli import add_sitl_arguments, main, run_sitl
 
 if TYPE_CHECKING:
     from sitl_shim.mavlink.config import LinkRole, MavlinkVehicleConfig, SitlStats
-    from sitl_shim.mavlink.failures import DEFAULT_FAULT_SIZES, FAILURE_UNIT_PITCH_SENSOR, ClearFaults, fault_from_failure
+    from sitl_shim.mavlink.failures import DEFAULT_FAULT_SIZES, DEFAULT_IMU_FAULT_SIZES, FAILURE_UNIT_ATTITUDE, ClearFaults, ImuOff, fault_from_failure
     from sitl_shim.mavlink.vehicle import MavlinkVehicle
 
 __all__ = [
@@ -36,8 +36,10 @@ __all__ = [
     "main",
     "fault_from_failure",
     "DEFAULT_FAULT_SIZES",
-    "FAILURE_UNIT_PITCH_SENSOR",
+    "DEFAULT_IMU_FAULT_SIZES",
+    "FAILURE_UNIT_ATTITUDE",
     "ClearFaults",
+    "ImuOff",
 ]
 
 _LAZY = {
@@ -47,8 +49,10 @@ _LAZY = {
     "SitlStats": "config",
     "fault_from_failure": "failures",
     "DEFAULT_FAULT_SIZES": "failures",
-    "FAILURE_UNIT_PITCH_SENSOR": "failures",
+    "DEFAULT_IMU_FAULT_SIZES": "failures",
+    "FAILURE_UNIT_ATTITUDE": "failures",
     "ClearFaults": "failures",
+    "ImuOff": "failures",
 }
 
 

@@ -47,6 +47,7 @@ def add_sitl_arguments(parser: argparse.ArgumentParser) -> None:
     sensing = parser.add_argument_group("sensing")
     sensing.add_argument("--profile", choices=("paper", "px4"), default="paper", help="paper: the reproduction's 1 kHz pitch sensor; px4: a PX4-like attitude estimate streamed at --rate-hz, no ACTUATOR_CONTROL_TARGET (default paper)")
     sensing.add_argument("--rate-hz", type=bounded(1.0, 1e6, "rate-hz"), default=None, metavar="HZ", help="attitude and IMU rate of the px4 profile, 50 to 1000 (default 250; the paper profile streams every 1 kHz step)")
+    sensing.add_argument("--imus", type=bounded(1, 3, "imus", int), default=None, metavar="N", help="IMUs of the px4 profile's vehicle, 1-3 (default 2; the paper profile has 1)")
     run = parser.add_argument_group("clock")
     run.add_argument("--lockstep", action="store_true", help="wait for the companion's ODOMETRY of every step (starts on its first HEARTBEAT)")
     run.add_argument("--lockstep-timeout-ms", type=bounded(1, 60000, "lockstep-timeout-ms"), default=200.0, metavar="MS", help="lockstep: longest wait per step before flying on the own measurement (default 200)")
@@ -124,10 +125,12 @@ def run_sitl(args: argparse.Namespace) -> int:
         px4 = px4.scaled(args.noise_scale)
     profile = getattr(args, "profile", "paper")
     try:
-        sim = SimulationParams(imu=imu, px4=px4, profile=profile, rate_hz=getattr(args, "rate_hz", None))
+        sim = SimulationParams(imu=imu, px4=px4, profile=profile, rate_hz=getattr(args, "rate_hz", None), imus=getattr(args, "imus", None))
     except ValidationError as exc:
-        message = exc.errors()[0]["msg"].removeprefix("Value error, ").removeprefix("rate_hz: ")
-        return _usage_error(prog, f"argument --rate-hz: {message.replace('profile=' + repr('px4'), '--profile px4')}")
+        message = exc.errors()[0]["msg"].removeprefix("Value error, ")
+        which = "--imus" if message.startswith("imus") else "--rate-hz"
+        message = message.removeprefix("rate_hz: ").removeprefix("imus: ")
+        return _usage_error(prog, f"argument {which}: {message.replace('profile=' + repr('px4'), '--profile px4')}")
     reference = tuple((r.t_s, r.pitch_rad) for r in DEFAULT_REFERENCE) if args.reference is None else args.reference
     try:
         vehicle = Vehicle(sim=sim, seed=args.seed, reference=reference, faults=args.fault, gusts=args.gust)

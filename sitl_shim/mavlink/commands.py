@@ -159,9 +159,9 @@ class CommandHandler:
             if reply is not None:
                 replies.append(reply)
         elif cmd == mavlink.MAV_CMD_INJECT_FAILURE:
-            result, action = fault_from_failure(*params[:4])
-            if action is not None:
-                result = self.faults.request(action)
+            result, actions = fault_from_failure(*params[:5], imus=self.faults.vehicle.sim.imu_count)
+            if actions:
+                result = self.faults.request(actions)
         else:
             result = mavlink.MAV_RESULT_UNSUPPORTED
         log.debug("command %d (param1 %g) from %s on the %s link: result %d", cmd, params[0], src, ls.role.value, result)

@@ -12,9 +12,12 @@ Which sample messages, by profile (``docs/mavlink.md``):
 
 - paper: HIGHRES_IMU, ATTITUDE_TARGET, ACTUATOR_CONTROL_TARGET and ATTITUDE, every step an
   opportunity, all stamped with the step's time;
-- px4: HIGHRES_IMU and ATTITUDE only on the steps that publish a sample (up to ``rate_hz``;
-  ATTITUDE stamped with the estimate's publication time), ATTITUDE_TARGET at the setpoint
-  rate on any step, and no ACTUATOR_CONTROL_TARGET (PX4 1.14 and later stream none).
+- px4: HIGHRES_IMU (the selected IMU, its index in ``id``) and ATTITUDE only on the steps
+  that publish a sample (up to ``rate_hz``; ATTITUDE stamped with the estimate's publication
+  time), ATTITUDE_TARGET at the setpoint rate on any step, and no ACTUATOR_CONTROL_TARGET (PX4
+  1.14 and later stream none); SCALED_IMU, SCALED_IMU2, SCALED_IMU3 (each IMU's own sample)
+  off until a link asks for them with MAV_CMD_SET_MESSAGE_INTERVAL, as PX4 streams them only
+  in its USB profile.
 
 Within a step, ATTITUDE is queued after the other sample messages of that step: a companion
 that assembles on ATTITUDE joins the newest of the others. As PX4 does, a requested rate
@@ -30,7 +33,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from aftc_companion.core.samples import ImuSample
@@ -40,8 +43,10 @@ from aftc_companion.io.mavlink_codec import (
     actuator_output_status_message,
     attitude_message,
     attitude_target_message,
+    SCALED_IMU_IDS,
     highres_imu_message,
     mavlink,
+    scaled_imu_message,
     time_usec_of,
 )
 from sitl_shim.mavlink.config import LinkRole, MavlinkVehicleConfig, param_int
@@ -134,6 +139,8 @@ def _link_state(role: LinkRole, link: Link, config: MavlinkVehicleConfig, sim: S
         setpoint_us = interval_us(sim.px4.setpoint_rate_hz)
         target_iv = setpoint_us if requested is None else max(setpoint_us, interval_us(requested))
         ls.streams[_ATTITUDE_TARGET] = Stream(target_iv, target_iv, min_us=setpoint_us)
+        for mid in SCALED_IMU_IDS[: sim.imu_count]:  # one per IMU the vehicle has; off until asked for
+            ls.streams[mid] = Stream(-1, -1, min_us=sample_us, tolerance_us=sample_us // 2)
     else:
         for mid in PAPER_SAMPLE_IDS:
             ls.streams[mid] = Stream(sample_iv, sample_iv, min_us=step_us)
@@ -145,14 +152,14 @@ def _link_state(role: LinkRole, link: Link, config: MavlinkVehicleConfig, sim: S
     return ls
 
 
-def sample_message(mid: int, sample: ImuSample, altitude_m: float, attitude_time_s: float | None = None) -> mavlink.MAVLink_message:
+def sample_message(mid: int, sample: ImuSample, altitude_m: float, attitude_time_s: float | None = None, imu_id: int = 0) -> mavlink.MAVLink_message:
     """One of the sample messages of ``sample`` (see :mod:`aftc_companion.io.mavlink_codec`).
 
     ATTITUDE is stamped with ``attitude_time_s`` when given (the px4 profile's publication
-    time of the estimate), else with the sample's time.
+    time of the estimate), else with the sample's time; HIGHRES_IMU's ``id`` is ``imu_id``.
     """
     if mid == _HIGHRES_IMU:
-        return highres_imu_message(sample, altitude_m)
+        return highres_imu_message(sample, altitude_m, imu_id)
     if mid == _ATTITUDE:
         return attitude_message(sample if attitude_time_s is None else dataclasses.replace(sample, time_s=attitude_time_s))
     if mid == _ATTITUDE_TARGET:
@@ -185,7 +192,7 @@ class Publisher:
         #: the sample messages this vehicle streams, in their order within a step
         self.sample_ids = PX4_SAMPLE_IDS if self.px4 else PAPER_SAMPLE_IDS
         self.sim_stream_ids = (*self.sample_ids, _ACTUATOR_OUTPUT_STATUS)
-        self.last_sample: tuple[ImuSample, float, float | None] | None = None  # newest sample, its altitude (m), ATTITUDE's time (s)
+        self.last_sample: tuple[ImuSample, float, float | None, int] | None = None  # newest sample, its altitude (m), ATTITUDE's time (s), its IMU
         self._reference: tuple[int, float] | None = None  # px4: the newest step's time (us) and setpoint (rad)
 
     def endpoint(self, role: LinkRole) -> MavlinkEndpoint:
@@ -210,14 +217,25 @@ class Publisher:
         """Paper profile: queue the sample messages due at the sample's time on each link; returns that time (us)."""
         return self.publish_step(time_usec_of(sample), sample.reference_pitch_rad, sample, altitude_m)
 
-    def publish_step(self, t_us: int, reference_rad: float, sample: ImuSample | None, altitude_m: float, attitude_time_s: float | None = None) -> int:
+    def publish_step(
+        self,
+        t_us: int,
+        reference_rad: float,
+        sample: ImuSample | None,
+        altitude_m: float,
+        attitude_time_s: float | None = None,
+        imu_id: int = 0,
+        imu_samples: Sequence[tuple[Sequence[float], Sequence[float]]] = (),
+    ) -> int:
         """Queue what is due at step time ``t_us`` on each link, ATTITUDE last; returns ``t_us``.
 
         ``sample`` is the sample the step publishes (None on a px4 step that publishes none);
-        ``reference_rad`` the setpoint in force (ATTITUDE_TARGET, px4 profile: on any step).
+        ``reference_rad`` the setpoint in force (ATTITUDE_TARGET, px4 profile: on any step);
+        ``imu_id`` the IMU the sample's gyro comes from (HIGHRES_IMU's ``id``); ``imu_samples``
+        each IMU's own (gyro, accelerometer) sample of the step (SCALED_IMU, _IMU2, _IMU3).
         """
         if sample is not None:
-            self.last_sample = (sample, altitude_m, attitude_time_s)
+            self.last_sample = (sample, altitude_m, attitude_time_s, imu_id)
         self._reference = (t_us, reference_rad)
         built: dict[int, mavlink.MAVLink_message] = {}
         for ls in self.links:
@@ -227,15 +245,23 @@ class Publisher:
                 if ls.sim_due(mid, t_us):
                     msg = built.get(mid)
                     if msg is None:
-                        msg = built[mid] = self._build(mid, sample, altitude_m, attitude_time_s, t_us, reference_rad)
+                        msg = built[mid] = self._build(mid, sample, altitude_m, attitude_time_s, t_us, reference_rad, imu_id)
                     ls.endpoint.queue(msg)
+            if sample is not None:
+                for i, (gyro, accel) in enumerate(imu_samples):
+                    mid = SCALED_IMU_IDS[i]
+                    if mid in ls.streams and ls.sim_due(mid, t_us):
+                        msg = built.get(mid)
+                        if msg is None:
+                            msg = built[mid] = scaled_imu_message(i, sample.time_s, gyro, accel)
+                        ls.endpoint.queue(msg)
         return t_us
 
-    def _build(self, mid: int, sample: ImuSample | None, altitude_m: float, attitude_time_s: float | None, t_us: int, reference_rad: float) -> mavlink.MAVLink_message:
+    def _build(self, mid: int, sample: ImuSample | None, altitude_m: float, attitude_time_s: float | None, t_us: int, reference_rad: float, imu_id: int = 0) -> mavlink.MAVLink_message:
         if mid == _ATTITUDE_TARGET and (self.px4 or sample is None):
             return attitude_target_message(_setpoint_sample(t_us * 1e-6, reference_rad))
         assert sample is not None
-        return sample_message(mid, sample, altitude_m, attitude_time_s)
+        return sample_message(mid, sample, altitude_m, attitude_time_s, imu_id)
 
     def publish_actuator_outputs(self, t_us: int, rotor_cmd_rad_s) -> None:
         """Queue ACTUATOR_OUTPUT_STATUS of the step at ``t_us`` where it is due."""

@@ -1,6 +1,7 @@
 """The vehicle's summary JSON (``--summary-json``): what one run did, for whoever started it.
 
-``{profile, rate_hz, stats, faults, metrics}`` (``docs/mavlink.md``, "Summary JSON"): the
+``{profile, rate_hz, stats, faults, metrics}`` (``docs/mavlink.md``, "Summary JSON"; the px4
+profile adds ``imus`` and ``imu_events``, what its IMU selection did): the
 sensing profile and its sample rate, the run's counters,
 every fault it went through (scripted and commanded), and, when it recorded its trace,
 the closed-loop metrics of the flown steps (:func:`sitl_shim.metrics.compute_metrics`)
@@ -34,7 +35,11 @@ def vehicle_summary(mv: MavlinkVehicle, reference: Sequence[tuple[float, float]]
     if mv.config.record_trace and mv.stats.steps > 0:
         metrics = flight_metrics(mv.trace(), mv.vehicle, reference, gusts, [f.spec.t_s for f in faults])
     sim = mv.vehicle.sim
-    return {"profile": sim.profile, "rate_hz": sim.stream_rate_hz, "stats": mv.stats.to_json(), "faults": [f.to_json() for f in faults], "metrics": metrics}
+    doc = {"profile": sim.profile, "rate_hz": sim.stream_rate_hz, "stats": mv.stats.to_json(), "faults": [f.to_json() for f in faults], "metrics": metrics}
+    if sim.profile == "px4":
+        doc["imus"] = sim.imu_count
+        doc["imu_events"] = [e.to_json() for e in mv.imu_events]
+    return doc
 
 
 def flight_metrics(trace: Trace, vehicle: Vehicle, reference: Sequence[tuple[float, float]], gusts: Sequence[tuple[float, float]], fault_onsets_s: Sequence[float]) -> dict:

@@ -51,6 +51,7 @@ from sitl_shim import kernel as K
 from sitl_shim.mavlink.commands import STATUS_MESSAGE_IDS, CommandHandler, extended_sys_state_message, heartbeat_message, sys_status_message
 from sitl_shim.mavlink.config import LinkRole, MavlinkVehicleConfig, SitlStats
 from sitl_shim.mavlink.failures import FaultInjector, InjectedFault
+from sitl_shim.imu_events import FAILOVER_TEXT_INTERVAL_S, ImuEvent, failovers_of_row
 from sitl_shim.mavlink.streams import LinkState, Publisher
 from sitl_shim.scenario import Trace
 from sitl_shim.vehicle import Vehicle
@@ -138,6 +139,9 @@ class MavlinkVehicle:
         self._t_first = self._cpu_first = 0.0
         self._timeout_logged_at = -math.inf
         self._ran = False
+        self._imu_events: list[ImuEvent] = []  # px4: what the IMU selection did
+        self._last_failover_text_s = -math.inf
+        self._selector_verdict = {"gyro": -1, "accel": -1}
 
     # --- lifecycle ----------------------------------------------------------------
 
@@ -352,10 +356,36 @@ class MavlinkVehicle:
         sample = veh.sample() if veh.published else None
         t_us = round(float(row[K.T_TIME]) * 1e6)
         attitude_time_s = float(row[K.T_ATT_TIME]) if sample is not None else None
-        pub.publish_step(t_us, float(row[K.T_REF]), sample, float(row[K.T_ALT_MEAS]), attitude_time_s)
+        imus = [(row[K.T_IMU_PUB + 6 * i : K.T_IMU_PUB + 6 * i + 3], row[K.T_IMU_PUB + 6 * i + 3 : K.T_IMU_PUB + 6 * i + 6]) for i in range(veh.sim.imu_count)] if sample is not None else ()
+        pub.publish_step(t_us, float(row[K.T_REF]), sample, float(row[K.T_ALT_MEAS]), attitude_time_s, int(row[K.T_SEL_GYRO]), imus)
         if sample is not None:
             self._published(t_us, sample)
+            self._imu_selection(row)
         return sample, t_us
+
+    def _imu_selection(self, row: np.ndarray) -> None:
+        """PX4's reports of the IMU selection: a failover as STATUSTEXT (EMERGENCY, one every 3 s at most); the EKF2
+        selector's verdicts only in the log and the summary, as PX4 keeps them to its console."""
+        t_s = float(row[K.T_TIME])
+        for e in failovers_of_row(row):
+            self._imu_events.append(e)
+            log.warning("IMU failover at %.3f s: %s (now IMU %d)", t_s, e.text().strip(), e.selected)
+            if t_s - self._last_failover_text_s >= FAILOVER_TEXT_INTERVAL_S:
+                self._publisher.statustext(mavlink.MAV_SEVERITY_EMERGENCY, e.text())
+                self._last_failover_text_s = t_s
+        for sensor, col, sel in (("gyro", K.T_GYRO_FAULTY, K.T_SEL_GYRO), ("accel", K.T_ACC_FAULTY, K.T_SEL_ACC)):
+            verdict = int(row[col])
+            if verdict != self._selector_verdict[sensor]:
+                self._selector_verdict[sensor] = verdict
+                if verdict != -1:
+                    e = ImuEvent(t_s, "selector", sensor, verdict, 0, int(row[sel]))
+                    self._imu_events.append(e)
+                    log.warning("%s at %.3f s", e.text(), t_s)
+
+    @property
+    def imu_events(self) -> tuple[ImuEvent, ...]:
+        """What the IMU selection did so far: failovers and the EKF2 selector's verdicts (px4 profile)."""
+        return tuple(self._imu_events)
 
     def _published(self, t_us: int, sample: ImuSample) -> None:
         """A sample went out: its round trip starts with the next send, and a correction may refer

@@ -1,0 +1,147 @@
+"""The px4 profile's IMUs over MAVLink: SCALED_IMU/2/3 on request, gyro and accelerometer failures injected as on
+a PX4 (MAV_CMD_INJECT_FAILURE), the failover reported as PX4 reports it, HIGHRES_IMU from the selected IMU."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+
+import numpy as np
+import pytest
+
+from aftc_companion.io import mavlink_codec as codec
+from aftc_companion.io.mavlink_codec import mavlink
+from sitl_shim import kernel as K
+from sitl_shim.mavlink import MavlinkVehicleConfig
+from sitl_shim.mavlink.summary import vehicle_summary
+from sitl_shim.params import SimulationParams
+from sitl_shim.vehicle import Vehicle
+
+from tests.conftest import DT_S
+from tests.mavlink_peers import command_long
+from tests.test_mavlink_vehicle import LONG_TIMEOUT_MS, REFERENCE, SEED, Harness, _heartbeat, _run
+
+RATE_HZ = 250.0
+STEPS = 1500
+STUCK_AT_STEP = 600  # the GCS's INJECT_FAILURE goes out on the first sample at or after it
+OFF_AT_STEP = 1000
+GYRO, ACCEL = mavlink.FAILURE_UNIT_SENSOR_GYRO, mavlink.FAILURE_UNIT_SENSOR_ACCEL
+
+
+@pytest.fixture(scope="module")
+def three_imus():
+    """A px4 lockstep flight with three IMUs: the GCS asks for SCALED_IMU2 and SCALED_IMU3 at 50 Hz, then freezes IMU 0's gyro
+    (STUCK, instance 1) at 0.6 s and switches IMU 0's accelerometer off (OFF, instance 1) at 1.0 s; the companion answers
+    every sample with its pitch."""
+    veh = Vehicle(SimulationParams(profile="px4", rate_hz=RATE_HZ, imus=3), seed=SEED, reference=REFERENCE)
+    h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=STEPS * DT_S, record_trace=True, lockstep_timeout_ms=LONG_TIMEOUT_MS))
+    set_iv = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    acks: list = []
+    highres: list = []
+
+    async def companion():
+        asm = codec.SampleAssembler(system_id=1, component_id=1)
+        await h.companion.send(_heartbeat())
+        while True:
+            for m in await h.companion.recv():
+                if m.get_type() == "HIGHRES_IMU":
+                    highres.append((m.time_usec, m.id))
+                smp = asm.add(m)
+                if smp is not None:
+                    h.companion.queue(codec.correction_message(codec.time_usec_of(smp), smp.pitch_rad, smp.roll_rad, smp.yaw_rad))
+            await h.companion.flush()
+
+    async def gcs():
+        for mid in (mavlink.MAVLINK_MSG_ID_SCALED_IMU2, mavlink.MAVLINK_MSG_ID_SCALED_IMU3, mavlink.MAVLINK_MSG_ID_SCALED_IMU3 + 1000):
+            await h.gcs.send(command_long(set_iv, mid, 20_000))
+            acks.append((await h.gcs_until(lambda m: m.get_type() == "COMMAND_ACK")).result)
+        for step, cmd in ((STUCK_AT_STEP, (GYRO, mavlink.FAILURE_TYPE_STUCK, 1, 0)), (OFF_AT_STEP, (ACCEL, mavlink.FAILURE_TYPE_OFF, 1, 0))):
+            await h.gcs_until(lambda m, step=step: m.get_type() == "HIGHRES_IMU" and m.time_usec >= step * 1000)
+            await h.gcs.send(command_long(mavlink.MAV_CMD_INJECT_FAILURE, *cmd))
+            acks.append((await h.gcs_until(lambda m: m.get_type() == "COMMAND_ACK")).result)
+        await h.drain_gcs()
+
+    async def scenario():
+        async with h.mv:
+            run = asyncio.ensure_future(h.mv.run())
+            tasks = [asyncio.ensure_future(companion()), asyncio.ensure_future(gcs())]
+            stats = await run
+            for t in tasks:
+                t.cancel()
+            return stats
+
+    stats = _run(scenario())
+    return {"h": h, "stats": stats, "acks": acks, "highres": highres}
+
+
+def _gcs(run, type_name):
+    return [m for m in run["h"].gcs_log if m.get_type() == type_name]
+
+
+def test_scaled_imus_are_streamed_per_imu_on_request_only(three_imus):
+    run = three_imus
+    assert run["acks"][:3] == [mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED]
+    assert _gcs(run, "SCALED_IMU") == []  # not asked for
+    for type_name in ("SCALED_IMU2", "SCALED_IMU3"):
+        stamps = [m.time_boot_ms for m in _gcs(run, type_name)]
+        assert 60 <= len(stamps) <= 75 and set(np.diff(stamps)) == {20}  # 50 Hz from when it was asked, on the GCS link
+    assert run["h"].companion.stats.by_type.get("SCALED_IMU2", 0) == 0  # the onboard link asked for none
+
+
+def test_scaled_imu_carries_that_imus_own_sample_in_px4s_units(three_imus):
+    run = three_imus
+    data = run["h"].mv.trace().data
+    by_ms = {round(t * 1000): k for k, t in enumerate(data[:, K.T_TIME])}
+    for imu, type_name in ((1, "SCALED_IMU2"), (2, "SCALED_IMU3")):
+        for m in _gcs(run, type_name)[:20]:
+            row = data[by_ms[m.time_boot_ms]]
+            gyro = row[K.T_IMU_PUB + 6 * imu : K.T_IMU_PUB + 6 * imu + 3]
+            accel = row[K.T_IMU_PUB + 6 * imu + 3 : K.T_IMU_PUB + 6 * imu + 6]
+            assert [m.xgyro, m.ygyro, m.zgyro] == [int(g * 1000) for g in gyro]  # mrad/s, truncated
+            assert [m.xacc, m.yacc, m.zacc] == [int(a * 1000 / 9.80665) for a in accel]  # mG
+            assert m.zacc == pytest.approx(-1000, abs=150)  # about 1 g up, less in the first step's manoeuvre
+
+
+def test_a_stuck_gyro_fails_over_as_px4_says_it_and_highres_imu_follows(three_imus):
+    run = three_imus
+    assert run["acks"][3:] == [mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_ACCEPTED]
+    texts = [(m.severity, m.text) for m in _gcs(run, "STATUSTEXT")]
+    failovers = [t for t in texts if "fail:" in t[1]]
+    # the gyro's failover; the accelerometer's 0.4 s later is within PX4's 3 s between two such texts
+    assert failovers == [(mavlink.MAV_SEVERITY_EMERGENCY, "Gyro #0 fail:  STALE!\t")]
+    ids = run["highres"]
+    first_1 = next(t for t, i in ids if i == 1)
+    assert {i for _, i in ids} == {0, 1} and all(i == 0 for t, i in ids if t < first_1) and all(i == 1 for t, i in ids if t >= first_1)
+    assert STUCK_AT_STEP * 1000 + 34 * 4000 <= first_1 <= STUCK_AT_STEP * 1000 + 40 * 4000
+
+
+def test_the_summary_lists_both_failovers(three_imus):
+    doc = vehicle_summary(three_imus["h"].mv, REFERENCE)
+    assert json.loads(json.dumps(doc, allow_nan=False)) == doc
+    assert doc["imus"] == 3
+    events = [(e["kind"], e["sensor"], e["imu"], e["reason"], e["selected"]) for e in doc["imu_events"]]
+    assert events == [("failover", "gyro", 0, "STALE", 1), ("failover", "accel", 0, "TIMEOUT", 1)]
+    _, accel = doc["imu_events"]
+    assert accel["t_s"] > OFF_AT_STEP * DT_S + 0.040 and accel["t_s"] <= OFF_AT_STEP * DT_S + 0.040 + 3 * 4 * DT_S
+    assert doc["metrics"]["lost_control_t_s"] is None  # it flew on
+
+
+def test_an_imu_the_vehicle_lacks_is_denied():
+    veh = Vehicle(SimulationParams(profile="px4", rate_hz=RATE_HZ, imus=1), seed=SEED, reference=REFERENCE)
+    h = Harness(veh, MavlinkVehicleConfig(lockstep=False, duration_s=0.1))
+
+    async def scenario():
+        async with h.mv:
+            run = asyncio.ensure_future(h.mv.run())
+            results = []
+            for cmd in ((GYRO, mavlink.FAILURE_TYPE_STUCK, 2, 0), (ACCEL, mavlink.FAILURE_TYPE_WRONG, 1, 0.5, 3)):
+                await h.gcs.send(command_long(mavlink.MAV_CMD_INJECT_FAILURE, *cmd))
+                results.append((await h.gcs_until(lambda m: m.get_type() == "COMMAND_ACK")).result)
+            await h.gcs.send(command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SCALED_IMU2, 20_000))
+            results.append((await h.gcs_until(lambda m: m.get_type() == "COMMAND_ACK")).result)
+            await run
+            return results
+
+    assert _run(scenario()) == [mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED]
+    assert math.isclose(veh.faults[0].display_size(), 0.5) and (veh.faults[0].sensor, veh.faults[0].imu) == ("accel_z", 0)
