@@ -167,17 +167,19 @@ async def _fail_a_gyro(port: int) -> dict:
             await asyncio.sleep(1.0)  # flying
             stuck = await FailureAsync(system).inject(FailureUnit.SENSOR_GYRO, FailureType.STUCK, 1)  # IMU 0, as PX4 counts
             await asyncio.wait_for(failover.wait(), 10.0)
+            accel = await FailureAsync(system).inject(FailureUnit.SENSOR_ACCEL, FailureType.WRONG, 2)  # IMU 1's accelerometer
             try:
-                beyond = await FailureAsync(system).inject(FailureUnit.SENSOR_ACCEL, FailureType.OFF, 3)
+                beyond = await FailureAsync(system).inject(FailureUnit.SENSOR_GYRO, FailureType.OFF, 3)
             except FailureError as exc:
                 beyond = exc.result
+            await asyncio.sleep(0.5)  # the accelerometer's announcements
         finally:
             watcher.cancel()
             await asyncio.gather(watcher, return_exceptions=True)
-    return {"stuck": stuck, "beyond": beyond, "texts": texts}
+    return {"stuck": stuck, "accel": accel, "beyond": beyond, "texts": texts}
 
 
-def test_mavsdk_fails_a_gyro_of_a_px4_vehicle_with_two_imus_and_sees_the_failover(tmp_path):
+def test_mavsdk_fails_a_gyro_and_an_accelerometer_of_a_px4_vehicle_and_sees_the_failover(tmp_path):
     port = free_udp_port()
     proc = SitlProcess(
         tmp_path, "--profile", "px4", "--imus", 2, "--duration", 60, "--gcs-port", port, "--gcs-local-port", 0,
@@ -187,8 +189,10 @@ def test_mavsdk_fails_a_gyro_of_a_px4_vehicle_with_two_imus_and_sees_the_failove
         got = asyncio.run(asyncio.wait_for(_fail_a_gyro(port), SCENARIO_TIMEOUT_S))
     finally:
         proc.close()
-    assert got["stuck"] == FailureResult.SUCCESS and got["beyond"] == FailureResult.DENIED  # IMU 2 of two: DENIED (PX4 would accept and do nothing)
-    announced = [t for t in got["texts"] if t.text.startswith("imu0.gyro_")]
-    assert [t.text.split(" fault: ")[0] for t in announced] == ["imu0.gyro_x", "imu0.gyro_y", "imu0.gyro_z"]
+    assert (got["stuck"], got["accel"]) == (FailureResult.SUCCESS, FailureResult.SUCCESS)
+    assert got["beyond"] == FailureResult.DENIED  # IMU 2 of two: DENIED (PX4 would accept and do nothing)
+    announced = [t.text for t in got["texts"] if t.text.startswith("imu")]
+    assert [t.split(" fault: ")[0] for t in announced] == ["imu0.gyro_x", "imu0.gyro_y", "imu0.gyro_z", "imu1.accel_x", "imu1.accel_y", "imu1.accel_z"]
+    assert announced[0].startswith("imu0.gyro_x fault: stuck hold @ ") and announced[3].startswith("imu1.accel_x fault: hard_over 1.5 m/s^2 @ ")
     (fail,) = [t for t in got["texts"] if "fail:" in t.text]
     assert (fail.type, fail.text.strip()) == (StatusTextType.EMERGENCY, "Gyro #0 fail:  STALE!")
