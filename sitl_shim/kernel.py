@@ -33,7 +33,7 @@ the gyroscopic speed of Eq. 2 is Omega_r = -w1 + w2 - w3 + w4.
 
 **The px4 sensing profile** (:func:`px4_sense` replaces phase 1): the IMU samples gyro
 and accelerometer with white noise, vibration and biases at every step; the attitude
-estimator of :mod:`sitl_shim.estimator` runs on them; on the steps that publish a sample
+estimator of :mod:`aftc_companion.core.estimator` runs on them; on the steps that publish a sample
 (at ``rate_hz``, the schedule is an input) the IMU sample integrated since the previous one
 and the estimate, its pitch through the fault chain, become the published sample. The
 firmware flies on the newest sample carried forward by the estimate's own change since it
@@ -55,7 +55,7 @@ import numpy as np
 from numba import njit, prange
 
 from aftc_companion.core.control import ladrc_control, leso3_update, second_order_lag_update, td_update
-from sitl_shim.estimator import N_E, estimator_update, quaternion_euler
+from aftc_companion.core.estimator import N_E, estimator_update, quaternion_euler
 from sitl_shim.imu_selection import N_V, V_FLAGS, accumulate_errors, faulty_imu, inconsistency, validator_confidence, validator_put, vote
 from sitl_shim.px4_control import N_LP, attitude_rate_setpoint, euler_quaternion, lowpass2p, lowpass2p_reset, rate_torque
 
@@ -746,7 +746,7 @@ def px4_sense(k, x, fw, sens, faults, fault_state, p, refs, n_refs, noise, publi
     Each of the one to three 1 kHz IMUs (gyro: rate + bias + white noise + vibration;
     accelerometer: specific force + bias + white noise + vibration; each channel through its
     own faults) is integrated since the previous published step (PX4's vehicle_imu). The
-    attitude estimator (:func:`sitl_shim.estimator.estimator_update`) and the firmware's rate
+    attitude estimator (:func:`aftc_companion.core.estimator.estimator_update`) and the firmware's rate
     loop read the selected IMUs' raw samples (``T_GYRO_RAW``, ``T_ACC_RAW``). A published step
     turns the selected IMUs' integrated samples (PX4's sensor_combined) and the estimate (each
     angle through its fault chain, Eq. 13-14) into the published sample, and runs PX4's

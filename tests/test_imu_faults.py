@@ -200,3 +200,14 @@ def test_attitude_output_faults_on_roll_and_yaw_act_as_pitch_faults_do(sensor, t
         assert abs(math.degrees(_at(tr, trace_name, T_F - 0.01))) < 0.3
         # the firmware flies the faulty angle to the setpoint: the vehicle sits at minus the bias
         assert math.degrees(_at(tr, trace_name, 9.9)) == pytest.approx(-size, abs=0.25 * size)
+
+
+def test_the_replays_estimator_has_the_px4_profiles_weights():
+    """One estimator, two callers: the simulated vehicle's weights (Px4SensingParams) are the replay's (EstimatorGains)."""
+    from aftc_companion.core.estimator import EstimatorGains
+    from sitl_shim.params import Px4SensingParams
+
+    p, g = Px4SensingParams(), EstimatorGains()
+    assert (p.accel_weight, p.heading_weight, p.gyro_bias_weight, p.gyro_bias_max_rad_s, p.bias_spin_rate_max_rad_s) == (
+        g.accel_weight, g.heading_weight, g.gyro_bias_weight, g.gyro_bias_max_rad_s, g.bias_spin_rate_max_rad_s,
+    )

@@ -5,12 +5,17 @@ messages a PX4 streams to its companion, in the order and with the time stamps i
 have sent them; they go through the same :class:`~aftc_companion.io.mavlink_codec.SampleAssembler`,
 :class:`~aftc_companion.io.mavlink_codec.FlightPhase` and
 :class:`~aftc_companion.core.diagnosis.Diagnoser` as in ``aftc run``. ``--inject`` adds one of
-our fault kinds to the logged pitch at the log's own rate (``KIND:SIZE@T``, T on the log's
-clock: seconds from its start). It prints a timeline (flight phase, the diagnosis mode, every
+our fault kinds at the log's own rate (``[SENSOR=]KIND:SIZE@T``, T on the log's clock: seconds
+from its start): to the logged attitude's pitch, roll or yaw, or to the logged IMU
+(``gyro_y=hard_over:3@12``), whose attitude is then re-estimated from the faulted IMU by the
+px4 profile's estimator (:mod:`aftc_companion.io.reestimation`; ``--reestimate`` re-estimates
+with no IMU fault too, and prints the re-estimated attitude against the logged one). It prints a timeline (flight phase, the diagnosis mode, every
 detection and revision) and, with ``--json``, the document::
 
     {log, format, attitude_rate_hz, imu_rate_hz, setpoint_rate_hz, control_rate_hz,
-     duration_s, software, hardware, from_s, to_s, method, mode, injected: [{kind, size, t_s}],
+     duration_s, software, hardware, reestimated, from_s, to_s, method, mode,
+     injected: [{kind, size, t_s, sensor, imu}], reestimation: null | {t_from_s, samples,
+     compared, deviation_deg: {roll, pitch, yaw: {rms, p99, max}}, logged_wander_deg, logged_bias},
      samples, invalid_samples, refused, numerical_failures, diagnosing_s,
      phases: [{t_s, armed, airborne}], detections: [{t_s, kind, size_est, size_final,
      kind_at_decision, onset_t_s, withdrawn}], revisions: [{t_s, kind, size_final, reason, was}]}
@@ -46,7 +51,8 @@ EXIT_OK = 0
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", metavar="LOG", help="PX4 ULog (.ulg) or MAVLink telemetry log (.tlog)")
     parser.add_argument("--json", metavar="PATH", help="write the replay document (- for stdout)")
-    parser.add_argument("--inject", action="append", default=[], type=arg_type(parse_fault, "inject"), metavar="[SENSOR=]KIND:SIZE@T", help="add a fault of the logged attitude's pitch (default), roll or yaw from T (s on the log's clock); repeatable")
+    parser.add_argument("--inject", action="append", default=[], type=arg_type(parse_fault, "inject"), metavar="[SENSOR=]KIND:SIZE@T", help="add a fault from T (s on the log's clock): of the logged attitude's pitch (default), roll or yaw, or of the logged IMU (gyro_x ... accel_z, imu0 only), which re-estimates the attitude; repeatable")
+    parser.add_argument("--reestimate", action="store_true", help="re-estimate the attitude from the logged IMU (PX4's attitude_estimator_q, at the IMU's rate) even with no IMU fault injected, and print it against the logged one")
     parser.add_argument("--from", dest="t_from", type=bounded(0.0, 1e7, "from"), default=0.0, metavar="S", help="start at S seconds of the log's clock (default 0)")
     parser.add_argument("--to", dest="t_to", type=bounded(0.0, 1e7, "to"), default=math.inf, metavar="S", help="stop at S seconds of the log's clock (default: the end)")
     parser.add_argument("--method", choices=[m.value for m in Method], default="ours", help="diagnosis method (default ours); the paper's needs the applied control at 1 kHz")
@@ -140,7 +146,18 @@ def replay_again(doc: dict, base_dir: Path | None = None) -> tuple[dict, dict]:
     if not path.is_file():
         raise FlightLogError(f"{doc['log']}: the replayed log is not there (nor beside the replay document)")
     log = read_flight_log(path)
-    inject_faults(log, [FaultSpec.from_json(f) for f in doc.get("injected", [])])
+    injected = [FaultSpec.from_json(f) for f in doc.get("injected", [])]
+    t_to = doc.get("to_s")
+    t_to = math.inf if t_to is None else t_to
+    on_imu = [f for f in injected if f.on_imu]
+    if on_imu or doc.get("reestimation") is not None:
+        from aftc_companion.io.reestimation import reestimate_log
+
+        try:
+            reestimate_log(log, on_imu, doc.get("from_s") or 0.0, t_to)
+        except ValueError as exc:
+            raise FlightLogError(str(exc)) from None
+    inject_faults(log, [f for f in injected if not f.on_imu])
     rows: list[tuple[float, float, float, float]] = []
 
     def record(sample, output, diag) -> None:
@@ -148,9 +165,9 @@ def replay_again(doc: dict, base_dir: Path | None = None) -> tuple[dict, dict]:
         c = output.theta_aftc_rad
         rows.append((sample.time_s, sample.pitch_rad, math.nan if w is None else w, math.nan if c is None else c))
 
-    t_to = doc.get("to_s")
-    again = replay(log, DiagnoserConfig.for_method(doc.get("method", "ours")), load_models(doc.get("method", "ours")), t_from=doc.get("from_s") or 0.0, t_to=math.inf if t_to is None else t_to, on_sample=record)
+    again = replay(log, DiagnoserConfig.for_method(doc.get("method", "ours")), load_models(doc.get("method", "ours")), t_from=doc.get("from_s") or 0.0, t_to=t_to, on_sample=record)
     again["injected"] = list(doc.get("injected", []))
+    again["reestimation"] = doc.get("reestimation")
     arr = np.array(rows, dtype=np.float64).reshape(-1, 4)
     series = {name: arr[:, i] for i, name in enumerate(("time_s", "pitch_rad", "witness_pitch_rad", "corrected_pitch_rad"))}
     return again, series
@@ -175,18 +192,29 @@ def run_replay(args: argparse.Namespace) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     config = DiagnoserConfig.for_method(args.method)
-    if not config.serves_rate(log.attitude_rate_hz):
-        print(f"{prog}: error: {log.path}: attitude at {log.attitude_rate_hz:.0f} Hz, below the {config.min_rate_hz:.0f} Hz the diagnosis needs", file=sys.stderr)
-        return EXIT_USAGE
     late = [f for f in args.inject if f.t_s >= log.duration_s]
     if late:
         print(f"{prog}: error: argument --inject: {late[0].kind.label} at {late[0].t_s:g} s is after the log's end ({log.duration_s:.3f} s)", file=sys.stderr)
         return EXIT_USAGE
     on_imu = [f for f in args.inject if f.on_imu]
-    if on_imu:
-        print(f"{prog}: error: argument --inject: {on_imu[0].text()}: a fault of an IMU channel must be replayed through the estimator (re-estimating the attitude from the faulted IMU), which aftc replay does not do yet; inject pitch=, roll= or yaw= faults of the attitude output", file=sys.stderr)
+    other_imu = [f for f in on_imu if f.imu != 0]
+    if other_imu:
+        print(f"{prog}: error: argument --inject: {other_imu[0].text()}: a log holds one IMU (sensor_combined, imu0)", file=sys.stderr)
         return EXIT_USAGE
-    inject_faults(log, args.inject)
+    reestimation = None
+    if on_imu or args.reestimate:
+        from aftc_companion.io.reestimation import reestimate_log
+
+        try:
+            reestimation = reestimate_log(log, on_imu, args.t_from, args.t_to)
+        except ValueError as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    if not config.serves_rate(log.attitude_rate_hz):
+        hint = f"; its IMU is at {log.imu_rate_hz:.0f} Hz: --reestimate diagnoses from it" if log.imu_rate_hz and config.serves_rate(log.imu_rate_hz) else ""
+        print(f"{prog}: error: {log.path}: attitude at {log.attitude_rate_hz:.0f} Hz, below the {config.min_rate_hz:.0f} Hz the diagnosis needs{hint}", file=sys.stderr)
+        return EXIT_USAGE
+    inject_faults(log, [f for f in args.inject if not f.on_imu])
     from aftc_companion.core.forest import ModelArtifactError
     from aftc_companion.io.models import load_models
 
@@ -202,8 +230,11 @@ def run_replay(args: argparse.Namespace) -> int:
               f"{log.duration_s:.3f} s, attitude {log.attitude_rate_hz:.0f} Hz, imu {_hz(log.imu_rate_hz)}, setpoint {_hz(log.setpoint_rate_hz)}, control {_hz(log.control_rate_hz)}")
         for f in args.inject:
             print(f"  injected {f.text()}")
+        if reestimation is not None:
+            print(_reestimation_lines(reestimation, bool(on_imu)))
     doc = replay(log, config, models, t_from=args.t_from, t_to=args.t_to, out=say)
     doc["injected"] = [f.to_json() for f in args.inject]
+    doc["reestimation"] = None if reestimation is None else reestimation.to_json()
     if say is not None:
         print(f"{doc['samples']} samples, diagnosing {doc['diagnosing_s']:.3f} s, {len(doc['detections'])} detections, invalid {doc['invalid_samples']}, numerical failures {doc['numerical_failures']}")
     if to_stdout:
@@ -212,6 +243,18 @@ def run_replay(args: argparse.Namespace) -> int:
     elif args.json:
         write_json_atomic(Path(args.json), doc)
     return EXIT_OK
+
+
+def _reestimation_lines(r, faulted: bool) -> str:
+    """What the re-estimation did, and the re-estimated attitude against the logged one (faulted: the fault's effect is in it)."""
+    what = "the faulted IMU" if faulted else "the logged IMU"
+    lines = [f"  attitude re-estimated from {what}: {r.samples} samples from {r.t_from_s:.3f} s (PX4's attitude_estimator_q; EKF2's aiding{', its logged biases' if r.has_bias else ''})"]
+    if r.compared:
+        lines.append(f"  re-estimated - logged, at the {r.compared} logged attitudes (rms / p99 / max, deg):")
+        for name, d in r.deviation_deg.items():
+            wander = r.logged_wander_deg[name]
+            lines.append(f"    {name:5s} {d['rms']:.4f} / {d['p99']:.4f} / {d['max']:.4f}   the logged {name}'s own wander (sd about its 1 s mean): " + ("- (under 2 s)" if wander is None else f"{wander:.4f}"))
+    return "\n".join(lines)
 
 
 def _hz(v: float | None) -> str:

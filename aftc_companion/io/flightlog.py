@@ -39,12 +39,14 @@ import numpy as np
 from aftc_companion.core.faults import FaultSpec
 from aftc_companion.core.samples import pitch_to_quaternion, quaternion_to_euler
 from aftc_companion.io.mavlink_codec import mavlink
+from aftc_companion.io.reestimation import ImuSeries
 
 __all__ = ["FlightLog", "FlightLogError", "read_flight_log", "inject_faults"]
 
 _ARMING_STATE_ARMED = 2  # PX4 vehicle_status.arming_state
 _SCALED_IMU_MG = 9.80665e-3  # SCALED_IMU: mG -> m/s^2
 _SCALED_IMU_MRAD = 1e-3  # SCALED_IMU: mrad/s -> rad/s
+_ATTITUDE_DELAY_S = 0.0003  # a streamed ATTITUDE's stamp is its publication, about 0.3 ms after its IMU sample
 
 
 class FlightLogError(ValueError):
@@ -65,6 +67,9 @@ class FlightLog:
     control_rate_hz: float | None
     software: str | None = None
     hardware: str | None = None
+    #: the IMU and what an estimator needs, for a re-estimation (:mod:`aftc_companion.io.reestimation`)
+    imu_series: ImuSeries | None = field(default=None, repr=False)
+    reestimated: bool = False  # the attitude was re-estimated from the (faulted) IMU
 
     def to_json(self) -> dict:
         return {
@@ -77,6 +82,7 @@ class FlightLog:
             "control_rate_hz": self.control_rate_hz,
             "software": self.software,
             "hardware": self.hardware,
+            "reestimated": self.reestimated,
         }
 
 
@@ -166,11 +172,13 @@ def _read_ulog(path: Path) -> FlightLog:
         msgs.append((t_pub[k], m))
 
     imu_rate = None
+    series = None
     if combined is not None:
         tc = _seconds(combined["timestamp"], start)
         imu_rate = _rate(tc)
         g = np.column_stack([combined[f"gyro_rad[{i}]"] for i in range(3)])
         a = np.column_stack([combined[f"accelerometer_m_s2[{i}]"] for i in range(3)])
+        series = _ulog_series(ulog, start, tc, g, a, combined, t_att, q)
         for k in range(tc.size):
             m = mavlink.MAVLink_highres_imu_message(int(round(tc[k] * 1e6)), float(a[k, 0]), float(a[k, 1]), float(a[k, 2]), float(g[k, 0]), float(g[k, 1]), float(g[k, 2]), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F, 0)
             msgs.append((tc[k], m))
@@ -234,7 +242,21 @@ def _read_ulog(path: Path) -> FlightLog:
         control_rate_hz=ctl_rate,
         software=_px4_version(info.get("ver_sw_release")),
         hardware=info.get("ver_hw"),
+        imu_series=series,
     )
+
+
+def _ulog_series(ulog, start: int, tc: np.ndarray, g: np.ndarray, a: np.ndarray, combined: dict, t_att: np.ndarray, q: np.ndarray) -> ImuSeries:
+    """sensor_combined with the logged attitude and EKF2's biases at each sample."""
+    dt = combined["gyro_integral_dt"].astype(np.float64) * 1e-6 if "gyro_integral_dt" in combined else None
+    bias = _topic(ulog, "estimator_sensor_bias")
+    gyro_bias = accel_bias = None
+    if bias is not None and "gyro_bias[0]" in bias:
+        tb = _seconds(bias["timestamp"], start)
+        gyro_bias = _latest(tb, np.column_stack([bias[f"gyro_bias[{i}]"] for i in range(3)]).astype(np.float64), tc)
+        if "accel_bias[0]" in bias:
+            accel_bias = _latest(tb, np.column_stack([bias[f"accel_bias[{i}]"] for i in range(3)]).astype(np.float64), tc)
+    return ImuSeries.build(tc, g, a, t_att, q, dt_s=dt, gyro_bias=gyro_bias, accel_bias=accel_bias)
 
 
 def _px4_version(release) -> str | None:
@@ -304,6 +326,22 @@ def _read_tlog(path: Path) -> FlightLog:
         imu_rate_hz=rate("HIGHRES_IMU"),
         setpoint_rate_hz=rate("ATTITUDE_TARGET"),
         control_rate_hz=rate("ACTUATOR_CONTROL_TARGET"),
+        imu_series=_tlog_series(msgs),
+    )
+
+
+def _tlog_series(msgs: list[tuple[float, mavlink.MAVLink_message]]) -> ImuSeries | None:
+    """HIGHRES_IMU (or SCALED_IMU, converted) with the streamed attitude; no biases, no motion acceleration (a tlog has neither)."""
+    imu = [(t, m) for t, m in msgs if m.get_type() == "HIGHRES_IMU"]
+    att = [(t, m) for t, m in msgs if m.get_type() == "ATTITUDE"]
+    if len(imu) < 2 or not att:
+        return None
+    return ImuSeries.build(
+        [t for t, _ in imu],
+        [(m.xgyro, m.ygyro, m.zgyro) for _, m in imu],
+        [(m.xacc, m.yacc, m.zacc) for _, m in imu],
+        [t - _ATTITUDE_DELAY_S for t, _ in att],
+        [pitch_to_quaternion(m.pitch, m.roll, m.yaw) for _, m in att],
     )
 
 

@@ -59,6 +59,7 @@ KERNEL_MODULES = (
     "aftc_companion.core.tracker",
     "aftc_companion.core.diagnosis.model_free",
     "aftc_companion.core.diagnosis.nominal",
+    "aftc_companion.core.estimator",
     "aftc_companion.io.sample_lane",
 )
 #: How a process that calls :func:`select` runs its kernels: auto (default), aot, aot-checked, jit.

@@ -1,7 +1,10 @@
-"""Compiled attitude estimator of the px4 sensing profile, in the manner of PX4's attitude_estimator_q.
+"""Compiled attitude estimator in the manner of PX4's attitude_estimator_q: the px4 profile's, and the replay's.
 
-(One idea, one module: the estimator's maths on flat arrays, called by the px4 sensing step
-of :mod:`sitl_shim.kernel`.)
+(One idea, one module: the estimator's maths on flat arrays. The px4 sensing step of
+:mod:`sitl_shim.kernel` calls :func:`estimator_update` on every simulated IMU sample;
+:func:`estimate_series` runs it over a logged IMU series, as ``aftc replay`` re-estimates the
+attitude of a log whose IMU it faulted, the way PX4's EKF2 replay re-runs its estimator on
+logged sensors. It lives in the core so that both can reach it.)
 
 PX4's quaternion complementary filter (``src/modules/attitude_estimator_q``, as in PX4 1.12):
 gyro propagation, an accelerometer tilt correction with the motion acceleration removed
@@ -33,15 +36,30 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from dataclasses import dataclass
 
-__all__ = ["estimator_update", "quaternion_euler", "E_Q", "E_BIAS", "N_E"]
+import numpy as np
+
+from aftc_companion.core.kernels import kernel
+
+__all__ = ["estimator_update", "quaternion_euler", "estimate_series", "EstimatorGains", "reestimate", "E_Q", "E_BIAS", "N_E"]
 
 #: Layout of the estimator's state: quaternion (4) at E_Q, gyro bias correction (3) at E_BIAS.
 E_Q, E_BIAS, N_E = 0, 4, 7
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@dataclass(frozen=True)
+class EstimatorGains:
+    """The estimator's weights, PX4's defaults (attitude_estimator_q's parameters)."""
+
+    accel_weight: float = 0.2  # ATT_W_ACC (rad/s per rad of tilt error)
+    heading_weight: float = 0.1  # ATT_W_MAG
+    gyro_bias_weight: float = 0.1  # ATT_W_GYRO_BIAS (1/s)
+    gyro_bias_max_rad_s: float = 0.05  # ATT_BIAS_MAX
+    bias_spin_rate_max_rad_s: float = 0.175  # the bias is learnt below this body rate (10 deg/s)
+
+
+@kernel()
 def quaternion_euler(q, out):  # pragma: no cover - compiled
     """ZYX Euler angles (roll, pitch, yaw) of the unit quaternion ``q[0:4]`` into ``out[0:3]``."""
     w = q[0]
@@ -53,7 +71,7 @@ def quaternion_euler(q, out):  # pragma: no cover - compiled
     out[2] = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel()
 def estimator_update(s, gx, gy, gz, fx, fy, fz, an, ae, ad, heading_ref, dt, w_acc, w_mag, w_b, b_max, spin_max):  # pragma: no cover - compiled
     """One IMU sample of the estimator, in place on ``s`` (layout :data:`E_Q`, :data:`E_BIAS`).
 
@@ -127,3 +145,43 @@ def estimator_update(s, gx, gy, gz, fx, fy, fz, an, ae, ad, heading_ref, dt, w_a
     s[1] = q1 / n
     s[2] = q2 / n
     s[3] = q3 / n
+
+
+@kernel("(f8[::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8, f8, f8, f8, f8, f8[:, ::1]) -> void")
+def estimate_series(dt, gyro, accel, motion, heading, state, w_acc, w_mag, w_b, b_max, spin_max, out):  # pragma: no cover - compiled
+    """:func:`estimator_update` over a series, in place on ``state`` (layout :data:`E_Q`, :data:`E_BIAS`).
+
+    Row k: ``dt[k]`` the sample's own integration period (s; 0 or less: the estimate is
+    repeated), ``gyro[k]`` (rad/s) and ``accel[k]`` (bias-corrected, m/s^2), FRD,
+    ``motion[k]`` the motion acceleration (m/s^2, NED), ``heading[k]`` the heading reference
+    (rad). ``out[k]`` receives roll, pitch, yaw (rad) after the sample and the bias
+    correction (rad/s, three).
+    """
+    e = np.empty(3)
+    for k in range(dt.shape[0]):
+        if dt[k] > 0.0:
+            estimator_update(state, gyro[k, 0], gyro[k, 1], gyro[k, 2], accel[k, 0], accel[k, 1], accel[k, 2], motion[k, 0], motion[k, 1], motion[k, 2], heading[k], dt[k], w_acc, w_mag, w_b, b_max, spin_max)
+        quaternion_euler(state, e)
+        out[k, 0] = e[0]
+        out[k, 1] = e[1]
+        out[k, 2] = e[2]
+        out[k, 3] = state[E_BIAS]
+        out[k, 4] = state[E_BIAS + 1]
+        out[k, 5] = state[E_BIAS + 2]
+
+
+def reestimate(dt, gyro, accel, motion, heading, q0, bias0, gains: EstimatorGains = EstimatorGains()) -> tuple[np.ndarray, np.ndarray]:
+    """The attitude (roll, pitch, yaw per row, rad) and the bias correction (rad/s) of a series, from ``q0`` and ``bias0``.
+
+    ``q0`` is the attitude at the start (w, x, y, z; body FRD to NED), ``bias0`` the gyro bias
+    correction then (added to the gyro: minus the bias). The other arguments as
+    :func:`estimate_series`; arrays of any float dtype.
+    """
+    n = len(dt)
+    f = lambda a, shape: np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(shape))  # noqa: E731
+    state = np.zeros(N_E)
+    state[E_Q : E_Q + 4] = f(q0, (4,)) / np.linalg.norm(q0)
+    state[E_BIAS : E_BIAS + 3] = f(bias0, (3,))
+    out = np.empty((n, 6))
+    estimate_series(f(dt, (n,)), f(gyro, (n, 3)), f(accel, (n, 3)), f(motion, (n, 3)), f(heading, (n,)), state, gains.accel_weight, gains.heading_weight, gains.gyro_bias_weight, gains.gyro_bias_max_rad_s, gains.bias_spin_rate_max_rad_s, out)
+    return out[:, :3].copy(), out[:, 3:].copy()
