@@ -45,7 +45,7 @@ import numpy as np
 
 from sitl_shim.vehicle import onset_step
 
-__all__ = ["ScenarioMetrics", "compute_metrics", "fault_effect_settling", "BAND_FRACTION", "STEADY_WINDOW_S", "LOST_CONTROL_RAD"]
+__all__ = ["ScenarioMetrics", "compute_metrics", "fault_effect_settling", "step_responses", "PX4_SITL_STEP_RESPONSE", "MIN_STEP_DEG", "BAND_FRACTION", "STEADY_WINDOW_S", "LOST_CONTROL_RAD"]
 
 BAND_FRACTION = 0.02  # 2 % settling band
 STEADY_WINDOW_S = 0.3  # steady-state error window at the end of the run
@@ -153,3 +153,45 @@ def fault_effect_settling(theta: np.ndarray, twin: np.ndarray, reference: np.nda
     if outside[-1] == dev.size - 1:
         return None
     return (outside[-1] + 1) * dt
+
+
+#: A PX4 SITL quadrotor's attitude step response with PX4's default gains (MC_ROLL_P = MC_PITCH_P
+#: = 6.5, MC_*RATE_P/I/D = 0.15/0.2/0.003, IMU_GYRO_CUTOFF = 40 Hz): 10-90 % rise 0.21-0.30 s
+#: (about 0.23 s), overshoot 0-1.1 %, the attitude 0.16-0.18 s behind its setpoint. Fitted
+#: (a second-order-plus-delay model of attitude against setpoint, roll and pitch) on the hover
+#: before the fault of PX4 v1.12.3 SITL flights in RflySim with every gain at its default
+#: (../shared/data/real-flight/rflysim_sitl_*.ulg, attitude logged at 20 Hz, setpoint moves of
+#: about 2 deg); PX4 publishes no attitude rise time of its own (its autotune's MC_AT_RISE_TIME,
+#: 0.14 s, is the rate loop's). docs/firmware.md, "PX4's attitude and rate controllers".
+PX4_SITL_STEP_RESPONSE = {"rise_s": (0.21, 0.30), "overshoot_pct": (0.0, 1.1), "source": "PX4 v1.12.3 SITL (RflySim), default gains, fitted on its hover"}
+#: A reference change smaller than this is no step to measure a response on (deg).
+MIN_STEP_DEG = 1.0
+
+
+def step_responses(t_s: np.ndarray, actual_rad: dict[str, np.ndarray], reference_rad: dict[str, np.ndarray], until_s: float = math.inf) -> list[dict]:
+    """Rise time (10-90 %) and overshoot of each reference step of each axis, on the true attitude.
+
+    ``actual_rad`` and ``reference_rad`` map an axis (``pitch``, ``roll``) to its series at
+    ``t_s``. A step is a change of the axis's reference of at least :data:`MIN_STEP_DEG`
+    (from level at the start); its window ends at the axis's next change, at ``until_s`` (the
+    first fault) or at the end. Returns ``{axis, t_s, from_deg, to_deg, rise_s, overshoot_pct}``
+    per step, ``rise_s`` None when the attitude never reached 90 % in the window.
+    """
+    out = []
+    for axis, ref in reference_rad.items():
+        y = actual_rad[axis]
+        before = np.concatenate(([0.0], ref[:-1]))
+        changes = np.flatnonzero(ref != before)
+        bounds = [*changes.tolist(), len(ref)]
+        for i, k in enumerate(changes):
+            r0, r1 = float(before[k]), float(ref[k])
+            if abs(math.degrees(r1 - r0)) < MIN_STEP_DEG or t_s[k] >= until_s:
+                continue
+            sel = slice(k, bounds[i + 1])
+            tt = t_s[sel]
+            keep = tt < until_s
+            tt, yn = tt[keep], (y[sel][keep] - r0) / (r1 - r0)
+            hit10, hit90 = np.flatnonzero(yn >= 0.1), np.flatnonzero(yn >= 0.9)
+            rise = float(tt[hit90[0]] - tt[hit10[0]]) if hit90.size and hit10.size else None
+            out.append({"axis": axis, "t_s": float(t_s[k]), "from_deg": math.degrees(r0), "to_deg": math.degrees(r1), "rise_s": rise, "overshoot_pct": max(0.0, 100.0 * (float(yn.max()) - 1.0))})
+    return sorted(out, key=lambda e: (e["t_s"], e["axis"]))

@@ -32,7 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sitl_shim import kernel as K
 from aftc_companion.core.faults import FaultSpec
 from sitl_shim.imu_events import imu_events
-from sitl_shim.metrics import ScenarioMetrics, compute_metrics
+from sitl_shim.metrics import ScenarioMetrics, compute_metrics, step_responses
 from sitl_shim.params import SimulationParams
 from sitl_shim.vehicle import build_vehicle_arrays, draw_noise, fault_table, noise_width, reference_table, schedule_table, sensor_width, trace_names
 
@@ -191,7 +191,10 @@ class ScenarioResult:
         """The px4 profile's IMUs and what their selection did (the paper profile's document has neither)."""
         if self.config.sim.profile != "px4":
             return {}
-        return {"imus": self.config.sim.imu_count, "imu_events": [e.to_json() for e in imu_events(self.trace.names, self.trace.data)]}
+        tr = self.trace
+        first_fault = min((f.t_s for f in self.config.faults), default=math.inf)
+        responses = step_responses(tr["time_s"], {"pitch": tr["pitch_true_rad"], "roll": tr["roll_true_rad"]}, {"pitch": tr["reference_rad"], "roll": tr["reference_roll_rad"]}, first_fault)
+        return {"imus": self.config.sim.imu_count, "imu_events": [e.to_json() for e in imu_events(tr.names, tr.data)], "responses": responses}
 
 
 def merge_references(pitch: Sequence[tuple[float, float]], roll: Sequence[tuple[float, float]]) -> tuple[ReferenceStep, ...]:

@@ -7,6 +7,7 @@ quadrotor (rise and overshoot of attitude steps, no coupling into the other axes
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -199,3 +200,20 @@ def test_roll_steps_are_refused_in_the_paper_profile():
         Vehicle(SimulationParams(), reference=[(0.0, 0.0, 5 * DEG)])
     r = run_scenario(ScenarioConfig(reference=(ReferenceStep(t_s=0.0, pitch_rad=0.0, roll_rad=5 * DEG),), duration_s=0.5, sim=SimulationParams(profile="px4")))
     assert r.to_json()["reference"] == [{"t_s": 0.0, "pitch_deg": 0.0, "roll_deg": pytest.approx(5.0)}]
+
+
+@pytest.mark.parametrize("imus", [1, 2, 3])
+def test_simulate_prints_each_steps_response_beside_px4_sitls(imus, capsys):
+    """`aftc simulate --profile px4`: rise and overshoot of every pitch and roll step, with PX4 SITL's beside them."""
+    from aftc_companion.apps import cli
+    from sitl_shim.metrics import PX4_SITL_STEP_RESPONSE
+
+    assert cli.main(["simulate", "--profile", "px4", "--imus", str(imus), "--reference", "10@0.5,0@2.5", "--roll-reference", "10@4.5", "--duration", "6.5", "--json", "-"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert [(r["axis"], r["from_deg"], r["to_deg"]) for r in doc["responses"]] == [("pitch", 0.0, 10.0), ("pitch", 10.0, 0.0), ("roll", 0.0, 10.0)]
+    lo, hi = PX4_SITL_STEP_RESPONSE["rise_s"]
+    for r in doc["responses"]:
+        assert lo <= r["rise_s"] <= hi and r["overshoot_pct"] < 3.0, r
+    assert cli.main(["simulate", "--profile", "px4", "--imus", str(imus), "--duration", "1"]) == 0
+    out = capsys.readouterr().out
+    assert f"steps ({imus} IMU" in out and "PX4 v1.12.3 SITL" in out and "pitch 0 -> 10 deg at 0 s: rise 0.2" in out

@@ -15,6 +15,7 @@ from aftc_companion.core.forest import ModelArtifactError
 from aftc_companion.io.argparsing import EXIT_USAGE
 from aftc_companion.io.models import load_models
 from aftc_companion.research.closed_loop import run_aftc
+from sitl_shim.metrics import PX4_SITL_STEP_RESPONSE
 from sitl_shim.params import ImuParams, Px4SensingParams, SimulationParams
 from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, ScenarioConfig, merge_references, run_scenario
 
@@ -106,6 +107,13 @@ def _print_summary(doc: dict) -> None:
     faults = ", ".join(_fault_words(f) for f in doc["faults"]) or "none"
     m = doc["metrics"]
     print(f"controller {doc['controller']}  seed {doc['seed']}  duration {doc['duration_s']:g} s  faults: {faults}")
+    if doc.get("responses"):
+        ref = PX4_SITL_STEP_RESPONSE
+        (r_lo, r_hi), (o_lo, o_hi) = ref["rise_s"], ref["overshoot_pct"]
+        print(f"  steps ({doc['imus']} IMU{'s' if doc['imus'] > 1 else ''}), beside {ref['source']}: rise (10-90 %) {r_lo:g}-{r_hi:g} s, overshoot {o_lo:g}-{o_hi:g} %")
+        for r in doc["responses"]:
+            rise = "never 90 %" if r["rise_s"] is None else f"{r['rise_s']:.3f} s"
+            print(f"    {r['axis']} {r['from_deg']:g} -> {r['to_deg']:g} deg at {r['t_s']:g} s: rise {rise}, overshoot {r['overshoot_pct']:.1f} %")
     for e in doc.get("imu_events", ()):
         print(f"  PX4 {e['kind']}: {e['sensor']} of IMU {e['imu'] if e['imu'] >= 0 else '(unknown)'} at {e['t_s']:.3f} s ({e['reason']}), {e['sensor']} of IMU {e['selected']} selected")
     for d in doc["detections"]:
