@@ -231,3 +231,31 @@ def test_optimize_curves_are_drawn_as_fig8b(tmp_path, capsys):
     bad.write_text(json.dumps(doc), encoding="utf-8")
     code, _, err = _cli(["report", bad, "--out", tmp_path / "rep2"], capsys)
     assert code == 1 and "curves" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_px4_imu_fault_of_each_kind_is_drawn_with_true_and_estimated_attitude_and_each_imu(tmp_path, capsys):
+    """`aftc report` on px4 runs with an IMU fault of each kind: true against estimated attitude, the channel of every IMU,
+    and what PX4's own rules made of it (computed from the run's imu_events, in the caption)."""
+    faults = {
+        "hard_over": ["imu0.gyro_y=hard_over:20@1"],
+        "stuck": ["imu0.gyro_x=stuck:hold@1", "imu0.gyro_y=stuck:hold@1", "imu0.gyro_z=stuck:hold@1"],
+        "slow_varying": ["imu0.gyro_y=slow_varying:1.5@1"],
+        "outlier": ["imu1.gyro_x=outlier:200@1"],
+        "noise": ["imu0.accel_y=noise:20@1"],
+        "drift": ["imu0.gyro_z=drift:5@1"],
+        "accel_bias": ["imu0.accel_x=hard_over:0.5@1"],
+    }
+    runs = []
+    for name, fs in faults.items():
+        args = ["simulate", "--profile", "px4", "--imus", "3", "--duration", "2", "--json", tmp_path / f"{name}.json", "--trace", tmp_path / f"{name}.npz"]
+        assert cli.main([str(a) for a in args + [x for f in fs for x in ("--fault", f)]]) == 0
+        runs += [tmp_path / f"{name}.json", tmp_path / f"{name}.npz"]
+    out = tmp_path / "rep"
+    code, stdout, err = _cli(["report", *runs, "--out", out], capsys)
+    assert code == 0, err
+    for name in faults:
+        _png_ok(out / f"imu_fault_{name}.png")
+    page = _page(out)
+    assert "the true and the estimated pitch, and gyro_y of each IMU" in page and "the true and the estimated yaw, and gyro_z" in page
+    assert "PX4 failover of gyro IMU 0 at 1.14" in page  # the stuck IMU dropped by the DataValidator
+    assert page.count("PX4's rules (DataValidator, EKF2 selector) saw nothing") >= 4

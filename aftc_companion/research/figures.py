@@ -472,6 +472,54 @@ def _fig05(run: Input, out_dir: Path, name: str) -> Figure:
     return Figure(_save(fig, out_dir, name), caption)
 
 
+#: the attitude angle an IMU channel moves first (FRD: a y-gyro or x-accelerometer fault pitches, x-gyro or y-accelerometer rolls)
+_IMU_AXIS = {"gyro_x": "roll", "gyro_y": "pitch", "gyro_z": "yaw", "accel_x": "pitch", "accel_y": "roll", "accel_z": "pitch"}
+
+
+def _imu_name(imu: int) -> str:
+    return "(IMU unknown)" if imu < 0 else f"IMU {imu}"
+
+
+def _imu_fault(run: Input, out_dir: Path, name: str) -> Figure:
+    """A px4 run with an IMU fault: (a) the true and the estimated attitude of the axis the fault moves, (b) that
+    channel of each IMU as published, with the selection's events (PX4's failovers and EKF2 selector verdicts)."""
+    tr, doc = run.trace, run.doc
+    t = tr["time_s"]
+    spec = next(FaultSpec.from_json(f) for f in doc["faults"] if FaultSpec.from_json(f).on_imu)
+    axis = _IMU_AXIS[spec.sensor]
+    fig, axes = _figure(2, 1, row_height=3.1, sharex=True)
+    a, b = axes[0, 0], axes[1, 0]
+    if axis in ("pitch", "roll"):
+        a.plot(t, tr["reference_rad" if axis == "pitch" else "reference_roll_rad"] * DEG, color="black", linestyle="--", linewidth=1.0, label="setpoint")
+    a.plot(t, tr[f"{axis}_est_rad"] * DEG, color="tab:orange", linewidth=1.2, label=f"estimated {axis} (what PX4 flies on)")
+    a.plot(t, tr[f"{axis}_true_rad"] * DEG, color="tab:blue", linewidth=1.6, label=f"true {axis}")
+    a.set_ylabel(f"{axis} (deg)")
+    _time_axis(a, t)
+    published = tr["published"] == 1.0
+    unit, scale = ("deg/s", DEG) if spec.sensor.startswith("gyro") else ("m/s$^2$", 1.0)
+    channel = spec.sensor + ("_rad_s" if spec.sensor.startswith("gyro") else "_m_s2")
+    for i in range(int(doc.get("imus", 1))):
+        faulty = i == spec.imu
+        b.plot(t[published], tr[f"imu{i}_{channel}"][published] * scale, linewidth=1.2 if faulty else 0.8, alpha=1.0 if faulty else 0.7,
+               color=FAULT_COLOUR if faulty else ("tab:gray", "tab:green", "tab:purple")[i], label=f"IMU {i} {spec.sensor}" + (" (faulty)" if faulty else ""))
+    b.set_ylabel(f"{spec.sensor} ({unit})")
+    _time_axis(b, t)
+    events = doc.get("imu_events") or []
+    for ax in (a, b):
+        _mark(ax, doc["faults"], [], texts=ax is a)
+        for e in events:
+            ax.axvline(e["t_s"], color="black", linestyle=":", linewidth=1.0)
+    for e in events:
+        b.annotate(f"PX4 {e['kind']}: {_imu_name(e['imu'])} {e['reason']}", (e["t_s"], 1.0), xycoords=("data", "axes fraction"), xytext=(3, -12), textcoords="offset points", fontsize=7)
+    said = "; ".join(f"PX4 {e['kind']} of {e['sensor']} {_imu_name(e['imu'])} at {e['t_s']:.3f} s ({e['reason']})" for e in events) or "PX4's rules (DataValidator, EKF2 selector) saw nothing"
+    a.set_title(f"(a) true and estimated {axis}", fontsize=10, loc="left")
+    b.set_title(f"(b) {spec.sensor} of each IMU, as published", fontsize=10, loc="left")
+    _shared_legend(fig, [a, b], ncols=4)
+    fig.suptitle(f"aftc simulate --profile px4 --imus {doc.get('imus', 1)} --seed {doc['seed']}: {_faults_text(doc['faults'])}", fontsize=10)
+    caption = f"IMU fault of {run.path.name} ({doc.get('imus', 1)} IMUs, {_faults_text(doc['faults'])}): the true and the estimated {axis}, and {spec.sensor} of each IMU; {said}."
+    return Figure(_save(fig, out_dir, name), caption)
+
+
 def _comparison_panel(ax, t, reference, curves: Sequence[tuple[str, np.ndarray]], faults, decisions, title: str, note: str | None = None) -> None:
     """Reference and true pitch of each run; the scale is the AFTC runs' (a PFTC run that
     tumbles leaves it, and an arrow says when)."""
@@ -893,6 +941,8 @@ def build_report(paths: Sequence[str | Path], out_dir: str | Path, *, rerun: boo
         figs: list[Figure] = []
         if i.kind in ("simulate", "trace"):
             figs.append(_fig05(i if i.kind == "simulate" else Input("trace", i.path, None, i.trace), out, f"fig05_response_{stem}.png"))
+            if i.kind == "simulate" and i.doc.get("profile") == "px4" and any(FaultSpec.from_json(f).on_imu for f in i.doc["faults"]):
+                figs.append(_imu_fault(i, out, f"imu_fault_{stem}.png"))
         elif i.kind == "suite":
             figs.append(_tables56(i.doc, out, f"tables5-6_{stem}.png"))
             figs.append(_table7(i.doc, out, f"table7_{stem}.png"))
