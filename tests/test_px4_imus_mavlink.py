@@ -145,3 +145,36 @@ def test_an_imu_the_vehicle_lacks_is_denied():
 
     assert _run(scenario()) == [mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED]
     assert math.isclose(veh.faults[0].display_size(), 0.5) and (veh.faults[0].sensor, veh.faults[0].imu) == ("accel_z", 0)
+
+
+def test_attitude_target_carries_the_roll_setpoint_too():
+    from aftc_companion.core.samples import quaternion_to_euler
+
+    veh = Vehicle(SimulationParams(profile="px4", rate_hz=RATE_HZ, imus=1), seed=SEED, reference=[(0.0, 0.1, 0.0), (0.1, 0.1, -0.2)])
+    h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=0.2, lockstep_timeout_ms=LONG_TIMEOUT_MS))
+    targets: list = []
+
+    async def companion():
+        asm = codec.SampleAssembler(system_id=1, component_id=1)
+        await h.companion.send(_heartbeat())
+        while True:
+            for m in await h.companion.recv():
+                if m.get_type() == "ATTITUDE_TARGET":
+                    targets.append((m.time_boot_ms, quaternion_to_euler(tuple(m.q))))
+                smp = asm.add(m)
+                if smp is not None:
+                    h.companion.queue(codec.correction_message(codec.time_usec_of(smp), smp.pitch_rad, smp.roll_rad, smp.yaw_rad))
+            await h.companion.flush()
+
+    async def scenario():
+        async with h.mv:
+            task = asyncio.ensure_future(companion())
+            await h.mv.run()
+            task.cancel()
+
+    _run(scenario())
+    early = [e for t, e in targets if t < 100]
+    late = [e for t, e in targets if t >= 100]
+    assert early and late
+    assert all(r == pytest.approx(0.0, abs=1e-6) and p == pytest.approx(0.1, abs=1e-6) for r, p, _ in early)
+    assert all(r == pytest.approx(-0.2, abs=1e-6) and p == pytest.approx(0.1, abs=1e-6) for r, p, _ in late)

@@ -213,12 +213,12 @@ def scaled_imu_message(instance: int, time_s: float, gyro_rad_s, accel_m_s2) -> 
     return cls(int(time_s * 1000.0), *acc, *gyr, 0, 0, 0, int(_TEMPERATURE_DEGC * 100))
 
 
-def attitude_target_message(sample: ImuSample) -> mavlink.MAVLink_attitude_target_message:
-    """ATTITUDE_TARGET: the raw pitch reference r as a quaternion (roll, yaw 0)."""
+def attitude_target_message(sample: ImuSample, roll_rad: float = 0.0) -> mavlink.MAVLink_attitude_target_message:
+    """ATTITUDE_TARGET: the raw pitch reference r and the roll setpoint ``roll_rad`` as a quaternion (yaw 0)."""
     return mavlink.MAVLink_attitude_target_message(
         time_usec_of(sample) // 1000,
         _TARGET_TYPE_MASK,
-        pitch_to_quaternion(sample.reference_pitch_rad),
+        pitch_to_quaternion(sample.reference_pitch_rad, roll_rad),
         _NAN,
         _NAN,
         _NAN,

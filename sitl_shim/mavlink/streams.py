@@ -193,7 +193,7 @@ class Publisher:
         self.sample_ids = PX4_SAMPLE_IDS if self.px4 else PAPER_SAMPLE_IDS
         self.sim_stream_ids = (*self.sample_ids, _ACTUATOR_OUTPUT_STATUS)
         self.last_sample: tuple[ImuSample, float, float | None, int] | None = None  # newest sample, its altitude (m), ATTITUDE's time (s), its IMU
-        self._reference: tuple[int, float] | None = None  # px4: the newest step's time (us) and setpoint (rad)
+        self._reference: tuple[int, float, float] | None = None  # px4: the newest step's time (us) and setpoint, pitch and roll (rad)
 
     def endpoint(self, role: LinkRole) -> MavlinkEndpoint:
         """The MAVLink endpoint serving ``role``."""
@@ -226,17 +226,18 @@ class Publisher:
         attitude_time_s: float | None = None,
         imu_id: int = 0,
         imu_samples: Sequence[tuple[Sequence[float], Sequence[float]]] = (),
+        reference_roll_rad: float = 0.0,
     ) -> int:
         """Queue what is due at step time ``t_us`` on each link, ATTITUDE last; returns ``t_us``.
 
         ``sample`` is the sample the step publishes (None on a px4 step that publishes none);
-        ``reference_rad`` the setpoint in force (ATTITUDE_TARGET, px4 profile: on any step);
+        ``reference_rad`` and ``reference_roll_rad`` the setpoint in force (ATTITUDE_TARGET, px4 profile: on any step);
         ``imu_id`` the IMU the sample's gyro comes from (HIGHRES_IMU's ``id``); ``imu_samples``
         each IMU's own (gyro, accelerometer) sample of the step (SCALED_IMU, _IMU2, _IMU3).
         """
         if sample is not None:
             self.last_sample = (sample, altitude_m, attitude_time_s, imu_id)
-        self._reference = (t_us, reference_rad)
+        self._reference = (t_us, reference_rad, reference_roll_rad)
         built: dict[int, mavlink.MAVLink_message] = {}
         for ls in self.links:
             for mid in self.sample_ids:
@@ -245,7 +246,7 @@ class Publisher:
                 if ls.sim_due(mid, t_us):
                     msg = built.get(mid)
                     if msg is None:
-                        msg = built[mid] = self._build(mid, sample, altitude_m, attitude_time_s, t_us, reference_rad, imu_id)
+                        msg = built[mid] = self._build(mid, sample, altitude_m, attitude_time_s, t_us, reference_rad, imu_id, reference_roll_rad)
                     ls.endpoint.queue(msg)
             if sample is not None:
                 for i, (gyro, accel) in enumerate(imu_samples):
@@ -257,9 +258,9 @@ class Publisher:
                         ls.endpoint.queue(msg)
         return t_us
 
-    def _build(self, mid: int, sample: ImuSample | None, altitude_m: float, attitude_time_s: float | None, t_us: int, reference_rad: float, imu_id: int = 0) -> mavlink.MAVLink_message:
+    def _build(self, mid: int, sample: ImuSample | None, altitude_m: float, attitude_time_s: float | None, t_us: int, reference_rad: float, imu_id: int = 0, reference_roll_rad: float = 0.0) -> mavlink.MAVLink_message:
         if mid == _ATTITUDE_TARGET and (self.px4 or sample is None):
-            return attitude_target_message(_setpoint_sample(t_us * 1e-6, reference_rad))
+            return attitude_target_message(_setpoint_sample(t_us * 1e-6, reference_rad), reference_roll_rad)
         assert sample is not None
         return sample_message(mid, sample, altitude_m, attitude_time_s, imu_id)
 
@@ -276,7 +277,7 @@ class Publisher:
         if mid == _ATTITUDE_TARGET and self.px4:
             if self._reference is None:
                 return None
-            return attitude_target_message(_setpoint_sample(self._reference[0] * 1e-6, self._reference[1]))
+            return attitude_target_message(_setpoint_sample(self._reference[0] * 1e-6, self._reference[1]), self._reference[2])
         if self.last_sample is None:
             return None
         return sample_message(mid, *self.last_sample)
