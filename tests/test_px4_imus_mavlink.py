@@ -125,6 +125,8 @@ def test_the_summary_lists_both_failovers(three_imus):
     _, accel = doc["imu_events"]
     assert accel["t_s"] > OFF_AT_STEP * DT_S + 0.040 and accel["t_s"] <= OFF_AT_STEP * DT_S + 0.040 + 3 * 4 * DT_S
     assert doc["metrics"]["lost_control_t_s"] is None  # it flew on
+    (off,) = doc["imus_off"]
+    assert (off["imu"], off["sensor"], off["cleared_t_s"]) == (0, "accel", None) and off["t_s"] == pytest.approx(accel["t_s"] - 0.044, abs=0.005)
 
 
 def test_an_imu_the_vehicle_lacks_is_denied():

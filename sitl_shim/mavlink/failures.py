@@ -195,11 +195,17 @@ class FaultInjector:
         # (onset step, announcement, spec), announced in that order
         self._scripted = sorted(((onset_step(f.t_s, dt), fault_text(f, f.t_s), f) for f in vehicle.faults), key=lambda e: e[:2])
         self._history: list[InjectedFault] = []
+        self._offs: list[dict] = []  # FAILURE_TYPE_OFF on an IMU: {t_s, imu, sensor, cleared_t_s}
 
     @property
     def history(self) -> tuple[InjectedFault, ...]:
         """Every fault that took effect so far, scripted and commanded, in onset order."""
         return tuple(self._history)
+
+    @property
+    def imus_off(self) -> tuple[dict, ...]:
+        """Every IMU sensor switched off so far (FAILURE_TYPE_OFF): ``{t_s, imu, sensor, cleared_t_s}``, in order."""
+        return tuple(dict(o) for o in self._offs)
 
     def request(self, actions: Sequence[Action]) -> int:
         """Queue the accepted actions of :func:`fault_from_failure`; MAV_RESULT (DENIED beyond the vehicle's 16 faults)."""
@@ -233,6 +239,7 @@ class FaultInjector:
         if isinstance(action, ImuOff):
             for i in action.imus:
                 veh.set_imu_off(i, gyro=action.sensor == "gyro", accel=action.sensor == "accel")
+                self._offs.append({"t_s": t_s, "imu": i, "sensor": action.sensor, "cleared_t_s": None})
             self.injected += 1
             which = ",".join(f"imu{i}" for i in action.imus)
             log.info("%s %s off at t=%.3f s", which, action.sensor, t_s)
@@ -249,6 +256,9 @@ class FaultInjector:
         gone = veh.clear_faults(action.sensors)
         for i, sensor in action.imus_on:
             veh.set_imu_off(i, gyro=sensor == "gyro", accel=sensor == "accel", off=False)
+            for o in self._offs:
+                if (o["imu"], o["sensor"]) == (i, sensor) and o["cleared_t_s"] is None:
+                    o["cleared_t_s"] = t_s
 
         def cleared(spec: FaultSpec) -> bool:
             return action.sensors is None or (spec.sensor, spec.imu) in action.sensors

@@ -39,6 +39,7 @@ def vehicle_summary(mv: MavlinkVehicle, reference: Sequence[tuple[float, float]]
     if sim.profile == "px4":
         doc["imus"] = sim.imu_count
         doc["imu_events"] = [e.to_json() for e in mv.imu_events]
+        doc["imus_off"] = list(mv.imus_off)
     return doc
 
 

@@ -383,6 +383,11 @@ class MavlinkVehicle:
                     log.warning("%s at %.3f s", e.text(), t_s)
 
     @property
+    def imus_off(self) -> tuple[dict, ...]:
+        """IMU sensors switched off by FAILURE_TYPE_OFF so far: ``{t_s, imu, sensor, cleared_t_s}``."""
+        return self._faults.imus_off
+
+    @property
     def imu_events(self) -> tuple[ImuEvent, ...]:
         """What the IMU selection did so far: failovers and the EKF2 selector's verdicts (px4 profile)."""
         return tuple(self._imu_events)
