@@ -180,3 +180,25 @@ def test_attitude_target_carries_the_roll_setpoint_too():
     assert early and late
     assert all(r == pytest.approx(0.0, abs=1e-6) and p == pytest.approx(0.1, abs=1e-6) for r, p, _ in early)
     assert all(r == pytest.approx(-0.2, abs=1e-6) and p == pytest.approx(0.1, abs=1e-6) for r, p, _ in late)
+
+
+def test_sys_status_says_which_imu_sensor_the_validator_finds_bad():
+    from sitl_shim.mavlink.commands import sys_status_message
+
+    gyro, accel = mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO, mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    gyro2, accel2 = mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO2, mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL2
+    paper = sys_status_message(0, 0, 0)
+    assert paper.onboard_control_sensors_health == paper.onboard_control_sensors_present and not paper.onboard_control_sensors_present & gyro2
+    m = sys_status_message(0, 0, 0, ((True, False), (False, True), (True, True)))  # a third IMU has no bit
+    assert m.onboard_control_sensors_present & (gyro | accel | gyro2 | accel2) == gyro | accel | gyro2 | accel2
+    assert m.onboard_control_sensors_health & (gyro | accel | gyro2 | accel2) == accel | gyro2
+
+
+def test_sys_status_of_the_flight_follows_the_failover(three_imus):
+    """After the stuck gyro of IMU 0 and its accelerometer switched off, the vehicle's SYS_STATUS says both are unhealthy."""
+    mv = three_imus["h"].mv
+    st = mv._status_message(mavlink.MAVLINK_MSG_ID_SYS_STATUS)
+    bad = mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    assert st.onboard_control_sensors_present & bad == bad and st.onboard_control_sensors_health & bad == 0
+    good = mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO2 | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL2
+    assert st.onboard_control_sensors_health & good == good

@@ -67,10 +67,28 @@ def extended_sys_state_message(flying: bool) -> mavlink.MAVLink_extended_sys_sta
     return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
 
 
-def sys_status_message(load_permille: int, bad_frames: int, lockstep_timeouts: int) -> mavlink.MAVLink_sys_status_message:
-    """SYS_STATUS: every sensor present and healthy, CPU load, bad frames (errors_comm), lockstep timeouts (errors_count1)."""
+#: SYS_STATUS's bits of the gyro and accelerometer of IMU 0 and IMU 1 (MAVLink has none for a third), as PX4's
+#: commander sets them (v1.12: SUBSYSTEM_TYPE_GYRO, _GYRO2, _ACC, _ACC2).
+IMU_SENSOR_BITS = (
+    (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO, mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL),
+    (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO2, mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL2),
+)
+
+
+def sys_status_message(load_permille: int, bad_frames: int, lockstep_timeouts: int, imus_bad: tuple[tuple[bool, bool], ...] = ()) -> mavlink.MAVLink_sys_status_message:
+    """SYS_STATUS: CPU load, bad frames (errors_comm), lockstep timeouts (errors_count1), the sensors present and healthy.
+
+    ``imus_bad`` is (gyro bad, accelerometer bad) per IMU of the px4 profile, as its DataValidator says (no data,
+    stale, timed out): the second IMU's sensors are present as GYRO2 / ACCEL2, and a bad sensor's health bit is
+    cleared. A fault the validator does not see (a bias, a gain) leaves the health set: the firmware has no
+    detector of its own, which is the companion's job.
+    """
+    present = health = _SENSORS
+    for (gyro_bit, accel_bit), (gyro_bad, accel_bad) in zip(IMU_SENSOR_BITS, imus_bad):
+        present |= gyro_bit | accel_bit
+        health = (health | gyro_bit | accel_bit) & ~((gyro_bit if gyro_bad else 0) | (accel_bit if accel_bad else 0))
     return mavlink.MAVLink_sys_status_message(
-        _SENSORS, _SENSORS, _SENSORS,  # health stays set: the firmware has no detector of its own
+        present, present, health,
         load_permille, 0xFFFF, -1, -1, 0, min(bad_frames, 0xFFFF),
         min(lockstep_timeouts, 0xFFFF), 0, 0, 0,
     )

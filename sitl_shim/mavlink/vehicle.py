@@ -142,6 +142,7 @@ class MavlinkVehicle:
         self._imu_events: list[ImuEvent] = []  # px4: what the IMU selection did
         self._last_failover_text_s = -math.inf
         self._selector_verdict = {"gyro": -1, "accel": -1}
+        self._imus_bad: tuple[tuple[bool, bool], ...] = ((False, False),) * vehicle.sim.imu_count if vehicle.sim.profile == "px4" else ()  # SYS_STATUS health
 
     # --- lifecycle ----------------------------------------------------------------
 
@@ -367,6 +368,7 @@ class MavlinkVehicle:
         """PX4's reports of the IMU selection: a failover as STATUSTEXT (EMERGENCY, one every 3 s at most); the EKF2
         selector's verdicts only in the log and the summary, as PX4 keeps them to its console."""
         t_s = float(row[K.T_TIME])
+        self._imus_bad = tuple((row[K.T_GYRO_FLAGS + i] != 0.0, row[K.T_ACC_FLAGS + i] != 0.0) for i in range(len(self._imus_bad)))
         for e in failovers_of_row(row):
             self._imu_events.append(e)
             log.warning("IMU failover at %.3f s: %s (now IMU %d)", t_s, e.text().strip(), e.selected)
@@ -452,7 +454,7 @@ class MavlinkVehicle:
         if self._flying:
             wall = self._clock() - self._t_first
             load = min(1000, round(1000 * (time.process_time() - self._cpu_first) / wall)) if wall > 0 else 0
-        return sys_status_message(load, self._publisher.bad_frames, self.stats.lockstep_timeouts)
+        return sys_status_message(load, self._publisher.bad_frames, self.stats.lockstep_timeouts, self._imus_bad)
 
     async def _wall_streams(self) -> None:
         builders = {mid: (lambda mid=mid: self._status_message(mid)) for mid in STATUS_MESSAGE_IDS}
