@@ -7,6 +7,7 @@ jittery periods, no applied control. The real logs are in ``test_replay.py``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -120,6 +121,31 @@ def test_a_motion_the_imu_saw_first_is_unknown_not_a_sensor_fault():
     d, _ = run(t, pitch, gyro, acc)
     kinds = [x.kind for x in d.detections]
     assert kinds and all(k in (FaultKind.UNKNOWN,) for k in kinds), kinds
+
+
+def _manoeuvre_with_a_bias(setpoint_streamed: bool):
+    """A 20 deg pitch step commanded 30 ms before a 2 deg hard-over of the estimate, flown as PX4's attitude loop flies
+    it (a first-order response at MC_PITCH_P = 6.5: 2.3 rad/s at once, where the hover's rates were 0.03)."""
+    rate = 250.0
+    t_cmd = FAULT_T_S - 0.03
+
+    def step(t):
+        return np.where(t > t_cmd, 20 * DEG * (1.0 - np.exp(-(t - t_cmd) * 6.5)), 0.0)
+
+    t, pitch, gyro, acc = stream(rate, seed=4, motion=step)
+    y, _ = inject(t, pitch, "hard_over", 2.0)
+    setpoint = np.where(t > t_cmd, pitch[0] + 20 * DEG, pitch[0]) if setpoint_streamed else np.full(t.size, math.nan)
+    d = Diagnoser(None, DiagnoserConfig(model="free"))
+    for k, s in enumerate(samples(t, y, gyro, acc)):
+        d.update(dataclasses.replace(s, reference_pitch_rad=float(setpoint[k])))
+    return [x.kind for x in d.detections]
+
+
+def test_a_fault_during_a_commanded_manoeuvre_is_diagnosed_not_unknown():
+    """The IMU leaves its range because the setpoint stepped before the onset: the manoeuvre explains it (PX4's
+    attitude loop turns a 20 deg error into about 2.3 rad/s); without the setpoint the same flight is unknown."""
+    assert _manoeuvre_with_a_bias(True)[:1] == [FaultKind.HARD_OVER]
+    assert _manoeuvre_with_a_bias(False)[:1] == [FaultKind.UNKNOWN]
 
 
 def test_decisions_wait_for_armed_airborne_and_settled():

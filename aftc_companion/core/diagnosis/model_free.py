@@ -38,7 +38,10 @@ pitch, is a step of 213 s.
 - anything else, or the IMU itself moving out of its recent range at the same time (a rate
   above ``anomaly_rate_factor`` x its recent peak and ``anomaly_rate_floor_rad_s``, or the
   specific force off its recent median by ``anomaly_accel_m_s2``: a motor failure shakes the
-  vehicle first and the estimate follows), is **unknown**: reported, not compensated.
+  vehicle first and the estimate follows), is **unknown**: reported, not compensated. A rate
+  that a pitch setpoint step commanded before the onset explains (within ``manoeuvre_s``, up
+  to ``manoeuvre_rate_gain`` x the steps' size: PX4's attitude loop turns an error of S rad
+  into a rate of 6.5 S) is the manoeuvre, not an anomaly.
 
 A **stuck** estimate repeats its value exactly (``stuck_repeats`` times in a row): an
 estimator's output never does, a frozen one always. The witness then stands in for it, and
@@ -242,6 +245,8 @@ class ModelFreeDiagnosis:
         self._holdoff_until_s = -math.inf
         self._candidate: _Candidate | None = None
         self._ident: _Identification | None = None
+        self._setpoint_last = math.nan  # the newest sample's pitch setpoint (rad; NaN: none streamed)
+        self._setpoint_steps: list[tuple[float, float]] = []  # (t_s, change in rad) of the recent commanded steps
 
     def _state_slot(i: int, kind: type = float, doc: str = ""):  # noqa: N805 - a property factory
         def get(self):
@@ -291,6 +296,7 @@ class ModelFreeDiagnosis:
     # --- one sample ---------------------------------------------------------------------
     def update(self, s: ImuSample, decide: bool) -> tuple[float, list[DiagnosisEvent], bool]:
         """Process one sample: (pitch to fly on, events, gated)."""
+        self._note_setpoint(s.time_s, s.reference_pitch_rad)
         k = self.k
         y_raw = s.pitch_rad
         y_in = self.chain.apply(y_raw)
@@ -318,6 +324,16 @@ class ModelFreeDiagnosis:
         else:
             theta = y_in
         return theta, events, gated
+
+    def _note_setpoint(self, t_s: float, setpoint_rad: float) -> None:
+        """Keep the pitch setpoint's steps of the last ``manoeuvre_s`` (a commanded manoeuvre explains the IMU's motion)."""
+        cfg = self.cfg
+        if math.isfinite(setpoint_rad):
+            if math.isfinite(self._setpoint_last) and abs(setpoint_rad - self._setpoint_last) >= cfg.manoeuvre_step_rad:
+                self._setpoint_steps.append((t_s, setpoint_rad - self._setpoint_last))
+            self._setpoint_last = setpoint_rad
+        while self._setpoint_steps and self._setpoint_steps[0][0] < t_s - cfg.manoeuvre_s - cfg.anomaly_window_s - 1.0:
+            self._setpoint_steps.pop(0)
 
     # --- decisions ----------------------------------------------------------------------
     def _decide(self, k: int, t_s: float, d: float, threshold: float) -> list[DiagnosisEvent]:
@@ -356,7 +372,8 @@ class ModelFreeDiagnosis:
         if not before.any():
             return False
         peak = float(np.max(np.abs(rates[before])))
-        if float(np.max(np.abs(rates[near]))) > max(cfg.anomaly_rate_factor * peak, cfg.anomaly_rate_floor_rad_s):
+        commanded = cfg.manoeuvre_rate_gain * sum(abs(step) for t, step in self._setpoint_steps if t_on - cfg.manoeuvre_s <= t <= t_on)
+        if float(np.max(np.abs(rates[near]))) > max(cfg.anomaly_rate_factor * peak, cfg.anomaly_rate_floor_rad_s, commanded):
             return True
         a_before = accs[before][np.isfinite(accs[before])]
         a_near = accs[near][np.isfinite(accs[near])]
