@@ -371,10 +371,14 @@ def sample_from_row(row: np.ndarray) -> ImuSample:
     """:class:`ImuSample` of a trace row (after the sense phase of its step).
 
     A px4 row (its width tells) gives the published sample it holds, with ``u_pitch_nm``
-    NaN: PX4 1.14 and later stream no applied control.
+    NaN (PX4 1.14 and later stream no applied control) and its roll setpoint; a paper row's
+    roll setpoint is 0.
     """
     values = row[_SAMPLE_COLUMNS].tolist()  # one NumPy call for the eleven floats (every step)
-    values.append(math.nan if row.shape[0] == K.N_TRACE_PX4 else float(row[K.T_U_APPLIED]))
+    if row.shape[0] == K.N_TRACE_PX4:
+        values += (math.nan, float(row[K.T_REF_ROLL]))
+    else:
+        values += (float(row[K.T_U_APPLIED]), 0.0)  # the paper's LADRC holds roll at 0
     return ImuSample(*values)
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from aftc_companion.core.samples import PITCH_MOMENT_SCALE_NM, ImuSample, quaternion_pitch
+from aftc_companion.core.samples import PITCH_MOMENT_SCALE_NM, ImuSample, quaternion_to_euler
 from aftc_companion.io.mavlink_codec import (
     _ATT_ANGLES,
     _ATT_RATES,
@@ -110,10 +110,10 @@ class PythonSampleAssembler:
         control = self._joined(_ID_CONTROL, t_att)
         if control is not None and (control[1][_CTL_GROUP] != 0 or not math.isfinite(control[1][_CTL_CONTROLS + 1])):
             control = None
-        reference = math.nan
+        reference = reference_roll = math.nan
         if target is not None:
             try:
-                reference = quaternion_pitch(target[1][_TGT_Q : _TGT_Q + 4])
+                reference_roll, reference, _ = quaternion_to_euler(target[1][_TGT_Q : _TGT_Q + 4])
             except ValueError:
                 target = None
         unjoined = self.unjoined
@@ -143,6 +143,7 @@ class PythonSampleAssembler:
             acc[2],
             reference,
             float(control[1][_CTL_CONTROLS + 1]) * PITCH_MOMENT_SCALE_NM if control is not None else nan,
+            reference_roll,
         )
 
     def _on_timeline(self, t_s: float) -> bool:

@@ -27,5 +27,7 @@ GOLDEN = json.loads(Path(GOLDEN_PATH).read_text(encoding="utf-8"))["cases"]
 @pytest.mark.parametrize("case", GOLDEN, ids=[c["name"] for c in GOLDEN])
 def test_closed_loop_is_bit_for_bit_unchanged(case, golden_models):
     trace_sha256, detections = run_case(case, golden_models)
+    # the record gained the diagnosed sensor (issue 21) after the golden was written: always the pitch here
+    assert all((d.pop("sensor"), d.pop("imu")) == ("pitch", None) for d in detections)
     assert detections == case["detections"]
     assert trace_sha256 == case["trace_sha256"]

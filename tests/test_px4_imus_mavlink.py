@@ -149,7 +149,7 @@ def test_an_imu_the_vehicle_lacks_is_denied():
     assert math.isclose(veh.faults[0].display_size(), 0.5) and (veh.faults[0].sensor, veh.faults[0].imu) == ("accel_z", 0)
 
 
-def test_attitude_target_carries_the_roll_setpoint_too():
+def test_attitude_target_and_the_sample_carry_the_roll_setpoint_too():
     from aftc_companion.core.samples import quaternion_to_euler
 
     veh = Vehicle(SimulationParams(profile="px4", rate_hz=RATE_HZ, imus=1), seed=SEED, reference=[(0.0, 0.1, 0.0), (0.1, 0.1, -0.2)])
@@ -165,6 +165,7 @@ def test_attitude_target_carries_the_roll_setpoint_too():
                     targets.append((m.time_boot_ms, quaternion_to_euler(tuple(m.q))))
                 smp = asm.add(m)
                 if smp is not None:
+                    assembled.append(smp)
                     h.companion.queue(codec.correction_message(codec.time_usec_of(smp), smp.pitch_rad, smp.roll_rad, smp.yaw_rad))
             await h.companion.flush()
 
@@ -174,12 +175,19 @@ def test_attitude_target_carries_the_roll_setpoint_too():
             await h.mv.run()
             task.cancel()
 
+    assembled: list = []
+
     _run(scenario())
     early = [e for t, e in targets if t < 100]
     late = [e for t, e in targets if t >= 100]
     assert early and late
     assert all(r == pytest.approx(0.0, abs=1e-6) and p == pytest.approx(0.1, abs=1e-6) for r, p, _ in early)
     assert all(r == pytest.approx(-0.2, abs=1e-6) and p == pytest.approx(0.1, abs=1e-6) for r, p, _ in late)
+    # the companion's sample carries both, as quantize_sample says the wire does
+    late_samples = [smp for smp in assembled if smp.time_s > 0.11]
+    assert late_samples and all(smp.reference_roll_rad == pytest.approx(-0.2, abs=1e-6) for smp in late_samples)
+    early_rolls = [smp.reference_roll_rad for smp in assembled if smp.time_s < 0.09]
+    assert 0.0 in early_rolls and all(r == 0.0 or math.isnan(r) for r in early_rolls)  # NaN: no setpoint joined yet
 
 
 def test_sys_status_says_which_imu_sensor_the_validator_finds_bad():

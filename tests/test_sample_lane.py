@@ -48,7 +48,7 @@ def _stream(rng: np.random.Generator, n: int) -> list:
             msgs.append(mavlink.MAVLink_highres_imu_message(time_usec=max(imu_t, 0), xacc=acc[0], yacc=acc[1], zacc=acc[2], xgyro=gyro[0], ygyro=gyro[1], zgyro=gyro[2],
                                                             xmag=0, ymag=0, zmag=0, abs_pressure=0, diff_pressure=0, pressure_alt=0, temperature=0, fields_updated=0, id=0))
         if rng.random() < 0.7:
-            q = [1.0, 0.0, float(np.float32(rng.normal(0, 0.1))), 0.0]
+            q = [1.0, float(np.float32(rng.normal(0, 0.05))), float(np.float32(rng.normal(0, 0.1))), 0.0]  # a roll setpoint too
             if rng.random() < 0.02:
                 q = [0.0, 0.0, 0.0, 0.0] if rng.random() < 0.5 else [math.inf, 0.0, 0.0, 0.0]
             msgs.append(mavlink.MAVLink_attitude_target_message(time_boot_ms=max(ms + int(rng.choice([0, -100, -300, 2])), 0), type_mask=0, q=q, body_roll_rate=0.0, body_pitch_rate=0.0, body_yaw_rate=0.0, thrust=0.5))

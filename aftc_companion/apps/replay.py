@@ -18,7 +18,7 @@ detection and revision) and, with ``--json``, the document::
      compared, deviation_deg: {roll, pitch, yaw: {rms, p99, max}}, logged_wander_deg, logged_bias},
      samples, invalid_samples, refused, numerical_failures, diagnosing_s,
      phases: [{t_s, armed, airborne}], detections: [{t_s, kind, size_est, size_final,
-     kind_at_decision, onset_t_s, withdrawn}], revisions: [{t_s, kind, size_final, reason, was}]}
+     kind_at_decision, onset_t_s, withdrawn, sensor, imu}], revisions: [{t_s, kind, size_final, reason, was}]}
 
 Every ``t_s`` is in seconds on the log's clock, the clock of ``--inject``. A log whose
 attitude comes slower than the method can serve is refused with one line naming both rates.

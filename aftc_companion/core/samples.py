@@ -51,6 +51,7 @@ PLAUSIBLE_LIMITS: dict[str, float] = {
     "accel_z_m_s2": 160.0,
     "reference_pitch_rad": math.pi / 2 + 1e-6,
     "u_pitch_nm": 100.0,
+    "reference_roll_rad": math.pi + 1e-6,
 }
 
 #: Full-scale pitch moment of ACTUATOR_CONTROL_TARGET.controls[1] (N m). The
@@ -72,6 +73,7 @@ class ImuSample:
     accel_x_m_s2, accel_y_m_s2, accel_z_m_s2 : specific force (HIGHRES_IMU), FRD.
     reference_pitch_rad : attitude setpoint pitch (ATTITUDE_TARGET), the raw reference r.
     u_pitch_nm : pitch moment the firmware's LESO takes as applied (ACTUATOR_CONTROL_TARGET).
+    reference_roll_rad : attitude setpoint roll (ATTITUDE_TARGET), NaN when not streamed.
 
     The time, the angles and the gyro are always there. The accelerometer, the reference
     and the applied moment are NaN when the autopilot does not stream them (PX4 1.14 and
@@ -91,6 +93,7 @@ class ImuSample:
     accel_z_m_s2: float
     reference_pitch_rad: float
     u_pitch_nm: float
+    reference_roll_rad: float = math.nan
 
     def is_finite(self) -> bool:
         """True when every field is a finite number."""
@@ -163,15 +166,23 @@ def quantize_sample(s: ImuSample) -> ImuSample:
     t_us = round(s.time_s * 1e6)
     v = _float32((s.pitch_rad, s.roll_rad, s.yaw_rad, s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s, s.accel_x_m_s2, s.accel_y_m_s2, s.accel_z_m_s2, s.u_pitch_nm / PITCH_MOMENT_SCALE_NM))
     ref = s.reference_pitch_rad
-    reference = _wire_reference(ref) if math.isfinite(ref) else math.nan
-    return ImuSample(t_us * 1e-6, *v[:9], reference, v[9] * PITCH_MOMENT_SCALE_NM)
+    if math.isfinite(ref):  # ATTITUDE_TARGET carries both (a roll not given is 0 on the wire)
+        roll = s.reference_roll_rad
+        reference, reference_roll = _wire_reference(ref, roll if math.isfinite(roll) else 0.0)
+    else:
+        reference = reference_roll = math.nan
+    return ImuSample(t_us * 1e-6, *v[:9], reference, v[9] * PITCH_MOMENT_SCALE_NM, reference_roll)
 
 
 @functools.lru_cache(maxsize=256)
-def _wire_reference(reference_pitch_rad: float) -> float:
-    """The setpoint's pitch through its float32 ATTITUDE_TARGET quaternion (a pure function of
-    it, kept for the few setpoints a flight holds: the closed loop asks every step)."""
-    return quaternion_pitch(pitch_to_quaternion(reference_pitch_rad))
+def _wire_reference(reference_pitch_rad: float, reference_roll_rad: float = 0.0) -> tuple[float, float]:
+    """The setpoint's pitch and roll through its float32 ATTITUDE_TARGET quaternion (a pure
+    function of them, kept for the few setpoints a flight holds: the closed loop asks every step)."""
+    q = pitch_to_quaternion(reference_pitch_rad, reference_roll_rad)
+    if reference_roll_rad == 0.0:
+        return quaternion_pitch(q), 0.0
+    roll, pitch, _ = quaternion_to_euler(q)
+    return pitch, roll
 
 
 def _float32(values: tuple[float, ...]) -> tuple[float, ...]:

@@ -17,7 +17,7 @@ HIGHRES_IMU (#105)          acc = specific force (m/s^2, FRD), gyro (rad/s, FRD)
                             pressure altitude and ISA pressure from the altitude
                             estimate; fixed magnetic field and temperature
                             (their ``fields_updated`` bits stay clear)
-ATTITUDE_TARGET (#83)       q = the pitch reference r (roll and yaw setpoints 0)
+ATTITUDE_TARGET (#83)       q = the pitch reference r and the roll setpoint (yaw 0)
 ACTUATOR_CONTROL_TARGET     group 0, controls[1] = u_pitch / PITCH_MOMENT_SCALE_NM,
 (#140)                      the pitch control the firmware's LESO takes as
                             applied; the other channels NaN (not published)
@@ -213,12 +213,13 @@ def scaled_imu_message(instance: int, time_s: float, gyro_rad_s, accel_m_s2) -> 
     return cls(int(time_s * 1000.0), *acc, *gyr, 0, 0, 0, int(_TEMPERATURE_DEGC * 100))
 
 
-def attitude_target_message(sample: ImuSample, roll_rad: float = 0.0) -> mavlink.MAVLink_attitude_target_message:
-    """ATTITUDE_TARGET: the raw pitch reference r and the roll setpoint ``roll_rad`` as a quaternion (yaw 0)."""
+def attitude_target_message(sample: ImuSample) -> mavlink.MAVLink_attitude_target_message:
+    """ATTITUDE_TARGET: the raw pitch reference r and the roll setpoint (0 when the sample has none) as a quaternion (yaw 0)."""
+    roll = sample.reference_roll_rad
     return mavlink.MAVLink_attitude_target_message(
         time_usec_of(sample) // 1000,
         _TARGET_TYPE_MASK,
-        pitch_to_quaternion(sample.reference_pitch_rad, roll_rad),
+        pitch_to_quaternion(sample.reference_pitch_rad, roll if math.isfinite(roll) else 0.0),
         _NAN,
         _NAN,
         _NAN,

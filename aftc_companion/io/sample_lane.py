@@ -74,8 +74,8 @@ N_PARAMS = 6
 # lost, frames taken, a mask of the sample kinds seen in this datagram, frames taken by kind
 (L_AP_SEQ, L_FRAMES_LOST, L_FRAMES_IN, L_SEEN, L_BY_KIND) = range(5)
 N_LINK = L_BY_KIND + 4
-#: out: a sample's twelve fields in ImuSample's order
-N_OUT = 12
+#: out: a sample's thirteen fields in ImuSample's order
+N_OUT = 13
 
 _HEADER = 10
 _SIGNATURE = 13
@@ -170,7 +170,8 @@ def assemble(st, cnt, prm, kind, v, out):  # pragma: no cover - compiled
     if control and (st[S_CTL_GROUP] != 0.0 or not math.isfinite(st[S_CTL_U])):
         control = False
     reference = np.nan
-    if target:  # the setpoint's pitch (samples.quaternion_pitch, the same arithmetic)
+    reference_roll = np.nan
+    if target:  # the setpoint's pitch and roll (samples.quaternion_to_euler, the same arithmetic)
         w, x, y, z = st[S_TGT_Q0], st[S_TGT_Q1], st[S_TGT_Q2], st[S_TGT_Q3]
         norm = math.sqrt(w * w + x * x + y * y + z * z)
         if not (norm > 0 and math.isfinite(norm)):
@@ -181,6 +182,7 @@ def assemble(st, cnt, prm, kind, v, out):  # pragma: no cover - compiled
             sinp = sinp if sinp < 1.0 else 1.0  # Python's min(1.0, sinp)
             sinp = sinp if sinp > -1.0 else -1.0  # and max(-1.0, it)
             reference = math.asin(sinp)
+            reference_roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     if not imu:
         cnt[C_UNJ_IMU] += 1
     if not target:
@@ -203,6 +205,7 @@ def assemble(st, cnt, prm, kind, v, out):  # pragma: no cover - compiled
         out[7] = out[8] = out[9] = np.nan
     out[10] = reference
     out[11] = st[S_CTL_U] * prm[P_MOMENT_SCALE] if control else np.nan
+    out[12] = reference_roll
     return A_SAMPLE
 
 

@@ -167,10 +167,10 @@ def sample_message(mid: int, sample: ImuSample, altitude_m: float, attitude_time
     return actuator_control_target_message(sample)
 
 
-def _setpoint_sample(time_s: float, reference_rad: float) -> ImuSample:
+def _setpoint_sample(time_s: float, reference_rad: float, reference_roll_rad: float = 0.0) -> ImuSample:
     """A sample carrying only the time and the setpoint, for ATTITUDE_TARGET on a step without a sample."""
     nan = math.nan
-    return ImuSample(time_s, nan, nan, nan, nan, nan, nan, nan, nan, nan, reference_rad, nan)
+    return ImuSample(time_s, nan, nan, nan, nan, nan, nan, nan, nan, nan, reference_rad, nan, reference_roll_rad)
 
 
 class Publisher:
@@ -260,7 +260,7 @@ class Publisher:
 
     def _build(self, mid: int, sample: ImuSample | None, altitude_m: float, attitude_time_s: float | None, t_us: int, reference_rad: float, imu_id: int = 0, reference_roll_rad: float = 0.0) -> mavlink.MAVLink_message:
         if mid == _ATTITUDE_TARGET and (self.px4 or sample is None):
-            return attitude_target_message(_setpoint_sample(t_us * 1e-6, reference_rad), reference_roll_rad)
+            return attitude_target_message(_setpoint_sample(t_us * 1e-6, reference_rad, reference_roll_rad))
         assert sample is not None
         return sample_message(mid, sample, altitude_m, attitude_time_s, imu_id)
 
@@ -277,7 +277,7 @@ class Publisher:
         if mid == _ATTITUDE_TARGET and self.px4:
             if self._reference is None:
                 return None
-            return attitude_target_message(_setpoint_sample(self._reference[0] * 1e-6, self._reference[1]), self._reference[2])
+            return attitude_target_message(_setpoint_sample(self._reference[0] * 1e-6, self._reference[1], self._reference[2]))
         if self.last_sample is None:
             return None
         return sample_message(mid, *self.last_sample)

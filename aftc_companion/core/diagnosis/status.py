@@ -14,7 +14,8 @@ Events, in the order they happen:
 
 The ``detections`` record of a run (``aftc simulate`` JSON, the daemon's summary) is the list
 of detections with their revisions applied: ``{t_s, kind, size_est, size_final,
-kind_at_decision, onset_t_s, withdrawn}``.
+kind_at_decision, onset_t_s, withdrawn, sensor, imu}`` (``sensor`` and ``imu`` as a fault's,
+``core.faults``: the diagnosis names the attitude output's ``pitch``, imu null).
 """
 
 from __future__ import annotations
@@ -46,6 +47,10 @@ class Detection:
     size_final: float | None = None
     kind_at_decision: FaultKind | None = None
     withdrawn: FaultKind | None = None  # kind NORMAL: the confirmed class identification found to be noise
+    #: the sensor diagnosed, in the fault syntax's names (core.faults.SENSORS): the attitude output's
+    #: ``pitch`` today; ``imu`` its IMU for an IMU channel, None for the attitude output
+    sensor: str = "pitch"
+    imu: int | None = None
 
     def __post_init__(self) -> None:
         if self.size_final is None:
@@ -62,6 +67,8 @@ class Detection:
             "kind_at_decision": self.kind_at_decision.label,
             "onset_t_s": self.onset_t_s,
             "withdrawn": None if self.withdrawn is None else self.withdrawn.label,
+            "sensor": self.sensor,
+            "imu": self.imu,
         }
 
 
