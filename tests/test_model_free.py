@@ -148,6 +148,27 @@ def test_a_fault_during_a_commanded_manoeuvre_is_diagnosed_not_unknown():
     assert _manoeuvre_with_a_bias(False)[:1] == [FaultKind.UNKNOWN]
 
 
+def test_a_hole_in_the_stream_is_no_fault_and_a_fault_after_it_is_still_found():
+    """A 44 ms hole at 253 Hz (11 periods; the logger lost 10 samples) after which the attitude has moved 0.024 deg more
+    than the gyro says: the hold-back HIL hover that read it as a 0.04 deg hard-over (issue 23). Counted, not reported;
+    a 2 deg hard-over a second later is found as before."""
+    rate = 253.0
+    t, pitch, gyro, acc = stream(rate, seed=5, duration_s=6.0)
+    k_hole = int(np.argmax(t > 3.0))
+    keep = np.ones(t.size, dtype=bool)
+    keep[k_hole : k_hole + 10] = False
+    pitch = pitch.copy()
+    pitch[k_hole + 10 :] += 0.024 * DEG  # the estimate's correction across the hole
+    t, pitch, gyro, acc = t[keep], pitch[keep], gyro[keep], acc[keep]
+    d, _ = run(t, pitch, gyro, acc)
+    assert d.detections == () and d._engine.gap_steps == 1
+    y = pitch.copy()
+    y[t >= FAULT_T_S + 1.0] += 2.0 * DEG
+    d, _ = run(t, y, gyro, acc)
+    (first,) = d.detections[:1]
+    assert first.kind is FaultKind.HARD_OVER and first.t_s - (FAULT_T_S + 1.0) < DELAY_LIMIT_S
+
+
 def test_decisions_wait_for_armed_airborne_and_settled():
     t, pitch, gyro, acc = stream(250.0, seed=4)
     y, t_on = inject(t, pitch, "hard_over", 2.0)

@@ -50,6 +50,7 @@ class ModelFreeConfig(BaseModel):
     refine_s: float = Field(0.3, ge=0, le=5, description="Identification refines the size this long after the onset (s), as ours at 1 kHz.")
     base_samples: int = Field(5, ge=1, le=100, description="Samples before the onset whose median is the innovation's level (it wanders slowly: the last values predict it best).")
     observable_span_rad: float = Field(1.0 * _DEG, gt=0, le=1, description="Once the pitch has moved this much since the onset (rad), bias and gain are told apart by regression, not by size ranges.")
+    gap_step_periods: float = Field(4.0, gt=1, le=1000, description="A sample more than this many median periods after the one before it is no evidence of a step fault (counted in gap_steps): across a hole in the stream the witness integrates the newest gyro sample, the mean over its own period only, so its error there is the stream's, not the sensor's. Measured: RflyMAD doubles 10-12 % of its periods (one sample missing: no gap here); a held-back HIL hover has a 44 ms hole (11 periods) after which the attitude moved 0.024 deg more than the gyro, and that was read as a hard-over.")
     gap_s: float = Field(0.25, gt=0, le=10, description="A period longer than this (s) is a gap the witness does not bridge: it re-anchors and the baseline starts again.")
 
 
