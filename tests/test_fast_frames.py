@@ -62,9 +62,23 @@ def test_the_values_refused_are_refused_alike():
         assert str(fast.value) == str(slow.value)
 
 
-def test_a_signing_endpoint_refuses_to_frame_unsigned():
-    link, _ = memory_pair()
-    ep = MavlinkEndpoint(link, 1, 191, signing=Signing(bytes(range(32))))
-    with pytest.raises(ValueError, match="pack"):
-        ep.frame(ODOMETRY, codec.correction_payload(1, 0.1))
-    assert ep.stats.frames_out == 0 and ep._tx.seq == 0
+def test_signed_frames_equal_pymavlink_signed_frames_and_the_receiver_takes_them():
+    """With signing on, frame() signs as pymavlink's pack() does (link id, timestamp, SHA-256), byte for byte."""
+    key = bytes(range(32))
+    rng = random.Random(5)
+    link_a, link_b = memory_pair()
+    fast = MavlinkEndpoint(link_a, 7, 191, signing=Signing(key, link_id=3))
+    ref = MavlinkEndpoint(link_b, 7, 191, signing=Signing(key, link_id=3))
+    ahead = fast._tx.signing.timestamp + 10**9  # both clocks ahead of the wall clock: the same timestamps
+    fast._tx.signing.timestamp = ref._tx.signing.timestamp = ahead
+    receiver = MavlinkEndpoint(memory_pair()[0], 1, 1, signing=Signing(key))
+    for i in range(500):
+        t_us = rng.randrange(2**40)
+        pitch, roll, yaw = _angles(rng)
+        want = ref.pack(codec.correction_message(t_us, pitch, roll, yaw, 100))
+        got = fast.frame(ODOMETRY, codec.correction_payload(t_us, pitch, roll, yaw, 100))
+        assert got == want, i
+        assert [m.get_type() for m in receiver.parse(got)] == ["ODOMETRY"]
+    assert receiver.stats.signed_ok == 500 and receiver.stats.bad_signature == 0
+    assert fast._tx.signing.timestamp == ahead + 500
+    assert receiver.parse(got) == [] and receiver.stats.bad_signature == 1  # a replay is still refused

@@ -526,6 +526,7 @@ class Signing:
 
 _V2_HEADER = struct.Struct("<BBBBBBBHB")  # pymavlink's MAVLink_header, MAVLink 2
 _V2_CRC = struct.Struct("<H")
+_SIGN_TAIL = struct.Struct("<BQ")  # the signature's link id and 48-bit timestamp (the first 7 bytes)
 _CRC_EXTRA_BYTES: dict[type, bytes] = {}
 
 
@@ -650,11 +651,10 @@ class MavlinkEndpoint:
     def frame(self, msg_class: type[mavlink.MAVLink_message], payload: bytes) -> bytes:
         """``payload`` (a ``msg_class``'s fields packed in wire order, as ``msg_class.unpacker``
         packs them) framed as this endpoint, byte for byte as :meth:`pack` frames the message:
-        trailing zeros trimmed, the next sequence number, the CRC. Without pymavlink's message
-        object, its header object and its copies; for an endpoint that does not sign (a signed
-        frame goes through :meth:`pack`: ValueError here)."""
-        if self.signing is not None:
-            raise ValueError("a signing endpoint frames its messages with pack()")
+        trailing zeros trimmed, the next sequence number, the CRC, and with signing on the
+        signature (link id, timestamp, the first 6 bytes of SHA-256 over the key and the frame),
+        the timestamp kept at or ahead of the wall clock and one more per frame. Without
+        pymavlink's message object, its header object and its copies."""
         n = len(payload)
         while n > 1 and payload[n - 1] == 0:  # MAVLink 2 trims trailing zeros, as pymavlink does
             n -= 1
@@ -662,11 +662,21 @@ class MavlinkEndpoint:
             payload = payload[:n]
         tx = self._tx
         mid = msg_class.id
-        head = _V2_HEADER.pack(mavlink.PROTOCOL_MARKER_V2, n, 0, 0, tx.seq, tx.srcSystem, tx.srcComponent, mid & 0xFFFF, mid >> 16)
+        signed = self.signing is not None
+        head = _V2_HEADER.pack(mavlink.PROTOCOL_MARKER_V2, n, mavlink.MAVLINK_IFLAG_SIGNED if signed else 0, 0, tx.seq, tx.srcSystem, tx.srcComponent, mid & 0xFFFF, mid >> 16)
         body = head + payload
         tx.seq = (tx.seq + 1) % 256
         self.stats.frames_out += 1
-        return body + _V2_CRC.pack(frame_crc(body[1:], _crc_extra_byte(msg_class)))
+        frame = body + _V2_CRC.pack(frame_crc(body[1:], _crc_extra_byte(msg_class)))
+        if not signed:
+            return frame
+        sg = tx.signing  # as pymavlink's MAVLink_message.sign_packet
+        now = signing_timestamp_now()
+        if sg.timestamp < now:
+            sg.timestamp = now
+        frame += _SIGN_TAIL.pack(sg.link_id, sg.timestamp)[:7]
+        sg.timestamp += 1
+        return frame + hashlib.sha256(sg.secret_key + frame).digest()[:6]
 
     def queue(self, msg: mavlink.MAVLink_message) -> None:
         """Pack ``msg`` and keep it for the next :meth:`flush`."""

@@ -41,7 +41,7 @@ from aftc_companion.core.samples import ImuSample
 from aftc_companion.io import sample_lane
 from aftc_companion.io.hot_frames import HotMessage, hot_message_class
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
-from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_message, correction_payload, float32_or_nan, mavlink
+from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_payload, float32_or_nan, mavlink
 from aftc_companion.io.models import load_models
 from aftc_companion.io.processes import memory_mb, write_json_atomic
 from aftc_companion.io.systemd import Notifier
@@ -284,12 +284,9 @@ class Companion:
 
     def _queue_correction(self, t_us: int, pitch_rad: float, roll_rad: float, yaw_rad: float, quality: int) -> None:
         """The ODOMETRY answer of one sample: packed from its payload (the bytes pymavlink's
-        message would pack, in a tenth of the time); through the message when signing."""
+        message would pack, signed too, in a tenth of the time)."""
         ep = self.endpoint
-        if ep.signing is None:
-            frame = ep.frame(_ODOMETRY, correction_payload(t_us, pitch_rad, roll_rad, yaw_rad, quality))
-        else:
-            frame = ep.pack(correction_message(t_us, pitch_rad, roll_rad, yaw_rad, quality))
+        frame = ep.frame(_ODOMETRY, correction_payload(t_us, pitch_rad, roll_rad, yaw_rad, quality))
         if self._tlog is not None:
             self._tlog.write(frame)
         ep.queue_raw(frame)
