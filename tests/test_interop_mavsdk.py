@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import re
 
 import pytest
@@ -23,12 +24,19 @@ HARD_OVER_DEG = DEFAULT_FAULT_SIZES[FaultKind.HARD_OVER]  # MAVSDK cannot set pa
 SCENARIO_TIMEOUT_S = 30.0
 
 
-async def _flight(port: int) -> dict:
+@contextlib.asynccontextmanager
+async def _ground_station(port: int):
+    """MAVSDK as a ground station listening on ``port``; the first autopilot it finds."""
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as sdk:
         await sdk.add_any_connection(f"udpin://{LOCALHOST}:{port}")
         system = await sdk.first_autopilot(timeout_s=10.0)
         assert system is not None, "MAVSDK found no autopilot"
+        yield system
+
+
+async def _flight(port: int) -> dict:
+    async with _ground_station(port) as system:
         autopilot = await system.autopilot_type()
         telemetry = TelemetryAsync(system)
         attitudes: list = []
@@ -94,11 +102,7 @@ DAEMON_TIMEOUT_S = 60.0  # the daemon loads its forests before the lockstep flig
 
 
 async def _watch_daemon_report(port: int) -> dict:
-    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(cfg) as sdk:
-        await sdk.add_any_connection(f"udpin://{LOCALHOST}:{port}")
-        system = await sdk.first_autopilot(timeout_s=10.0)
-        assert system is not None, "MAVSDK found no autopilot"
+    async with _ground_station(port) as system:
         telemetry = TelemetryAsync(system)
         flying = asyncio.Event()
 
@@ -147,11 +151,7 @@ def test_mavsdk_sees_the_daemon_fault_statustext(tmp_path):
 
 
 async def _fail_a_gyro(port: int) -> dict:
-    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(cfg) as sdk:
-        await sdk.add_any_connection(f"udpin://{LOCALHOST}:{port}")
-        system = await sdk.first_autopilot(timeout_s=10.0)
-        assert system is not None, "MAVSDK found no autopilot"
+    async with _ground_station(port) as system:
         telemetry = TelemetryAsync(system)
         texts: list = []
         failover = asyncio.Event()
