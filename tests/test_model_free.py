@@ -161,7 +161,7 @@ def test_a_hole_in_the_stream_is_no_fault_and_a_fault_after_it_is_still_found():
     pitch[k_hole + 10 :] += 0.024 * DEG  # the estimate's correction across the hole
     t, pitch, gyro, acc = t[keep], pitch[keep], gyro[keep], acc[keep]
     d, _ = run(t, pitch, gyro, acc)
-    assert d.detections == () and d._engine.gap_steps == 1
+    assert d.detections == () and d.hole_steps == 1
     y = pitch.copy()
     y[t >= FAULT_T_S + 1.0] += 2.0 * DEG
     d, _ = run(t, y, gyro, acc)

@@ -16,7 +16,7 @@ detection and revision) and, with ``--json``, the document::
      duration_s, software, hardware, reestimated, from_s, to_s, method, mode,
      injected: [{kind, size, t_s, sensor, imu}], reestimation: null | {t_from_s, samples,
      compared, deviation_deg: {roll, pitch, yaw: {rms, p99, max}}, logged_wander_deg, logged_bias},
-     samples, invalid_samples, refused, numerical_failures, diagnosing_s,
+     samples, invalid_samples, refused, numerical_failures, hole_steps, diagnosing_s,
      phases: [{t_s, armed, airborne}], detections: [{t_s, kind, size_est, size_final,
      kind_at_decision, onset_t_s, withdrawn, sensor, imu}], revisions: [{t_s, kind, size_final, reason, was}]}
 
@@ -115,6 +115,7 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
         refused=dict(diag.refused),
         unjoined=dict(asm.unjoined),
         numerical_failures=diag.numerical_failures,
+        hole_steps=diag.hole_steps,
         diagnosing_s=diagnosing_s,
         phases=phases,
         detections=[d.to_json() for d in diag.detections],

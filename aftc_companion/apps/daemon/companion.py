@@ -128,6 +128,7 @@ class Companion:
         self._timelines_seen = (0, 0)  # the assembler's restarts and jumps the diagnosis has seen
         self._invalid_before_restarts = 0
         self._gaps_before_restarts = (0, 0)
+        self._hole_steps_before_restarts = 0
         self._gap_reported_at = -math.inf
         self._drops_reported = 0
         self._drops_said_at = -math.inf
@@ -245,6 +246,7 @@ class Companion:
         s.numerical_failures = self.diagnoser.numerical_failures
         gaps = self.diagnoser.gaps
         s.gaps, s.samples_missing = self._gaps_before_restarts[0] + gaps[0], self._gaps_before_restarts[1] + gaps[1]
+        s.hole_steps = self._hole_steps_before_restarts + self.diagnoser.hole_steps
         link_stats = getattr(self.endpoint.link, "stats", None)
         s.link_dropped_in = getattr(link_stats, "dropped_in", 0)
         self._check_kernel_drops()
@@ -775,6 +777,7 @@ class Companion:
         self._invalid_before_restarts += self.diagnoser.invalid_samples
         gaps = self.diagnoser.gaps
         self._gaps_before_restarts = (self._gaps_before_restarts[0] + gaps[0], self._gaps_before_restarts[1] + gaps[1])
+        self._hole_steps_before_restarts += self.diagnoser.hole_steps
         self.diagnoser.reset()
         self._next_named_us = 0
         self._diagnosis_t0 = s.time_s

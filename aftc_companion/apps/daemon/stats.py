@@ -41,6 +41,7 @@ class CompanionStats:
     state_errors: int = 0  # state_file unreadable, or not writable
     gaps: int = 0  # holes in the sample stream the diagnosis stepped over (no decision until they left its window)
     samples_missing: int = 0  # samples missing in them (lost on the link or by the kernel)
+    hole_steps: int = 0  # model-free: steps right after a hole in the stream, no evidence of a fault (counted, not reported)
     corrections_sent: int = 0  # ODOMETRY with a pitch to fly on (quality 1..100)
     corrections_unconfident: int = 0  # of them, sent below quality 100 (a fault compensated, not yet sure)
     corrections_failed: int = 0  # ODOMETRY quality -1: no pitch the companion stands behind

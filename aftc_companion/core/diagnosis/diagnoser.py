@@ -94,6 +94,7 @@ class Diagnoser:
         """Start afresh: no history, no compensation, an empty record, the engine chosen again."""
         self._engine: NominalDiagnosis | ModelFreeDiagnosis | None = None
         self._gaps_before = (0, 0)
+        self._hole_steps_before = 0
         self._restore: list[Correction] = []
         self._last_gyro: tuple[float, float, float] | None = None
         self._mode = MODE_OFF
@@ -304,6 +305,13 @@ class Diagnoser:
         return (self._gaps_before[0] + own[0], self._gaps_before[1] + own[1])
 
     @property
+    def hole_steps(self) -> int:
+        """Steps of the model-free innovation right after a hole in the stream, taken as no evidence of a fault
+        (:attr:`ModelFreeDiagnosis.gap_steps`), since the start or the last reset."""
+        e = self._engine
+        return self._hole_steps_before + (e.gap_steps if isinstance(e, ModelFreeDiagnosis) else 0)
+
+    @property
     def wants_models(self) -> bool:
         """The nominal engine runs without its forests: its decisions wait for :meth:`provide_models`."""
         return isinstance(self._engine, NominalDiagnosis) and self._engine.models is None
@@ -334,6 +342,8 @@ class Diagnoser:
         e = self._engine
         if isinstance(e, NominalDiagnosis):
             self._gaps_before = (self._gaps_before[0] + e.gaps, self._gaps_before[1] + e.samples_missing)
+        elif isinstance(e, ModelFreeDiagnosis):
+            self._hole_steps_before += e.gap_steps
         self._mode = mode
         self._reason = None
         self._engine = NominalDiagnosis(self.models, self.config) if mode == MODE_NOMINAL else ModelFreeDiagnosis(self.config)
