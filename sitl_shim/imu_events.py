@@ -25,17 +25,13 @@ import numpy as np
 from sitl_shim import kernel as K
 from sitl_shim.imu_selection import flag_names
 
-__all__ = ["ImuEvent", "imu_events", "failovers_of_row", "FAILOVER_TEXT_INTERVAL_S"]
+__all__ = ["ImuEvent", "imu_events", "failovers_of_row", "selector_events_of_row", "SELECTOR_COLUMNS", "FAILOVER_TEXT_INTERVAL_S"]
 
 #: PX4 sends one failover STATUSTEXT every 3 s at most (checkFailover's _last_error_message).
 FAILOVER_TEXT_INTERVAL_S = 3.0
 
-_COLUMNS = {
-    ("failover", "gyro"): K.T_GYRO_FAILOVER,
-    ("failover", "accel"): K.T_ACC_FAILOVER,
-    ("selector", "gyro"): K.T_GYRO_FAULTY,
-    ("selector", "accel"): K.T_ACC_FAULTY,
-}
+#: The EKF2 selector's verdict column and the selection's column of each sensor in a px4 trace row.
+SELECTOR_COLUMNS = (("gyro", K.T_GYRO_FAULTY, K.T_SEL_GYRO), ("accel", K.T_ACC_FAULTY, K.T_SEL_ACC))
 
 
 @dataclass(frozen=True)
@@ -79,6 +75,19 @@ def failovers_of_row(row: np.ndarray) -> list[ImuEvent]:
     return events
 
 
+def selector_events_of_row(row: np.ndarray, verdicts: dict[str, int]) -> list[ImuEvent]:
+    """The EKF2 selector's new verdicts in one step's trace row; ``verdicts`` (sensor -> the verdict before, -1 at
+    the start) is brought up to date. The incremental form of :func:`imu_events`'s selector rule."""
+    events = []
+    for sensor, col, sel in SELECTOR_COLUMNS:
+        verdict = int(row[col])
+        if verdict != verdicts[sensor]:
+            verdicts[sensor] = verdict
+            if verdict != -1:
+                events.append(ImuEvent(float(row[K.T_TIME]), "selector", sensor, verdict, 0, int(row[sel])))
+    return events
+
+
 def imu_events(names: Sequence[str], data: np.ndarray) -> list[ImuEvent]:
     """Every failover, and every new verdict of the EKF2 selector, in a px4 trace; in time order.
 
@@ -90,7 +99,7 @@ def imu_events(names: Sequence[str], data: np.ndarray) -> list[ImuEvent]:
     t = data[:, K.T_TIME]
     for k in np.flatnonzero((data[:, K.T_GYRO_FAILOVER] >= 0) | (data[:, K.T_ACC_FAILOVER] >= 0)):
         events.extend(failovers_of_row(data[k]))
-    for sensor, col, sel in (("gyro", K.T_GYRO_FAULTY, K.T_SEL_GYRO), ("accel", K.T_ACC_FAULTY, K.T_SEL_ACC)):
+    for sensor, col, sel in SELECTOR_COLUMNS:
         verdict = data[:, col]
         before = np.concatenate(([-1.0], verdict[:-1]))
         for k in np.flatnonzero((verdict != before) & (verdict != -1.0)):

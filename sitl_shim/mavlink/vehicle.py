@@ -51,7 +51,7 @@ from sitl_shim import kernel as K
 from sitl_shim.mavlink.commands import STATUS_MESSAGE_IDS, CommandHandler, extended_sys_state_message, heartbeat_message, sys_status_message
 from sitl_shim.mavlink.config import LinkRole, MavlinkVehicleConfig, SitlStats
 from sitl_shim.mavlink.failures import FaultInjector, InjectedFault
-from sitl_shim.imu_events import FAILOVER_TEXT_INTERVAL_S, ImuEvent, failovers_of_row
+from sitl_shim.imu_events import FAILOVER_TEXT_INTERVAL_S, ImuEvent, failovers_of_row, selector_events_of_row
 from sitl_shim.mavlink.streams import LinkState, Publisher
 from sitl_shim.scenario import Trace
 from sitl_shim.vehicle import Vehicle
@@ -375,14 +375,9 @@ class MavlinkVehicle:
             if t_s - self._last_failover_text_s >= FAILOVER_TEXT_INTERVAL_S:
                 self._publisher.statustext(mavlink.MAV_SEVERITY_EMERGENCY, e.text())
                 self._last_failover_text_s = t_s
-        for sensor, col, sel in (("gyro", K.T_GYRO_FAULTY, K.T_SEL_GYRO), ("accel", K.T_ACC_FAULTY, K.T_SEL_ACC)):
-            verdict = int(row[col])
-            if verdict != self._selector_verdict[sensor]:
-                self._selector_verdict[sensor] = verdict
-                if verdict != -1:
-                    e = ImuEvent(t_s, "selector", sensor, verdict, 0, int(row[sel]))
-                    self._imu_events.append(e)
-                    log.warning("%s at %.3f s", e.text(), t_s)
+        for e in selector_events_of_row(row, self._selector_verdict):
+            self._imu_events.append(e)
+            log.warning("%s at %.3f s", e.text(), t_s)
 
     @property
     def imus_off(self) -> tuple[dict, ...]:
