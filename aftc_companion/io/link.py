@@ -639,14 +639,19 @@ class MavlinkEndpoint:
         """Frame ``msg`` as this endpoint, taking the next sequence number (signed, with
         signing on: the timestamp kept at or ahead of the wall clock)."""
         if self.signing is not None:
-            sg = self._tx.signing
-            now = signing_timestamp_now()
-            if sg.timestamp < now:
-                sg.timestamp = now
+            self._signing_clock_to_now()
         buf = msg.pack(self._tx)
         self._tx.seq = (self._tx.seq + 1) % 256
         self.stats.frames_out += 1
         return buf
+
+    def _signing_clock_to_now(self) -> mavlink.MAVLinkSigning:
+        """The outgoing signing state, its timestamp moved up to the wall clock where it fell behind."""
+        sg = self._tx.signing
+        now = signing_timestamp_now()
+        if sg.timestamp < now:
+            sg.timestamp = now
+        return sg
 
     def frame(self, msg_class: type[mavlink.MAVLink_message], payload: bytes) -> bytes:
         """``payload`` (a ``msg_class``'s fields packed in wire order, as ``msg_class.unpacker``
@@ -670,10 +675,7 @@ class MavlinkEndpoint:
         frame = body + _V2_CRC.pack(frame_crc(body[1:], _crc_extra_byte(msg_class)))
         if not signed:
             return frame
-        sg = tx.signing  # as pymavlink's MAVLink_message.sign_packet
-        now = signing_timestamp_now()
-        if sg.timestamp < now:
-            sg.timestamp = now
+        sg = self._signing_clock_to_now()  # then as pymavlink's MAVLink_message.sign_packet
         frame += _SIGN_TAIL.pack(sg.link_id, sg.timestamp)[:7]
         sg.timestamp += 1
         return frame + hashlib.sha256(sg.secret_key + frame).digest()[:6]
