@@ -39,7 +39,7 @@ import numpy as np
 from aftc_companion.core.faults import FaultSpec
 from aftc_companion.core.samples import pitch_to_quaternion, quaternion_to_euler
 from aftc_companion.io.mavlink_codec import mavlink
-from aftc_companion.io.reestimation import ImuSeries
+from aftc_companion.io.reestimation import ImuSeries, logged_imu_message
 
 __all__ = ["FlightLog", "FlightLogError", "read_flight_log", "inject_faults"]
 
@@ -180,8 +180,7 @@ def _read_ulog(path: Path) -> FlightLog:
         a = np.column_stack([combined[f"accelerometer_m_s2[{i}]"] for i in range(3)])
         series = _ulog_series(ulog, start, tc, g, a, combined, t_att, q)
         for k in range(tc.size):
-            m = mavlink.MAVLink_highres_imu_message(int(round(tc[k] * 1e6)), float(a[k, 0]), float(a[k, 1]), float(a[k, 2]), float(g[k, 0]), float(g[k, 1]), float(g[k, 2]), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F, 0)
-            msgs.append((tc[k], m))
+            msgs.append((tc[k], logged_imu_message(int(round(tc[k] * 1e6)), a[k], g[k])))
 
     sp_rate = None
     sp = _topic(ulog, "vehicle_attitude_setpoint")

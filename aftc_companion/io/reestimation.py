@@ -41,7 +41,7 @@ from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.faults import FaultSpec
 from aftc_companion.io.mavlink_codec import mavlink
 
-__all__ = ["ImuSeries", "Reestimation", "fault_imu", "reestimate_log", "interpolate_quaternions", "NOISE_SEED", "MAX_SPAN_S"]
+__all__ = ["ImuSeries", "Reestimation", "fault_imu", "reestimate_log", "logged_imu_message", "interpolate_quaternions", "NOISE_SEED", "MAX_SPAN_S"]
 
 #: Seed of the ``noise`` faults' draws (one replay, one result).
 NOISE_SEED = 0
@@ -172,6 +172,11 @@ def fault_imu(t_s: np.ndarray, gyro: np.ndarray, accel: np.ndarray, faults: Sequ
     return g, a
 
 
+def logged_imu_message(t_us: int, accel, gyro) -> mavlink.MAVLink_highres_imu_message:
+    """HIGHRES_IMU of a logged IMU sample: accelerometer and gyro (their fields_updated bits), the rest 0."""
+    return mavlink.MAVLink_highres_imu_message(t_us, float(accel[0]), float(accel[1]), float(accel[2]), float(gyro[0]), float(gyro[1]), float(gyro[2]), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F, 0)
+
+
 @dataclass
 class Reestimation:
     """What a re-estimation did: the stretch, and the re-estimated attitude against the logged one where the log has it."""
@@ -228,7 +233,7 @@ def reestimate_log(log, faults: Sequence[FaultSpec], t_from: float = 0.0, t_to: 
     new = []
     for k in range(t.size):
         t_us = int(round(t[k] * 1e6))
-        new.append((t[k], mavlink.MAVLink_highres_imu_message(t_us, *accel[k], *gyro[k], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F, 0)))
+        new.append((t[k], logged_imu_message(t_us, accel[k], gyro[k])))
         pub_us = t_us + int(_PUBLICATION_DELAY_S * 1e6)
         new.append((pub_us * 1e-6, mavlink.MAVLink_attitude_message(pub_us // 1000, float(euler[k, 0]), float(euler[k, 1]), float(euler[k, 2]), float(rates[k, 0]), float(rates[k, 1]), float(rates[k, 2]))))
     log.messages = sorted(rest + new, key=lambda e: e[0])  # stable: an IMU sample before its attitude
@@ -245,11 +250,11 @@ def _compare(t: np.ndarray, euler: np.ndarray, logged_att: list, t_from: float, 
     ta = np.array([tt for tt, _ in logged_att])
     logged = np.array([(m.roll, m.pitch, m.yaw) for _, m in logged_att])
     idx = np.clip(np.searchsorted(t, ta - _PUBLICATION_DELAY_S + 1e-7, side="right") - 1, 0, t.size - 1)
+    window = max(1, int(round(1.0 / float(np.median(np.diff(ta)))))) if ta.size > 1 else 1  # 1 s of logged attitudes
     for i, name in enumerate(("roll", "pitch", "yaw")):
         d = np.degrees(np.angle(np.exp(1j * (euler[idx, i] - logged[:, i]))))
         out.deviation_deg[name] = {"rms": float(np.sqrt(np.mean(d * d))), "p99": float(np.percentile(np.abs(d), 99)), "max": float(np.max(np.abs(d)))}
         y = np.degrees(np.unwrap(logged[:, i]))
-        window = max(1, int(round(1.0 / float(np.median(np.diff(ta))))) if ta.size > 1 else 1)
         mean = np.convolve(y, np.ones(window) / window, mode="same")
         out.logged_wander_deg[name] = float(np.std((y - mean)[window:-window])) if ta.size > 2 * window + 1 else None  # a stretch under 2 s: none
     return out
