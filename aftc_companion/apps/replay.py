@@ -31,6 +31,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from typing import TYPE_CHECKING
@@ -43,7 +44,7 @@ if TYPE_CHECKING:  # the parser is built without the diagnoser (aftc --help stay
     from aftc_companion.core.diagnosis import DiagnoserConfig
     from aftc_companion.io.flightlog import FlightLog
 
-__all__ = ["add_replay_arguments", "run_replay", "replay", "replay_again"]
+__all__ = ["add_replay_arguments", "run_replay", "replay", "replay_again", "apply_faults"]
 
 EXIT_OK = 0
 
@@ -124,6 +125,24 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
     return doc
 
 
+def apply_faults(log: FlightLog, faults: Sequence[FaultSpec], reestimate: bool = False, t_from: float = 0.0, t_to: float = math.inf):
+    """A replay's faults into ``log``, in place: IMU faults (or ``reestimate`` without any) re-estimate the attitude
+    from the logged IMU over the stretch first (:func:`~aftc_companion.io.reestimation.reestimate_log`), then the
+    attitude-output faults edit the attitude, the re-estimated one if so. Returns the
+    :class:`~aftc_companion.io.reestimation.Reestimation`, or None; ValueError (one line) for a log that cannot be
+    re-estimated."""
+    from aftc_companion.io.flightlog import inject_faults
+
+    on_imu = [f for f in faults if f.on_imu]
+    reestimation = None
+    if on_imu or reestimate:
+        from aftc_companion.io.reestimation import reestimate_log
+
+        reestimation = reestimate_log(log, on_imu, t_from, t_to)
+    inject_faults(log, [f for f in faults if not f.on_imu])
+    return reestimation
+
+
 def replay_again(doc: dict, base_dir: Path | None = None) -> tuple[dict, dict]:
     """Replay once more the log a replay document names, as that replay ran (its method, its
     injected faults, its stretch), recording every sample: ``aftc report`` draws the series.
@@ -138,7 +157,7 @@ def replay_again(doc: dict, base_dir: Path | None = None) -> tuple[dict, dict]:
     import numpy as np
 
     from aftc_companion.core.diagnosis import DiagnoserConfig
-    from aftc_companion.io.flightlog import FlightLogError, inject_faults, read_flight_log
+    from aftc_companion.io.flightlog import FlightLogError, read_flight_log
     from aftc_companion.io.models import load_models
 
     path = Path(doc["log"])
@@ -147,18 +166,12 @@ def replay_again(doc: dict, base_dir: Path | None = None) -> tuple[dict, dict]:
     if not path.is_file():
         raise FlightLogError(f"{doc['log']}: the replayed log is not there (nor beside the replay document)")
     log = read_flight_log(path)
-    injected = [FaultSpec.from_json(f) for f in doc.get("injected", [])]
     t_to = doc.get("to_s")
     t_to = math.inf if t_to is None else t_to
-    on_imu = [f for f in injected if f.on_imu]
-    if on_imu or doc.get("reestimation") is not None:
-        from aftc_companion.io.reestimation import reestimate_log
-
-        try:
-            reestimate_log(log, on_imu, doc.get("from_s") or 0.0, t_to)
-        except ValueError as exc:
-            raise FlightLogError(str(exc)) from None
-    inject_faults(log, [f for f in injected if not f.on_imu])
+    try:
+        apply_faults(log, [FaultSpec.from_json(f) for f in doc.get("injected", [])], doc.get("reestimation") is not None, doc.get("from_s") or 0.0, t_to)
+    except ValueError as exc:
+        raise FlightLogError(str(exc)) from None
     rows: list[tuple[float, float, float, float]] = []
 
     def record(sample, output, diag) -> None:
@@ -177,7 +190,7 @@ def replay_again(doc: dict, base_dir: Path | None = None) -> tuple[dict, dict]:
 def run_replay(args: argparse.Namespace) -> int:
     """``aftc replay`` from its parsed options; returns the exit code."""
     from aftc_companion.core.diagnosis import DiagnoserConfig
-    from aftc_companion.io.flightlog import FlightLogError, inject_faults, read_flight_log
+    from aftc_companion.io.flightlog import FlightLogError, read_flight_log
     from aftc_companion.io.processes import output_path_problem, write_json_atomic
 
     prog = getattr(args, "prog", None) or "aftc replay"
@@ -202,20 +215,15 @@ def run_replay(args: argparse.Namespace) -> int:
     if other_imu:
         print(f"{prog}: error: argument --inject: {other_imu[0].text()}: a log holds one IMU (sensor_combined, imu0)", file=sys.stderr)
         return EXIT_USAGE
-    reestimation = None
-    if on_imu or args.reestimate:
-        from aftc_companion.io.reestimation import reestimate_log
-
-        try:
-            reestimation = reestimate_log(log, on_imu, args.t_from, args.t_to)
-        except ValueError as exc:
-            print(f"{prog}: error: {exc}", file=sys.stderr)
-            return EXIT_USAGE
+    try:
+        reestimation = apply_faults(log, args.inject, args.reestimate, args.t_from, args.t_to)
+    except ValueError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     if not config.serves_rate(log.attitude_rate_hz):
         hint = f"; its IMU is at {log.imu_rate_hz:.0f} Hz: --reestimate diagnoses from it" if log.imu_rate_hz and config.serves_rate(log.imu_rate_hz) else ""
         print(f"{prog}: error: {log.path}: attitude at {log.attitude_rate_hz:.0f} Hz, below the {config.min_rate_hz:.0f} Hz the diagnosis needs{hint}", file=sys.stderr)
         return EXIT_USAGE
-    inject_faults(log, [f for f in args.inject if not f.on_imu])
     from aftc_companion.core.forest import ModelArtifactError
     from aftc_companion.io.models import load_models
 
