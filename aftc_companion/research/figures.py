@@ -476,6 +476,11 @@ def _fig05(run: Input, out_dir: Path, name: str) -> Figure:
 _IMU_AXIS = {"gyro_x": "roll", "gyro_y": "pitch", "gyro_z": "yaw", "accel_x": "pitch", "accel_y": "roll", "accel_z": "pitch"}
 
 
+def _imu_faults(doc: dict) -> list[FaultSpec]:
+    """The IMU faults of a simulate document, in its order."""
+    return [spec for spec in map(FaultSpec.from_json, doc["faults"]) if spec.on_imu]
+
+
 def _imu_name(imu: int) -> str:
     return "(IMU unknown)" if imu < 0 else f"IMU {imu}"
 
@@ -485,7 +490,7 @@ def _imu_fault(run: Input, out_dir: Path, name: str) -> Figure:
     channel of each IMU as published, with the selection's events (PX4's failovers and EKF2 selector verdicts)."""
     tr, doc = run.trace, run.doc
     t = tr["time_s"]
-    spec = next(FaultSpec.from_json(f) for f in doc["faults"] if FaultSpec.from_json(f).on_imu)
+    spec = _imu_faults(doc)[0]
     axis = _IMU_AXIS[spec.sensor]
     fig, axes = _figure(2, 1, row_height=3.1, sharex=True)
     a, b = axes[0, 0], axes[1, 0]
@@ -941,7 +946,7 @@ def build_report(paths: Sequence[str | Path], out_dir: str | Path, *, rerun: boo
         figs: list[Figure] = []
         if i.kind in ("simulate", "trace"):
             figs.append(_fig05(i if i.kind == "simulate" else Input("trace", i.path, None, i.trace), out, f"fig05_response_{stem}.png"))
-            if i.kind == "simulate" and i.doc.get("profile") == "px4" and any(FaultSpec.from_json(f).on_imu for f in i.doc["faults"]):
+            if i.kind == "simulate" and i.doc.get("profile") == "px4" and _imu_faults(i.doc):
                 figs.append(_imu_fault(i, out, f"imu_fault_{stem}.png"))
         elif i.kind == "suite":
             figs.append(_tables56(i.doc, out, f"tables5-6_{stem}.png"))
