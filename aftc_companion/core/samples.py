@@ -178,10 +178,7 @@ def quantize_sample(s: ImuSample) -> ImuSample:
 def _wire_reference(reference_pitch_rad: float, reference_roll_rad: float = 0.0) -> tuple[float, float]:
     """The setpoint's pitch and roll through its float32 ATTITUDE_TARGET quaternion (a pure
     function of them, kept for the few setpoints a flight holds: the closed loop asks every step)."""
-    q = pitch_to_quaternion(reference_pitch_rad, reference_roll_rad)
-    if reference_roll_rad == 0.0:
-        return quaternion_pitch(q), 0.0
-    roll, pitch, _ = quaternion_to_euler(q)
+    roll, pitch, _ = quaternion_to_euler(pitch_to_quaternion(reference_pitch_rad, reference_roll_rad))
     return pitch, roll
 
 
