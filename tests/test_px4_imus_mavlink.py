@@ -29,6 +29,22 @@ OFF_AT_STEP = 1000
 GYRO, ACCEL = mavlink.FAILURE_UNIT_SENSOR_GYRO, mavlink.FAILURE_UNIT_SENSOR_ACCEL
 
 
+async def _companion(h: Harness, received: list, assembled: list | None = None):
+    """The onboard companion: every message it receives kept in ``received`` (the samples it assembles in
+    ``assembled``), every sample answered with its own attitude."""
+    asm = codec.SampleAssembler(system_id=1, component_id=1)
+    await h.companion.send(_heartbeat())
+    while True:
+        for m in await h.companion.recv():
+            received.append(m)
+            smp = asm.add(m)
+            if smp is not None:
+                if assembled is not None:
+                    assembled.append(smp)
+                h.companion.queue(codec.correction_message(codec.time_usec_of(smp), smp.pitch_rad, smp.roll_rad, smp.yaw_rad))
+        await h.companion.flush()
+
+
 @pytest.fixture(scope="module")
 def three_imus():
     """A px4 lockstep flight with three IMUs: the GCS asks for SCALED_IMU2 and SCALED_IMU3 at 50 Hz, then freezes IMU 0's gyro
@@ -38,19 +54,7 @@ def three_imus():
     h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=STEPS * DT_S, record_trace=True, lockstep_timeout_ms=LONG_TIMEOUT_MS))
     set_iv = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
     acks: list = []
-    highres: list = []
-
-    async def companion():
-        asm = codec.SampleAssembler(system_id=1, component_id=1)
-        await h.companion.send(_heartbeat())
-        while True:
-            for m in await h.companion.recv():
-                if m.get_type() == "HIGHRES_IMU":
-                    highres.append((m.time_usec, m.id))
-                smp = asm.add(m)
-                if smp is not None:
-                    h.companion.queue(codec.correction_message(codec.time_usec_of(smp), smp.pitch_rad, smp.roll_rad, smp.yaw_rad))
-            await h.companion.flush()
+    received: list = []
 
     async def gcs():
         for mid in (mavlink.MAVLINK_MSG_ID_SCALED_IMU2, mavlink.MAVLINK_MSG_ID_SCALED_IMU3, mavlink.MAVLINK_MSG_ID_SCALED_IMU3 + 1000):
@@ -65,13 +69,14 @@ def three_imus():
     async def scenario():
         async with h.mv:
             run = asyncio.ensure_future(h.mv.run())
-            tasks = [asyncio.ensure_future(companion()), asyncio.ensure_future(gcs())]
+            tasks = [asyncio.ensure_future(_companion(h, received)), asyncio.ensure_future(gcs())]
             stats = await run
             for t in tasks:
                 t.cancel()
             return stats
 
     stats = _run(scenario())
+    highres = [(m.time_usec, m.id) for m in received if m.get_type() == "HIGHRES_IMU"]
     return {"h": h, "stats": stats, "acks": acks, "highres": highres}
 
 
@@ -154,30 +159,17 @@ def test_attitude_target_and_the_sample_carry_the_roll_setpoint_too():
 
     veh = Vehicle(SimulationParams(profile="px4", rate_hz=RATE_HZ, imus=1), seed=SEED, reference=[(0.0, 0.1, 0.0), (0.1, 0.1, -0.2)])
     h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=0.2, lockstep_timeout_ms=LONG_TIMEOUT_MS))
-    targets: list = []
-
-    async def companion():
-        asm = codec.SampleAssembler(system_id=1, component_id=1)
-        await h.companion.send(_heartbeat())
-        while True:
-            for m in await h.companion.recv():
-                if m.get_type() == "ATTITUDE_TARGET":
-                    targets.append((m.time_boot_ms, quaternion_to_euler(tuple(m.q))))
-                smp = asm.add(m)
-                if smp is not None:
-                    assembled.append(smp)
-                    h.companion.queue(codec.correction_message(codec.time_usec_of(smp), smp.pitch_rad, smp.roll_rad, smp.yaw_rad))
-            await h.companion.flush()
+    received: list = []
+    assembled: list = []
 
     async def scenario():
         async with h.mv:
-            task = asyncio.ensure_future(companion())
+            task = asyncio.ensure_future(_companion(h, received, assembled))
             await h.mv.run()
             task.cancel()
 
-    assembled: list = []
-
     _run(scenario())
+    targets = [(m.time_boot_ms, quaternion_to_euler(tuple(m.q))) for m in received if m.get_type() == "ATTITUDE_TARGET"]
     early = [e for t, e in targets if t < 100]
     late = [e for t, e in targets if t >= 100]
     assert early and late
