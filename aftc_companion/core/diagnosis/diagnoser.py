@@ -307,9 +307,9 @@ class Diagnoser:
     @property
     def hole_steps(self) -> int:
         """Steps of the model-free innovation right after a hole in the stream, taken as no evidence of a fault
-        (:attr:`ModelFreeDiagnosis.gap_steps`), since the start or the last reset."""
+        (:attr:`ModelFreeDiagnosis.hole_steps`), since the start or the last reset."""
         e = self._engine
-        return self._hole_steps_before + (e.gap_steps if isinstance(e, ModelFreeDiagnosis) else 0)
+        return self._hole_steps_before + (e.hole_steps if isinstance(e, ModelFreeDiagnosis) else 0)
 
     @property
     def wants_models(self) -> bool:
@@ -343,7 +343,7 @@ class Diagnoser:
         if isinstance(e, NominalDiagnosis):
             self._gaps_before = (self._gaps_before[0] + e.gaps, self._gaps_before[1] + e.samples_missing)
         elif isinstance(e, ModelFreeDiagnosis):
-            self._hole_steps_before += e.gap_steps
+            self._hole_steps_before += e.hole_steps
         self._mode = mode
         self._reason = None
         self._engine = NominalDiagnosis(self.models, self.config) if mode == MODE_NOMINAL else ModelFreeDiagnosis(self.config)

@@ -43,10 +43,10 @@ pitch, is a step of 213 s.
   to ``manoeuvre_rate_gain`` x the steps' size: PX4's attitude loop turns an error of S rad
   into a rate of 6.5 S) is the manoeuvre, not an anomaly.
 
-A step right after a **hole** in the stream (a period over ``gap_step_periods`` times the
+A step right after a **hole** in the stream (a period over ``hole_step_periods`` times the
 median) is no evidence of a fault: across the hole the witness integrates the newest gyro
 sample, the mean over its own period only, and its error is the stream's (counted in
-``gap_steps``); a fault whose onset falls in a hole is missed.
+``hole_steps``); a fault whose onset falls in a hole is missed.
 
 A **stuck** estimate repeats its value exactly (``stuck_repeats`` times in a row): an
 estimator's output never does, a frozen one always. The witness then stands in for it, and
@@ -250,7 +250,7 @@ class ModelFreeDiagnosis:
         self._holdoff_until_s = -math.inf
         self._candidate: _Candidate | None = None
         self._ident: _Identification | None = None
-        self.gap_steps = 0  # steps of the innovation beyond the threshold right after a hole in the stream, not taken as candidates
+        self.hole_steps = 0  # steps of the innovation beyond the threshold right after a hole in the stream, not taken as candidates
         self._setpoint_last = math.nan  # the newest sample's pitch setpoint (rad; NaN: none streamed)
         self._setpoint_steps: list[tuple[float, float]] = []  # (t_s, change in rad) of the recent commanded steps
 
@@ -361,17 +361,17 @@ class ModelFreeDiagnosis:
             return self._confirm_unknown(cand, t_s)
         if abs(d) > threshold:
             if self._after_hole(k):
-                self.gap_steps += 1  # a hole in the stream is a hole: no evidence of a step fault
+                self.hole_steps += 1  # a hole in the stream is a hole: no evidence of a step fault
                 return []
             self._candidate = _Candidate(k, d, t_s)
         return []
 
     def _after_hole(self, k: int) -> bool:
-        """Sample ``k`` came more than ``gap_step_periods`` median periods after the one before it."""
+        """Sample ``k`` came more than ``hole_step_periods`` median periods after the one before it."""
         n = self._window(self.cfg.baseline_s)
         if n < 3:
             return False
-        return float(self.dt[k]) > self.cfg.gap_step_periods * float(np.median(self.dt.view_last(n)))
+        return float(self.dt[k]) > self.cfg.hole_step_periods * float(np.median(self.dt.view_last(n)))
 
     def _imu_anomaly(self, onset: int) -> bool:
         """The IMU itself left its recent range around the onset: the vehicle, not the sensor."""
