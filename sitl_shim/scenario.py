@@ -166,6 +166,8 @@ class ScenarioResult:
     trace: Trace
     detections: list[dict] = field(default_factory=list)
     factors: np.ndarray | None = None
+    #: changes a companion confirmed but found too small to report, one dict each (its Observation's JSON)
+    unreported: list[dict] = field(default_factory=list)
 
     @functools.cached_property
     def metrics(self) -> ScenarioMetrics:
@@ -183,6 +185,7 @@ class ScenarioResult:
             "reference": [_reference_json(r) for r in self.config.reference],
             "gusts": [{"t_s": g.t_s, "moment_nm": g.moment_nm} for g in self.config.gusts],
             "detections": list(self.detections),
+            "unreported": list(self.unreported),
             "metrics": self.metrics.to_json(),
             **self._px4_json(),
         }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import math
@@ -748,3 +749,51 @@ def test_heartbeat_state_and_the_standing_fault_repeated_at_most_every_3_s(witne
     # the repeat: same fault, same decision time, same severity (the size may be the refined one)
     assert repeat is not None and repeat.severity == first.severity and repeat.text.split(" @")[1] == first.text.split(" @")[1]
     assert repeat.text.startswith("AFTC: hard_over ")
+
+
+def _statustexts_of(models, samples, **settings):
+    """Serve ``samples`` (answered or not, as ``settings`` say); (severity, text) of every
+    STATUSTEXT the daemon sent, and its summary."""
+
+    async def scenario():
+        fa = FakeAutopilot()
+        stop = asyncio.Event()
+        texts = []
+
+        def noting(m) -> bool:
+            if m.get_type() == "STATUSTEXT":
+                texts.append((m.severity, m.text))
+            return m.get_type() == "ODOMETRY"
+
+        async with Companion(_settings(**settings), fa.companion_link, models=models) as comp:
+            task = asyncio.ensure_future(comp.run(stop))
+            for s in samples:
+                await fa.autopilot.send(*codec.sample_messages(s))
+                if comp.settings.send_correction:
+                    await fa.answer(noting)
+                else:
+                    await asyncio.sleep(0)
+            with contextlib.suppress(TimeoutError):  # the rest of what it sent
+                while True:
+                    fa._unread.extend(await asyncio.wait_for(fa.autopilot.recv(), 0.2))
+            stop.set()
+            await task
+            for m in fa._unread:
+                noting(m)
+            return texts, comp.summary()
+
+    return _run(scenario())
+
+
+def test_a_withdrawal_is_info_when_no_correction_for_the_fault_was_sent(witness_models):
+    """A 20-sample bump of 1.6 sigma is confirmed, then withdrawn as noise (issue 23): a
+    daemon that flew the correction says the withdrawal at WARNING; one that only reports
+    (send_correction false: nothing changed for the vehicle) at INFO."""
+    samples = _samples(2300)
+    for k in range(1500, 1520):
+        samples[k] = dataclasses.replace(samples[k], pitch_rad=samples[k].pitch_rad + 1.6 * 0.0045)
+    for send, severity in ((True, mavlink.MAV_SEVERITY_WARNING), (False, mavlink.MAV_SEVERITY_INFO)):
+        texts, summary = _statustexts_of(witness_models, samples, send_correction=send)
+        withdrawn = [(sev, t) for sev, t in texts if "withdrawn, was noise" in t]
+        assert len(withdrawn) == 1 and withdrawn[0][0] == severity, texts
+        assert [d["withdrawn"] for d in summary["detections"]][-1] is not None

@@ -478,3 +478,27 @@ def test_the_hold_off_step_is_the_most_likely_split_into_two_levels():
     assert abs(j - 300) <= 40 and z > 6
     zs = [_mean_shift(rng.normal(0.0, 0.0045, 800), 20)[1] for _ in range(50)]
     assert max(zs) < 6  # pure noise: no step
+
+
+def test_the_soaks_false_gain_in_level_flight_is_observed_not_reported(ours):
+    """The soak's one false alarm (issue 23), in process: hovering level (vehicle seed 0),
+    the forest confirms a slow-varying fault at 158.615 s. A gain at a level attitude makes no
+    error at all (it read 1.000, the step 0.23 deg over 36 samples): below ``min_report``, an
+    Observation, nothing reported or compensated, where it had been reported, flown 0.27 s
+    and withdrawn. Ours still reports the paper's smallest gain (tests above, the suites)."""
+    veh = Vehicle(seed=0)
+    diag = Diagnoser(ours)
+    changed = 0
+    for _ in range(159_000):
+        veh.sense()
+        s = quantize_sample(veh.sample())
+        out = diag.update(s)
+        if diag.decision_pending:
+            diag.run_pending()
+        changed += out.theta_aftc_rad != s.pitch_rad
+        veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)
+    assert diag.detections == ()
+    (obs,) = diag.observations
+    assert obs.kind is FaultKind.SLOW_VARYING and obs.t_s == pytest.approx(158.615, abs=0.002)
+    assert math.isnan(obs.deviation) and obs.size_est == 1.0 and diag.unreported == {"slow_varying": 1}
+    assert changed < 50  # the innovation gate's few samples; none for a compensation

@@ -234,3 +234,23 @@ def test_a_detection_is_reported_as_an_event():
     events = [e for o in outs for e in o.events]
     assert isinstance(events[0], Detection) and events[0].kind is FaultKind.HARD_OVER
     assert type(events[1]).__name__ == "Revision" and events[1].previous is events[0]
+
+
+@pytest.mark.parametrize(("kind", "size"), [("hard_over", 0.04), ("outlier", 0.6)])
+def test_a_change_too_small_to_matter_is_observed_not_reported(kind, size):
+    """A step of 0.04 deg (the held-back HIL hover's false hard-over, without its hole) or a
+    0.6 deg spike is confirmed by the step test, yet lies below the reportable minimum
+    (``min_report``: 0.1 deg, 1 deg): counted as an Observation, nothing reported or
+    compensated; with the minimum at 0 the same stream reports it."""
+    t, pitch, gyro, acc = stream(250.0, seed=2)
+    y, t_on = inject(t, pitch, kind, size)
+    d, outs = run(t, y, gyro, acc)
+    assert d.detections == ()
+    (obs,) = d.observations
+    assert obs.kind is FaultKind.from_label(kind) and 0.0 <= obs.t_s - t_on <= DELAY_LIMIT_S
+    assert abs(obs.deviation) == pytest.approx(size, rel=0.1) and d.unreported == {kind: 1}
+    flown = np.array([o.theta_aftc_rad for o in outs])
+    assert np.array_equal(flown[t > t_on + 0.05], np.float32(y[t > t_on + 0.05]).astype(float))  # the measurement, uncompensated
+    everything = DiagnoserConfig(model="free", min_report={"bias_deg": 0.0, "outlier_deg": 0.0})
+    d, _ = run(t, y, gyro, acc, config=everything)
+    assert [x.kind for x in d.detections] == [FaultKind.from_label(kind)] and not d.observations

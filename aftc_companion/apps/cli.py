@@ -70,12 +70,17 @@ def _add_simulate(sim: argparse.ArgumentParser) -> None:
     sim.add_argument("--method", choices=("ours", "paper", "contrast"), default="ours", help="with --controller aftc: ours (default), the paper's method, or the paper's sliding-window contrast")
     _add_profile_arguments(sim)
     sim.add_argument("--imus", type=bounded(1, 3, "imus", int), default=None, metavar="N", help="IMUs of the px4 profile's vehicle, 1-3 (default 2, as on Pixhawk-class boards; the paper profile has 1)")
+    sim.add_argument("--endurance-flight", type=bounded(0, 99_999, "endurance-flight", int), default=None, metavar="I",
+                     help="fly flight I of the endurance suite alone (its manoeuvres, gusts, fault, seed and envelope; not with --reference, --roll-reference, --fault, --gust or --seed)")
     sim.add_argument("--json", metavar="PATH", help="write the result document (- for stdout)")
     sim.add_argument("--trace", metavar="PATH", help="write the per-step trace (.csv, or .npz)")
 
 
 def _add_evaluate(ev: argparse.ArgumentParser) -> None:
-    ev.add_argument("--suite", choices=("paper", "holdout", "harm", "monte-carlo"), default="paper", help="paper: the paper's setup; holdout: our own random held-out scenarios; harm: real-time flights as processes, perturbed, against the same flights without a companion (docs/robustness.md); monte-carlo: the paper's Fig. 9 campaign, 2950 runs a method and setup (docs/campaigns.md)")
+    ev.add_argument("--suite", choices=("paper", "holdout", "harm", "monte-carlo", "endurance"), default="paper", help="paper: the paper's setup; holdout: our own random held-out scenarios; harm: real-time flights as processes, perturbed, against the same flights without a companion (docs/robustness.md); monte-carlo: the paper's Fig. 9 campaign, 2950 runs a method and setup (docs/campaigns.md); endurance: long flights across the envelope, false alarms per flight hour (docs/robustness.md)")
+    ev.add_argument("--hours", type=bounded(0.001, 8000.0, "hours"), default=None, metavar="H", help="endurance: flight hours to fly (default 1)")
+    ev.add_argument("--flight-s", type=bounded(60.0, 3600.0, "flight-s"), default=None, metavar="S", help="endurance: length of each flight (default 300)")
+    ev.add_argument("--imus", type=bounded(1, 3, "imus", int), default=None, metavar="N", help="endurance: IMUs of the px4 profile's vehicle, 1-3 (default 2)")
     ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=None, metavar="N", help="noise seeds per fault size (paper, default 100; monte-carlo, default 5, at most 100), runs per class (holdout, default 100) or flights (harm, default 210)")
     # campaigns (docs/campaigns.md)
     ev.add_argument("--scheduler", default=None, metavar="ADDRESS", help="run the suite's cases on the Dask cluster at this scheduler (tcp://HOST:8786; the distributed extra); not with harm")
@@ -197,7 +202,11 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         doc = run_harm_suite(runs=args.runs or 210, json_rows=Path(args.json) if args.json else None)
         return 0 if all(r["ok"] for r in doc["rows"]) else 1
-    if args.suite == "monte-carlo":
+    if args.suite == "endurance":
+        from aftc_companion.research.endurance import FLIGHT_S, run_endurance_suite
+
+        doc = run_endurance_suite(args.hours or 1.0, profile=args.profile, rate_hz=args.rate_hz, imus=args.imus, workers=args.workers, scheduler=args.scheduler, flight_s=args.flight_s or FLIGHT_S)
+    elif args.suite == "monte-carlo":
         from aftc_companion.research.montecarlo import SETUPS, run_monte_carlo
 
         setups = SETUPS if args.setup in (None, "both") else (args.setup,)
@@ -239,6 +248,10 @@ def _check(sub: argparse.ArgumentParser, args: argparse.Namespace, extra: list[s
             sub.error(f"argument --{opt}: {problem}")
     duration = getattr(args, "duration", None)
     faults = getattr(args, "fault", None) or []
+    if args.command == "simulate" and args.endurance_flight is not None:
+        for opt, given in (("reference", args.reference is not None), ("roll-reference", args.roll_reference is not None), ("fault", bool(args.fault)), ("gust", bool(args.gust)), ("seed", args.seed != 0)):
+            if given:
+                sub.error(f"argument --{opt}: not with --endurance-flight (the flight brings its own)")
     if args.command in ("simulate", "sitl") and duration is not None and any(f.t_s >= duration for f in faults):
         sub.error(f"argument --fault: every fault must start before --duration ({duration:g} s)")
     if args.command == "evaluate":
@@ -247,6 +260,13 @@ def _check(sub: argparse.ArgumentParser, args: argparse.Namespace, extra: list[s
         for opt in ("setup", "stride"):
             if args.suite != "monte-carlo" and getattr(args, opt) is not None:
                 sub.error(f"argument --{opt}: only with --suite monte-carlo")
+        for opt in ("hours", "flight_s", "imus"):
+            if args.suite != "endurance" and getattr(args, opt) is not None:
+                sub.error(f"argument --{opt.replace('_', '-')}: only with --suite endurance")
+        if args.suite == "endurance" and (args.runs is not None or args.methods is not None):
+            sub.error("argument --runs/--methods: the endurance suite flies --hours of ours")
+        if args.imus is not None and args.profile != "px4":
+            sub.error("argument --imus: only with --profile px4 (the paper profile's vehicle has one IMU)")
         if args.suite == "monte-carlo" and args.profile != "paper":
             sub.error("argument --profile: the monte-carlo suite flies the paper's profile only")
         if args.suite == "monte-carlo" and (args.runs or 5) > 100:

@@ -18,7 +18,8 @@ detection and revision) and, with ``--json``, the document::
      compared, deviation_deg: {roll, pitch, yaw: {rms, p99, max}}, logged_wander_deg, logged_bias},
      samples, invalid_samples, refused, numerical_failures, hole_steps, diagnosing_s,
      phases: [{t_s, armed, airborne}], detections: [{t_s, kind, size_est, size_final,
-     kind_at_decision, onset_t_s, withdrawn, sensor, imu}], revisions: [{t_s, kind, size_final, reason, was}]}
+     kind_at_decision, onset_t_s, withdrawn, sensor, imu}], revisions: [{t_s, kind, size_final, reason, was}],
+     unreported: [{t_s, kind, size_est, onset_t_s, deviation, deviation_se, sensor, imu}]}
 
 Every ``t_s`` is in seconds on the log's clock, the clock of ``--inject``. A log whose
 attitude comes slower than the method can serve is refused with one line naming both rates.
@@ -65,7 +66,7 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
 
     ``on_sample(sample, output, diagnoser)``, when given, is called after each sample's update
     (a recorder: ``aftc report`` draws the measured pitch, the witness and the corrected pitch)."""
-    from aftc_companion.core.diagnosis import Detection, Diagnoser, Revision
+    from aftc_companion.core.diagnosis import Detection, Diagnoser, Observation, Revision
     from aftc_companion.io.mavlink_codec import FlightPhase, SampleAssembler
 
     say = (lambda text: print(text, file=out)) if out is not None else (lambda text: None)
@@ -101,6 +102,8 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
             if isinstance(e, Detection):
                 size = "" if e.size_est is None else f" size {e.size_est:.4g}"
                 say(f"{e.t_s:9.3f}  detected {e.kind.label}{size}" + (f" (onset {e.onset_t_s:.3f})" if e.onset_t_s is not None else ""))
+            elif isinstance(e, Observation):
+                say(f"{e.t_s:9.3f}  below the reportable size: {e.kind.label} {e.size_est:.4g}, not reported")
             elif isinstance(e, Revision):
                 d = e.detection
                 revisions.append({"t_s": e.t_s, "kind": d.kind.label, "size_final": d.size_final, "reason": e.reason, "was": e.previous.kind.label})
@@ -121,6 +124,7 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
         phases=phases,
         detections=[d.to_json() for d in diag.detections],
         revisions=revisions,
+        unreported=[o.to_json() for o in diag.observations],
     )
     return doc
 

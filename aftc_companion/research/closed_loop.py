@@ -17,7 +17,14 @@ from sitl_shim.vehicle import Vehicle
 from aftc_companion.core.diagnosis import Diagnoser, DiagnoserConfig, DiagnoserModels
 from aftc_companion.core.samples import correction_roundtrip, quantize_sample
 
-__all__ = ["aftc_step", "run_aftc"]
+__all__ = ["aftc_step", "airborne_at", "run_aftc"]
+
+
+def airborne_at(config: ScenarioConfig) -> float | None:
+    """When the diagnoser in the loop learns the vehicle is airborne: at its start in the px4
+    profile, where the simulated PX4 says so as a real one does (the daemon waits for it);
+    never in the paper profile, whose reproduction diagnoses from the first sample."""
+    return 0.0 if config.sim.profile == "px4" else None
 
 
 def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: DiagnoserConfig | None = None, *, airborne_at_s: float | None = None) -> ScenarioResult:
@@ -28,7 +35,7 @@ def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: 
     diagnoser the vehicle is armed and airborne from that time (the daemon learns it from the
     autopilot); None tells it nothing, and it diagnoses from the first sample, as the paper.
     """
-    veh = Vehicle(config.sim, seed=config.seed, reference=[(r.t_s, r.pitch_rad) for r in config.reference], faults=config.faults, gusts=[(g.t_s, g.moment_nm) for g in config.gusts])
+    veh = Vehicle(config.sim, seed=config.seed, reference=[r.row() for r in config.reference], faults=config.faults, gusts=[(g.t_s, g.moment_nm) for g in config.gusts])
     diag = Diagnoser(models, diagnoser_config)
     if airborne_at_s is not None:
         diag.set_flight_phase(True, True, airborne_at_s)
@@ -38,7 +45,7 @@ def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: 
         rows[k] = aftc_step(veh, diag)
     cfg = config if config.controller == "aftc" else config.model_copy(update={"controller": "aftc"})
     trace = Trace(rows, veh.trace_names)
-    result = ScenarioResult(config=cfg, trace=trace, detections=[d.to_json() for d in diag.detections], factors=veh.factors)
+    result = ScenarioResult(config=cfg, trace=trace, detections=[d.to_json() for d in diag.detections], factors=veh.factors, unreported=[o.to_json() for o in diag.observations])
     result.diagnoser = diag  # type: ignore[attr-defined]
     return result
 

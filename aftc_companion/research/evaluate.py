@@ -174,7 +174,8 @@ def first_diagnosis(detections: list[dict], t_f: float) -> tuple[str, str, bool,
 def _run_case(args) -> Outcome:
     from aftc_companion.research.closed_loop import run_aftc
 
-    from aftc_companion.research.simulate import airborne_at, simulation_params
+    from aftc_companion.research.closed_loop import airborne_at
+    from aftc_companion.research.simulate import simulation_params
 
     method, case, seed, fault_texts, profile, rate_hz = args
     faults = tuple(parse_fault(f) for f in fault_texts)

@@ -691,7 +691,8 @@ def _rerun(doc: dict, names: Sequence[str], say) -> dict[str, dict]:
     from aftc_companion.io.models import load_models
     from aftc_companion.research.closed_loop import run_aftc
     from aftc_companion.research.evaluate import AFTC_SCENARIOS
-    from aftc_companion.research.simulate import airborne_at, simulation_params
+    from aftc_companion.research.closed_loop import airborne_at
+    from aftc_companion.research.simulate import simulation_params
     from sitl_shim.scenario import ScenarioConfig, run_batch
 
     methods = [m for m in doc["methods"] if m != "contrast"]

@@ -38,7 +38,8 @@ from sitl_shim.scenario import GustStep, ReferenceStep, ScenarioConfig
 from aftc_companion.core.diagnosis import DiagnoserConfig, Method
 from aftc_companion.research.evaluate import HYBRID
 from aftc_companion.research.jobs import executor_label, run_jobs, worker_models
-from aftc_companion.research.simulate import airborne_at, simulation_params
+from aftc_companion.research.closed_loop import airborne_at
+from aftc_companion.research.simulate import simulation_params
 from sitl_shim.params import SimulationParams
 
 

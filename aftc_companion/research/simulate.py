@@ -14,12 +14,12 @@ from aftc_companion.core.faults import FaultSpec
 from aftc_companion.core.forest import ModelArtifactError
 from aftc_companion.io.argparsing import EXIT_USAGE
 from aftc_companion.io.models import load_models
-from aftc_companion.research.closed_loop import run_aftc
+from aftc_companion.research.closed_loop import airborne_at, run_aftc
 from sitl_shim.metrics import PX4_SITL_STEP_RESPONSE
 from sitl_shim.params import ImuParams, Px4SensingParams, SimulationParams
 from sitl_shim.scenario import DEFAULT_REFERENCE, GustStep, ReferenceStep, ScenarioConfig, merge_references, run_scenario
 
-__all__ = ["run_simulate", "simulation_params", "airborne_at"]
+__all__ = ["run_simulate", "simulation_params"]
 
 
 def simulation_params(noise_scale: float = 1.0, uncertainty: float | None = None, profile: str = "paper", rate_hz: float | None = None, imus: int | None = None) -> SimulationParams:
@@ -33,13 +33,6 @@ def simulation_params(noise_scale: float = 1.0, uncertainty: float | None = None
     if uncertainty is not None:
         kwargs["uncertainty"] = uncertainty
     return SimulationParams(**kwargs)
-
-
-def airborne_at(config: ScenarioConfig) -> float | None:
-    """When the diagnoser in the loop learns the vehicle is airborne: at its start in the px4
-    profile, where the simulated PX4 says so as a real one does (the daemon waits for it);
-    never in the paper profile, whose reproduction diagnoses from the first sample."""
-    return 0.0 if config.sim.profile == "px4" else None
 
 
 def run_simulate(args: argparse.Namespace) -> int:
@@ -56,16 +49,23 @@ def run_simulate(args: argparse.Namespace) -> int:
     if roll and args.profile != "px4":
         print("aftc simulate: error: argument --roll-reference: roll steps need --profile px4 (the paper profile's LADRC holds roll at 0)", file=sys.stderr)
         return EXIT_USAGE
-    reference = merge_references(pitch, roll) if roll else tuple(ReferenceStep(t_s=t, pitch_rad=r) for t, r in pitch)
-    config = ScenarioConfig(
-        controller=args.controller,
-        seed=args.seed,
-        duration_s=args.duration,
-        reference=reference,
-        faults=tuple(args.fault),
-        gusts=tuple(GustStep(t_s=t, moment_nm=nm) for t, nm in args.gust),
-        sim=sim,
-    )
+    flight = getattr(args, "endurance_flight", None)
+    if flight is not None:
+        # one flight of the endurance suite, alone: its programme, gusts, fault, seed and envelope
+        from aftc_companion.research.endurance import endurance_config
+
+        config = endurance_config(flight, args.profile, args.rate_hz, getattr(args, "imus", None), args.duration).model_copy(update={"controller": args.controller})
+    else:
+        reference = merge_references(pitch, roll) if roll else tuple(ReferenceStep(t_s=t, pitch_rad=r) for t, r in pitch)
+        config = ScenarioConfig(
+            controller=args.controller,
+            seed=args.seed,
+            duration_s=args.duration,
+            reference=reference,
+            faults=tuple(args.fault),
+            gusts=tuple(GustStep(t_s=t, moment_nm=nm) for t, nm in args.gust),
+            sim=sim,
+        )
     if config.controller == "aftc":
         dcfg = DiagnoserConfig.for_method(args.method)
         try:
@@ -119,6 +119,8 @@ def _print_summary(doc: dict) -> None:
     for d in doc["detections"]:
         size = "" if d.get("size_est") is None else f" size {d['size_est']:.4g}"
         print(f"  detected {d['kind']} at {d['t_s']:.3f} s{size}")
+    for o in doc.get("unreported", ()):
+        print(f"  below the reportable size: {o['kind']} at {o['t_s']:.3f} s, size {o['size_est']:.4g} (not reported)")
     print(
         "  settling "
         + _fmt(m["settling_time_s"], " s")

@@ -32,7 +32,7 @@ from aftc_companion.apps.daemon.reports import (
 )
 from aftc_companion.apps.daemon.settings import CompanionSettings
 from aftc_companion.apps.daemon.stats import CompanionStats
-from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, DiagnoserConfig, DiagnoserModels, FaultStatus, Revision
+from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, DiagnoserConfig, DiagnoserModels, FaultStatus, Observation, Revision
 from aftc_companion.core.diagnosis.compensation import Correction
 from aftc_companion.core.diagnosis.warmup import warm_up
 from aftc_companion.core.fault_kind import FaultKind
@@ -149,6 +149,7 @@ class Companion:
         self._chunk_id = 0
         self._diagnosis_t0 = math.nan  # sample time the diagnosis (re)started at: its warm-up runs from there
         self._stuck_saved_t = -math.inf  # sample time the state file last took a stuck compensation's witness
+        self._flown_changed = False  # a pitch other than the measured one sent since the last fault was reported
         self._standing: tuple[FaultKind, int, str] | None = None  # the standing fault's STATUSTEXT (kind, severity, text), repeated
         self._standing_said_at = -math.inf
         self._latency_sum_s = 0.0
@@ -611,7 +612,11 @@ class Companion:
         if self.settings.send_correction:
             pitch = s.pitch_rad
             if theta is not None and abs(theta - pitch) <= self._max_offset_rad:  # False for NaN
-                quality = CORRECTION_QUALITY_TRUSTED if theta == pitch else correction_quality(status, True)
+                if theta == pitch:
+                    quality = CORRECTION_QUALITY_TRUSTED
+                else:
+                    quality = correction_quality(status, True)
+                    self._flown_changed = True
                 self._queue_correction(t_us, theta, s.roll_rad, s.yaw_rad, quality)
                 st.corrections_sent += 1
                 if quality < CORRECTION_QUALITY_TRUSTED:
@@ -644,10 +649,19 @@ class Companion:
         for event in events:
             if isinstance(event, Detection):
                 self._report(event)
+            elif isinstance(event, Observation):
+                self._observed(event)
             else:
                 self._report_revision(event)
         if events:
             self._save_state()
+
+    def _observed(self, obs: Observation) -> None:
+        """A change too small to matter (``min_report``): logged and counted, nothing sent."""
+        counts = self.stats.unreported
+        counts[obs.kind.label] = counts.get(obs.kind.label, 0) + 1
+        log.info("below the reportable size: %s %.4g @%.3fs, not reported", obs.kind.label, obs.size_est, obs.t_s,
+                 extra={"aftc": {"event": "unreported", **obs.to_json()}})
 
     # --- the compensation across restarts ---------------------------------------------
 
@@ -827,7 +841,10 @@ class Companion:
         self.detections.append(det)
         self.stats.detections += 1
         text = detection_text(det)
-        severity = detection_severity(det)
+        # a withdrawal of a fault whose correction never went out changed nothing: INFO
+        severity = detection_severity(det, compensated=self._flown_changed)
+        if det.kind.is_fault:
+            self._flown_changed = False  # until a pitch other than the measured one is sent for it
         self._statustext(severity, text)
         self._stand(det.kind, severity, text)
         log.log(

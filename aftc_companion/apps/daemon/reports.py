@@ -47,6 +47,9 @@ STATUSTEXT_SEVERITY: dict[FaultKind, int] = {
 #: A confirmed fault withdrawn (identification found noise): the correction is undone, the
 #: vehicle is back on its own sensor; listed, not popped up (it ends an ERROR already shown).
 WITHDRAWN_SEVERITY = mavlink.MAV_SEVERITY_WARNING
+#: A confirmed fault withdrawn before any correction for it was sent (a daemon that only
+#: reports, or one withdrawn while the vehicle still flew on its measurement): nothing changed.
+WITHDRAWN_UNFLOWN_SEVERITY = mavlink.MAV_SEVERITY_INFO
 #: A compensation taken back after a restart in flight: the vehicle flies on a corrected pitch.
 RESTORED_SEVERITY = mavlink.MAV_SEVERITY_ERROR
 
@@ -82,11 +85,12 @@ def detection_text(det: Detection) -> str:
     return f"AFTC: {kind.label}{what} @{det.t_s:.3f}s"
 
 
-def detection_severity(det: Detection) -> int:
-    """The STATUSTEXT severity of a detection (:data:`STATUSTEXT_SEVERITY`, a withdrawal
-    :data:`WITHDRAWN_SEVERITY`)."""
+def detection_severity(det: Detection, *, compensated: bool = True) -> int:
+    """The STATUSTEXT severity of a detection (:data:`STATUSTEXT_SEVERITY`); a withdrawal
+    :data:`WITHDRAWN_SEVERITY`, or :data:`WITHDRAWN_UNFLOWN_SEVERITY` when no correction for
+    the withdrawn fault was sent (not ``compensated``): nothing changed for the vehicle."""
     if det.kind is FaultKind.NORMAL and det.withdrawn is not None:
-        return WITHDRAWN_SEVERITY
+        return WITHDRAWN_SEVERITY if compensated else WITHDRAWN_UNFLOWN_SEVERITY
     return STATUSTEXT_SEVERITY[det.kind]
 
 

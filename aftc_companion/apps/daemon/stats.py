@@ -49,6 +49,7 @@ class CompanionStats:
     decisions: int = 0  # classifier decisions run
     decisions_expected: int = 0  # decision points of the schedule over the valid samples
     detections: int = 0
+    unreported: dict[str, int] = field(default_factory=dict)  # changes confirmed but below min_report, by kind: logged at INFO, neither reported nor compensated
     statustexts: int = 0
     named_values: int = 0
     fault_repeats: int = 0  # STATUSTEXT repeats of the standing fault (fault_repeat_s)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -12,7 +13,7 @@ from aftc_companion.core.feature_sets import HISTORY_SAMPLES, FeatureSet
 from aftc_companion.core.method import METHODS, Method
 from aftc_companion.core.tracker import TrackerConfig
 
-__all__ = ["Method", "METHODS", "DiagnoserConfig", "ModelFreeConfig"]
+__all__ = ["Method", "METHODS", "DiagnoserConfig", "ModelFreeConfig", "ReportMinimum"]
 
 _DEG = 0.017453292519943295
 
@@ -54,6 +55,35 @@ class ModelFreeConfig(BaseModel):
     gap_s: float = Field(0.25, gt=0, le=10, description="A period longer than this (s) is a gap the witness does not bridge: it re-anchors and the baseline starts again.")
 
 
+class ReportMinimum(BaseModel):
+    """The least fault worth a report (ours and the model-free diagnosis). A confirmed change
+    whose size lies confidently below its kind's minimum (the size plus ``z`` standard errors
+    still below it) is an :class:`~.status.Observation`: logged and counted, neither reported
+    nor compensated. A gain where the attitude is level is not observable (it makes no error
+    there, and reads 1): an Observation too. Stuck sensors and unknown anomalies are always
+    reported. The defaults are physical, not tuned on any campaign: the paper's smallest faults
+    are a 1.275 deg hard-over, gains of 0.97 and 1.04 and outliers of 10-50 deg; the attitude
+    measurement's own noise is 0.26 deg a sample."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    bias_deg: float = Field(0.1, ge=0, le=10, description="A hard-over (a bias) smaller than this (deg) is not reported: a tenth of the smallest the paper diagnoses, below anything a pilot would notice. 0: every one is.")
+    gain: float = Field(0.015, ge=0, le=0.5, description="A slow-varying fault whose |gain - 1| is smaller than this is not reported: half the paper's smallest (0.97). 0: every observable one is.")
+    outlier_deg: float = Field(1.0, ge=0, le=90, description="An outlier smaller than this (deg), four samples' noise, is not reported. 0: every one is.")
+    z: float = Field(2.0, ge=0, le=10, description="Standard errors of the size estimate added to it before it is held against the minimum.")
+
+    def minimum(self, kind: FaultKind) -> float:
+        """The minimum of ``kind`` in the units of :attr:`~.status.Observation.deviation` (0: none)."""
+        return {FaultKind.HARD_OVER: self.bias_deg, FaultKind.SLOW_VARYING: self.gain, FaultKind.OUTLIER: self.outlier_deg}.get(kind, 0.0)
+
+    def below(self, kind: FaultKind, deviation: float, se: float) -> bool:
+        """True when a change of ``kind`` whose size is ``deviation`` (standard error ``se``;
+        NaN: not observable) lies confidently below the kind's minimum."""
+        if math.isnan(deviation):
+            return True
+        return abs(deviation) + self.z * se < self.minimum(kind)
+
+
 class DiagnoserConfig(BaseModel):
     """Configuration of the streaming diagnoser; the defaults are our method."""
 
@@ -93,6 +123,8 @@ class DiagnoserConfig(BaseModel):
             "excursion, not a fault. The smallest fault of interest (a 0.97 gain at 4 deg) is about 8. 0: never."
         ),
     )
+
+    min_report: ReportMinimum = Field(default_factory=ReportMinimum, description="Ours and the model-free diagnosis: the least bias, gain and outlier reported and compensated.")
 
     model: Literal["auto", "nominal", "free"] = Field(
         "auto",

@@ -40,7 +40,7 @@ from aftc_companion.core.diagnosis.config import DiagnoserConfig
 from aftc_companion.core.diagnosis.methods import WINDOW
 from aftc_companion.core.diagnosis.model_free import ModelFreeDiagnosis
 from aftc_companion.core.diagnosis.nominal import DiagnoserModels, NominalDiagnosis
-from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus, evolve_status, status_at
+from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus, Observation, evolve_status, status_at
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.feature_sets import feature_names
 from aftc_companion.core.method import Method
@@ -59,6 +59,8 @@ _RATE_JUDGED_AFTER = 32
 _RATE_EVERY = 256
 #: The flight phase when the autopilot tells none.
 _NO_PHASE = (None, None)
+#: Observations (changes too small to report) a Diagnoser keeps, newest; every one is counted.
+OBSERVATIONS_KEPT = 1000
 
 
 class Diagnoser:
@@ -103,6 +105,10 @@ class Diagnoser:
         self._periods: collections.deque[float] = collections.deque(maxlen=_RATE_WINDOW)
         self._samples = 0
         self._record: list[Detection] = []  # detections of engines handed over
+        #: the changes confirmed but too small to report (:class:`Observation`), the newest
+        #: OBSERVATIONS_KEPT of them, and their count by kind (every one)
+        self.observations: collections.deque[Observation] = collections.deque(maxlen=OBSERVATIONS_KEPT)
+        self.unreported: dict[str, int] = {}
         self.invalid_samples = 0
         self.refused: dict[str, int] = {}
         self.numerical_failures = 0
@@ -148,6 +154,8 @@ class Diagnoser:
             self._failed(t, exc)
             return ()
         self._adopt(engine.status, self._status.diagnosing, self._status.reason)
+        if events:
+            self._observed(events)
         return events
 
     @property
@@ -211,9 +219,17 @@ class Diagnoser:
             self._status = status
         if theta is not None and not (math.isfinite(theta) and abs(theta) <= math.pi / 2):
             return self._failed(sample.time_s, FloatingPointError(f"the engine answered a pitch of {theta!r} rad"))
+        if events:
+            self._observed(events)
         return DiagnoserOutput(theta, self._status, events)
 
     # --- internals -------------------------------------------------------------
+    def _observed(self, events) -> None:
+        for e in events:
+            if type(e) is Observation:
+                self.observations.append(e)
+                self.unreported[e.kind.label] = self.unreported.get(e.kind.label, 0) + 1
+
     def _adopt(self, st: FaultStatus, decide: bool, reason: str | None) -> None:
         """The engine's status, with the facade's mode, decision gate and reason."""
         if st.mode != self._mode or st.diagnosing != decide or st.reason != reason:

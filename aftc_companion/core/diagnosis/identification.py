@@ -14,6 +14,9 @@ All inputs are arrays of the diagnoser's histories; nothing here keeps state.
   (below 1e-3 rad the gain reads 1: not observable).
 - **Class.** At a constant pitch a bias and a gain are the same step; when the identified
   size fits only one class's range (paper Sec. 4), that class it is.
+- **Deviation.** The size a reportable minimum is held against: a bias itself, a gain's
+  gain - 1 (not observable where the pitch since the onset is level), with its standard error
+  from the innovation noise over the samples since the onset.
 - **Withdrawal.** A step below ``z`` standard errors of the pre-onset innovation noise
   (sigma / sqrt(n)) over the whole identification was noise, not a fault.
 """
@@ -37,6 +40,7 @@ __all__ = [
     "estimate",
     "consistent_kind",
     "is_noise",
+    "fault_deviation",
 ]
 
 #: Exact repeats of the measurement that mark the start of a stuck sensor.
@@ -148,3 +152,17 @@ def consistent_kind(
 def is_noise(step_rad: float, noise_rad: float, n_samples: int, z: float) -> bool:
     """True when a step is below ``z`` standard errors of the mean of ``n_samples`` samples."""
     return abs(step_rad) < z * noise_rad / math.sqrt(n_samples)
+
+
+def fault_deviation(kind: FaultKind, value: float, y_measured: np.ndarray, witness: np.ndarray, base: float, noise_rad: float) -> tuple[float, float]:
+    """(the size of a bias or gain of ``value`` as :class:`~.config.ReportMinimum` judges it,
+    its standard error): a bias in degrees; a gain's ``gain - 1``, NaN where the attitude since
+    the onset is level (not observable). ``noise_rad`` is the innovation's noise before the
+    onset; the standard error is that of its mean over the samples since the onset."""
+    se_rad = noise_rad / math.sqrt(max(1, y_measured.size))
+    if kind is FaultKind.HARD_OVER:
+        return math.degrees(value), math.degrees(se_rad)
+    level = abs(float(np.mean(witness + base)))
+    if level < _LEVEL_RAD:
+        return math.nan, math.inf
+    return value - 1.0, se_rad / level

@@ -31,13 +31,14 @@ from aftc_companion.core.diagnosis.identification import (
     change_onset,
     consistent_kind,
     estimate,
+    fault_deviation,
     gyro_rollback,
     is_noise,
     spike_onset,
     stuck_onset,
 )
 from aftc_companion.core.diagnosis.state import DiagnosisState
-from aftc_companion.core.diagnosis.status import Detection, DiagnosisEvent, Revision
+from aftc_companion.core.diagnosis.status import Detection, DiagnosisEvent, Observation, Revision
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.feature_sets import HISTORY_SAMPLES
 from aftc_companion.core.forest import ForestRegressorRuntime
@@ -308,6 +309,9 @@ class OursMethod:
         if kind is FaultKind.OUTLIER:
             nu = sig.nu[onset]
             base = float(np.median(sig.nu.range(onset - _OUTLIER_BASELINE_SAMPLES, onset)))
+            size = math.degrees(nu - base)
+            if cfg.min_report.below(kind, size, 0.0):  # within the noise's tail: observed, the window held off
+                return [Observation(t_s, kind, size, onset_t, size, 0.0)]
             # the spike must not bias later baselines: replace it by its neighbours
             nb = [sig.y[onset - 1], sig.y[onset + 1] if onset + 1 <= k else sig.y[onset - 1]]
             sig.y.assign(onset, [0.5 * (nb[0] + nb[1])])
@@ -329,6 +333,12 @@ class OursMethod:
                 # took part of it in, off even in sign (harm runs 149, 163): observed, not
                 # compensated (a bias's estimate is off in size only, and kept)
                 return []
+            corr = Correction(kind, estimate(kind, y_before, w, base))
+            noise = max(float(np.std(before_onset)), NOISE_FLOOR_RAD)
+            deviation, se = fault_deviation(kind, corr.value, y_before, w, base, noise)
+            if cfg.min_report.below(kind, deviation, se):
+                # too small to matter, or a gain at a level attitude (no error there at all)
+                return [Observation(t_s, kind, corr.display(), onset_t, deviation, se)]
         st.tracker.freeze(float(w[-1]))
         events = self._supersede(st, t_s)
         if kind is FaultKind.STUCK:
@@ -340,10 +350,8 @@ class OursMethod:
             det = Detection(t_s, kind, math.degrees(float(np.mean(y_before))), onset_t)
             st.record(det)
             return [*events, det]
-        corr = Correction(kind, estimate(kind, y_before, w, base))
         det = Detection(t_s, kind, corr.display(), onset_t)
         index = st.chain.append(corr)
-        noise = max(float(np.std(before_onset)), NOISE_FLOOR_RAD)
         self._ident = _Identification(index, st.record(det), det, onset, base, noise, list(y_before), list(w))
         st.rewrite_since(onset, corr.apply(np.asarray(y_before)))
         return [*events, det]

@@ -66,8 +66,8 @@ import numpy as np
 
 from aftc_companion.core.diagnosis.compensation import CompensationChain, Correction
 from aftc_companion.core.diagnosis.config import DiagnoserConfig, ModelFreeConfig
-from aftc_companion.core.diagnosis.identification import consistent_kind, estimate, gyro_rollback_timed, regression_kind
-from aftc_companion.core.diagnosis.status import Detection, DiagnosisEvent, Revision
+from aftc_companion.core.diagnosis.identification import consistent_kind, estimate, fault_deviation, gyro_rollback_timed, regression_kind
+from aftc_companion.core.diagnosis.status import Detection, DiagnosisEvent, Observation, Revision
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.history import History
 from aftc_companion.core.kernels import kernel
@@ -192,6 +192,7 @@ class _Candidate:
     k: int  # sample of the step
     step: float  # d_k (rad)
     t_s: float
+    scale: float  # the step statistic's robust scale there (rad): threshold / step_z
 
 
 @dataclass
@@ -363,7 +364,7 @@ class ModelFreeDiagnosis:
             if self._after_hole(k):
                 self.hole_steps += 1  # a hole in the stream is a hole: no evidence of a step fault
                 return []
-            self._candidate = _Candidate(k, d, t_s)
+            self._candidate = _Candidate(k, d, t_s, threshold / cfg.step_z)
         return []
 
     def _after_hole(self, k: int) -> bool:
@@ -407,7 +408,10 @@ class ModelFreeDiagnosis:
         self.d.assign(k, [0.0, 0.0])
         self.nu.assign(k, [self.nu[k - 1]])
         self._hold_off(t_s, self.cfg.holdoff_s)
-        det = Detection(t_s, FaultKind.OUTLIER, math.degrees(cand.step), cand.t_s)
+        size = math.degrees(cand.step)
+        if self.config.min_report.below(FaultKind.OUTLIER, size, 0.0):  # too small to matter: observed
+            return [Observation(t_s, FaultKind.OUTLIER, size, cand.t_s, size, 0.0)]
+        det = Detection(t_s, FaultKind.OUTLIER, size, cand.t_s)
         self.detections.append(det)
         return [det]
 
@@ -461,6 +465,10 @@ class ModelFreeDiagnosis:
         y_before = self.y.range(onset, k + 1)
         kind = self._read_kind(FaultKind.HARD_OVER, y_before, w, base)
         corr = Correction(kind, estimate(kind, y_before, w, base))
+        deviation, se = fault_deviation(kind, corr.value, y_before, w, base, cand.scale)
+        if self.config.min_report.below(kind, deviation, se):  # too small to matter: observed, held off
+            self._hold_off(t_s, self.cfg.holdoff_s)
+            return [Observation(t_s, kind, corr.display(), cand.t_s, deviation, se)]
         det = Detection(t_s, kind, corr.display(), cand.t_s)
         events = self._supersede(t_s)
         index = self.chain.append(corr)

@@ -11,6 +11,9 @@ Events, in the order they happen:
     size refined from every sample since the onset, and the class re-read with that size (at a
     constant pitch a bias and a gain are the same step). It names the detection it revises; the
     detection itself is never changed.
+:class:`Observation`
+    A confirmed change too small to matter (below ``DiagnoserConfig.min_report``): logged and
+    counted, neither reported nor compensated.
 
 The ``detections`` record of a run (``aftc simulate`` JSON, the daemon's summary) is the list
 of detections with their revisions applied: ``{t_s, kind, size_est, size_final,
@@ -20,6 +23,7 @@ kind_at_decision, onset_t_s, withdrawn, sensor, imu}`` (``sensor`` and ``imu`` a
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -27,7 +31,7 @@ import numpy as np
 
 from aftc_companion.core.fault_kind import FaultKind
 
-__all__ = ["Detection", "Revision", "DiagnosisEvent", "FaultStatus", "DiagnoserOutput", "evolve_status", "status_at"]
+__all__ = ["Detection", "Revision", "Observation", "DiagnosisEvent", "FaultStatus", "DiagnoserOutput", "evolve_status", "status_at"]
 
 
 @dataclass(frozen=True)
@@ -92,7 +96,37 @@ class Revision:
         return self.detection.kind is not self.previous.kind
 
 
-DiagnosisEvent = Detection | Revision
+@dataclass(frozen=True)
+class Observation:
+    """A change the diagnosis confirmed but will not report: its ``deviation`` (a bias or an
+    outlier in deg, a gain's gain - 1, NaN for a gain not observable at a level attitude;
+    ``deviation_se`` its standard error) is below the kind's reportable minimum
+    (:class:`~aftc_companion.core.diagnosis.config.ReportMinimum`). Nothing is compensated;
+    the daemon logs it at INFO and counts it (``unreported``)."""
+
+    t_s: float
+    kind: FaultKind
+    size_est: float | None  # display units, as a Detection's
+    onset_t_s: float | None
+    deviation: float
+    deviation_se: float
+    sensor: str = "pitch"
+    imu: int | None = None
+
+    def to_json(self) -> dict:
+        return {
+            "t_s": self.t_s,
+            "kind": self.kind.label,
+            "size_est": self.size_est,
+            "onset_t_s": self.onset_t_s,
+            "deviation": None if math.isnan(self.deviation) else self.deviation,
+            "deviation_se": None if not math.isfinite(self.deviation_se) else self.deviation_se,
+            "sensor": self.sensor,
+            "imu": self.imu,
+        }
+
+
+DiagnosisEvent = Detection | Revision | Observation
 
 
 @dataclass(frozen=True)
