@@ -481,11 +481,12 @@ def test_the_hold_off_step_is_the_most_likely_split_into_two_levels():
 
 
 def test_the_soaks_false_gain_in_level_flight_is_observed_not_reported(ours):
-    """The soak's one false alarm (issue 23), in process: hovering level (vehicle seed 0),
-    the forest confirms a slow-varying fault at 158.615 s. A gain at a level attitude makes no
-    error at all (it read 1.000, the step 0.23 deg over 36 samples): below ``min_report``, an
-    Observation, nothing reported or compensated, where it had been reported, flown 0.27 s
-    and withdrawn. Ours still reports the paper's smallest gain (tests above, the suites)."""
+    """The soak's one false alarm (issue 23), in process and level (vehicle seed 0): the forest
+    confirms a slow-varying fault at 158.615 s, a step of 0.23 deg over 36 samples that
+    identification later finds to be noise. It had been reported, flown for 0.27 s and
+    withdrawn. Level, a gain is not observable (it reads 1.000, no error at all): below
+    ``min_report``, an Observation, nothing reported or compensated. (At the soak's 8 deg the
+    same excursion reads 1.028 and is still reported: docs/robustness.md says why.)"""
     veh = Vehicle(seed=0)
     diag = Diagnoser(ours)
     changed = 0

@@ -4,8 +4,8 @@
 of it, and a 20 deg outlier (one sample) comes every eighth of it, before and after the
 hard-over. Every 10 s the daemon's resident memory is read from /proc. Held at the end: both
 processes lived to the end and stopped cleanly; every fault was detected at its onset (within
-0.1 s), once, as itself; a false alarm (one was measured in 30 min of steady flight) is
-withdrawn within a second; every decision of the schedule was taken but those held off after
+0.1 s), once, as itself; a false alarm (one was measured in 30 min of steady flight before
+issue 23, still there at the soak's 8 deg, docs/robustness.md) is withdrawn within a second; every decision of the schedule was taken but those held off after
 the start and after each detection, and the vehicle flew at least 99.9 % of its steps on the
 companion's pitch (an answer too late for its step is not flown); no handler error, no bad
 frame, no sample missing, at most 0.1 % of the frames lost on the way, and the daemon's memory
