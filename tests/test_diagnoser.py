@@ -484,9 +484,10 @@ def test_the_soaks_false_gain_in_level_flight_is_observed_not_reported(ours):
     """The soak's one false alarm (issue 23), in process and level (vehicle seed 0): the forest
     confirms a slow-varying fault at 158.615 s, a step of 0.23 deg over 36 samples that
     identification later finds to be noise. It had been reported, flown for 0.27 s and
-    withdrawn. Level, a gain is not observable (it reads 1.000, no error at all): below
-    ``min_report``, an Observation, nothing reported or compensated. (At the soak's 8 deg the
-    same excursion reads 1.028 and is still reported: docs/robustness.md says why.)"""
+    withdrawn. Level, a gain is not observable (it would read 1.000): the step is read as a
+    bias, 0.23 deg, below ``min_report`` (0.6 deg): an Observation, nothing reported or
+    compensated. (At the soak's 8 deg the same excursion reads as a 1.028 gain and is still
+    reported: docs/robustness.md says why.)"""
     veh = Vehicle(seed=0)
     diag = Diagnoser(ours)
     changed = 0
@@ -500,6 +501,6 @@ def test_the_soaks_false_gain_in_level_flight_is_observed_not_reported(ours):
         veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)
     assert diag.detections == ()
     (obs,) = diag.observations
-    assert obs.kind is FaultKind.SLOW_VARYING and obs.t_s == pytest.approx(158.615, abs=0.002)
-    assert math.isnan(obs.deviation) and obs.size_est == 1.0 and diag.unreported == {"slow_varying": 1}
+    assert obs.kind is FaultKind.HARD_OVER and obs.t_s == pytest.approx(158.615, abs=0.002)
+    assert obs.deviation == pytest.approx(0.227, abs=0.002) and obs.size_est == obs.deviation and diag.unreported == {"hard_over": 1}
     assert changed < 50  # the innovation gate's few samples; none for a compensation

@@ -100,3 +100,13 @@ def test_endurance_options_are_checked_before_any_work(argv, needle, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_the_scaling_run_flies_the_same_flights_on_one_and_two_dask_workers():
+    pytest.importorskip("distributed")
+    from aftc_companion.research.endurance import run_dask_scaling
+
+    out = io.StringIO()
+    doc = run_dask_scaling(4 * 60 / 3600, "px4", out=out, flight_s=60.0)
+    assert [r["workers"] for r in doc["rows"]] == [1, 2] and all(r["same_flights"] for r in doc["rows"])
+    assert all(r["flight_hours_per_wall_hour"] > 0 for r in doc["rows"]) and "x the first" in out.getvalue()

@@ -283,3 +283,22 @@ def run_endurance_suite(hours: float, profile: str = "paper", rate_hz: float | N
         p(f"  ... {len(doc['alarms']) - 20} more alarms in the JSON")
     p(f"\nsuite: {n} flights on {executor_label(workers, scheduler)} in {wall:.0f} s: {doc['flight_hours_per_wall_hour']:.1f} flight hours per wall hour")
     return doc
+
+
+def run_dask_scaling(hours: float, profile: str = "paper", rate_hz: float | None = None, imus: int | None = None, out=sys.stdout, flight_s: float = FLIGHT_S, workers: tuple[int, ...] = (1, 2)) -> dict:
+    """The same ``hours`` of flights on a ``distributed.LocalCluster`` of each size in
+    ``workers`` (one thread each, on 127.0.0.1); prints the flight hours per wall hour of each
+    and the speed-up over the first, and checks that every cluster gave the same flights."""
+    from distributed import LocalCluster
+
+    rows, reference = [], None
+    for n in workers:
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None) as cluster:
+            doc = run_endurance_suite(hours, profile, rate_hz, imus, scheduler=cluster.scheduler_address, out=open(os.devnull, "w"), progress=False, flight_s=flight_s)
+        same = reference is None or doc["alarms"] == reference["alarms"] and doc["unreported"] == reference["unreported"]
+        reference = reference or doc
+        rows.append({"workers": n, "wall_s": doc["wall_s"], "flight_hours_per_wall_hour": doc["flight_hours_per_wall_hour"], "same_flights": same})
+        speedup = doc["flight_hours_per_wall_hour"] / rows[0]["flight_hours_per_wall_hour"]
+        print(f"  LocalCluster of {n} worker{'s' if n > 1 else ''}: {doc['flights']} flights in {doc['wall_s']:.1f} s, "
+              f"{doc['flight_hours_per_wall_hour']:.1f} flight hours per wall hour, {speedup:.2f} x the first{'' if same else ' (DIFFERENT flights!)'}", file=out)
+    return {"suite": "endurance-scaling", "profile": profile, "hours": hours, "rows": rows}

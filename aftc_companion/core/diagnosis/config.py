@@ -60,14 +60,16 @@ class ReportMinimum(BaseModel):
     whose size lies confidently below its kind's minimum (the size plus ``z`` standard errors
     still below it) is an :class:`~.status.Observation`: logged and counted, neither reported
     nor compensated. A gain where the attitude is level is not observable (it makes no error
-    there, and reads 1): an Observation too. Stuck sensors and unknown anomalies are always
-    reported. The defaults are physical, not tuned on any campaign: the paper's smallest faults
-    are a 1.275 deg hard-over, gains of 0.97 and 1.04 and outliers of 10-50 deg; the attitude
-    measurement's own noise is 0.26 deg a sample."""
+    there, and reads 1): such a step is read as the only thing it can be there, a bias. Stuck
+    sensors and unknown anomalies are always reported. The defaults are physical, not tuned on
+    any campaign: half the paper's smallest bias (1.275 deg) and gain (0.97: |K - 1| = 0.03);
+    an outlier of four samples' noise (the attitude measurement's own is 0.26 deg a sample; the
+    paper's outliers are 10-50 deg). Half a degree of pitch is within what PX4's attitude
+    estimate itself holds in flight and flies as a trim."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    bias_deg: float = Field(0.1, ge=0, le=10, description="A hard-over (a bias) smaller than this (deg) is not reported: a tenth of the smallest the paper diagnoses, below anything a pilot would notice. 0: every one is.")
+    bias_deg: float = Field(0.6, ge=0, le=10, description="A hard-over (a bias) smaller than this (deg) is not reported: half the smallest the paper diagnoses (1.275). 0: every one is.")
     gain: float = Field(0.015, ge=0, le=0.5, description="A slow-varying fault whose |gain - 1| is smaller than this is not reported: half the paper's smallest (0.97). 0: every observable one is.")
     outlier_deg: float = Field(1.0, ge=0, le=90, description="An outlier smaller than this (deg), four samples' noise, is not reported. 0: every one is.")
     z: float = Field(2.0, ge=0, le=10, description="Standard errors of the size estimate added to it before it is held against the minimum.")

@@ -336,8 +336,11 @@ class OursMethod:
             corr = Correction(kind, estimate(kind, y_before, w, base))
             noise = max(float(np.std(before_onset)), NOISE_FLOOR_RAD)
             deviation, se = fault_deviation(kind, corr.value, y_before, w, base, noise)
-            if cfg.min_report.below(kind, deviation, se):
-                # too small to matter, or a gain at a level attitude (no error there at all)
+            if math.isnan(deviation):  # a gain at a level attitude is no reading: only a bias explains a step there
+                kind = FaultKind.HARD_OVER
+                corr = Correction(kind, estimate(kind, y_before, w, base))
+                deviation, se = fault_deviation(kind, corr.value, y_before, w, base, noise)
+            if cfg.min_report.below(kind, deviation, se):  # too small to matter
                 return [Observation(t_s, kind, corr.display(), onset_t, deviation, se)]
         st.tracker.freeze(float(w[-1]))
         events = self._supersede(st, t_s)

@@ -466,6 +466,10 @@ class ModelFreeDiagnosis:
         kind = self._read_kind(FaultKind.HARD_OVER, y_before, w, base)
         corr = Correction(kind, estimate(kind, y_before, w, base))
         deviation, se = fault_deviation(kind, corr.value, y_before, w, base, cand.scale)
+        if math.isnan(deviation):  # a gain at a level attitude is no reading: only a bias explains a step there
+            kind = FaultKind.HARD_OVER
+            corr = Correction(kind, estimate(kind, y_before, w, base))
+            deviation, se = fault_deviation(kind, corr.value, y_before, w, base, cand.scale)
         if self.config.min_report.below(kind, deviation, se):  # too small to matter: observed, held off
             self._hold_off(t_s, self.cfg.holdoff_s)
             return [Observation(t_s, kind, corr.display(), cand.t_s, deviation, se)]
