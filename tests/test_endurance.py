@@ -68,7 +68,8 @@ def test_a_false_alarm_is_a_fault_detection_in_fault_free_time_and_the_power_is_
     assert doc["by_kind"]["slow_varying"]["alarms"] == 1 and doc["by_kind"]["outlier"]["alarms"] == 1
     assert [a["withdrawn_later"] for a in doc["alarms"]] == [True, False]
     assert "--endurance-flight 1 " in doc["alarms"][0]["reflow"]
-    assert doc["detection"] == {"hard_over": {"flights": 1, "detected": 1, "detected_pct": 100.0}, "stuck": {"flights": 1, "detected": 0, "detected_pct": 0.0}}
+    assert doc["detection"] == {"hard_over": {"flights": 1, "detected": 1, "detected_pct": 100.0, "detected_ever": 1}, "stuck": {"flights": 1, "detected": 0, "detected_pct": 0.0, "detected_ever": 0}}
+    assert [(f["flight"], (f["first_detection"] or {}).get("kind")) for f in doc["faults"]] == [(2, "hard_over"), (3, "unknown")]
 
 
 def test_a_short_campaign_runs_and_each_flight_can_be_flown_again_alone(tmp_path):

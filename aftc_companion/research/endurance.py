@@ -34,6 +34,7 @@ and the command that flies that flight alone (``aftc simulate --endurance-flight
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import sys
@@ -201,13 +202,17 @@ def _alarms(flight: dict) -> tuple[list[dict], float]:
     return alarms, t_end / 3600.0
 
 
-def _detected(flight: dict) -> bool | None:
-    """Whether the flight's fault was detected as its class within DETECT_WITHIN_S (None: no fault)."""
+def _first_after_onset(flight: dict) -> dict | None:
+    """The first fault detection at or after the flight's fault onset (None: none, or no fault)."""
     fault = flight["fault"]
-    if fault is None:
-        return None
-    after = [d for d in flight["detections"] if d["kind"] != "normal" and d["t_s"] >= fault["t_s"]]
-    return bool(after) and after[0]["kind"] == fault["kind"] and after[0]["t_s"] - fault["t_s"] <= DETECT_WITHIN_S
+    after = [d for d in flight["detections"] if d["kind"] != "normal" and d["t_s"] >= fault["t_s"]] if fault else []
+    return after[0] if after else None
+
+
+def _detected(flight: dict, within_s: float = DETECT_WITHIN_S) -> bool:
+    """Whether the flight's fault was first detected as its class, within ``within_s`` of its onset."""
+    first = _first_after_onset(flight)
+    return first is not None and first["kind"] == flight["fault"]["kind"] and first["t_s"] - flight["fault"]["t_s"] <= within_s
 
 
 def reflow_command(flight: dict) -> str:
@@ -233,7 +238,8 @@ def summarise(flights: list[dict]) -> dict:
         of_kind = [f for f in faults if f["fault"]["kind"] == kind]
         if of_kind:
             hit = sum(1 for f in of_kind if _detected(f))
-            power[kind] = {"flights": len(of_kind), "detected": hit, "detected_pct": 100.0 * hit / len(of_kind)}
+            ever = sum(1 for f in of_kind if _detected(f, math.inf))
+            power[kind] = {"flights": len(of_kind), "detected": hit, "detected_pct": 100.0 * hit / len(of_kind), "detected_ever": ever}
     return {
         "flights": len(flights),
         "flight_hours": sum(f["duration_s"] for f in flights) / 3600.0,
@@ -245,6 +251,9 @@ def summarise(flights: list[dict]) -> dict:
         "unreported": dict(unreported),
         "detection": power,
         "alarms": rows,
+        # every fault flown, with the first fault detection after its onset (a gain that starts
+        # at a level attitude makes no error until the attitude moves)
+        "faults": [{"flight": f["flight"], "seed": f["seed"], **f["fault"], "first_detection": _first_after_onset(f), "reflow": reflow_command(f)} for f in faults],
     }
 
 
@@ -276,7 +285,7 @@ def run_endurance_suite(hours: float, profile: str = "paper", rate_hz: float | N
         p(f"    {kind:13s} {row['alarms']:4d}   {row['per_hour']:.4f} per hour   upper {row['per_hour_upper95']:.4f}")
     p(f"  below the reportable size (logged, not shown): {sum(doc['unreported'].values())} {dict(sorted(doc['unreported'].items()))}")
     for kind, row in doc["detection"].items():
-        p(f"  faults flown, {kind:13s} detected as such within {DETECT_WITHIN_S:g} s: {row['detected']} of {row['flights']} ({row['detected_pct']:.1f} %)")
+        p(f"  faults flown, {kind:13s} detected as such within {DETECT_WITHIN_S:g} s: {row['detected']} of {row['flights']} ({row['detected_pct']:.1f} %), at all: {row['detected_ever']}")
     for a in doc["alarms"][:20]:
         p(f"  alarm: flight {a['flight']} (seed {a['seed']}) {a['kind']} at {a['t_s']:.3f} s{' (withdrawn)' if a['withdrawn_later'] else ''}: {a['reflow']}")
     if len(doc["alarms"]) > 20:
@@ -294,7 +303,7 @@ def run_dask_scaling(hours: float, profile: str = "paper", rate_hz: float | None
     rows, reference = [], None
     for n in workers:
         with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None) as cluster:
-            doc = run_endurance_suite(hours, profile, rate_hz, imus, scheduler=cluster.scheduler_address, out=open(os.devnull, "w"), progress=False, flight_s=flight_s)
+            doc = run_endurance_suite(hours, profile, rate_hz, imus, scheduler=cluster.scheduler_address, out=io.StringIO(), progress=False, flight_s=flight_s)
         same = reference is None or doc["alarms"] == reference["alarms"] and doc["unreported"] == reference["unreported"]
         reference = reference or doc
         rows.append({"workers": n, "wall_s": doc["wall_s"], "flight_hours_per_wall_hour": doc["flight_hours_per_wall_hour"], "same_flights": same})

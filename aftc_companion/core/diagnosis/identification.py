@@ -41,6 +41,7 @@ __all__ = [
     "consistent_kind",
     "is_noise",
     "fault_deviation",
+    "reading",
 ]
 
 #: Exact repeats of the measurement that mark the start of a stuck sensor.
@@ -166,3 +167,17 @@ def fault_deviation(kind: FaultKind, value: float, y_measured: np.ndarray, witne
     if level < _LEVEL_RAD:
         return math.nan, math.inf
     return value - 1.0, se_rad / level
+
+
+def reading(kind: FaultKind, y_measured: np.ndarray, witness: np.ndarray, base: float, noise_rad: float) -> tuple[FaultKind, float, float, float]:
+    """(the class, its size, the size's deviation and standard error as
+    :func:`fault_deviation` gives them) of a bias or gain step: a gain at a level attitude is
+    no reading (it would be 1.000, correcting nothing), so such a step is read as the only thing
+    it can be there, a bias."""
+    value = estimate(kind, y_measured, witness, base)
+    deviation, se = fault_deviation(kind, value, y_measured, witness, base, noise_rad)
+    if math.isnan(deviation):
+        kind = FaultKind.HARD_OVER
+        value = estimate(kind, y_measured, witness, base)
+        deviation, se = fault_deviation(kind, value, y_measured, witness, base, noise_rad)
+    return kind, value, deviation, se

@@ -31,9 +31,9 @@ from aftc_companion.core.diagnosis.identification import (
     change_onset,
     consistent_kind,
     estimate,
-    fault_deviation,
     gyro_rollback,
     is_noise,
+    reading,
     spike_onset,
     stuck_onset,
 )
@@ -333,13 +333,9 @@ class OursMethod:
                 # took part of it in, off even in sign (harm runs 149, 163): observed, not
                 # compensated (a bias's estimate is off in size only, and kept)
                 return []
-            corr = Correction(kind, estimate(kind, y_before, w, base))
             noise = max(float(np.std(before_onset)), NOISE_FLOOR_RAD)
-            deviation, se = fault_deviation(kind, corr.value, y_before, w, base, noise)
-            if math.isnan(deviation):  # a gain at a level attitude is no reading: only a bias explains a step there
-                kind = FaultKind.HARD_OVER
-                corr = Correction(kind, estimate(kind, y_before, w, base))
-                deviation, se = fault_deviation(kind, corr.value, y_before, w, base, noise)
+            kind, value, deviation, se = reading(kind, y_before, w, base, noise)
+            corr = Correction(kind, value)
             if cfg.min_report.below(kind, deviation, se):  # too small to matter
                 return [Observation(t_s, kind, corr.display(), onset_t, deviation, se)]
         st.tracker.freeze(float(w[-1]))

@@ -66,7 +66,7 @@ import numpy as np
 
 from aftc_companion.core.diagnosis.compensation import CompensationChain, Correction
 from aftc_companion.core.diagnosis.config import DiagnoserConfig, ModelFreeConfig
-from aftc_companion.core.diagnosis.identification import consistent_kind, estimate, fault_deviation, gyro_rollback_timed, regression_kind
+from aftc_companion.core.diagnosis.identification import consistent_kind, estimate, gyro_rollback_timed, reading, regression_kind
 from aftc_companion.core.diagnosis.status import Detection, DiagnosisEvent, Observation, Revision
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.core.history import History
@@ -464,12 +464,8 @@ class ModelFreeDiagnosis:
         w, base = self._rollback(onset)
         y_before = self.y.range(onset, k + 1)
         kind = self._read_kind(FaultKind.HARD_OVER, y_before, w, base)
-        corr = Correction(kind, estimate(kind, y_before, w, base))
-        deviation, se = fault_deviation(kind, corr.value, y_before, w, base, cand.scale)
-        if math.isnan(deviation):  # a gain at a level attitude is no reading: only a bias explains a step there
-            kind = FaultKind.HARD_OVER
-            corr = Correction(kind, estimate(kind, y_before, w, base))
-            deviation, se = fault_deviation(kind, corr.value, y_before, w, base, cand.scale)
+        kind, value, deviation, se = reading(kind, y_before, w, base, cand.scale)
+        corr = Correction(kind, value)
         if self.config.min_report.below(kind, deviation, se):  # too small to matter: observed, held off
             self._hold_off(t_s, self.cfg.holdoff_s)
             return [Observation(t_s, kind, corr.display(), cand.t_s, deviation, se)]
