@@ -797,3 +797,29 @@ def test_a_withdrawal_is_info_when_no_correction_for_the_fault_was_sent(witness_
         withdrawn = [(sev, t) for sev, t in texts if "withdrawn, was noise" in t]
         assert len(withdrawn) == 1 and withdrawn[0][0] == severity, texts
         assert [d["withdrawn"] for d in summary["detections"]][-1] is not None
+
+
+def test_a_change_below_the_reportable_size_is_counted_in_the_summary_not_reported(witness_models):
+    """A 0.6 deg spike on the px4 shim's attitude (250 Hz, model-free): confirmed as an
+    outlier but under ``min_report``'s 1 deg, so no STATUSTEXT, no detection, and the summary
+    counts it under ``unreported`` (issue 23)."""
+
+    async def scenario():
+        veh_onboard, comp_end = memory_pair()
+        from sitl_shim.params import SimulationParams
+
+        veh = Vehicle(SimulationParams(profile="px4"), seed=SEED, reference=REFERENCE, faults=[parse_fault("outlier:0.6@1.5")])
+        mv = MavlinkVehicle(veh, {LinkRole.ONBOARD: veh_onboard}, MavlinkVehicleConfig(lockstep=True, duration_s=FLIGHT_S, lockstep_timeout_ms=5000))
+        link = RecordingLink(comp_end)
+        stop = asyncio.Event()
+        async with Companion(_settings(), link, models=witness_models) as comp, mv:
+            task = asyncio.ensure_future(comp.run(stop))
+            await mv.run()
+            stop.set()
+            stats = await task
+        return stats, _parse_all(link.sent), comp
+
+    stats, sent, comp = _run(scenario())
+    assert comp.detections == [] and stats.detections == 0
+    assert stats.unreported == {"outlier": 1} and comp.summary()["stats"]["unreported"] == {"outlier": 1}
+    assert [m.text for m in sent if m.get_type() == "STATUSTEXT"] == ["AFTC: model-free diagnosis at 250 Hz"]

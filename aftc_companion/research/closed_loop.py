@@ -17,7 +17,7 @@ from sitl_shim.vehicle import Vehicle
 from aftc_companion.core.diagnosis import Diagnoser, DiagnoserConfig, DiagnoserModels
 from aftc_companion.core.samples import correction_roundtrip, quantize_sample
 
-__all__ = ["aftc_step", "airborne_at", "run_aftc"]
+__all__ = ["aftc_loop", "aftc_step", "airborne_at", "run_aftc"]
 
 
 def airborne_at(config: ScenarioConfig) -> float | None:
@@ -35,10 +35,7 @@ def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: 
     diagnoser the vehicle is armed and airborne from that time (the daemon learns it from the
     autopilot); None tells it nothing, and it diagnoses from the first sample, as the paper.
     """
-    veh = Vehicle(config.sim, seed=config.seed, reference=[r.row() for r in config.reference], faults=config.faults, gusts=[(g.t_s, g.moment_nm) for g in config.gusts])
-    diag = Diagnoser(models, diagnoser_config)
-    if airborne_at_s is not None:
-        diag.set_flight_phase(True, True, airborne_at_s)
+    veh, diag = aftc_loop(config, models, diagnoser_config, airborne_at_s=airborne_at_s)
     n = config.n_steps
     rows = np.empty((n, len(veh.trace_names)))
     for k in range(n):
@@ -48,6 +45,16 @@ def run_aftc(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: 
     result = ScenarioResult(config=cfg, trace=trace, detections=[d.to_json() for d in diag.detections], factors=veh.factors, unreported=[o.to_json() for o in diag.observations])
     result.diagnoser = diag  # type: ignore[attr-defined]
     return result
+
+
+def aftc_loop(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config: DiagnoserConfig | None = None, *, airborne_at_s: float | None = None) -> tuple[Vehicle, Diagnoser]:
+    """The vehicle of ``config`` and a diagnoser for it, told the flight phase as :func:`run_aftc`
+    says; :func:`aftc_step` then flies them one firmware step at a time."""
+    veh = Vehicle(config.sim, seed=config.seed, reference=[r.row() for r in config.reference], faults=config.faults, gusts=[(g.t_s, g.moment_nm) for g in config.gusts])
+    diag = Diagnoser(models, diagnoser_config)
+    if airborne_at_s is not None:
+        diag.set_flight_phase(True, True, airborne_at_s)
+    return veh, diag
 
 
 def aftc_step(veh: Vehicle, diag: Diagnoser) -> np.ndarray:

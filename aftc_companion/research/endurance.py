@@ -154,15 +154,9 @@ def endurance_config(i: int, profile: str = "paper", rate_hz: float | None = Non
 def fly_endurance(config: ScenarioConfig, models, diagnoser_config: DiagnoserConfig | None = None):
     """Fly ``config`` with the companion in the loop, keeping no trace; the Diagnoser (its
     ``detections``, ``observations`` and counters) at the end."""
-    from aftc_companion.core.diagnosis import Diagnoser
-    from aftc_companion.research.closed_loop import aftc_step, airborne_at
-    from sitl_shim.vehicle import Vehicle
+    from aftc_companion.research.closed_loop import aftc_loop, aftc_step, airborne_at
 
-    veh = Vehicle(config.sim, seed=config.seed, reference=[r.row() for r in config.reference], faults=config.faults, gusts=[(g.t_s, g.moment_nm) for g in config.gusts])
-    diag = Diagnoser(models, diagnoser_config)
-    airborne = airborne_at(config)
-    if airborne is not None:
-        diag.set_flight_phase(True, True, airborne)
+    veh, diag = aftc_loop(config, models, diagnoser_config, airborne_at_s=airborne_at(config))
     for _ in range(config.n_steps):
         aftc_step(veh, diag)
     return diag
@@ -304,7 +298,7 @@ def run_dask_scaling(hours: float, profile: str = "paper", rate_hz: float | None
     for n in workers:
         with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None) as cluster:
             doc = run_endurance_suite(hours, profile, rate_hz, imus, scheduler=cluster.scheduler_address, out=io.StringIO(), progress=False, flight_s=flight_s)
-        same = reference is None or doc["alarms"] == reference["alarms"] and doc["unreported"] == reference["unreported"]
+        same = reference is None or all(doc[key] == reference[key] for key in ("alarms", "unreported", "faults"))
         reference = reference or doc
         rows.append({"workers": n, "wall_s": doc["wall_s"], "flight_hours_per_wall_hour": doc["flight_hours_per_wall_hour"], "same_flights": same})
         speedup = doc["flight_hours_per_wall_hour"] / rows[0]["flight_hours_per_wall_hour"]

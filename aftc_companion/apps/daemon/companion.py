@@ -9,6 +9,7 @@ for that very sample, report the diagnoser's events), heartbeat (wall clock), st
 from __future__ import annotations
 
 import asyncio
+import collections
 import dataclasses
 import logging
 import math
@@ -129,6 +130,7 @@ class Companion:
         self._invalid_before_restarts = 0
         self._gaps_before_restarts = (0, 0)
         self._hole_steps_before_restarts = 0
+        self._unreported_before_restarts: collections.Counter[str] = collections.Counter()
         self._gap_reported_at = -math.inf
         self._drops_reported = 0
         self._drops_said_at = -math.inf
@@ -248,6 +250,7 @@ class Companion:
         gaps = self.diagnoser.gaps
         s.gaps, s.samples_missing = self._gaps_before_restarts[0] + gaps[0], self._gaps_before_restarts[1] + gaps[1]
         s.hole_steps = self._hole_steps_before_restarts + self.diagnoser.hole_steps
+        s.unreported = dict(self._unreported_before_restarts + collections.Counter(self.diagnoser.unreported))
         link_stats = getattr(self.endpoint.link, "stats", None)
         s.link_dropped_in = getattr(link_stats, "dropped_in", 0)
         self._check_kernel_drops()
@@ -646,20 +649,22 @@ class Companion:
             self._next_named_us = nxt if nxt > t_us else t_us + self._named_interval_us
 
     def _report_events(self, events) -> None:
+        changed = False
         for event in events:
+            if isinstance(event, Observation):
+                self._observed(event)
+                continue
             if isinstance(event, Detection):
                 self._report(event)
-            elif isinstance(event, Observation):
-                self._observed(event)
             else:
                 self._report_revision(event)
-        if events:
+            changed = True
+        if changed:  # an observation changes no compensation: nothing to save
             self._save_state()
 
     def _observed(self, obs: Observation) -> None:
-        """A change too small to matter (``min_report``): logged and counted, nothing sent."""
-        counts = self.stats.unreported
-        counts[obs.kind.label] = counts.get(obs.kind.label, 0) + 1
+        """A change too small to matter (``min_report``): logged, nothing sent (the diagnoser
+        counts it: ``stats.unreported`` at the end)."""
         log.info("below the reportable size: %s %.4g @%.3fs, not reported", obs.kind.label, obs.size_est, obs.t_s,
                  extra={"aftc": {"event": "unreported", **obs.to_json()}})
 
@@ -792,6 +797,7 @@ class Companion:
         gaps = self.diagnoser.gaps
         self._gaps_before_restarts = (self._gaps_before_restarts[0] + gaps[0], self._gaps_before_restarts[1] + gaps[1])
         self._hole_steps_before_restarts += self.diagnoser.hole_steps
+        self._unreported_before_restarts.update(self.diagnoser.unreported)
         self.diagnoser.reset()
         self._next_named_us = 0
         self._diagnosis_t0 = s.time_s

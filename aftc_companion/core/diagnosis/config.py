@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -79,10 +78,8 @@ class ReportMinimum(BaseModel):
         return {FaultKind.HARD_OVER: self.bias_deg, FaultKind.SLOW_VARYING: self.gain, FaultKind.OUTLIER: self.outlier_deg}.get(kind, 0.0)
 
     def below(self, kind: FaultKind, deviation: float, se: float) -> bool:
-        """True when a change of ``kind`` whose size is ``deviation`` (standard error ``se``;
-        NaN: not observable) lies confidently below the kind's minimum."""
-        if math.isnan(deviation):
-            return True
+        """True when a change of ``kind`` whose size is ``deviation`` (standard error ``se``)
+        lies confidently below the kind's minimum."""
         return abs(deviation) + self.z * se < self.minimum(kind)
 
 

@@ -158,7 +158,7 @@ def is_noise(step_rad: float, noise_rad: float, n_samples: int, z: float) -> boo
 def fault_deviation(kind: FaultKind, value: float, y_measured: np.ndarray, witness: np.ndarray, base: float, noise_rad: float) -> tuple[float, float]:
     """(the size of a bias or gain of ``value`` as :class:`~.config.ReportMinimum` judges it,
     its standard error): a bias in degrees; a gain's ``gain - 1``, NaN where the attitude since
-    the onset is level (not observable). ``noise_rad`` is the innovation's noise before the
+    the onset is level (not observable: :func:`reading` then reads the step as a bias). ``noise_rad`` is the innovation's noise before the
     onset; the standard error is that of its mean over the samples since the onset."""
     se_rad = noise_rad / math.sqrt(max(1, y_measured.size))
     if kind is FaultKind.HARD_OVER:

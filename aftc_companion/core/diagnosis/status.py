@@ -23,7 +23,6 @@ kind_at_decision, onset_t_s, withdrawn, sensor, imu}`` (``sensor`` and ``imu`` a
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -99,8 +98,8 @@ class Revision:
 @dataclass(frozen=True)
 class Observation:
     """A change the diagnosis confirmed but will not report: its ``deviation`` (a bias or an
-    outlier in deg, a gain's gain - 1, NaN for a gain not observable at a level attitude;
-    ``deviation_se`` its standard error) is below the kind's reportable minimum
+    outlier in deg, a gain's gain - 1; ``deviation_se`` its standard error) is below the kind's
+    reportable minimum
     (:class:`~aftc_companion.core.diagnosis.config.ReportMinimum`). Nothing is compensated;
     the daemon logs it at INFO and counts it (``unreported``)."""
 
@@ -119,8 +118,8 @@ class Observation:
             "kind": self.kind.label,
             "size_est": self.size_est,
             "onset_t_s": self.onset_t_s,
-            "deviation": None if math.isnan(self.deviation) else self.deviation,
-            "deviation_se": None if not math.isfinite(self.deviation_se) else self.deviation_se,
+            "deviation": self.deviation,
+            "deviation_se": self.deviation_se,
             "sensor": self.sensor,
             "imu": self.imu,
         }
