@@ -82,3 +82,35 @@ def test_signed_frames_equal_pymavlink_signed_frames_and_the_receiver_takes_them
     assert receiver.stats.signed_ok == 500 and receiver.stats.bad_signature == 0
     assert fast._tx.signing.timestamp == ahead + 500
     assert receiver.parse(got) == [] and receiver.stats.bad_signature == 1  # a replay is still refused
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_the_compiled_correction_frames_equal_the_framed_payloads(signed):
+    """CorrectionFramer (one compiled call) frames what frame(correction_payload(...)) frames, byte
+    for byte, signed too, past the sequence number's wrap; what that refuses it refuses alike,
+    taking no sequence number."""
+    key = bytes(range(32))
+    rng = random.Random(23)
+    link_a, link_b = memory_pair()
+    fast = MavlinkEndpoint(link_a, 7, 191, signing=Signing(key, link_id=3) if signed else None)
+    ref = MavlinkEndpoint(link_b, 7, 191, signing=Signing(key, link_id=3) if signed else None)
+    if signed:
+        fast._tx.signing.timestamp = ref._tx.signing.timestamp = fast._tx.signing.timestamp + 10**9
+    framer = codec.CorrectionFramer(fast)
+    for i in range(3000):
+        t_us = rng.choice([0, 1, 2**63 - 1, 2**63, 2**64 - 1, rng.randrange(2**40)])
+        pitch, roll, yaw = _angles(rng)
+        quality = rng.choice([-1, 0, 1, 50, 99, 100])
+        want = ref.frame(ODOMETRY, codec.correction_payload(t_us, pitch, roll, yaw, quality))
+        assert framer(t_us, pitch, roll, yaw, quality) == want, (i, t_us, pitch, roll, yaw, quality)
+    for args in ((-1, 0.1), (1.5, 0.1), (1, math.nan), (1, 0.1, math.inf), (1, 0.1, 0.0, -math.inf), (1, 0.1, 0.0, 0.0, 101), (1, 0.1, 0.0, 0.0, -2)):
+        with pytest.raises(ValueError) as slow:
+            codec.correction_payload(*args)
+        with pytest.raises(ValueError) as quick:
+            framer(*args)
+        assert str(quick.value) == str(slow.value)
+    assert fast.stats.frames_out == ref.stats.frames_out == 3000
+    assert fast._tx.seq == ref._tx.seq
+    receiver = MavlinkEndpoint(memory_pair()[0], 1, 1, signing=Signing(key) if signed else None)
+    (msg,) = receiver.parse(framer(123456, 0.2, -0.1, 1.0, 100))
+    assert codec.decode_correction(msg).time_usec == 123456

@@ -665,17 +665,31 @@ class MavlinkEndpoint:
             n -= 1
         if n < len(payload):
             payload = payload[:n]
-        tx = self._tx
         mid = msg_class.id
-        signed = self.signing is not None
-        head = _V2_HEADER.pack(mavlink.PROTOCOL_MARKER_V2, n, mavlink.MAVLINK_IFLAG_SIGNED if signed else 0, 0, tx.seq, tx.srcSystem, tx.srcComponent, mid & 0xFFFF, mid >> 16)
-        body = head + payload
-        tx.seq = (tx.seq + 1) % 256
+        seq, src_system, src_component, incompat = self.take_header()
+        body = _V2_HEADER.pack(mavlink.PROTOCOL_MARKER_V2, n, incompat, 0, seq, src_system, src_component, mid & 0xFFFF, mid >> 16) + payload
+        return self.signed(body + _V2_CRC.pack(frame_crc(body[1:], _crc_extra_byte(msg_class))))
+
+    def take_header(self) -> tuple[int, int, int, int]:
+        """The header fields of the next frame this endpoint sends, the sequence number taken and
+        the frame counted: (seq, system id, component id, incompat flags: signed or 0). For a
+        frame built elsewhere (:class:`~aftc_companion.io.mavlink_codec.CorrectionFramer`), then
+        passed through :meth:`signed`."""
+        tx = self._tx
+        seq = tx.seq
+        tx.seq = (seq + 1) % 256
         self.stats.frames_out += 1
-        frame = body + _V2_CRC.pack(frame_crc(body[1:], _crc_extra_byte(msg_class)))
-        if not signed:
+        return seq, tx.srcSystem, tx.srcComponent, mavlink.MAVLINK_IFLAG_SIGNED if self.signing is not None else 0
+
+    def signed(self, frame: bytes) -> bytes:
+        """A frame whose header came from :meth:`take_header`, CRC included: as it is without
+        signing; with signing, its signature appended as pymavlink's
+        ``MAVLink_message.sign_packet`` appends it (link id, timestamp, the first 6 bytes of
+        SHA-256 over the key and the frame), the timestamp kept at or ahead of the wall clock and
+        one more per frame."""
+        if self.signing is None:
             return frame
-        sg = self._signing_clock_to_now()  # then as pymavlink's MAVLink_message.sign_packet
+        sg = self._signing_clock_to_now()
         frame += _SIGN_TAIL.pack(sg.link_id, sg.timestamp)[:7]
         sg.timestamp += 1
         return frame + hashlib.sha256(sg.secret_key + frame).digest()[:6]

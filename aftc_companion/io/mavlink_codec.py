@@ -73,6 +73,7 @@ __all__ = [
     "Correction",
     "correction_message",
     "correction_payload",
+    "CorrectionFramer",
     "decode_correction",
     "SampleAssembler",
     "message_values",
@@ -348,6 +349,38 @@ def correction_payload(
     _check_correction(time_usec, pitch_rad, roll_rad, yaw_rad, quality)
     q = pitch_to_quaternion(pitch_rad, roll_rad, yaw_rad)
     return _CORRECTION_HEAD.pack(time_usec, _NAN, _NAN, _NAN, q[0], q[1], q[2], q[3]) + _CORRECTION_CONSTANT + _QUALITY.pack(int(quality))
+
+
+class CorrectionFramer:
+    """The daemon's answers framed for ``endpoint`` (a ``MavlinkEndpoint``) in one compiled call
+    (:func:`~aftc_companion.io.sample_lane.correction_frame`): ``framer(time_usec, pitch_rad,
+    roll_rad, yaw_rad, quality)`` is ``endpoint.frame(MAVLink_odometry_message,
+    correction_payload(...))``, byte for byte, the same sequence number taken and the same
+    signature, and refuses what it refuses with the same ValueError."""
+
+    def __init__(self, endpoint) -> None:
+        self._endpoint = endpoint
+        size = _ODOMETRY.unpacker.size
+        self._pay = np.zeros(256, dtype=np.uint8)  # 8-aligned: its float32 and uint64 views
+        self._pay[:size] = np.frombuffer(correction_payload(0, 0.0), dtype=np.uint8)  # the constant fields
+        self._views = (self._pay, self._pay.view(np.float32), self._pay.view(np.uint64), size)
+        self._frame = np.zeros(lane.N_FRAME_BYTES, dtype=np.uint8)
+        self._msg = (_ODOMETRY.id, _ODOMETRY.crc_extra)
+
+    def __call__(self, time_usec: int, pitch_rad: float, roll_rad: float = 0.0, yaw_rad: float = 0.0, quality: int = CORRECTION_QUALITY_TRUSTED) -> bytes:
+        ep = self._endpoint
+        if not (
+            type(time_usec) is int and 0 <= time_usec < _TIME_LIMIT and type(quality) is int and -1 <= quality <= 100
+            and pitch_rad - pitch_rad == 0.0 and roll_rad - roll_rad == 0.0 and yaw_rad - yaw_rad == 0.0  # finite
+        ):  # refused there as correction_payload refuses it, or framed there (a time from 2**63 on)
+            return ep.frame(_ODOMETRY, correction_payload(time_usec, pitch_rad, roll_rad, yaw_rad, quality))
+        n = lane.correction_frame(*self._views, self._frame, time_usec, float(pitch_rad), float(roll_rad), float(yaw_rad), quality, *ep.take_header(), *self._msg)
+        if n < 0:  # the checks above are the kernel's: never
+            raise RuntimeError("correction_frame refused a correction that correction_payload takes")
+        return ep.signed(self._frame[:n].tobytes())
+
+
+_TIME_LIMIT = 2**63  # the kernel's time is an int64
 
 
 def decode_correction(msg: mavlink.MAVLink_odometry_message) -> Correction:

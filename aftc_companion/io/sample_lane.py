@@ -1,6 +1,6 @@
 """The sample assembler's arithmetic, compiled, and the daemon's lane from a datagram to a sample.
 
-Three kernels, built ahead of time with the core's (:mod:`aftc_companion.io.kernels`):
+Four kernels, built ahead of time with the core's (:mod:`aftc_companion.io.kernels`):
 
 :func:`assemble`
     One sample message into the assembler's state: the newest HIGHRES_IMU, ATTITUDE_TARGET
@@ -17,6 +17,10 @@ Three kernels, built ahead of time with the core's (:mod:`aftc_companion.io.kern
 :func:`sequence_gap`
     The frames lost before one of the autopilot's, from its sequence number: the lane's count,
     and the daemon's for the frames its Python handles (signed ones, a tlog's).
+:func:`correction_frame`
+    The answer: a sample's ODOMETRY correction framed (payload, header, CRC) in one call, byte
+    for byte as ``MavlinkEndpoint.frame`` frames ``correction_payload`` (about 14 us of Python a
+    sample, cold, before).
 
 The state, counters and parameters are arrays whose layout the constants below name.
 """
@@ -34,6 +38,7 @@ __all__ = [
     "assemble",
     "lane_step",
     "sequence_gap",
+    "correction_frame",
     "Walk",
     "new_state",
     "new_link",
@@ -42,6 +47,7 @@ __all__ = [
     "N_COUNTS",
     "N_LINK",
     "N_OUT",
+    "N_FRAME_BYTES",
 ]
 
 # message kinds (the assembler's input) and the sample ids they come from, in this order
@@ -76,6 +82,8 @@ N_PARAMS = 6
 N_LINK = L_BY_KIND + 4
 #: out: a sample's thirteen fields in ImuSample's order
 N_OUT = 13
+#: a MAVLink 2 frame's largest size without its signature (header, payload, CRC)
+N_FRAME_BYTES = 10 + 255 + 2
 
 _HEADER = 10
 _SIGNATURE = 13
@@ -219,6 +227,58 @@ def sequence_gap(link, seq):  # pragma: no cover - compiled
         return 0
     skipped = (seq - last - 1) & 0xFF
     return skipped if skipped < 128 else 0  # more is a duplicate or a reordered frame, not a loss
+
+
+@kernel("(u1[::1], f4[::1], u8[::1], i8, u1[::1], i8, f8, f8, f8, i8, i8, i8, i8, i8, i8, u1) -> i8")
+def correction_frame(pay, pay_f4, pay_u8, n_pay, frame, time_usec, pitch, roll, yaw, quality, seq, sysid, compid, incompat, msgid, crc_extra):  # pragma: no cover - compiled
+    """The daemon's answer framed in one call: into ``pay`` (8-aligned, its first ``n_pay`` bytes
+    an ODOMETRY payload whose constant fields are filled, ``pay_f4``/``pay_u8`` its views) the
+    time, the float32 quaternion of ZYX ``roll``/``pitch``/``yaw`` (``pitch_to_quaternion``'s
+    arithmetic) and the quality (the last byte); into ``frame`` the MAVLink 2 frame of it: the
+    header (``seq``, ``sysid``, ``compid``, ``incompat``), the payload with its trailing zeros
+    trimmed, the CRC (MCRF4XX with ``crc_extra``). Returns the frame's length (no signature), or
+    -1 for what ``correction_payload`` refuses (a negative time, an angle not finite, a quality
+    outside -1..100; nothing written then)."""
+    if time_usec < 0 or quality < -1 or quality > 100:
+        return -1
+    if not (math.isfinite(pitch) and math.isfinite(roll) and math.isfinite(yaw)):
+        return -1
+    cr = math.cos(roll / 2)
+    sr = math.sin(roll / 2)
+    cp = math.cos(pitch / 2)
+    sp = math.sin(pitch / 2)
+    cy = math.cos(yaw / 2)
+    sy = math.sin(yaw / 2)
+    pay_u8[0] = np.uint64(time_usec)
+    pay_f4[5] = np.float32(cr * cp * cy + sr * sp * sy)
+    pay_f4[6] = np.float32(sr * cp * cy - cr * sp * sy)
+    pay_f4[7] = np.float32(cr * sp * cy + sr * cp * sy)
+    pay_f4[8] = np.float32(cr * cp * sy - sr * sp * cy)
+    pay[n_pay - 1] = np.uint8(quality & 0xFF)
+    n = n_pay
+    while n > 1 and pay[n - 1] == 0:  # MAVLink 2 trims trailing zeros
+        n -= 1
+    frame[0] = _MARKER_V2
+    frame[1] = n
+    frame[2] = incompat
+    frame[3] = 0
+    frame[4] = seq & 0xFF
+    frame[5] = sysid
+    frame[6] = compid
+    frame[7] = msgid & 0xFF
+    frame[8] = (msgid >> 8) & 0xFF
+    frame[9] = (msgid >> 16) & 0xFF
+    for i in range(n):
+        frame[_HEADER + i] = pay[i]
+    crc = 0xFFFF
+    for i in range(1, _HEADER + n + 1):
+        b = np.int64(frame[i]) if i < _HEADER + n else np.int64(crc_extra)
+        tmp = (b ^ (crc & 0xFF)) & 0xFF
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    frame[_HEADER + n] = crc & 0xFF
+    frame[_HEADER + n + 1] = crc >> 8
+    return _HEADER + n + 2
 
 
 @kernel("(u1[::1], i8, i8, i8, i8[::1], u1[::1], i8[::1], u1[::1], f4[::1], u4[::1], u8[::1], f8[::1], f8[::1], i8[::1], f8[::1], i8[::1], f8[::1]) -> (i8, i8, i8)")

@@ -42,7 +42,7 @@ from aftc_companion.core.samples import ImuSample
 from aftc_companion.io import sample_lane
 from aftc_companion.io.hot_frames import HotMessage, hot_message_class
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
-from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, FlightPhase, SampleAssembler, correction_payload, float32_or_nan, mavlink
+from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, CorrectionFramer, FlightPhase, SampleAssembler, float32_or_nan, mavlink
 from aftc_companion.io.models import load_models
 from aftc_companion.io.processes import memory_mb, write_json_atomic
 from aftc_companion.io.systemd import Notifier
@@ -64,7 +64,6 @@ STREAM_MESSAGE_IDS = SAMPLE_MESSAGE_IDS
 OPTIONAL_STREAM_TRIES = 3
 #: The flight phase's stream (landed state) and its rate (Hz): PX4 may not stream it by default.
 PHASE_STREAM = (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)
-_ODOMETRY = mavlink.MAVLink_odometry_message
 #: The classes of the sample messages hot_frames decodes (the daemon's per-frame fast path).
 _HOT_TYPES = frozenset(hot_message_class(mid) for mid in SAMPLE_MESSAGE_IDS)
 _ATT_PITCH = mavlink.MAVLink_attitude_message.ordered_fieldnames.index("pitch")  # in its flat values
@@ -118,6 +117,7 @@ class Companion:
             warm_up(self.models, dcfg)
         signing = Signing.from_file(settings.signing_key_file, accept_unsigned=settings.accept_unsigned) if settings.signing_key_file is not None else None
         self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id, signing=signing)
+        self._correction_frame = CorrectionFramer(self.endpoint)
         self._autopilot = (settings.system_id, settings.autopilot_component_id)
         self._assembler = SampleAssembler(*self._autopilot)
         self._phase = FlightPhase(*self._autopilot)
@@ -289,13 +289,12 @@ class Companion:
         self.endpoint.queue_raw(frame)
 
     def _queue_correction(self, t_us: int, pitch_rad: float, roll_rad: float, yaw_rad: float, quality: int) -> None:
-        """The ODOMETRY answer of one sample: packed from its payload (the bytes pymavlink's
+        """The ODOMETRY answer of one sample: framed in one compiled call (the bytes pymavlink's
         message would pack, signed too, in a tenth of the time)."""
-        ep = self.endpoint
-        frame = ep.frame(_ODOMETRY, correction_payload(t_us, pitch_rad, roll_rad, yaw_rad, quality))
+        frame = self._correction_frame(t_us, pitch_rad, roll_rad, yaw_rad, quality)
         if self._tlog is not None:
             self._tlog.write(frame)
-        ep.queue_raw(frame)
+        self.endpoint.queue_raw(frame)
 
     def _flush(self) -> None:
         if self.endpoint.pending:
