@@ -227,7 +227,7 @@ def test_forests_load_off_the_sample_path_when_the_applied_control_comes_and_ans
     assert got == eager
     assert len(threads) == 1 and threads[0] is not threading.main_thread()
     assert stats.decisions == eager_stats.decisions > 0 and stats.decisions_without_models == 0
-    assert stats.detections == eager_stats.detections == 1 and stats.models_load_ms is not None
+    assert stats.detections == eager_stats.detections == 1 and stats.models_load_ms is not None and stats.models_load_cpu_s > 0.0
     assert comp.models is witness_models
 
 

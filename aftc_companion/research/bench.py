@@ -397,6 +397,7 @@ def bench_daemon(
     steps, flown = vehicle["steps"], vehicle["steps_on_correction"]
     fresh_pct = 100 * flown / max(1, steps)
     cpu = 100 * st["stream_cpu_s"] / st["stream_wall_s"] if st.get("stream_wall_s") else math.nan
+    load_cpu_s = st.get("models_load_cpu_s") or 0.0
     peak_mb = st.get("peak_rss_mb") or math.nan  # the daemon's own high-water mark (VmHWM), its whole life
     ru_maxrss_mb = pair.daemon.rusage.ru_maxrss / 1024 if pair.daemon.rusage is not None else math.nan  # this process's high-water at the spawn included
     rss_mb = st.get("rss_mb") or math.nan
@@ -411,7 +412,8 @@ def bench_daemon(
          f"dropped in the daemon's queue {st['link_dropped_in']}, by the kernel {st.get('kernel_drops')} (receive buffer {st.get('receive_buffer_bytes')} bytes), frames lost {st.get('frames_lost')}, samples missing {st.get('samples_missing')}, bad frames {st['bad_frames']}")
     fresh_goal = _verdict(f"quota_{tag}_fresh_pct", fresh_pct) if quota is not None and (profile, quota.share) in {(p, q) for p, _, q in QUOTA_RUNS} else ""
     _say(f"  corrections sent {st['corrections_sent']} (quality -1: {st['corrections_failed']}); steps flown on a fresh correction {flown} of {steps} ({fresh_pct:.3f} %)" + fresh_goal)
-    _say(f"  daemon cpu {cpu:.1f} % of one core while samples flowed{cal.share_text(cpu / 100, rate)} ({st['stream_cpu_s']:.2f} s in {st['stream_wall_s']:.2f} s; "
+    loaded = f" (of it the forests' load, once, on a worker thread: {load_cpu_s:.2f} s)" if load_cpu_s else ""
+    _say(f"  daemon cpu {cpu:.1f} % of one core while samples flowed{loaded}{cal.share_text(cpu / 100, rate)} ({st['stream_cpu_s']:.2f} s in {st['stream_wall_s']:.2f} s; "
          f"{st['cpu_time_s']:.1f} s over its {st['wall_time_s']:.1f} s of serving)" + (_verdict(f"daemon_{tag}_cpu_pct", cpu) if free else ""))
     _say(f"  daemon resident memory peak over its life {peak_mb:.0f} MB (loading the forest; its VmHWM)" + (_verdict("daemon_peak_rss_mb", peak_mb) if free else "")
          + f"; at the end {rss_mb:.0f} MB (private {st.get('rss_anon_mb') or math.nan:.0f} MB, the rest shared libraries' pages)")
@@ -432,7 +434,7 @@ def bench_daemon(
     return {
         "profile": profile, "rate_hz": rate, "mode": st.get("mode"), "steps": steps, "samples": st["samples"], "messages_received": sum(received.values()),
         "corrections_sent": st["corrections_sent"], "steps_flown": flown, "fresh_pct": fresh_pct, "overruns": vehicle["overruns"],
-        "cpu_pct": cpu, "cpu_cal_per_sample": cal.per_sample(cpu / 100, rate), "rss_mb": rss_mb, "rss_anon_mb": st.get("rss_anon_mb"), "peak_rss_mb": peak_mb, "ru_maxrss_mb": ru_maxrss_mb,
+        "cpu_pct": cpu, "cpu_cal_per_sample": cal.per_sample(cpu / 100, rate), "models_load_cpu_s": load_cpu_s, "rss_mb": rss_mb, "rss_anon_mb": st.get("rss_anon_mb"), "peak_rss_mb": peak_mb, "ru_maxrss_mb": ru_maxrss_mb,
         "latency_p50_ms": p50, "latency_p99_ms": p99, "latency_max_ms": mx,
         **{f"latency_{k}_cal": None if v is None else cal.ratio(v * 1e-3) for k, v in (("p50", p50), ("p99", p99), ("max", mx))},
         "ready_s": ready_s, "ready_cal": cal.ratio(ready_s), "vehicle_cpu_s": pair.vehicle.cpu_s, "daemon_cpu_s": pair.daemon.cpu_s, "quota": quota_doc,

@@ -475,7 +475,15 @@ class Companion:
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(MODELS_SWITCH_INTERVAL_S)
         loop = asyncio.get_running_loop()
-        loop.run_in_executor(None, self._models_loader).add_done_callback(self._models_arrived)
+        loop.run_in_executor(None, self._load_models).add_done_callback(self._models_arrived)
+
+    def _load_models(self):
+        """The loader, on the worker thread, its own CPU time counted (``stats.models_load_cpu_s``)."""
+        c0 = time.thread_time()
+        try:
+            return self._models_loader()
+        finally:
+            self.stats.models_load_cpu_s += time.thread_time() - c0
 
     def _models_arrived(self, fut: asyncio.Future) -> None:
         waited_ms = 1e3 * (self._clock() - (self._models_wanted_at or 0.0))

@@ -33,6 +33,7 @@ class CompanionStats:
     mode: str = "off"  # how the stream was diagnosed at the end: nominal, model-free, off
     kernels: str | None = None  # how the core's kernels ran: aot (built ahead of time), aot-checked, jit (numba's)
     models_load_ms: float | None = None  # forests loaded when the stream first carried the applied control, after this long (None: at the start, or never)
+    models_load_cpu_s: float = 0.0  # the CPU time of that load (its worker thread's own), within stream_cpu_s when it ran while samples flowed
     decisions_without_models: int = 0  # decision points passed while the forests were still loading (none taken)
     rate_hz: float | None = None  # the stream's rate, from its time stamps
     refused: dict[str, int] = field(default_factory=dict)  # samples the diagnoser refused, by reason
