@@ -58,6 +58,7 @@ KERNEL_MODULES = (
     "aftc_companion.core.witness",
     "aftc_companion.core.tracker",
     "aftc_companion.core.diagnosis.model_free",
+    "aftc_companion.core.diagnosis.imu_vote",
     "aftc_companion.core.diagnosis.nominal",
     "aftc_companion.core.estimator",
     "aftc_companion.io.sample_lane",

@@ -74,6 +74,8 @@ __all__ = [
     "correction_message",
     "correction_payload",
     "CorrectionFramer",
+    "scaled_imu_units",
+    "scaled_imu_si",
     "decode_correction",
     "SampleAssembler",
     "message_values",
@@ -209,9 +211,19 @@ def scaled_imu_message(instance: int, time_s: float, gyro_rad_s, accel_m_s2) -> 
     magnetometer (0), the temperature in cdegC; ``time_boot_ms`` the sample's time.
     """
     cls = _SCALED_IMU_CLASSES[instance]
-    acc = [_int16(a * 1000.0 / _G) for a in accel_m_s2]
-    gyr = [_int16(g * 1000.0) for g in gyro_rad_s]
+    acc, gyr = scaled_imu_units(gyro_rad_s, accel_m_s2)
     return cls(int(time_s * 1000.0), *acc, *gyr, 0, 0, 0, int(_TEMPERATURE_DEGC * 100))
+
+
+def scaled_imu_units(gyro_rad_s, accel_m_s2) -> tuple[list[int], list[int]]:
+    """An IMU sample in SCALED_IMU's units: (accelerometer in mG, gyro in mrad/s), int16 as PX4
+    converts them (truncated, clamped)."""
+    return [_int16(a * 1000.0 / _G) for a in accel_m_s2], [_int16(g * 1000.0) for g in gyro_rad_s]
+
+
+def scaled_imu_si(accel_mg, gyro_mrad_s) -> tuple[list[float], list[float]]:
+    """SCALED_IMU's fields back in SI units: (gyro in rad/s, accelerometer in m/s^2)."""
+    return [g * 1e-3 for g in gyro_mrad_s], [a * 1e-3 * _G for a in accel_mg]
 
 
 def attitude_target_message(sample: ImuSample) -> mavlink.MAVLink_attitude_target_message:

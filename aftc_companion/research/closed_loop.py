@@ -4,20 +4,24 @@ An edge module (it needs the simulator). Each firmware step: sense, hand the
 companion the sample at MAVLink precision (:func:`quantize_sample`), feed its
 theta_AFTC back through the external-pitch hook at the precision the ODOMETRY
 quaternion carries (:func:`correction_roundtrip`), actuate. The MAVLink
-lockstep run does the very same arithmetic over UDP.
+lockstep run does the very same arithmetic over UDP. In the px4 profile every IMU's
+sample of the step goes to the IMU vote too (``Diagnoser.update_imus``), at SCALED_IMU's
+precision (:func:`imu_samples`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from sitl_shim import kernel as K
 from sitl_shim.scenario import ScenarioConfig, ScenarioResult, Trace
 from sitl_shim.vehicle import Vehicle
 
 from aftc_companion.core.diagnosis import Diagnoser, DiagnoserConfig, DiagnoserModels
 from aftc_companion.core.samples import correction_roundtrip, quantize_sample
+from aftc_companion.io.mavlink_codec import scaled_imu_si, scaled_imu_units
 
-__all__ = ["aftc_loop", "aftc_step", "airborne_at", "run_aftc"]
+__all__ = ["aftc_loop", "aftc_step", "airborne_at", "imu_samples", "run_aftc"]
 
 
 def airborne_at(config: ScenarioConfig) -> float | None:
@@ -57,13 +61,27 @@ def aftc_loop(config: ScenarioConfig, models: DiagnoserModels, diagnoser_config:
     return veh, diag
 
 
+def imu_samples(row: np.ndarray, n_imus: int) -> tuple[list[list[float]], list[list[float]]]:
+    """Each IMU's published sample of a px4 trace row as a companion reads it from SCALED_IMU,
+    SCALED_IMU2 and SCALED_IMU3 (mrad/s and mG, truncated): (gyros in rad/s, accelerometers in m/s^2)."""
+    gyros, accels = [], []
+    for i in range(n_imus):
+        b = K.T_IMU_PUB + 6 * i
+        g, a = scaled_imu_si(*scaled_imu_units(row[b : b + 3], row[b + 3 : b + 6]))
+        gyros.append(g)
+        accels.append(a)
+    return gyros, accels
+
+
 def aftc_step(veh: Vehicle, diag: Diagnoser) -> np.ndarray:
     """One firmware step of the active loop (see the module docstring); the trace row."""
-    veh.sense()
+    row = veh.sense()
     if not veh.published:
         return veh.actuate()
     s = quantize_sample(veh.sample())
     out = diag.update(s)
+    if veh.profile == "px4":
+        diag.update_imus(s.time_s, *imu_samples(row, veh.sim.imu_count))
     if out.theta_aftc_rad is None:
         return veh.actuate()
     return veh.actuate(correction_roundtrip(out.theta_aftc_rad, s.roll_rad, s.yaw_rad), s.time_s)

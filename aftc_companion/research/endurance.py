@@ -44,7 +44,7 @@ from collections import Counter
 import numpy as np
 
 from aftc_companion.core.diagnosis import DiagnoserConfig, Method
-from aftc_companion.core.faults import FaultSpec
+from aftc_companion.core.faults import IMU_CHANNELS, FaultSpec
 from aftc_companion.research.jobs import executor_label, run_jobs, worker_models
 from sitl_shim.params import SimulationParams
 from sitl_shim.scenario import GustStep, ReferenceStep, ScenarioConfig
@@ -199,8 +199,17 @@ def _alarms(flight: dict) -> tuple[list[dict], float]:
 def _first_after_onset(flight: dict) -> dict | None:
     """The first fault detection at or after the flight's fault onset (None: none, or no fault)."""
     fault = flight["fault"]
-    after = [d for d in flight["detections"] if d["kind"] != "normal" and d["t_s"] >= fault["t_s"]] if fault else []
+    sensor = _sensor_of(fault) if fault else None
+    after = [d for d in flight["detections"] if d["kind"] != "normal" and d["t_s"] >= fault["t_s"] and _sensor_of(d) == sensor] if fault else []
     return after[0] if after else None
+
+
+def _sensor_of(d: dict) -> str:
+    """A detection's or a fault's sensor: ``pitch``, ``imu1.gyro_y``, ``imu?.gyro_y`` (the IMU vote's "an IMU unknown")."""
+    sensor, imu = d.get("sensor", "pitch"), d.get("imu")
+    if sensor not in IMU_CHANNELS:
+        return sensor
+    return f"imu{imu}.{sensor}" if imu is not None else f"imu?.{sensor}"
 
 
 def _detected(flight: dict, within_s: float = DETECT_WITHIN_S) -> bool:
@@ -217,13 +226,14 @@ def reflow_command(flight: dict) -> str:
 
 def summarise(flights: list[dict]) -> dict:
     """The campaign's figures from its flights (see the module docstring)."""
-    hours, rows, by_kind, unreported = 0.0, [], Counter(), Counter()
+    hours, rows, by_kind, by_sensor, unreported = 0.0, [], Counter(), Counter(), Counter()
     for f in flights:
         alarms, h = _alarms(f)
         hours += h
         for d in alarms:
             by_kind[d["kind"]] += 1
-            rows.append({"flight": f["flight"], "seed": f["seed"], "t_s": d["t_s"], "kind": d["kind"], "size_est": d["size_est"], "withdrawn_later": any(x.get("withdrawn") == d["kind"] and x["t_s"] > d["t_s"] for x in f["detections"]), "reflow": reflow_command(f)})
+            by_sensor[_sensor_of(d)] += 1
+            rows.append({"flight": f["flight"], "seed": f["seed"], "t_s": d["t_s"], "kind": d["kind"], "sensor": _sensor_of(d), "size_est": d["size_est"], "withdrawn_later": any(x.get("withdrawn") == d["kind"] and x["t_s"] > d["t_s"] for x in f["detections"]), "reflow": reflow_command(f)})
         unreported.update(f["unreported"])
     n = len(rows)
     faults = [f for f in flights if f["fault"] is not None]
@@ -242,6 +252,8 @@ def summarise(flights: list[dict]) -> dict:
         "per_hour": n / hours if hours else math.nan,
         "per_hour_upper95": poisson_upper(n, hours),
         "by_kind": {k: {"alarms": by_kind[k], "per_hour": by_kind[k] / hours if hours else math.nan, "per_hour_upper95": poisson_upper(by_kind[k], hours)} for k in (*FAULT_KINDS, "unknown")},
+        # by sensor: the attitude output's pitch, and each IMU channel the IMU vote named
+        "by_sensor": {k: {"alarms": v, "per_hour": v / hours if hours else math.nan, "per_hour_upper95": poisson_upper(v, hours)} for k, v in sorted(by_sensor.items())},
         "unreported": dict(unreported),
         "detection": power,
         "alarms": rows,
@@ -277,6 +289,8 @@ def run_endurance_suite(hours: float, profile: str = "paper", rate_hz: float | N
       f"95 % upper bound {doc['per_hour_upper95']:.4f}")
     for kind, row in doc["by_kind"].items():
         p(f"    {kind:13s} {row['alarms']:4d}   {row['per_hour']:.4f} per hour   upper {row['per_hour_upper95']:.4f}")
+    sensors = ", ".join(f"{k} {row['alarms']}" for k, row in doc["by_sensor"].items())
+    p(f"  by sensor: {sensors or 'none'}")
     p(f"  below the reportable size (logged, not shown): {sum(doc['unreported'].values())} {dict(sorted(doc['unreported'].items()))}")
     for kind, row in doc["detection"].items():
         p(f"  faults flown, {kind:13s} detected as such within {DETECT_WITHIN_S:g} s: {row['detected']} of {row['flights']} ({row['detected_pct']:.1f} %), at all: {row['detected_ever']}")

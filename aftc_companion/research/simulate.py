@@ -10,7 +10,7 @@ import json
 import sys
 
 from aftc_companion.core.diagnosis import DiagnoserConfig
-from aftc_companion.core.faults import FaultSpec
+from aftc_companion.core.faults import IMU_CHANNELS, FaultSpec
 from aftc_companion.core.forest import ModelArtifactError
 from aftc_companion.io.argparsing import EXIT_USAGE
 from aftc_companion.io.models import load_models
@@ -103,6 +103,16 @@ def _fault_words(f: dict) -> str:
     return f"{sensor}{f['kind']} {size} @ {f['t_s']:g} s"
 
 
+def _sensor_words(d: dict) -> str:
+    """A detection's sensor before its kind: none for the pitch, ``imu1 gyro_y``, ``gyro_y (IMU unknown)``."""
+    sensor = d.get("sensor", "pitch")
+    if sensor == "pitch":
+        return ""
+    if sensor in IMU_CHANNELS:
+        return f"imu{d['imu']} {sensor} " if d.get("imu") is not None else f"{sensor} (IMU unknown) "
+    return f"{sensor} "
+
+
 def _print_summary(doc: dict) -> None:
     faults = ", ".join(_fault_words(f) for f in doc["faults"]) or "none"
     m = doc["metrics"]
@@ -118,9 +128,9 @@ def _print_summary(doc: dict) -> None:
         print(f"  PX4 {e['kind']}: {e['sensor']} of IMU {e['imu'] if e['imu'] >= 0 else '(unknown)'} at {e['t_s']:.3f} s ({e['reason']}), {e['sensor']} of IMU {e['selected']} selected")
     for d in doc["detections"]:
         size = "" if d.get("size_est") is None else f" size {d['size_est']:.4g}"
-        print(f"  detected {d['kind']} at {d['t_s']:.3f} s{size}")
+        print(f"  detected {_sensor_words(d)}{d['kind']} at {d['t_s']:.3f} s{size}")
     for o in doc.get("unreported", ()):
-        print(f"  below the reportable size: {o['kind']} at {o['t_s']:.3f} s, size {o['size_est']:.4g} (not reported)")
+        print(f"  below the reportable size: {_sensor_words(o)}{o['kind']} at {o['t_s']:.3f} s, size {o['size_est']:.4g} (not reported)")
     print(
         "  settling "
         + _fmt(m["settling_time_s"], " s")

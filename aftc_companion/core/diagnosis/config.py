@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -83,6 +84,37 @@ class ReportMinimum(BaseModel):
         return abs(deviation) + self.z * se < self.minimum(kind)
 
 
+class ImuVoteConfig(BaseModel):
+    """The IMU vote's settings (:mod:`aftc_companion.core.diagnosis.imu_vote`); sizes in SI units."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    block_s: float = Field(0.04, gt=0, le=1, description="Block of samples the baseline and the CUSUM read (s).")
+    baseline_tau_s: float = Field(10.0, gt=0, le=600, description="Time constant of the residuals' learnt baseline and scales (s).")
+    warmup_s: float = Field(2.0, gt=0, le=60, description="Samples that only learn the baseline, after the start (s).")
+    update_z: float = Field(3.0, gt=0, le=100, description="A block beyond this many of its scale leaves the baseline as it was.")
+    cusum_k: float = Field(2.0, gt=0, le=20, description="The CUSUM's allowance (block scales).")
+    cusum_h: float = Field(16.0, gt=0, le=1000, description="The CUSUM's threshold (block scales).")
+    identify_s: float = Field(0.2, gt=0, le=5, description="Samples after a mean shift's alarm before its shape is read (s).")
+    lookback_s: float = Field(3.0, gt=0, le=3.5, description="How far before a mean shift's alarm its change point is looked for (s; the history holds 4096 samples).")
+    gain_motion: float = Field(6.0, gt=0, le=1000, description="A gain is read only where the motion over the window spans this many of the residual's sample scales per unit of the gain's size.")
+    outlier_z: float = Field(12.0, gt=0, le=1000, description="An outlier's sample: beyond this many sample scales.")
+    outlier_back_z: float = Field(4.0, gt=0, le=1000, description="... and the next one back within this many.")
+    stuck_repeats: int = Field(20, ge=2, le=10000, description="Equal values in a row that make a channel stuck (SCALED_IMU's 1 mrad/s steps repeat a healthy hovering gyro's value one sample in eight: 20 in a row, about once in 10^17).")
+    noise_ratio: float = Field(2.0, gt=1, le=1000, description="Noise: the residual's short sample scale (standard deviation) above this many times the baseline's.")
+    noise_hold_s: float = Field(0.3, gt=0, le=60, description="... for this long (s).")
+    noise_tau_s: float = Field(0.25, gt=0, le=60, description="Time constant of the short sample variance (s).")
+    gyro_ridge: float = Field(0.25, gt=0, le=1e3, description="Ridge of the gyro's learnt scale mismatch ((rad/s)^2 of motion variance).")
+    accel_ridge: float = Field(4.0, gt=0, le=1e4, description="Ridge of the accelerometer's learnt scale mismatch ((m/s^2)^2).")
+    gyro_floor_rad_s: float = Field(2e-4, gt=0, le=1, description="Least sample scale of a gyro residual (rad/s).")
+    accel_floor_m_s2: float = Field(2e-3, gt=0, le=10, description="Least sample scale of an accelerometer residual (m/s^2).")
+    min_gyro_bias_rad_s: float = Field(math.radians(0.3), ge=0, le=1, description="Least gyro bias, stuck error or outlier reported (rad/s): 0.3 deg/s, which EKF2's bias estimate absorbs within a minute.")
+    min_accel_bias_m_s2: float = Field(0.2, ge=0, le=100, description="Least accelerometer bias, stuck error or outlier reported (m/s^2): about 1.2 deg of tilt.")
+    min_gain: float = Field(0.05, ge=0, le=10, description="Least |gain - 1| reported: real IMUs' scales differ by up to about 1 %.")
+    min_gyro_drift_rad_s2: float = Field(math.radians(0.05), ge=0, le=1, description="Least gyro drift reported (rad/s per s).")
+    min_accel_drift_m_s3: float = Field(0.03, ge=0, le=10, description="Least accelerometer drift reported (m/s^2 per s).")
+
+
 class DiagnoserConfig(BaseModel):
     """Configuration of the streaming diagnoser; the defaults are our method."""
 
@@ -134,6 +166,7 @@ class DiagnoserConfig(BaseModel):
         ),
     )
     model_free: ModelFreeConfig = Field(default_factory=ModelFreeConfig, description="The model-free diagnosis.")
+    imu_vote: ImuVoteConfig = Field(default_factory=ImuVoteConfig, description="The IMUs against each other (Diagnoser.update_imus): which IMU channel failed.")
     models_rate_hz: float = Field(1000.0, gt=0, le=10_000, description="Sample rate the nominal model and the shipped forests were built for (Hz): the shim's 1 kHz.")
     rate_tolerance: float = Field(0.02, gt=0, lt=0.5, description="A stream whose median period is within this share of 1/models_rate_hz counts as at the models' rate.")
     min_rate_hz: float = Field(50.0, gt=0, le=1000, description="Lowest stream rate diagnosed (Hz); below it the diagnoser says so and stands aside.")

@@ -37,11 +37,13 @@ import numpy as np
 
 from aftc_companion.core.diagnosis.compensation import Correction, compensated_fault
 from aftc_companion.core.diagnosis.config import DiagnoserConfig
+from aftc_companion.core.diagnosis.imu_vote import ImuVote
 from aftc_companion.core.diagnosis.methods import WINDOW
 from aftc_companion.core.diagnosis.model_free import ModelFreeDiagnosis
 from aftc_companion.core.diagnosis.nominal import DiagnoserModels, NominalDiagnosis
 from aftc_companion.core.diagnosis.status import Detection, DiagnoserOutput, DiagnosisEvent, FaultStatus, Observation, evolve_status, status_at
 from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.faults import MAX_IMUS
 from aftc_companion.core.feature_sets import feature_names
 from aftc_companion.core.method import Method
 from aftc_companion.core.samples import ImuSample
@@ -105,6 +107,7 @@ class Diagnoser:
         self._periods: collections.deque[float] = collections.deque(maxlen=_RATE_WINDOW)
         self._samples = 0
         self._record: list[Detection] = []  # detections of engines handed over
+        self._imu_vote: ImuVote | None = None
         #: the changes confirmed but too small to report (:class:`Observation`), the newest
         #: OBSERVATIONS_KEPT of them, and their count by kind (every one)
         self.observations: collections.deque[Observation] = collections.deque(maxlen=OBSERVATIONS_KEPT)
@@ -130,9 +133,39 @@ class Diagnoser:
 
     @property
     def detections(self) -> tuple[Detection, ...]:
-        """Every detection since the start or the last reset, with its revisions applied."""
+        """Every detection since the start or the last reset, with its revisions applied: the
+        attitude output's, and the IMUs' (:meth:`update_imus`) in time order among them."""
         own = self._engine.detections if self._engine is not None else ()
-        return (*self._record, *own)
+        if self._imu_vote is None or not self._imu_vote.detections:
+            return (*self._record, *own)
+        return tuple(sorted((*self._record, *own, *self._imu_vote.detections), key=lambda d: d.t_s))
+
+    @property
+    def imu_vote(self) -> ImuVote | None:
+        """The IMU vote, once :meth:`update_imus` was called (None before)."""
+        return self._imu_vote
+
+    def update_imus(self, t_s: float, gyro, accel) -> tuple[DiagnosisEvent, ...]:
+        """Every IMU's sample of one instant, ``gyro`` (rad/s) and ``accel`` (m/s^2) of shape
+        (n, 3), FRD, n the IMUs (1 to 3, fixed by the first call), into the IMU vote
+        (:mod:`~aftc_companion.core.diagnosis.imu_vote`): which channel of which IMU failed.
+        Returns its events, which :attr:`detections` holds too (an Observation is counted in
+        :attr:`unreported`). Never raises on input: a sample with another number of IMUs, not
+        finite, or not later than the last is refused (``imu_vote.refused``)."""
+        vote = self._imu_vote
+        if vote is None:
+            vote = self._imu_vote = ImuVote(max(1, min(len(gyro), MAX_IMUS)), self.config.imu_vote)
+        if len(gyro) != vote.n_imus or len(accel) != vote.n_imus:
+            vote.refused += 1
+            return ()
+        try:
+            events = vote.update(t_s, gyro, accel)
+        except (ValueError, TypeError):  # not (n, 3) numbers
+            vote.refused += 1
+            return ()
+        if events:
+            self._observed(events)
+        return tuple(events)
 
     @property
     def decision_pending(self) -> bool:

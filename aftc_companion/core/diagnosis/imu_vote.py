@@ -1,0 +1,502 @@
+"""Which IMU failed: the IMUs of one vehicle against each other (analytical redundancy, ours).
+
+A Pixhawk-class board carries two or three IMUs on one rigid body: in healthy flight their
+gyros and accelerometers read the same motion, apart from each one's noise, vibration, small
+calibration offsets and scale mismatch. A fault of one channel of one IMU (``imu1.gyro_y``) is
+then a change of that channel's **residual** against the others, however the vehicle moves and
+whatever the estimator makes of it (EKF2 propagates its attitude with the selected gyro, so a
+gyro fault reaches the attitude output smoothly: the attitude-output diagnosis cannot see it).
+
+**The residual.** With three IMUs, each IMU's channel against the median of the three (a fault
+of one moves its own residual alone, so the vote isolates it); with two, the difference of the
+two (a fault is seen and its channel named, the IMU only where the fault marks its own signal:
+stuck, an outlier, noise; a bias, a gain or a drift on one of two IMUs is "an IMU unknown", as
+PX4's EKF2 selector says of two). One IMU has no residual here; its stuck channel is still
+caught (below).
+
+**The baseline.** Each residual's healthy part is learnt, per ``block_s`` block of samples, as
+an offset plus a scale mismatch times the channel's motion (the median, or the pair's mean):
+exponentially weighted over ``baseline_tau_s``, ridge-regularised (``gyro_ridge`` /
+``accel_ridge``: no mismatch is learnt from too little motion), frozen while the block is
+beyond ``update_z`` of the baseline's own scale. Everything below is in units of that scale.
+
+**Decisions**, all per channel and per residual:
+
+- a **mean shift** (bias, gain, drift): a two-sided CUSUM of the blocks' standardised residual
+  (``cusum_k`` allowance, ``cusum_h`` threshold; onset where the sum left zero). The shape is
+  identified ``identify_s`` after the alarm, by least squares over every sample since the
+  onset: a constant (``hard_over``, a bias), a ramp from the onset (``drift``) or a multiple of
+  the motion (``slow_varying``, a gain) - the gain only where the motion varied enough to tell
+  it from a bias (``gain_motion``), as the attitude diagnosis reads a step at a level pitch;
+- an **outlier**: one sample beyond ``outlier_z`` of the sample scale whose next sample is back
+  within ``outlier_back_z`` (the sample is kept out of the baseline);
+- **stuck**: ``stuck_repeats`` equal values of the channel in a row (its own signal: a MEMS
+  channel in flight never repeats a float32 value; PX4's DataValidator waits for 100 and for
+  every axis);
+- **noise**: the residual's sample scale over ``noise_tau_s`` above ``noise_ratio`` times its
+  baseline for ``noise_hold_s``.
+
+Sizes are in the fault syntax's display units (:mod:`aftc_companion.core.faults`): deg/s and
+m/s^2 for a bias, an outlier (as published: PX4's sample is the mean of the raw samples since
+the last, so a raw spike appears divided by their number) and a stuck value, the gain, the
+drift's deg/s per s or m/s^2 per s, and the noise's ratio of standard deviations. A change
+below ``min_*`` is an :class:`~.status.Observation`, counted and not reported. After a fault
+is reported on a channel, that channel is watched no more (no recovery yet).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from aftc_companion.core.diagnosis.config import ImuVoteConfig
+from aftc_companion.core.diagnosis.status import Detection, DiagnosisEvent, Observation
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.faults import IMU_CHANNELS, MAX_IMUS
+from aftc_companion.core.kernels import kernel
+
+__all__ = ["ImuVote", "IMU_HISTORY"]
+
+#: Samples of residual history kept for identification (about 4 s at 1 kHz).
+IMU_HISTORY = 4096
+#: SCALED_IMU's range (int16 mrad/s and mG), less a count: a channel repeating it is saturated
+_GYRO_LIMIT_RAD_S = 32.766
+_ACCEL_LIMIT_M_S2 = 32.766 * 9.80665
+N_CH = 6
+
+# per residual and channel (ms[stream, channel, field])
+(M_BSUM, M_BSIG, M_BN, M_BT0, M_W, M_SY, M_SS, M_SSS, M_SSY, M_SYY_RES, M_MU, M_GAMMA, M_VAR, M_SP, M_SN, M_T0P, M_T0N,
+ M_STATE, M_VS, M_VL, M_RPREV, M_NOISE_T, M_PEND, M_PEND_E, M_PEND_T, M_PEND_R, M_PEND_S, M_READY) = range(28)
+N_M = 28
+# per IMU and channel (own[imu, channel, field])
+(O_PREV, O_REP, O_T0, O_DONE, O_VS, O_VL, O_DPREV, O_HAS) = range(8)
+N_O = 8
+# the globals (g[...])
+(G_K, G_TPREV, G_T0, G_BLOCK_T0) = range(4)
+N_G = 4
+# the parameters (prm[...])
+(P_BLOCK_S, P_TAU_S, P_UPDATE_Z, P_K, P_H, P_WARMUP_S, P_OUT_Z, P_OUT_BACK_Z, P_STUCK_N, P_NOISE_RATIO, P_NOISE_HOLD_S,
+ P_NOISE_TAU_S, P_GYRO_RIDGE, P_ACCEL_RIDGE, P_GYRO_FLOOR, P_ACCEL_FLOOR) = range(16)
+N_P = 16
+# the states of a residual's channel
+S_WATCH, S_ALARM, S_DONE = 0.0, 1.0, 2.0
+# events (ev[i] = code, stream or imu, channel, a, b)
+E_SHIFT, E_OUTLIER, E_STUCK, E_NOISE = 1, 2, 3, 4
+
+
+@kernel()
+def _residuals(x, n, r, s):  # pragma: no cover - compiled
+    """Each residual (the median's with 3 IMUs, the pair's with 2) and the channel's motion."""
+    for c in range(N_CH):
+        if n >= 3:
+            a, b, d = x[0, c], x[1, c], x[2, c]
+            med = max(min(a, b), min(max(a, b), d))
+            for i in range(3):
+                r[i, c] = x[i, c] - med
+            s[c] = med
+        else:
+            r[0, c] = x[0, c] - x[1, c]
+            s[c] = 0.5 * (x[0, c] + x[1, c])
+
+
+@kernel("(f8[::1], f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1], f8[:, ::1], f8[::1], f8[::1], i8, f8, f8[:, ::1], f8[:, ::1]) -> i8")
+def vote_step(g, ms, own, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cover - compiled
+    """One sample ``x`` (n IMUs x 6 channels, SI units) at ``t``: the residuals, their baselines,
+    the decisions; events into ``ev`` (returns how many). Histories ``hr``/``hs``/``ht`` are rings
+    of IMU_HISTORY samples indexed by the sample count ``g[G_K]``."""
+    cap = ht.size
+    k = int(g[G_K])
+    dt = t - g[G_TPREV] if k > 0 else 0.0
+    if k == 0:
+        g[G_T0] = t
+        g[G_BLOCK_T0] = t
+    g[G_TPREV] = t
+    g[G_K] = k + 1
+    n_ev = 0
+    # own signals: stuck, and each IMU's own first-difference scale (the noise's IMU with two)
+    for i in range(n):
+        for c in range(N_CH):
+            v = x[i, c]
+            if own[i, c, O_HAS] != 0.0 and v == own[i, c, O_PREV]:
+                own[i, c, O_REP] += 1.0
+            else:
+                own[i, c, O_REP] = 0.0
+                own[i, c, O_T0] = t
+            if own[i, c, O_HAS] != 0.0 and dt > 0.0:
+                d = v - own[i, c, O_PREV]
+                dd = d - own[i, c, O_DPREV]  # the second difference: the motion's slope taken out
+                own[i, c, O_DPREV] = d
+                q = 0.25 * dd * dd
+                a_s = min(1.0, dt / prm[P_NOISE_TAU_S])
+                a_l = min(1.0, dt / prm[P_TAU_S])
+                own[i, c, O_VS] += a_s * (q - own[i, c, O_VS])
+                if own[i, c, O_VL] == 0.0 or own[i, c, O_VS] < 2.0 * own[i, c, O_VL] or t - g[G_T0] < prm[P_WARMUP_S]:
+                    own[i, c, O_VL] += (a_l if t - g[G_T0] >= prm[P_WARMUP_S] else min(1.0, dt / max(t - g[G_T0], dt))) * (q - own[i, c, O_VL])
+            own[i, c, O_PREV] = v
+            own[i, c, O_HAS] = 1.0
+            if own[i, c, O_REP] >= prm[P_STUCK_N] and own[i, c, O_DONE] == 0.0:
+                own[i, c, O_DONE] = 1.0
+                if n_ev < ev.shape[0]:
+                    ev[n_ev, 0] = E_STUCK
+                    ev[n_ev, 1] = i
+                    ev[n_ev, 2] = c
+                    ev[n_ev, 3] = v
+                    ev[n_ev, 4] = own[i, c, O_T0]
+                    n_ev += 1
+    if n < 2:
+        return n_ev
+    n_s = n if n >= 3 else 1
+    r = np.empty((3, N_CH))
+    s = np.empty(N_CH)
+    _residuals(x, n, r, s)
+    j = k % cap
+    ht[j] = t
+    for c in range(N_CH):
+        hs[c, j] = s[c]
+        for i in range(n_s):
+            hr[i, c, j] = r[i, c]
+    warm = t - g[G_T0] < prm[P_WARMUP_S]
+    block_end = t - g[G_BLOCK_T0] >= prm[P_BLOCK_S]
+    for c in range(N_CH):
+        ridge = prm[P_GYRO_RIDGE] if c < 3 else prm[P_ACCEL_RIDGE]
+        floor = prm[P_GYRO_FLOOR] if c < 3 else prm[P_ACCEL_FLOOR]
+        for i in range(n_s):
+            m = ms[i, c]
+            rv = r[i, c]
+            if m[M_STATE] == S_DONE:
+                continue
+            pred = m[M_MU] + m[M_GAMMA] * s[c]
+            e = rv - pred
+            sd = max(math.sqrt(m[M_VL]), floor)
+            withheld = False
+            was_pending = m[M_PEND] != 0.0
+            ready = not warm and m[M_READY] > 0.0
+            if ready:
+                # an outlier: one sample far out, the next back
+                if was_pending:
+                    m[M_PEND] = 0.0
+                    if abs(e) < prm[P_OUT_BACK_Z] * sd:
+                        if n_ev < ev.shape[0]:
+                            ev[n_ev, 0] = E_OUTLIER
+                            ev[n_ev, 1] = i
+                            ev[n_ev, 2] = c
+                            ev[n_ev, 3] = m[M_PEND_E]
+                            ev[n_ev, 4] = m[M_PEND_T]
+                            n_ev += 1
+                    else:  # it stayed: the withheld sample goes into the block after all
+                        m[M_BSUM] += m[M_PEND_R]
+                        m[M_BSIG] += m[M_PEND_S]
+                        m[M_BN] += 1.0
+                elif abs(e) > prm[P_OUT_Z] * sd and m[M_STATE] == S_WATCH:
+                    m[M_PEND] = 1.0
+                    m[M_PEND_E] = e
+                    m[M_PEND_T] = t
+                    m[M_PEND_R] = rv
+                    m[M_PEND_S] = s[c]
+                    withheld = True
+            # the sample scale (the residual's first difference), short and long; not across a
+            # sample withheld as a possible outlier (into it, nor out of it)
+            if dt > 0.0 and k > 0 and not withheld and not was_pending:
+                d = rv - m[M_RPREV]
+                q = 0.5 * d * d
+                m[M_VS] += min(1.0, dt / prm[P_NOISE_TAU_S]) * (q - m[M_VS])
+                if warm:
+                    m[M_VL] += min(1.0, dt / max(t - g[G_T0], dt)) * (q - m[M_VL])
+                elif m[M_VS] < 2.0 * m[M_VL]:
+                    m[M_VL] += min(1.0, dt / prm[P_TAU_S]) * (q - m[M_VL])
+            m[M_RPREV] = rv
+            if ready:
+                # noise: the short scale far above the long one, held
+                if m[M_VS] > prm[P_NOISE_RATIO] * max(m[M_VL], floor * floor) and m[M_STATE] == S_WATCH:
+                    if m[M_NOISE_T] == 0.0:
+                        m[M_NOISE_T] = t
+                    elif t - m[M_NOISE_T] >= prm[P_NOISE_HOLD_S]:
+                        m[M_STATE] = S_DONE
+                        if n_ev < ev.shape[0]:
+                            ev[n_ev, 0] = E_NOISE
+                            ev[n_ev, 1] = i
+                            ev[n_ev, 2] = c
+                            ev[n_ev, 3] = math.sqrt(m[M_VS] / max(m[M_VL], floor * floor))
+                            ev[n_ev, 4] = m[M_NOISE_T]
+                            n_ev += 1
+                        continue
+                else:
+                    m[M_NOISE_T] = 0.0
+            if not withheld:
+                m[M_BSUM] += rv
+                m[M_BSIG] += s[c]
+                m[M_BN] += 1.0
+            if not block_end or m[M_BN] == 0.0:
+                continue
+            y = m[M_BSUM] / m[M_BN]
+            sg = m[M_BSIG] / m[M_BN]
+            t_block = g[G_BLOCK_T0]
+            m[M_BSUM] = 0.0
+            m[M_BSIG] = 0.0
+            m[M_BN] = 0.0
+            if m[M_STATE] == S_ALARM:
+                continue
+            res = y - (m[M_MU] + m[M_GAMMA] * sg)
+            z = 0.0
+            if m[M_READY] > 0.0 and m[M_VAR] > 0.0:
+                z = res / math.sqrt(m[M_VAR])
+            if not warm and m[M_READY] > 0.0:
+                sp = max(0.0, m[M_SP] + z - prm[P_K])
+                sn = max(0.0, m[M_SN] - z - prm[P_K])
+                if m[M_SP] == 0.0 and sp > 0.0:
+                    m[M_T0P] = t_block
+                if m[M_SN] == 0.0 and sn > 0.0:
+                    m[M_T0N] = t_block
+                m[M_SP] = sp
+                m[M_SN] = sn
+                if sp >= prm[P_H] or sn >= prm[P_H]:
+                    m[M_STATE] = S_ALARM
+                    if n_ev < ev.shape[0]:
+                        ev[n_ev, 0] = E_SHIFT
+                        ev[n_ev, 1] = i
+                        ev[n_ev, 2] = c
+                        ev[n_ev, 3] = m[M_T0P] if sp >= prm[P_H] else m[M_T0N]
+                        ev[n_ev, 4] = 1.0 if sp >= prm[P_H] else -1.0
+                        n_ev += 1
+                    continue
+            # the baseline: offset + mismatch x motion, exponentially weighted, frozen on a big block
+            if warm or m[M_READY] == 0.0 or abs(z) < prm[P_UPDATE_Z]:
+                a = min(1.0, prm[P_BLOCK_S] / prm[P_TAU_S])
+                if warm:
+                    a = 1.0 / (m[M_W] + 1.0)  # a plain mean over the warm-up
+                    m[M_W] += 1.0
+                m[M_SY] += a * (y - m[M_SY])
+                m[M_SS] += a * (sg - m[M_SS])
+                m[M_SSS] += a * (sg * sg - m[M_SSS])
+                m[M_SSY] += a * (sg * y - m[M_SSY])
+                var_s = max(0.0, m[M_SSS] - m[M_SS] * m[M_SS])
+                cov = m[M_SSY] - m[M_SS] * m[M_SY]
+                gamma = cov / (var_s + ridge)
+                mu = m[M_SY] - gamma * m[M_SS]
+                if m[M_READY] > 0.0 or warm:
+                    res = y - (mu + gamma * sg)
+                    m[M_VAR] += a * (res * res - m[M_VAR])
+                m[M_MU] = mu
+                m[M_GAMMA] = gamma
+                m[M_VAR] = max(m[M_VAR], floor * floor / 16.0)
+                if not warm:
+                    m[M_READY] = 1.0
+    if block_end:
+        g[G_BLOCK_T0] = t
+    return n_ev
+
+
+def _params(cfg: ImuVoteConfig) -> np.ndarray:
+    """The kernel's parameter array of ``cfg``."""
+    p = np.zeros(N_P)
+    p[P_BLOCK_S], p[P_TAU_S], p[P_UPDATE_Z], p[P_K], p[P_H], p[P_WARMUP_S] = cfg.block_s, cfg.baseline_tau_s, cfg.update_z, cfg.cusum_k, cfg.cusum_h, cfg.warmup_s
+    p[P_OUT_Z], p[P_OUT_BACK_Z], p[P_STUCK_N] = cfg.outlier_z, cfg.outlier_back_z, cfg.stuck_repeats
+    p[P_NOISE_RATIO], p[P_NOISE_HOLD_S], p[P_NOISE_TAU_S] = cfg.noise_ratio ** 2, cfg.noise_hold_s, cfg.noise_tau_s
+    p[P_GYRO_RIDGE], p[P_ACCEL_RIDGE], p[P_GYRO_FLOOR], p[P_ACCEL_FLOOR] = cfg.gyro_ridge, cfg.accel_ridge, cfg.gyro_floor_rad_s, cfg.accel_floor_m_s2
+    return p
+
+
+def _display(channel: int, value: float) -> float:
+    """An SI value of a channel in display units: deg/s for a gyro, m/s^2 as is."""
+    return math.degrees(value) if channel < 3 else value
+
+
+class ImuVote:
+    """The IMUs of one vehicle against each other (module docstring). Feed every sample of every
+    IMU, SI units, FRD: ``update(t_s, gyro, accel)`` with ``gyro``/``accel`` of shape (n, 3);
+    returns the events of the sample (:class:`~.status.Detection` with ``sensor`` and ``imu``:
+    None for "an IMU unknown", or :class:`~.status.Observation` below the reportable sizes)."""
+
+    def __init__(self, n_imus: int, config: ImuVoteConfig | None = None) -> None:
+        if not 1 <= n_imus <= MAX_IMUS:
+            raise ValueError(f"n_imus must be 1 to {MAX_IMUS}, got {n_imus}")
+        self.n_imus = n_imus
+        self.config = config if config is not None else ImuVoteConfig()
+        self._prm = _params(self.config)
+        self._g = np.zeros(N_G)
+        self._ms = np.zeros((MAX_IMUS, N_CH, N_M))
+        self._own = np.zeros((MAX_IMUS, N_CH, N_O))
+        self._hr = np.zeros((MAX_IMUS, N_CH, IMU_HISTORY))
+        self._hs = np.zeros((N_CH, IMU_HISTORY))
+        self._ht = np.zeros(IMU_HISTORY)
+        self._x = np.zeros((n_imus, N_CH))
+        self._before = np.full((2, n_imus, N_CH), np.nan)  # the two samples before this one (an outlier's IMU with two)
+        self._ev = np.zeros((16, 5))
+        #: the mean shifts awaiting identification, by channel: (the first alarm's time, {residual: (its alarm time, its CUSUM onset)})
+        self._pending: dict[int, tuple[float, dict[int, tuple[float, float]]]] = {}
+        self.detections: list[Detection] = []
+        self.observations: list[Observation] = []
+        self.samples = 0
+        self.refused = 0
+        self.saturated = 0  # channels that repeated SCALED_IMU's range limit (not reported as stuck)
+
+    def update(self, t_s: float, gyro, accel) -> list[DiagnosisEvent]:
+        x = self._x
+        x[:, :3] = gyro
+        x[:, 3:] = accel
+        if not (np.all(np.isfinite(x)) and math.isfinite(t_s) and (self.samples == 0 or t_s > self._g[G_TPREV])):
+            self.refused += 1
+            return []
+        self.samples += 1
+        before = self._before
+        n_ev = vote_step(self._g, self._ms, self._own, self._hr, self._hs, self._ht, self._prm, self.n_imus, float(t_s), x, self._ev)
+        events: list[DiagnosisEvent] = []
+        three = self.n_imus >= 3
+        for row in self._ev[:n_ev]:
+            code, who, c = int(row[0]), int(row[1]), int(row[2])  # who: the IMU (stuck) or the residual
+            if code == E_SHIFT:
+                first, alarms = self._pending.setdefault(c, (t_s, {}))
+                alarms[who] = (t_s, float(row[3]))
+            elif code == E_STUCK:
+                events += self._stuck(t_s, who, c, float(row[3]), float(row[4]))
+            elif code == E_OUTLIER:
+                events += self._report(t_s, FaultKind.OUTLIER, who if three else self._spiked_imu(c), c, float(row[3]), float(row[4]))
+            elif code == E_NOISE:
+                self._close_channel(c)
+                events += self._report(t_s, FaultKind.NOISE, who if three else self._noisy_imu(c), c, float(row[3]), float(row[4]))
+        before[0] = before[1]
+        before[1] = x
+        if self._pending:
+            for c in [c for c, (first, _) in self._pending.items() if t_s >= first + self.config.identify_s]:
+                _, alarms = self._pending.pop(c)
+                events += self._identify(t_s, c, alarms)
+        return events
+
+    def _close_channel(self, c: int) -> None:
+        """A fault found on channel ``c`` of one IMU: the channel's residuals, every IMU's (each
+        against a median or a pair that the fault now moves), are watched no more."""
+        self._ms[:, c, M_STATE] = S_DONE
+        self._pending.pop(c, None)
+
+    # --- the reports ---------------------------------------------------------------------
+    def _report(self, t_s: float, kind: FaultKind, imu: int, c: int, size_si: float, onset_t_s: float, se_si: float = math.nan) -> list[DiagnosisEvent]:
+        """A Detection (or an Observation below the reportable size) of channel ``c`` of ``imu``
+        (-1: unknown); ``se_si`` the size's standard error where it was fitted."""
+        cfg = self.config
+        gyro = c < 3
+        if kind in (FaultKind.SLOW_VARYING, FaultKind.NOISE):
+            size = size_si
+            small = abs(size - 1.0) < cfg.min_gain if kind is FaultKind.SLOW_VARYING else False
+        else:
+            size = _display(c, size_si)
+            if kind is FaultKind.DRIFT:
+                small = abs(size_si) < (cfg.min_gyro_drift_rad_s2 if gyro else cfg.min_accel_drift_m_s3)
+            else:
+                small = abs(size_si) < (cfg.min_gyro_bias_rad_s if gyro else cfg.min_accel_bias_m_s2)
+        sensor = IMU_CHANNELS[c]
+        imu_or_none = None if imu < 0 else imu
+        if small:
+            gain = kind in (FaultKind.SLOW_VARYING, FaultKind.NOISE)
+            dev = size - 1.0 if gain else size
+            se = se_si if gain else _display(c, se_si)
+            obs = Observation(t_s=t_s, kind=kind, size_est=size, onset_t_s=onset_t_s, deviation=dev, deviation_se=se, sensor=sensor, imu=imu_or_none)
+            self.observations.append(obs)
+            return [obs]
+        det = Detection(t_s=t_s, kind=kind, size_est=size, onset_t_s=onset_t_s, sensor=sensor, imu=imu_or_none)
+        self.detections.append(det)
+        return [det]
+
+    def _stuck(self, t_s: float, imu: int, c: int, value: float, onset_t_s: float) -> list[DiagnosisEvent]:
+        """A stuck channel, its value held (display units); a value at SCALED_IMU's int16 limit is
+        the range left, not a fault (counted in ``saturated``)."""
+        if abs(value) >= (_GYRO_LIMIT_RAD_S if c < 3 else _ACCEL_LIMIT_M_S2):
+            self.saturated += 1
+            return []
+        self._close_channel(c)
+        det = Detection(t_s=t_s, kind=FaultKind.STUCK, size_est=_display(c, value), onset_t_s=onset_t_s, sensor=IMU_CHANNELS[c], imu=imu)
+        self.detections.append(det)
+        return [det]
+
+    def _spiked_imu(self, c: int) -> int:
+        """An outlier's IMU with two: the one whose own signal left the line through its
+        neighbours at the spike (the sample before this one) by three times the other's, else unknown."""
+        x0, x1, x2 = self._before[0, :, c], self._before[1, :, c], self._x[:, c]
+        dev = np.abs(x1 - 0.5 * (x0 + x2))
+        if not np.all(np.isfinite(dev)):
+            return -1
+        hi = int(np.argmax(dev))
+        return hi if dev[hi] >= 3.0 * dev[1 - hi] else -1
+
+    def _noisy_imu(self, c: int) -> int:
+        """The noise's IMU with two: the one whose own signal's (second-difference) scale rose the
+        more, by a factor of two at least, else unknown."""
+        ratios = [self._own[i, c, O_VS] / max(self._own[i, c, O_VL], 1e-30) for i in range(2)]
+        hi = int(np.argmax(ratios))
+        return hi if ratios[hi] >= 2.0 * ratios[1 - hi] else -1
+
+    def _identify(self, t_s: float, c: int, alarms: dict[int, tuple[float, float]]) -> list[DiagnosisEvent]:
+        """A mean shift of channel ``c``: of the residuals that alarmed (with three IMUs a fault
+        of one moves the median, so another's may alarm too), the one whose fit explains the
+        most is the fault's IMU; then the channel is closed."""
+        fits = [(self._fit(stream, c, *alarm), stream) for stream, alarm in alarms.items()]
+        fits = [(f, stream) for f, stream in fits if f is not None]
+        self._close_channel(c)
+        if not fits:
+            return []
+        (kind, _, size, se, onset), stream = max(fits, key=lambda e: e[0][1])
+        return self._report(t_s, kind, stream if self.n_imus >= 3 else -1, c, size, onset, se)
+
+    def _fit(self, stream: int, c: int, alarm_t_s: float, cusum_onset_t_s: float) -> tuple[FaultKind, float, float, float, float] | None:
+        """The shape of one residual's mean shift: over the residual (less its baseline) of the
+        last ``lookback_s`` before the alarm and every sample since, the change point and the
+        shape (a step: bias; a ramp from the change point: drift; the motion times a factor:
+        gain) that fit it best by least squares, the change point no later than the alarm:
+        (kind, the sum of squares it explains, size in SI units or the gain, its standard error,
+        onset), or None without samples enough."""
+        cfg = self.config
+        k = int(self._g[G_K])
+        n = min(k, IMU_HISTORY)
+        idx = np.arange(k - n, k) % IMU_HISTORY
+        tt = self._ht[idx]
+        keep = tt >= min(cusum_onset_t_s, alarm_t_s - cfg.lookback_s)
+        tt = tt[keep]
+        if tt.size < 8:
+            return None
+        sig = self._hs[c, idx][keep]
+
+        def less_baseline(j: int) -> np.ndarray:
+            return self._hr[j, c, idx][keep] - (self._ms[j, c, M_MU] + self._ms[j, c, M_GAMMA] * sig)
+
+        res = less_baseline(stream)
+        if self.n_imus >= 3:  # against the mean of the other two (the median is the nearer of them): the whole size
+            res = res - np.mean([less_baseline(j) for j in range(self.n_imus) if j != stream], axis=0)
+        last = int(np.searchsorted(tt, alarm_t_s, side="right"))  # change points up to the alarm
+        total = float(res @ res)
+        best = None
+        for kind in (FaultKind.HARD_OVER, FaultKind.DRIFT, FaultKind.SLOW_VARYING):
+            num, den = _suffix_fit(kind, tt, res, sig)
+            num, den = num[1:last], den[1:last]
+            ok = den > 0
+            if not np.any(ok):
+                continue
+            explained = np.where(ok, num * num / np.where(ok, den, 1.0), -np.inf)
+            d = int(np.argmax(explained))
+            rss = total - float(explained[d])
+            if best is None or float(explained[d]) > best[1]:
+                best = (kind, float(explained[d]), float(num[d] / den[d]), math.sqrt(max(rss, 0.0) / max(1, tt.size - 2) / float(den[d])), float(tt[d + 1]))
+        if best is None:
+            return None
+        kind, explained, beta, se, onset = best
+        if kind is FaultKind.SLOW_VARYING:
+            after = sig[tt >= onset]
+            sd = max(math.sqrt(self._ms[stream, c, M_VL]), self._prm[P_GYRO_FLOOR] if c < 3 else self._prm[P_ACCEL_FLOOR])
+            if abs(beta) * float(np.ptp(after)) < cfg.gain_motion * sd:
+                # the motion cannot tell a gain from a bias: read as the bias it makes
+                kind, beta, se = FaultKind.HARD_OVER, beta * float(np.mean(after)), se * abs(float(np.mean(after)))
+        return kind, explained, (1.0 + beta if kind is FaultKind.SLOW_VARYING else beta), se, onset
+
+
+def _suffix_fit(kind: FaultKind, t: np.ndarray, r: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For every change point d (a sample index), the least-squares fit of ``r`` by the shape
+    from d on (zero before): its numerator and denominator (beta = num / den, the fit's gain in
+    RSS num^2 / den); a step (1), a ramp (t - t_d) or the motion ``s``."""
+    def suffix(v: np.ndarray) -> np.ndarray:
+        return np.cumsum(v[::-1])[::-1]
+
+    if kind is FaultKind.HARD_OVER:
+        return suffix(r), suffix(np.ones_like(r))
+    if kind is FaultKind.SLOW_VARYING:
+        return suffix(r * s), suffix(s * s)
+    # ramp u = t - t_d on i >= d: sum r u = S(rt) - t_d S(r); sum u^2 = S(t^2) - 2 t_d S(t) + N t_d^2
+    s_r, s_rt, s_t, s_tt, n = suffix(r), suffix(r * t), suffix(t), suffix(t * t), suffix(np.ones_like(r))
+    return s_rt - t * s_r, s_tt - 2 * t * s_t + n * t * t

@@ -1,0 +1,146 @@
+"""The IMU vote: which channel of which IMU failed, from the IMUs against each other, on the
+px4 profile's vehicle (its IMUs' own noise, vibration, biases and scale), flown with steps,
+a roll manoeuvre and a gust."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from aftc_companion.core.diagnosis import Detection, Diagnoser, DiagnoserConfig, Observation
+from aftc_companion.core.diagnosis.imu_vote import ImuVote
+from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.faults import parse_fault
+from aftc_companion.research.closed_loop import imu_samples
+from sitl_shim.params import SimulationParams
+from sitl_shim.scenario import GustStep, ReferenceStep, ScenarioConfig, run_scenario
+
+REFERENCE = (
+    ReferenceStep(t_s=0.0, pitch_rad=0.0),
+    ReferenceStep(t_s=3.0, pitch_rad=math.radians(10)),
+    ReferenceStep(t_s=6.0, pitch_rad=0.0, roll_rad=math.radians(15)),
+    ReferenceStep(t_s=9.0, pitch_rad=math.radians(-12)),
+    ReferenceStep(t_s=11.0, pitch_rad=0.0),
+)
+
+
+def _flight(n_imus: int, faults: tuple[str, ...] = (), seed: int = 5, duration_s: float = 14.0):
+    """The published samples of every IMU, as a companion reads them from SCALED_IMU: (t, gyros, accels)."""
+    sim = SimulationParams(profile="px4", imus=n_imus)
+    cfg = ScenarioConfig(seed=seed, duration_s=duration_s, sim=sim, faults=tuple(parse_fault(f) for f in faults), reference=REFERENCE, gusts=(GustStep(t_s=4.0, moment_nm=0.05),))
+    res = run_scenario(cfg)
+    rows = res.trace.data[res.trace.published]
+    t = res.trace["time_s"][res.trace.published] if "time_s" in res.trace.names else None
+    assert t is not None
+    return [(float(t[k]), *imu_samples(rows[k], n_imus)) for k in range(rows.shape[0])]
+
+
+def _vote(n_imus: int, faults: tuple[str, ...] = (), seed: int = 5) -> ImuVote:
+    v = ImuVote(n_imus)
+    for t, g, a in _flight(n_imus, faults, seed):
+        v.update(t, g, a)
+    return v
+
+
+@pytest.mark.parametrize(
+    ("fault", "kind", "size", "tol", "late_s"),
+    [
+        ("imu1.gyro_y=hard_over:1@5", FaultKind.HARD_OVER, 1.0, 0.1, 0.6),
+        ("imu2.gyro_x=hard_over:-0.5@5", FaultKind.HARD_OVER, -0.5, 0.08, 0.6),
+        ("imu0.accel_x=hard_over:0.5@5", FaultKind.HARD_OVER, 0.5, 0.05, 0.6),
+        # a gain shows only with motion: the gust's wake, then the roll step at 6 s
+        ("imu1.gyro_y=slow_varying:1.2@5", FaultKind.SLOW_VARYING, 1.2, 0.02, 1.5),
+        ("imu1.gyro_z=drift:2@5", FaultKind.DRIFT, 2.0, 0.4, 0.6),
+        ("imu2.accel_x=drift:0.3@5", FaultKind.DRIFT, 0.3, 0.06, 0.8),
+        ("imu0.gyro_y=outlier:20@5", FaultKind.OUTLIER, 20 / 4, 0.6, 0.1),  # the raw 1 kHz spike in a mean of four
+    ],
+)
+def test_three_imus_name_the_channel_the_imu_the_kind_and_the_size(fault, kind, size, tol, late_s):
+    spec = parse_fault(fault)
+    v = _vote(3, (fault,))
+    assert len(v.detections) == 1, v.detections
+    d = v.detections[0]
+    assert (d.sensor, d.imu, d.kind) == (spec.sensor, spec.imu, kind)
+    assert d.size_est == pytest.approx(size, abs=tol)
+    assert spec.t_s - 0.01 <= d.onset_t_s <= spec.t_s + (0.2 if kind is FaultKind.SLOW_VARYING else 0.05)
+    assert spec.t_s < d.t_s < spec.t_s + late_s
+
+
+def test_a_stuck_channel_is_caught_by_its_own_repeats_with_any_number_of_imus():
+    """(The IMU the vehicle does not fly on, where it has another: a stuck gyro_y that the rate
+    loop flies makes it depart, as PX4's, whose validator waits for every axis.)"""
+    for n in (1, 2, 3):
+        imu = n - 1
+        v = _vote(n, (f"imu{imu}.gyro_y=stuck:hold@5",))
+        d = v.detections[0]
+        assert (d.kind, d.sensor, d.imu) == (FaultKind.STUCK, "gyro_y", imu)
+        assert 5.0 <= d.t_s <= 5.2 and abs(d.onset_t_s - 5.0) < 0.01
+        assert n == 1 or len(v.detections) == 1, v.detections
+
+
+def test_with_two_imus_a_bias_names_the_channel_not_the_imu_but_an_outlier_and_noise_their_imu():
+    (bias,) = _vote(2, ("imu1.gyro_y=hard_over:1@5",)).detections
+    assert (bias.kind, bias.sensor, bias.imu) == (FaultKind.HARD_OVER, "gyro_y", None)
+    assert bias.size_est == pytest.approx(-1.0, abs=0.12)  # IMU 0's less IMU 1's
+    (spike,) = _vote(2, ("imu0.gyro_y=outlier:20@5",)).detections
+    assert (spike.kind, spike.sensor, spike.imu) == (FaultKind.OUTLIER, "gyro_y", 0)
+    (noisy,) = _vote(2, ("imu1.gyro_y=noise:3@5",)).detections
+    assert (noisy.kind, noisy.sensor, noisy.imu) == (FaultKind.NOISE, "gyro_y", 1)
+
+
+@pytest.mark.parametrize("n_imus", [2, 3])
+def test_healthy_flights_raise_nothing(n_imus):
+    """Steps to 10-15 deg, a roll step, a gust, six seeds: no detection, no observation."""
+    for seed in range(100, 106):
+        v = _vote(n_imus, seed=seed)
+        assert v.detections == [] and v.observations == [], (seed, v.detections, v.observations)
+
+
+def test_a_change_below_the_reportable_size_is_an_observation():
+    v = _vote(3, ("imu1.accel_x=hard_over:0.12@5",))  # the least reported: 0.2 m/s^2
+    assert v.detections == []
+    (obs,) = v.observations
+    assert (obs.kind, obs.sensor, obs.imu) == (FaultKind.HARD_OVER, "accel_x", 1)
+    assert obs.size_est == pytest.approx(0.12, abs=0.02) and obs.deviation == obs.size_est and obs.deviation_se > 0
+
+
+def test_bad_samples_are_refused_and_change_nothing():
+    v = ImuVote(3)
+    g = [[0.0, 0.0, 0.0]] * 3
+    a = [[0.0, 0.0, -9.8]] * 3
+    assert v.update(1.0, g, a) == [] and v.samples == 1
+    assert v.update(1.0, g, a) == [] and v.refused == 1  # not later
+    assert v.update(1.1, [[math.nan, 0, 0]] + g[1:], a) == [] and v.refused == 2
+    assert v.update(1.2, g, [[0.0, math.inf, -9.8]] + a[1:]) == [] and v.refused == 3
+    d = Diagnoser(None, DiagnoserConfig())
+    assert d.update_imus(1.0, g, a) == ()
+    assert d.update_imus(1.1, g[:2], a[:2]) == () and d.imu_vote.refused == 1  # another number of IMUs
+    assert d.update_imus(1.2, [[0.0, 0.0]] * 3, a) == () and d.imu_vote.refused == 2  # not (n, 3)
+    with pytest.raises(ValueError):
+        ImuVote(4)
+
+
+def test_the_diagnoser_holds_the_imu_detections_beside_the_attitudes_in_time_order():
+    d = Diagnoser(None, DiagnoserConfig())
+    events = []
+    for t, g, a in _flight(3, ("imu2.accel_y=hard_over:-0.6@5",)):
+        events += d.update_imus(t, g, a)
+    (det,) = [e for e in events if isinstance(e, Detection)]
+    assert (det.sensor, det.imu, det.kind) == ("accel_y", 2, FaultKind.HARD_OVER)
+    assert d.detections == (det,)
+    assert det.to_json()["sensor"] == "accel_y" and det.to_json()["imu"] == 2
+    small = Diagnoser(None, DiagnoserConfig())
+    for t, g, a in _flight(3, ("imu2.accel_y=hard_over:-0.12@5",)):
+        small.update_imus(t, g, a)
+    assert small.detections == () and small.unreported == {"hard_over": 1}
+    assert all(isinstance(o, Observation) for o in small.observations)
+
+
+def test_the_vote_state_stays_finite_over_a_flight():
+    v = ImuVote(3)
+    flight = _flight(3)
+    for t, g, a in flight:
+        v.update(t, g, a)
+    assert v.samples == len(flight) and np.all(np.isfinite(v._ms))
