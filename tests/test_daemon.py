@@ -23,6 +23,7 @@ from aftc_companion.apps.daemon import (
     statustext_messages,
 )
 from aftc_companion.apps.daemon.companion import SAMPLES_STALE_S, Companion
+from aftc_companion.apps.daemon.reports import detection_severity
 from aftc_companion.core.diagnosis import Detection, Diagnoser, DiagnoserConfig
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.io.link import MavlinkEndpoint, memory_pair
@@ -117,6 +118,22 @@ def test_detection_text_and_severity(kind, size, text, severity):
     assert STATUSTEXT_SEVERITY[kind] == severity
     (msg,) = statustext_messages(severity, text, 7)
     assert (msg.severity, msg.id, msg.chunk_seq) == (severity, 0, 0)
+
+
+@pytest.mark.parametrize(
+    ("det", "text", "severity"),
+    [
+        (Detection(12.007, FaultKind.HARD_OVER, 3.1, sensor="gyro_y", imu=0), "AFTC: imu0 gyro_y hard_over 3.1 deg/s @12.007s", mavlink.MAV_SEVERITY_CRITICAL),
+        (Detection(5.28, FaultKind.HARD_OVER, -0.923, sensor="gyro_y"), "AFTC: imu? gyro_y hard_over -0.923 deg/s @5.280s", mavlink.MAV_SEVERITY_CRITICAL),
+        (Detection(5.6, FaultKind.DRIFT, 0.318, sensor="accel_x", imu=2), "AFTC: imu2 accel_x drift 0.318 m/s^2/s @5.600s", mavlink.MAV_SEVERITY_ERROR),
+        (Detection(6.2, FaultKind.SLOW_VARYING, 1.2008, sensor="gyro_x", imu=1), "AFTC: imu1 gyro_x slow_varying x1.2 @6.200s", mavlink.MAV_SEVERITY_CRITICAL),
+        (Detection(5.004, FaultKind.OUTLIER, 2.048, sensor="accel_z", imu=1), "AFTC: imu1 accel_z outlier 2.05 m/s^2 @5.004s", mavlink.MAV_SEVERITY_WARNING),
+        (Detection(6.5, FaultKind.NOISE, 2.08, sensor="gyro_y", imu=1), "AFTC: imu1 gyro_y noise x2.08 @6.500s", mavlink.MAV_SEVERITY_WARNING),
+    ],
+)
+def test_an_imu_channels_detection_names_its_imu_and_channel_at_the_sensors_severity(det, text, severity):
+    assert detection_text(det) == text and len(text) <= 50
+    assert detection_severity(det) == severity
 
 
 def test_withdrawal_text_names_the_withdrawn_class():

@@ -104,12 +104,12 @@ def _fault_words(f: dict) -> str:
 
 
 def _sensor_words(d: dict) -> str:
-    """A detection's sensor before its kind: none for the pitch, ``imu1 gyro_y``, ``gyro_y (IMU unknown)``."""
+    """A detection's sensor before its kind: none for the pitch, ``imu1 gyro_y``, ``imu? gyro_y`` (the IMU unknown)."""
     sensor = d.get("sensor", "pitch")
     if sensor == "pitch":
         return ""
     if sensor in IMU_CHANNELS:
-        return f"imu{d['imu']} {sensor} " if d.get("imu") is not None else f"{sensor} (IMU unknown) "
+        return f"imu{d['imu'] if d.get('imu') is not None else '?'} {sensor} "
     return f"{sensor} "
 
 

@@ -13,6 +13,7 @@ if TYPE_CHECKING:  # the reports need no diagnoser at import time (aftc --help s
 
 __all__ = [
     "CORRECTION_QUALITY_FAILED",
+    "IMU_SEVERITY",
     "NAME_CONF",
     "NAME_CORR",
     "NAME_KIND",
@@ -66,8 +67,37 @@ _STATUSTEXT_CHUNK = 50
 _NAMED_VALUE_NAME_MAX = 10
 
 
+#: STATUSTEXT severity of an IMU channel's fault (the IMU vote): a failed gyro is what the rate
+#: loop flies on, CRITICAL; an accelerometer's, ERROR (the estimator's tilt drifts); a glitch
+#: or more noise, WARNING.
+IMU_SEVERITY: dict[tuple[bool, FaultKind], int] = {
+    **{(True, k): mavlink.MAV_SEVERITY_CRITICAL for k in (FaultKind.HARD_OVER, FaultKind.SLOW_VARYING, FaultKind.STUCK, FaultKind.DRIFT)},
+    **{(False, k): mavlink.MAV_SEVERITY_ERROR for k in (FaultKind.HARD_OVER, FaultKind.SLOW_VARYING, FaultKind.STUCK, FaultKind.DRIFT)},
+    **{(g, k): mavlink.MAV_SEVERITY_WARNING for g in (True, False) for k in (FaultKind.OUTLIER, FaultKind.NOISE, FaultKind.UNKNOWN)},
+}
+
+
+def _imu_text(det: Detection) -> str:
+    """``AFTC: imu0 gyro_y hard_over 3.1 deg/s @12.007s`` (``imu? gyro_y`` where the vote cannot tell which IMU)."""
+    who = f"imu{det.imu if det.imu is not None else '?'} {det.sensor}"
+    unit = "deg/s" if det.sensor.startswith("gyro") else "m/s^2"
+    size, kind = det.size_est, det.kind
+    if size is None or not math.isfinite(size):
+        what = ""
+    elif kind in (FaultKind.SLOW_VARYING, FaultKind.NOISE):
+        what = f" x{size:.3g}"
+    elif kind is FaultKind.DRIFT:
+        what = f" {size:.3g} {unit}/s"
+    else:
+        what = f" {size:.3g} {unit}"
+    return f"AFTC: {who} {kind.label}{what} @{det.t_s:.3f}s"
+
+
 def detection_text(det: Detection) -> str:
-    """The STATUSTEXT of a confirmed detection, e.g. ``AFTC: hard_over 2.04 deg @1.519s``."""
+    """The STATUSTEXT of a confirmed detection, e.g. ``AFTC: hard_over 2.04 deg @1.519s``, or of an
+    IMU channel's, ``AFTC: imu0 gyro_y hard_over 3.1 deg/s @12.007s``."""
+    if det.imu is not None or det.sensor not in ("pitch", "roll", "yaw"):
+        return _imu_text(det)
     kind = det.kind
     if kind is FaultKind.NORMAL:
         if det.withdrawn is not None:
@@ -91,6 +121,8 @@ def detection_severity(det: Detection, *, compensated: bool = True) -> int:
     the withdrawn fault was sent (not ``compensated``): nothing changed for the vehicle."""
     if det.kind is FaultKind.NORMAL and det.withdrawn is not None:
         return WITHDRAWN_SEVERITY if compensated else WITHDRAWN_UNFLOWN_SEVERITY
+    if det.imu is not None or det.sensor not in ("pitch", "roll", "yaw"):
+        return IMU_SEVERITY.get((det.sensor.startswith("gyro"), det.kind), mavlink.MAV_SEVERITY_WARNING)
     return STATUSTEXT_SEVERITY[det.kind]
 
 
