@@ -77,12 +77,12 @@ def _add_simulate(sim: argparse.ArgumentParser) -> None:
 
 
 def _add_evaluate(ev: argparse.ArgumentParser) -> None:
-    ev.add_argument("--suite", choices=("paper", "holdout", "harm", "monte-carlo", "endurance"), default="paper", help="paper: the paper's setup; holdout: our own random held-out scenarios; harm: real-time flights as processes, perturbed, against the same flights without a companion (docs/robustness.md); monte-carlo: the paper's Fig. 9 campaign, 2950 runs a method and setup (docs/campaigns.md); endurance: long flights across the envelope, false alarms per flight hour (docs/robustness.md)")
+    ev.add_argument("--suite", choices=("paper", "holdout", "holdout-imu", "harm", "monte-carlo", "endurance"), default="paper", help="paper: the paper's setup; holdout: our own random held-out scenarios; holdout-imu: IMU faults on every channel with one and three IMUs, ours beside PX4's own checks (docs/px4.md); harm: real-time flights as processes, perturbed, against the same flights without a companion (docs/robustness.md); monte-carlo: the paper's Fig. 9 campaign, 2950 runs a method and setup (docs/campaigns.md); endurance: long flights across the envelope, false alarms per flight hour (docs/robustness.md)")
     ev.add_argument("--hours", type=bounded(0.001, 8000.0, "hours"), default=None, metavar="H", help="endurance: flight hours to fly (default 1)")
     ev.add_argument("--flight-s", type=bounded(60.0, 3600.0, "flight-s"), default=None, metavar="S", help="endurance: length of each flight (default 300)")
-    ev.add_argument("--imus", type=bounded(1, 3, "imus", int), default=None, metavar="N", help="endurance: IMUs of the px4 profile's vehicle, 1-3 (default 2)")
+    ev.add_argument("--imus", type=bounded(1, 3, "imus", int), default=None, metavar="N", help="endurance: IMUs of the px4 profile's vehicle, 1-3 (default 2); holdout-imu: only this many (default 1 and 3)")
     ev.add_argument("--dask-scaling", action="store_true", help="endurance: fly --hours on a Dask LocalCluster of 1 and then 2 workers and print the speed-up (the distributed extra)")
-    ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=None, metavar="N", help="noise seeds per fault size (paper, default 100; monte-carlo, default 5, at most 100), runs per class (holdout, default 100) or flights (harm, default 210)")
+    ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=None, metavar="N", help="noise seeds per fault size (paper, default 100; monte-carlo, default 5, at most 100), runs per class (holdout, default 100; holdout-imu, default 40) or flights (harm, default 210)")
     # campaigns (docs/campaigns.md)
     ev.add_argument("--scheduler", default=None, metavar="ADDRESS", help="run the suite's cases on the Dask cluster at this scheduler (tcp://HOST:8786; the distributed extra); not with harm")
     ev.add_argument("--setup", choices=("paper", "random", "both"), default=None, help="monte-carlo: Sec. 4's flight with faults at 1.5 s, random maneuvers and gusts with faults during maneuvers, or both (default)")
@@ -217,6 +217,10 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         setups = SETUPS if args.setup in (None, "both") else (args.setup,)
         doc = run_monte_carlo(runs=args.runs or 5, workers=args.workers, methods=args.methods or ("paper", "ours"), setups=setups, scheduler=args.scheduler, stride=args.stride or 1)
+    elif args.suite == "holdout-imu":
+        from aftc_companion.research.holdout_imu import run_holdout_imu_suite
+
+        doc = run_holdout_imu_suite(runs=args.runs or 40, workers=args.workers, imus=(args.imus,) if args.imus else (1, 3), scheduler=args.scheduler)
     elif args.suite == "holdout":
         from aftc_companion.research.holdout import run_holdout_suite
 
@@ -269,11 +273,13 @@ def _check(sub: argparse.ArgumentParser, args: argparse.Namespace, extra: list[s
         if args.dask_scaling and (args.suite != "endurance" or args.scheduler is not None or args.workers is not None):
             sub.error("argument --dask-scaling: only with --suite endurance, and without --scheduler or --workers (it starts its own clusters)")
         for opt in ("hours", "flight_s", "imus"):
-            if args.suite != "endurance" and getattr(args, opt) is not None:
-                sub.error(f"argument --{opt.replace('_', '-')}: only with --suite endurance")
+            if args.suite != "endurance" and getattr(args, opt) is not None and not (opt == "imus" and args.suite == "holdout-imu"):
+                sub.error(f"argument --{opt.replace('_', '-')}: only with --suite endurance" + (" or holdout-imu" if opt == "imus" else ""))
+        if args.suite == "holdout-imu" and (args.methods is not None or args.rate_hz is not None):
+            sub.error("argument --methods/--rate-hz: the holdout-imu suite flies ours at the px4 profile's 250 Hz")
         if args.suite == "endurance" and (args.runs is not None or args.methods is not None):
             sub.error("argument --runs/--methods: the endurance suite flies --hours of ours")
-        if args.imus is not None and args.profile != "px4":
+        if args.imus is not None and args.profile != "px4" and args.suite != "holdout-imu":
             sub.error("argument --imus: only with --profile px4 (the paper profile's vehicle has one IMU)")
         if args.suite == "monte-carlo" and args.profile != "paper":
             sub.error("argument --profile: the monte-carlo suite flies the paper's profile only")
