@@ -144,3 +144,20 @@ def test_the_vote_state_stays_finite_over_a_flight():
     for t, g, a in flight:
         v.update(t, g, a)
     assert v.samples == len(flight) and np.all(np.isfinite(v._ms))
+
+
+def test_scaled_imus_are_joined_by_time_once_the_imus_are_known():
+    from aftc_companion.io.mavlink_codec import ImuGroups
+
+    g = ImuGroups(settle_s=0.1)
+    acc, gyr = (0, 0, -1000), (10, -20, 30)
+    assert g.add(0, 1000, acc, gyr) is None and g.add(1, 1000, acc, gyr) is None  # settling: which IMUs are there
+    assert g.add(0, 1104, acc, gyr) is None and g.instances == (0, 1)
+    t, gyros, accels = g.add(1, 1104, acc, (11, -20, 30))
+    assert t == pytest.approx(1.104) and gyros[0] == pytest.approx([0.010, -0.020, 0.030]) and gyros[1][0] == pytest.approx(0.011)
+    assert accels[0][2] == pytest.approx(-9.80665)
+    assert g.add(0, 1108, acc, gyr) is None and g.add(0, 1112, acc, gyr) is None and g.incomplete == 1  # IMU 1's 1108 never came
+    assert g.add(1, 1108, acc, gyr) is None  # too late
+    assert g.add(1, 1112, acc, gyr) is not None and g.groups == 2
+    assert g.add(2, 1116, acc, gyr) is None and g.unexpected == 1  # joined after the settling
+    assert g.add(0, 5, acc, gyr) is None and g.restarts == 1 and g.instances is None  # the autopilot rebooted

@@ -34,6 +34,9 @@ HOT_MESSAGE_IDS = (
     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET,
     mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
     mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS,
+    mavlink.MAVLINK_MSG_ID_SCALED_IMU,  # each IMU's own sample, for the IMU vote (two or three a step)
+    mavlink.MAVLINK_MSG_ID_SCALED_IMU2,
+    mavlink.MAVLINK_MSG_ID_SCALED_IMU3,
 )
 
 _HEADER = 10  # MAVLink 2: magic, len, incompat, compat, seq, sysid, compid, msgid (3)

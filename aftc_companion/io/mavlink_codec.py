@@ -76,6 +76,7 @@ __all__ = [
     "CorrectionFramer",
     "scaled_imu_units",
     "scaled_imu_si",
+    "ImuGroups",
     "decode_correction",
     "SampleAssembler",
     "message_values",
@@ -224,6 +225,61 @@ def scaled_imu_units(gyro_rad_s, accel_m_s2) -> tuple[list[int], list[int]]:
 def scaled_imu_si(accel_mg, gyro_mrad_s) -> tuple[list[float], list[float]]:
     """SCALED_IMU's fields back in SI units: (gyro in rad/s, accelerometer in m/s^2)."""
     return [g * 1e-3 for g in gyro_mrad_s], [a * 1e-3 * _G for a in accel_mg]
+
+
+class ImuGroups:
+    """SCALED_IMU, SCALED_IMU2 and SCALED_IMU3 joined into one sample of every IMU, by their
+    ``time_boot_ms`` (PX4 stamps the IMUs of one step alike; the shim does).
+
+    The IMUs are those heard within ``settle_s`` of the first one (``instances``, e.g. (0, 1,
+    2)); after that, :meth:`add` of each message returns ``(t_s, gyros, accels)`` (rad/s and
+    m/s^2, one row per instance, in the order of ``instances``) when the last IMU of a time has
+    come, else None. A time that another overtakes before it is whole is dropped
+    (``incomplete``); an instance that joins later is ignored (``unexpected``); a time that
+    goes back starts afresh (``restarts``: the autopilot rebooted).
+    """
+
+    def __init__(self, settle_s: float = 1.0) -> None:
+        self.settle_s = settle_s
+        self.groups = self.incomplete = self.unexpected = self.restarts = 0
+        self._start()
+
+    def _start(self) -> None:
+        """A new time line: which IMUs are there is learnt again."""
+        self.instances: tuple[int, ...] | None = None
+        self._seen: set[int] = set()
+        self._t0_ms: int | None = None
+        self._t_ms: int | None = None
+        self._parts: dict[int, tuple[list[float], list[float]]] = {}
+        self._last_ms = -1
+
+    def add(self, instance: int, time_ms: int, accel_mg, gyro_mrad_s) -> tuple[float, list[list[float]], list[list[float]]] | None:
+        if self._last_ms >= 0 and time_ms < self._last_ms - 1000:
+            self.restarts += 1
+            self._start()
+        if self.instances is None:
+            if self._t0_ms is None:
+                self._t0_ms = time_ms
+            self._seen.add(instance)
+            if time_ms - self._t0_ms < 1000 * self.settle_s:
+                return None
+            self.instances = tuple(sorted(self._seen))
+        if instance not in self.instances:
+            self.unexpected += 1
+            return None
+        if self._t_ms != time_ms:
+            if self._t_ms is not None and self._parts and time_ms > self._t_ms:
+                self.incomplete += 1  # the last time never became whole
+            elif self._t_ms is not None and time_ms < self._t_ms:
+                return None  # late: its time was given up already
+            self._t_ms, self._parts = time_ms, {}
+        self._parts[instance] = scaled_imu_si(accel_mg, gyro_mrad_s)
+        if len(self._parts) < len(self.instances):
+            return None
+        parts, self._parts = self._parts, {}
+        self._last_ms = time_ms
+        self.groups += 1
+        return time_ms * 1e-3, [parts[i][0] for i in self.instances], [parts[i][1] for i in self.instances]
 
 
 def attitude_target_message(sample: ImuSample) -> mavlink.MAVLink_attitude_target_message:

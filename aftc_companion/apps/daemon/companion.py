@@ -33,7 +33,7 @@ from aftc_companion.apps.daemon.reports import (
 )
 from aftc_companion.apps.daemon.settings import CompanionSettings
 from aftc_companion.apps.daemon.stats import CompanionStats
-from aftc_companion.core.diagnosis import WINDOW, Detection, Diagnoser, DiagnoserConfig, DiagnoserModels, FaultStatus, Observation, Revision
+from aftc_companion.core.diagnosis import MODE_FREE, WINDOW, Detection, Diagnoser, DiagnoserConfig, DiagnoserModels, FaultStatus, Observation, Revision
 from aftc_companion.core.diagnosis.compensation import Correction
 from aftc_companion.core.diagnosis.warmup import warm_up
 from aftc_companion.core.fault_kind import FaultKind
@@ -42,7 +42,7 @@ from aftc_companion.core.samples import ImuSample
 from aftc_companion.io import sample_lane
 from aftc_companion.io.hot_frames import HotMessage, hot_message_class
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
-from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, CorrectionFramer, FlightPhase, SampleAssembler, float32_or_nan, mavlink
+from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, SCALED_IMU_IDS, CorrectionFramer, FlightPhase, ImuGroups, SampleAssembler, float32_or_nan, mavlink
 from aftc_companion.io.models import load_models
 from aftc_companion.io.processes import memory_mb, write_json_atomic
 from aftc_companion.io.systemd import Notifier
@@ -118,6 +118,7 @@ class Companion:
         signing = Signing.from_file(settings.signing_key_file, accept_unsigned=settings.accept_unsigned) if settings.signing_key_file is not None else None
         self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id, signing=signing)
         self._correction_frame = CorrectionFramer(self.endpoint)
+        self._imu_groups = ImuGroups()  # SCALED_IMU/2/3 joined by time for the IMU vote
         self._autopilot = (settings.system_id, settings.autopilot_component_id)
         self._assembler = SampleAssembler(*self._autopilot)
         self._phase = FlightPhase(*self._autopilot)
@@ -376,7 +377,9 @@ class Companion:
         await self._heard.wait()
         while True:
             now = self._clock()
-            silent = [mid for mid in STREAM_MESSAGE_IDS if now - self._last_stream_wall.get(mid, -math.inf) > 2 * retry]
+            # each IMU's own stream, for the IMU vote, once the stream is diagnosed model-free (a PX4's)
+            imu_ids = SCALED_IMU_IDS if self.settings.imu_vote and self.diagnoser.mode == MODE_FREE else ()
+            silent = [mid for mid in (*STREAM_MESSAGE_IDS, *imu_ids) if now - self._last_stream_wall.get(mid, -math.inf) > 2 * retry]
             required = any(mid in REQUIRED_MESSAGE_IDS for mid in silent)
             # a silent optional stream is asked for a few times, then left alone (the autopilot may not have it)
             ask = [mid for mid in silent if required or tries.get(mid, 0) < OPTIONAL_STREAM_TRIES]
@@ -573,6 +576,18 @@ class Companion:
                 return True
             if self._assembler.dropped_time_usec is not None:  # an ATTITUDE off the time line (not yet a restart)
                 return self._answer_dropped((m.pitch, m.roll, m.yaw))
+        elif mid in SCALED_IMU_IDS:
+            if src != self._autopilot:
+                self.stats.spoofed += 1
+                return False
+            self._last_stream_wall[mid] = t_rx
+            self.stats.imu_messages += 1
+            groups = self._imu_groups
+            joined = groups.add(SCALED_IMU_IDS.index(mid), m.time_boot_ms, (m.xacc, m.yacc, m.zacc), (m.xgyro, m.ygyro, m.zgyro))
+            self.stats.imu_incomplete = groups.incomplete
+            if joined is not None:
+                self.stats.imu_groups += 1
+                self._on_imus(*joined)
         elif mid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE):
             if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and src == self._autopilot and not self._autopilot_seen:
                 self._autopilot_seen = True
@@ -849,6 +864,33 @@ class Companion:
         self._statustext(severity, text)
         self._stand(det.kind, severity, text)
         log.warning("detection revised: %s (was %s)", text, rev.previous.kind.label, extra={"aftc": {"event": "revision", "was": rev.previous.kind.label, **det.to_json()}})
+
+    def _on_imus(self, t_s: float, gyros, accels) -> None:
+        """Every IMU's sample of one time into the IMU vote; its detections reported (the IMU as
+        the autopilot numbers it: SCALED_IMU is 0, SCALED_IMU2 1, SCALED_IMU3 2)."""
+        instances = self._imu_groups.instances
+        for e in self.diagnoser.update_imus(t_s, gyros, accels):
+            if e.imu is not None and instances is not None and instances[e.imu] != e.imu:
+                e = dataclasses.replace(e, imu=instances[e.imu])
+            if isinstance(e, Observation):
+                self._observed(e)
+            elif isinstance(e, Detection):
+                self._report_imu(e)
+
+    def _report_imu(self, det: Detection) -> None:
+        """An IMU channel's fault: STATUSTEXT at the sensor's severity, the configured command;
+        nothing compensated (the vehicle flies on what PX4 selects)."""
+        self.detections.append(det)
+        self.stats.detections += 1
+        text = detection_text(det)
+        self._statustext(detection_severity(det), text)
+        log.warning("detection: %s", text, extra={"aftc": {"event": "detection", **det.to_json()}})
+        if self._fault_command is not None:
+            self._queue(self._fault_command)
+            self.stats.commands_sent += 1
+            log.warning("sent %s (command %d) for the confirmed %s of %s", self.settings.on_fault_command, self._fault_command.command, det.kind.label, det.sensor,
+                        extra={"aftc": {"event": "command", "command": self._fault_command.command}})
+        self._flush()
 
     def _report(self, det: Detection) -> None:
         self.detections.append(det)

@@ -23,6 +23,9 @@ class CompanionStats:
     spoofed: int = 0  # sample messages from anyone but the configured autopilot
     handler_errors: int = 0
     sample_messages: dict[str, int] = field(default_factory=dict)  # accepted, by type
+    imu_messages: int = 0  # SCALED_IMU, SCALED_IMU2, SCALED_IMU3 from the autopilot (the IMU vote's)
+    imu_groups: int = 0  # of them, samples of every IMU at one time given to the IMU vote
+    imu_incomplete: int = 0  # times some IMU's message never came for (dropped)
     samples: int = 0  # assembled ImuSamples
     invalid_samples: int = 0  # refused by the diagnoser (non-finite, time not increasing)
     unjoined: dict[str, int] = field(default_factory=dict)  # samples made without a recent value of this stream
