@@ -51,6 +51,22 @@ def test_the_daemons_detection_texts_read_back(det, event, kind, size, unit):
 
 
 @pytest.mark.parametrize(
+    ("det", "size", "unit"),
+    [
+        (Detection(12.007, FaultKind.HARD_OVER, 3.1, sensor="gyro_y", imu=0), 3.1, "deg/s"),
+        (Detection(5.28, FaultKind.HARD_OVER, -0.923, sensor="gyro_y"), -0.923, "deg/s"),
+        (Detection(5.6, FaultKind.DRIFT, 0.318, sensor="accel_x", imu=2), 0.318, "m/s^2/s"),
+        (Detection(6.2, FaultKind.SLOW_VARYING, 1.2008, sensor="gyro_x", imu=1), 1.2, "gain"),
+        (Detection(5.044, FaultKind.STUCK, -0.4561, sensor="gyro_z", imu=1), -0.456, "deg/s"),
+        (Detection(6.5, FaultKind.NOISE, 2.08, sensor="accel_z", imu=2), 2.08, "gain"),
+    ],
+)
+def test_an_imu_channels_detection_reads_back_with_its_sensor_and_imu(det, size, unit):
+    r = parse_report(detection_text(det))
+    assert (r.event, r.kind, r.size, r.unit, r.t_s, r.sensor, r.imu) == ("detection", det.kind, size, unit, det.t_s, det.sensor, det.imu)
+
+
+@pytest.mark.parametrize(
     ("text", "event", "fields"),
     [
         ("AFTC: now slow_varying x0.940 @1.820s", "reread", {"kind": FaultKind.SLOW_VARYING, "size": 0.94, "t_s": 1.82}),

@@ -129,11 +129,16 @@ class Report:
     unit: str | None = None  # "deg", "gain" or None
     t_s: float | None = None  # the vehicle time the text names (a decision's)
     detail: str | None = None
+    sensor: str | None = None  # an IMU channel's detection: its channel (gyro_x .. accel_z) ...
+    imu: int | None = None  # ... and its IMU (None: the IMU vote could not tell)
 
 
 _FAULT_LABELS = "|".join(k.label for k in FaultKind if k.is_fault)
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _PATTERNS: tuple[tuple[re.Pattern, Callable[[re.Match], Report]], ...] = (
+    (re.compile(rf"^AFTC: imu(\d|\?) (gyro_[xyz]|accel_[xyz]) ({_FAULT_LABELS})(?: (x)?({_NUM})(?: (deg/s|m/s\^2)(/s)?)?)? @({_NUM})s$"),
+     lambda m: Report("detection", FaultKind.from_label(m[3]), None if m[5] is None else float(m[5]),
+                      None if m[5] is None else ("gain" if m[4] else (m[6] or "") + (m[7] or "")), float(m[8]), sensor=m[2], imu=None if m[1] == "?" else int(m[1]))),
     (re.compile(rf"^AFTC: (now )?({_FAULT_LABELS})(?: (x)?({_NUM})(?: deg)?)? @({_NUM})s$"),
      lambda m: Report("reread" if m[1] else "detection", FaultKind.from_label(m[2]), None if m[4] is None else float(m[4]),
                       None if m[4] is None else ("gain" if m[3] else "deg"), float(m[5]))),
@@ -254,7 +259,7 @@ class VehicleState:
         self.marks: collections.deque[tuple[float, str]] = collections.deque(maxlen=32)  # (t_s, event) on the vehicle clock
         self._pending_pitch: dict[int, dict[str, float]] = {}
         self._texts: dict[tuple[int, int], list[str]] = {}  # chunked STATUSTEXT being assembled
-        self._seen_detections: set[tuple[bool, str, float]] = set()  # (re-read, class, decision time) said
+        self._seen_detections: set[tuple] = set()  # (re-read, class, decision time, IMU channel, IMU) said
 
     # the stream table ---------------------------------------------------------------------
     def _count(self, t: float, component: int, name: str) -> _Stream:
@@ -432,9 +437,12 @@ class Fleet:
             fields["t_s"] = report.t_s
         if report.detail is not None:
             fields["detail"] = report.detail
+        if report.sensor is not None:
+            fields["sensor"] = report.sensor
+            fields["imu"] = report.imu
         event = report.event
         if event in ("detection", "reread", "restored"):
-            key = (event == "reread", report.kind.label, report.t_s if report.t_s is not None else -1.0)
+            key = (event == "reread", report.kind.label, report.t_s if report.t_s is not None else -1.0, report.sensor, report.imu)
             if key in v._seen_detections:  # the standing fault said again: no new event
                 return
             v._seen_detections.add(key)
