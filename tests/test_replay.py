@@ -130,7 +130,7 @@ def test_a_tlog_is_replayed_and_a_slow_one_refused(tmp_path, capsys):
     _tlog(slow, 30.0, 3.0)
     assert cli.main(["replay", str(slow)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "attitude at 30 Hz, below the 50 Hz" in err
+    assert err.count("\n") == 1 and "IMU at 30 Hz, attitude at 30 Hz: below the 50 Hz" in err
 
 
 def test_bad_logs_are_refused_in_one_line(tmp_path):
@@ -144,3 +144,24 @@ def test_bad_logs_are_refused_in_one_line(tmp_path):
         read_flight_log(other)
     with pytest.raises(FlightLogError, match="no such log"):
         read_flight_log(tmp_path / "missing.ulg")
+
+
+DEFAULT_PROFILE_LOGS = ("px4_cuav_default_profile_gps_interference.ulg", "rflysim_sitl_accel_noise_gain_5.ulg", "rflysim_sitl_gyro_noise_gain_5.ulg")
+
+
+@pytest.mark.parametrize("name", DEFAULT_PROFILE_LOGS)
+def test_a_default_profile_log_is_diagnosed_from_its_imu(name, tmp_path, capsys):
+    """PX4's default logging profile: attitude at 20 Hz, sensor_combined at 180-200 Hz. The
+    minimum rate applies to the IMU: the attitude is re-estimated from it and diagnosed."""
+    from aftc_companion.apps import cli
+
+    if not (LOGS_DIR / name).exists():
+        pytest.skip(f"{name} is not in {LOGS_DIR}")
+    out = tmp_path / "replay.json"
+    assert cli.main(["replay", str(LOGS_DIR / name), "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    doc = json.loads(out.read_text(encoding="utf-8"))
+    assert 15 < doc["logged_attitude_rate_hz"] < 25 and 150 < doc["attitude_rate_hz"] < 250
+    assert doc["reestimation"] is not None and doc["diagnosing_s"] > 30
+    assert "attitude logged at 20 Hz, below the 50 Hz the diagnosis needs: diagnosing the attitude re-estimated from the IMU at" in text
+    assert [d for d in doc["detections"] if d["kind"] not in ("normal", "unknown") and d["sensor"] == "pitch"] == []

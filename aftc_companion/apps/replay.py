@@ -219,14 +219,19 @@ def run_replay(args: argparse.Namespace) -> int:
     if other_imu:
         print(f"{prog}: error: argument --inject: {other_imu[0].text()}: a log holds one IMU (sensor_combined, imu0)", file=sys.stderr)
         return EXIT_USAGE
+    # the diagnosis needs its stream at min_rate_hz: the IMU's. An attitude logged slower (PX4's
+    # default profile: 20 Hz) is re-estimated from the IMU at its own rate, as --reestimate does
+    logged_attitude_hz = log.attitude_rate_hz
+    imu_serves = bool(log.imu_rate_hz) and config.serves_rate(log.imu_rate_hz)
+    slow_attitude = not config.serves_rate(logged_attitude_hz)
+    if slow_attitude and not imu_serves:
+        imu = f"IMU at {log.imu_rate_hz:.0f} Hz" if log.imu_rate_hz else "no IMU stream"
+        print(f"{prog}: error: {log.path}: {imu}, attitude at {logged_attitude_hz:.0f} Hz: below the {config.min_rate_hz:.0f} Hz the diagnosis needs", file=sys.stderr)
+        return EXIT_USAGE
     try:
-        reestimation = apply_faults(log, args.inject, args.reestimate, args.t_from, args.t_to)
+        reestimation = apply_faults(log, args.inject, args.reestimate or slow_attitude, args.t_from, args.t_to)
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    if not config.serves_rate(log.attitude_rate_hz):
-        hint = f"; its IMU is at {log.imu_rate_hz:.0f} Hz: --reestimate diagnoses from it" if log.imu_rate_hz and config.serves_rate(log.imu_rate_hz) else ""
-        print(f"{prog}: error: {log.path}: attitude at {log.attitude_rate_hz:.0f} Hz, below the {config.min_rate_hz:.0f} Hz the diagnosis needs{hint}", file=sys.stderr)
         return EXIT_USAGE
     from aftc_companion.core.forest import ModelArtifactError
     from aftc_companion.io.models import load_models
@@ -240,14 +245,17 @@ def run_replay(args: argparse.Namespace) -> int:
     say = None if (args.quiet or to_stdout) else sys.stdout
     if say is not None:
         print(f"replay {log.path} ({log.format}, {log.software or 'unknown software'}, {log.hardware or 'unknown board'}): "
-              f"{log.duration_s:.3f} s, attitude {log.attitude_rate_hz:.0f} Hz, imu {_hz(log.imu_rate_hz)}, setpoint {_hz(log.setpoint_rate_hz)}, control {_hz(log.control_rate_hz)}")
+              f"{log.duration_s:.3f} s, attitude {logged_attitude_hz:.0f} Hz, imu {_hz(log.imu_rate_hz)}, setpoint {_hz(log.setpoint_rate_hz)}, control {_hz(log.control_rate_hz)}")
         for f in args.inject:
             print(f"  injected {f.text()}")
+        if slow_attitude:
+            print(f"  attitude logged at {logged_attitude_hz:.0f} Hz, below the {config.min_rate_hz:.0f} Hz the diagnosis needs: diagnosing the attitude re-estimated from the IMU at {log.imu_rate_hz:.0f} Hz")
         if reestimation is not None:
             print(_reestimation_lines(reestimation, bool(on_imu)))
     doc = replay(log, config, models, t_from=args.t_from, t_to=args.t_to, out=say)
     doc["injected"] = [f.to_json() for f in args.inject]
     doc["reestimation"] = None if reestimation is None else reestimation.to_json()
+    doc["logged_attitude_rate_hz"] = logged_attitude_hz
     if say is not None:
         print(f"{doc['samples']} samples, diagnosing {doc['diagnosing_s']:.3f} s, {len(doc['detections'])} detections, invalid {doc['invalid_samples']}, numerical failures {doc['numerical_failures']}")
     if to_stdout:
