@@ -165,3 +165,21 @@ def test_a_default_profile_log_is_diagnosed_from_its_imu(name, tmp_path, capsys)
     assert doc["reestimation"] is not None and doc["diagnosing_s"] > 30
     assert "attitude logged at 20 Hz, below the 50 Hz the diagnosis needs: diagnosing the attitude re-estimated from the IMU at" in text
     assert [d for d in doc["detections"] if d["kind"] not in ("normal", "unknown") and d["sensor"] == "pitch"] == []
+    imu = [(d["sensor"], d["imu"], d["kind"]) for d in doc["detections"] if d["sensor"] != "pitch"]
+    if "noise" not in name:
+        assert imu == []
+        return
+    # RflySim's noise x5 of one sensor from 38.5-38.7 s (README): that sensor's three axes, as noise, on IMU 0
+    sensor = "accel" if "accel" in name else "gyro"
+    assert sorted(imu) == [(f"{sensor}_{a}", 0, "noise") for a in "xyz"]
+    for d in doc["detections"]:
+        assert 38.4 <= d["onset_t_s"] <= 38.8 and d["t_s"] - d["onset_t_s"] < 2.0 and d["size_est"] > 4
+
+
+@pytest.mark.parametrize("name", ["rflymad_hil_motor_fault_a.ulg", "rflymad_hil_motor_fault_b.ulg"])
+def test_a_motor_failure_shakes_both_sensors_and_is_no_imu_fault(name, ours_models):
+    """The IMU's own noise rises on the gyro first, then on the accelerometer: unknown, once, after the motor fault."""
+    doc = _replay(name, ours_models)
+    imu = [d for d in doc["detections"] if d["sensor"] != "pitch"]
+    assert [(d["kind"], d["imu"]) for d in imu] == [("unknown", 0)]
+    assert MOTOR_FAULT_T_S < imu[0]["t_s"] < MOTOR_FAULT_T_S + 3.0

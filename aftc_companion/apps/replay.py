@@ -61,12 +61,32 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="print no timeline")
 
 
+_HIGHRES_IMU = 105  # MAVLINK_MSG_ID_HIGHRES_IMU
+
+
+def _say_event(say, e, revisions: list[dict]) -> None:
+    """One diagnosis event on the timeline (a revision also into ``revisions``)."""
+    from aftc_companion.core.diagnosis import Detection, Observation, Revision
+
+    sensor = getattr(e, "sensor", "pitch")  # a Revision is the pitch's
+    who = "" if sensor == "pitch" else f"imu{e.imu if e.imu is not None else '?'} {sensor} "
+    if isinstance(e, Detection):
+        size = "" if e.size_est is None else f" size {e.size_est:.4g}"
+        say(f"{e.t_s:9.3f}  detected {who}{e.kind.label}{size}" + (f" (onset {e.onset_t_s:.3f})" if e.onset_t_s is not None else ""))
+    elif isinstance(e, Observation):
+        say(f"{e.t_s:9.3f}  below the reportable size: {who}{e.kind.label} {e.size_est:.4g}, not reported")
+    elif isinstance(e, Revision):
+        d = e.detection
+        revisions.append({"t_s": e.t_s, "kind": d.kind.label, "size_final": d.size_final, "reason": e.reason, "was": e.previous.kind.label})
+        say(f"{e.t_s:9.3f}  identified {d.kind.label} size {d.size_final:.4g} ({e.reason})")
+
+
 def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0.0, t_to: float = math.inf, out=None, on_sample=None) -> dict:
     """Run a read (and possibly injected) log through the daemon's pipeline; the JSON document.
 
     ``on_sample(sample, output, diagnoser)``, when given, is called after each sample's update
     (a recorder: ``aftc report`` draws the measured pitch, the witness and the corrected pitch)."""
-    from aftc_companion.core.diagnosis import Detection, Diagnoser, Observation, Revision
+    from aftc_companion.core.diagnosis import Diagnoser
     from aftc_companion.io.mavlink_codec import FlightPhase, SampleAssembler
 
     say = (lambda text: print(text, file=out)) if out is not None else (lambda text: None)
@@ -85,6 +105,9 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
             phases.append({"t_s": t, "armed": phase.armed, "airborne": phase.airborne})
             say(f"{t:9.3f}  phase: armed {phase.armed}, airborne {phase.airborne}")
             continue
+        if m.get_msgId() == _HIGHRES_IMU:  # the log's IMU (one: sensor_combined's), each sample once, to the IMU vote
+            for e in diag.update_imus(m.time_usec * 1e-6, [[m.xgyro, m.ygyro, m.zgyro]], [[m.xacc, m.yacc, m.zacc]]):
+                _say_event(say, e, revisions)
         s = asm.add(m)
         if s is None:
             continue
@@ -99,15 +122,7 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
             mode, reason = st.mode, st.reason
             say(f"{s.time_s:9.3f}  diagnosis: {mode}" + (f" ({reason})" if reason else ""))
         for e in o.events:
-            if isinstance(e, Detection):
-                size = "" if e.size_est is None else f" size {e.size_est:.4g}"
-                say(f"{e.t_s:9.3f}  detected {e.kind.label}{size}" + (f" (onset {e.onset_t_s:.3f})" if e.onset_t_s is not None else ""))
-            elif isinstance(e, Observation):
-                say(f"{e.t_s:9.3f}  below the reportable size: {e.kind.label} {e.size_est:.4g}, not reported")
-            elif isinstance(e, Revision):
-                d = e.detection
-                revisions.append({"t_s": e.t_s, "kind": d.kind.label, "size_final": d.size_final, "reason": e.reason, "was": e.previous.kind.label})
-                say(f"{e.t_s:9.3f}  identified {d.kind.label} size {d.size_final:.4g} ({e.reason})")
+            _say_event(say, e, revisions)
     doc = log.to_json()
     doc.update(
         from_s=t_from,

@@ -108,6 +108,7 @@ class Diagnoser:
         self._samples = 0
         self._record: list[Detection] = []  # detections of engines handed over
         self._imu_vote: ImuVote | None = None
+        self._imu_record: list[Detection] = []  # detections of IMU votes ended by the flight phase
         #: the changes confirmed but too small to report (:class:`Observation`), the newest
         #: OBSERVATIONS_KEPT of them, and their count by kind (every one)
         self.observations: collections.deque[Observation] = collections.deque(maxlen=OBSERVATIONS_KEPT)
@@ -136,9 +137,10 @@ class Diagnoser:
         """Every detection since the start or the last reset, with its revisions applied: the
         attitude output's, and the IMUs' (:meth:`update_imus`) in time order among them."""
         own = self._engine.detections if self._engine is not None else ()
-        if self._imu_vote is None or not self._imu_vote.detections:
+        imu = (*self._imu_record, *(self._imu_vote.detections if self._imu_vote is not None else ()))
+        if not imu:
             return (*self._record, *own)
-        return tuple(sorted((*self._record, *own, *self._imu_vote.detections), key=lambda d: d.t_s))
+        return tuple(sorted((*self._record, *own, *imu), key=lambda d: d.t_s))
 
     @property
     def imu_vote(self) -> ImuVote | None:
@@ -150,8 +152,16 @@ class Diagnoser:
         (n, 3), FRD, n the IMUs (1 to 3, fixed by the first call), into the IMU vote
         (:mod:`~aftc_companion.core.diagnosis.imu_vote`): which channel of which IMU failed.
         Returns its events, which :attr:`detections` holds too (an Observation is counted in
-        :attr:`unreported`). Never raises on input: a sample with another number of IMUs, not
+        :attr:`unreported`). It votes while the diagnosis may decide (armed, airborne, settled,
+        or no phase told) and starts afresh after (its baselines learnt in the air). Never raises on input: a sample with another number of IMUs, not
         finite, or not later than the last is refused (``imu_vote.refused``)."""
+        if self._phase != _NO_PHASE and not self._may_decide(t_s)[0]:
+            # disarmed, landed or settling after takeoff: the IMUs' baselines of the ground are not
+            # the air's (the motors' vibration); the vote starts afresh once the vehicle flies
+            if self._imu_vote is not None:
+                self._imu_record.extend(self._imu_vote.detections)
+                self._imu_vote = None
+            return ()
         vote = self._imu_vote
         if vote is None:
             vote = self._imu_vote = ImuVote(max(1, min(len(gyro), MAX_IMUS)), self.config.imu_vote)

@@ -69,15 +69,15 @@ N_CH = 6
  M_STATE, M_VS, M_VL, M_RPREV, M_NOISE_T, M_PEND, M_PEND_E, M_PEND_T, M_PEND_R, M_PEND_S, M_READY) = range(28)
 N_M = 28
 # per IMU and channel (own[imu, channel, field])
-(O_PREV, O_REP, O_T0, O_DONE, O_VS, O_VL, O_DPREV, O_HAS) = range(8)
-N_O = 8
+(O_PREV, O_REP, O_T0, O_DONE, O_VS, O_VL, O_DPREV, O_HAS, O_NOISE_T, O_NOISE_DONE) = range(10)
+N_O = 10
 # the globals (g[...])
 (G_K, G_TPREV, G_T0, G_BLOCK_T0) = range(4)
 N_G = 4
 # the parameters (prm[...])
 (P_BLOCK_S, P_TAU_S, P_UPDATE_Z, P_K, P_H, P_WARMUP_S, P_OUT_Z, P_OUT_BACK_Z, P_STUCK_N, P_NOISE_RATIO, P_NOISE_HOLD_S,
- P_NOISE_TAU_S, P_GYRO_RIDGE, P_ACCEL_RIDGE, P_GYRO_FLOOR, P_ACCEL_FLOOR) = range(16)
-N_P = 16
+ P_NOISE_TAU_S, P_GYRO_RIDGE, P_ACCEL_RIDGE, P_GYRO_FLOOR, P_ACCEL_FLOOR, P_ONE_NOISE_RATIO, P_ONE_HOLD_S, P_ONE_OTHER_RATIO) = range(19)
+N_P = 19
 # the states of a residual's channel
 S_WATCH, S_ALARM, S_DONE = 0.0, 1.0, 2.0
 # events (ev[i] = code, stream or imu, channel, a, b)
@@ -144,6 +144,34 @@ def vote_step(g, ms, own, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cover - c
                     ev[n_ev, 4] = own[i, c, O_T0]
                     n_ev += 1
     if n < 2:
+        # one IMU: noise in a channel's own signal (its second difference: the motion's slope out),
+        # far above its baseline for noise_hold_s; the vehicle shaking moves the other sensor too
+        if t - g[G_T0] >= prm[P_WARMUP_S]:
+            for c in range(N_CH):
+                o = own[0, c]
+                ratio = o[O_VS] / o[O_VL] if o[O_VL] > 0.0 else 0.0
+                if o[O_NOISE_DONE] != 0.0 or o[O_DONE] != 0.0:
+                    continue
+                if ratio < prm[P_ONE_NOISE_RATIO]:
+                    o[O_NOISE_T] = 0.0
+                    continue
+                if o[O_NOISE_T] == 0.0:
+                    o[O_NOISE_T] = t
+                    continue
+                if t - o[O_NOISE_T] < prm[P_ONE_HOLD_S]:
+                    continue
+                o[O_NOISE_DONE] = 1.0
+                other = 0.0  # the other sensor's (gyro against accelerometer) largest ratio
+                for c2 in range(3, 6) if c < 3 else range(3):
+                    if own[0, c2, O_VL] > 0.0:
+                        other = max(other, own[0, c2, O_VS] / own[0, c2, O_VL])
+                if n_ev < ev.shape[0]:
+                    ev[n_ev, 0] = E_NOISE
+                    ev[n_ev, 1] = 0
+                    ev[n_ev, 2] = c
+                    ev[n_ev, 3] = math.sqrt(ratio) if other < prm[P_ONE_OTHER_RATIO] else -math.sqrt(ratio)  # negative: both sensors (shaking)
+                    ev[n_ev, 4] = o[O_NOISE_T]
+                    n_ev += 1
         return n_ev
     n_s = n if n >= 3 else 1
     r = np.empty((3, N_CH))
@@ -293,6 +321,9 @@ def _params(cfg: ImuVoteConfig) -> np.ndarray:
     p[P_OUT_Z], p[P_OUT_BACK_Z], p[P_STUCK_N] = cfg.outlier_z, cfg.outlier_back_z, cfg.stuck_repeats
     p[P_NOISE_RATIO], p[P_NOISE_HOLD_S], p[P_NOISE_TAU_S] = cfg.noise_ratio ** 2, cfg.noise_hold_s, cfg.noise_tau_s
     p[P_GYRO_RIDGE], p[P_ACCEL_RIDGE], p[P_GYRO_FLOOR], p[P_ACCEL_FLOOR] = cfg.gyro_ridge, cfg.accel_ridge, cfg.gyro_floor_rad_s, cfg.accel_floor_m_s2
+    p[P_ONE_NOISE_RATIO] = cfg.one_imu_noise_ratio ** 2
+    p[P_ONE_HOLD_S] = cfg.one_imu_noise_hold_s
+    p[P_ONE_OTHER_RATIO] = cfg.one_imu_other_ratio ** 2
     return p
 
 
@@ -353,7 +384,12 @@ class ImuVote:
                 events += self._report(t_s, FaultKind.OUTLIER, who if three else self._spiked_imu(c), c, float(row[3]), float(row[4]))
             elif code == E_NOISE:
                 self._close_channel(c)
-                events += self._report(t_s, FaultKind.NOISE, who if three else self._noisy_imu(c), c, float(row[3]), float(row[4]))
+                ratio = float(row[3])
+                if self.n_imus == 1 and ratio < 0:  # the gyro and the accelerometer both: the vehicle shakes, no sensor's fault
+                    self._own[0, :, O_NOISE_DONE] = 1.0  # said once for the IMU
+                    events += self._report(t_s, FaultKind.UNKNOWN, 0, c, -ratio, float(row[4]))
+                else:
+                    events += self._report(t_s, FaultKind.NOISE, who if self.n_imus != 2 else self._noisy_imu(c), c, ratio, float(row[4]))
         before[0] = before[1]
         before[1] = x
         if self._pending:
@@ -374,7 +410,7 @@ class ImuVote:
         (-1: unknown); ``se_si`` the size's standard error where it was fitted."""
         cfg = self.config
         gyro = c < 3
-        if kind in (FaultKind.SLOW_VARYING, FaultKind.NOISE):
+        if kind in (FaultKind.SLOW_VARYING, FaultKind.NOISE, FaultKind.UNKNOWN):  # a gain, or a ratio of spreads
             size = size_si
             small = abs(size - 1.0) < cfg.min_gain if kind is FaultKind.SLOW_VARYING else False
         else:
