@@ -29,7 +29,8 @@ beyond ``update_z`` of the baseline's own scale. Everything below is in units of
   the motion (``slow_varying``, a gain) - the gain only where the motion varied enough to tell
   it from a bias (``gain_motion``), as the attitude diagnosis reads a step at a level pitch;
 - an **outlier**: one sample beyond ``outlier_z`` of the sample scale whose next sample is back
-  within ``outlier_back_z`` (the sample is kept out of the baseline);
+  within ``outlier_back_z``, the short sample scale not risen (the sample is kept out of the
+  baseline);
 - **stuck**: ``stuck_repeats`` equal values of the channel in a row (its own signal: a MEMS
   channel in flight never repeats a float32 value; PX4's DataValidator waits for 100 and for
   every axis);
@@ -203,7 +204,8 @@ def vote_step(g, ms, own, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cover - c
                 # an outlier: one sample far out, the next back
                 if was_pending:
                     m[M_PEND] = 0.0
-                    if abs(e) < prm[P_OUT_BACK_Z] * sd:
+                    # back, and the sample scale not risen (more noise makes such samples too)
+                    if abs(e) < prm[P_OUT_BACK_Z] * sd and m[M_VS] < 2.0 * m[M_VL]:
                         if n_ev < ev.shape[0]:
                             ev[n_ev, 0] = E_OUTLIER
                             ev[n_ev, 1] = i
