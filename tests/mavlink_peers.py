@@ -157,6 +157,20 @@ class UdpPeer:
         self.sock.close()
 
 
+def drain_while_flying(vehicle: "SitlProcess", gcs: UdpPeer, timeout_s: float) -> None:
+    """Read the ground station's link until the vehicle process has ended and the link is
+    empty; AssertionError when the flight takes longer than ``timeout_s``."""
+    import select
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while vehicle.proc.poll() is None or select.select([gcs], [], [], 0)[0]:
+        left = deadline - time.monotonic()
+        assert left > 0, "the flight did not finish in time"
+        if select.select([gcs], [], [], min(left, 0.5))[0]:
+            gcs.read_ready()
+
+
 def command_long(command: int, *params: float, target=(1, 1)) -> mavlink.MAVLink_command_long_message:
     p = list(params) + [0.0] * (7 - len(params))
     return mavlink.MAVLink_command_long_message(target[0], target[1], command, 0, *p)

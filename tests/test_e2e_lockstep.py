@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import json
 import re
-import select
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -29,7 +27,7 @@ from aftc_companion.core.faults import parse_fault
 from sitl_shim.metrics import fault_effect_settling
 from sitl_shim.scenario import ScenarioConfig, run_batch
 
-from tests.mavlink_peers import LOCALHOST, DaemonProcess, SitlProcess, UdpPeer, free_udp_port
+from tests.mavlink_peers import LOCALHOST, DaemonProcess, SitlProcess, UdpPeer, drain_while_flying, free_udp_port
 
 SEED = 11
 FAULT = "hard_over:2@1.5"
@@ -52,12 +50,7 @@ def e2e(tmp_path_factory):
         "--summary-json", vehicle_summary, "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", port, "--onboard-local-port", 0, "--log-level", "warning",
     )
     try:
-        deadline = time.monotonic() + FLIGHT_TIMEOUT_S
-        while vehicle.proc.poll() is None or select.select([gcs], [], [], 0)[0]:  # drain the GCS link while flying
-            left = deadline - time.monotonic()
-            assert left > 0, "the lockstep flight did not finish in time"
-            if select.select([gcs], [], [], min(left, 0.5))[0]:
-                gcs.read_ready()
+        drain_while_flying(vehicle, gcs, FLIGHT_TIMEOUT_S)  # the GCS link read while flying
         vehicle_code = vehicle.wait()
         daemon_code = daemon.stop(signal.SIGTERM)
         yield {

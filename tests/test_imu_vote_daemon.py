@@ -7,14 +7,12 @@ from __future__ import annotations
 
 import json
 import re
-import select
 import signal
-import time
 
 import pytest
 
 from aftc_companion.io.mavlink_codec import mavlink
-from tests.mavlink_peers import LOCALHOST, DaemonProcess, SitlProcess, UdpPeer, free_udp_port
+from tests.mavlink_peers import LOCALHOST, DaemonProcess, SitlProcess, UdpPeer, drain_while_flying, free_udp_port
 
 FAULT = "imu2.accel_x=hard_over:0.8@7"
 DURATION_S = 10.0
@@ -33,12 +31,7 @@ def flight(tmp_path_factory):
         "--gcs-port", gcs.port, "--gcs-local-port", 0, "--onboard-port", port, "--onboard-local-port", 0, "--log-level", "warning",
     )
     try:
-        deadline = time.monotonic() + FLIGHT_TIMEOUT_S
-        while vehicle.proc.poll() is None or select.select([gcs], [], [], 0)[0]:
-            left = deadline - time.monotonic()
-            assert left > 0, "the flight did not finish in time"
-            if select.select([gcs], [], [], min(left, 0.5))[0]:
-                gcs.read_ready()
+        drain_while_flying(vehicle, gcs, FLIGHT_TIMEOUT_S)  # the GCS link read while flying
         vehicle_code = vehicle.wait()
         daemon_code = daemon.stop(signal.SIGTERM)
         yield {"vehicle_code": vehicle_code, "daemon_code": daemon_code, "daemon_err": daemon.stderr, "summary": json.loads(summary.read_text(encoding="utf-8")), "gcs": gcs.log}
