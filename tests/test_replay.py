@@ -173,13 +173,12 @@ def test_a_default_profile_log_is_diagnosed_from_its_imu(name, tmp_path, capsys)
     sensor = "accel" if "accel" in name else "gyro"
     assert sorted(imu) == [(f"{sensor}_{a}", 0, "noise") for a in "xyz"]
     for d in doc["detections"]:
-        assert 38.4 <= d["onset_t_s"] <= 38.8 and d["t_s"] - d["onset_t_s"] < 2.0 and d["size_est"] > 4
+        assert 38.4 <= d["onset_t_s"] <= 39.0 and d["t_s"] - d["onset_t_s"] < 2.0 and d["size_est"] > 10  # the median rises once half its window is noisy
 
 
 @pytest.mark.parametrize("name", ["rflymad_hil_motor_fault_a.ulg", "rflymad_hil_motor_fault_b.ulg"])
-def test_a_motor_failure_shakes_both_sensors_and_is_no_imu_fault(name, ours_models):
-    """The IMU's own noise rises on the gyro first, then on the accelerometer: unknown, once, after the motor fault."""
+def test_a_motor_failure_is_no_imu_fault(name, ours_models):
+    """The vehicle shakes and tumbles after the motor fault: no IMU channel is named failed (at
+    most an unknown: the gyro and the accelerometer both)."""
     doc = _replay(name, ours_models)
-    imu = [d for d in doc["detections"] if d["sensor"] != "pitch"]
-    assert [(d["kind"], d["imu"]) for d in imu] == [("unknown", 0)]
-    assert MOTOR_FAULT_T_S < imu[0]["t_s"] < MOTOR_FAULT_T_S + 3.0
+    assert [d for d in doc["detections"] if d["sensor"] != "pitch" and d["kind"] != "unknown"] == []

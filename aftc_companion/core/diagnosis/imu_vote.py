@@ -70,8 +70,8 @@ N_CH = 6
  M_STATE, M_VS, M_VL, M_RPREV, M_NOISE_T, M_PEND, M_PEND_E, M_PEND_T, M_PEND_R, M_PEND_S, M_READY) = range(28)
 N_M = 28
 # per IMU and channel (own[imu, channel, field])
-(O_PREV, O_REP, O_T0, O_DONE, O_VS, O_VL, O_DPREV, O_HAS, O_NOISE_T, O_NOISE_DONE) = range(10)
-N_O = 10
+(O_PREV, O_REP, O_T0, O_DONE, O_VS, O_VL, O_DPREV, O_HAS, O_NOISE_T, O_NOISE_DONE, O_NRING) = range(11)
+N_O = 11
 # the globals (g[...])
 (G_K, G_TPREV, G_T0, G_BLOCK_T0) = range(4)
 N_G = 4
@@ -79,6 +79,9 @@ N_G = 4
 (P_BLOCK_S, P_TAU_S, P_UPDATE_Z, P_K, P_H, P_WARMUP_S, P_OUT_Z, P_OUT_BACK_Z, P_STUCK_N, P_NOISE_RATIO, P_NOISE_HOLD_S,
  P_NOISE_TAU_S, P_GYRO_RIDGE, P_ACCEL_RIDGE, P_GYRO_FLOOR, P_ACCEL_FLOOR, P_ONE_NOISE_RATIO, P_ONE_HOLD_S, P_ONE_OTHER_RATIO) = range(19)
 N_P = 19
+#: samples of each IMU channel's own second differences whose median is its short spread
+OWN_RING = 64
+_MAD = 1.4826  # median absolute value to standard deviation, Gaussian
 # the states of a residual's channel
 S_WATCH, S_ALARM, S_DONE = 0.0, 1.0, 2.0
 # events (ev[i] = code, stream or imu, channel, a, b)
@@ -100,8 +103,8 @@ def _residuals(x, n, r, s):  # pragma: no cover - compiled
             s[c] = 0.5 * (x[0, c] + x[1, c])
 
 
-@kernel("(f8[::1], f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1], f8[:, ::1], f8[::1], f8[::1], i8, f8, f8[:, ::1], f8[:, ::1]) -> i8")
-def vote_step(g, ms, own, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cover - compiled
+@kernel("(f8[::1], f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1], f8[:, ::1], f8[::1], f8[::1], i8, f8, f8[:, ::1], f8[:, ::1]) -> i8")
+def vote_step(g, ms, own, ring, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cover - compiled
     """One sample ``x`` (n IMUs x 6 channels, SI units) at ``t``: the residuals, their baselines,
     the decisions; events into ``ev`` (returns how many). Histories ``hr``/``hs``/``ht`` are rings
     of IMU_HISTORY samples indexed by the sample count ``g[G_K]``."""
@@ -114,7 +117,7 @@ def vote_step(g, ms, own, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cover - c
     g[G_TPREV] = t
     g[G_K] = k + 1
     n_ev = 0
-    # own signals: stuck, and each IMU's own first-difference scale (the noise's IMU with two)
+    # own signals: stuck, and with one or two IMUs each one's own spread (one IMU's noise; the noise's IMU with two)
     for i in range(n):
         for c in range(N_CH):
             v = x[i, c]
@@ -123,16 +126,21 @@ def vote_step(g, ms, own, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cover - c
             else:
                 own[i, c, O_REP] = 0.0
                 own[i, c, O_T0] = t
-            if own[i, c, O_HAS] != 0.0 and dt > 0.0:
+            if own[i, c, O_HAS] != 0.0 and dt > 0.0 and n <= 2:  # (with three the residuals tell the noise and its IMU)
                 d = v - own[i, c, O_PREV]
                 dd = d - own[i, c, O_DPREV]  # the second difference: the motion's slope taken out
                 own[i, c, O_DPREV] = d
-                q = 0.25 * dd * dd
-                a_s = min(1.0, dt / prm[P_NOISE_TAU_S])
-                a_l = min(1.0, dt / prm[P_TAU_S])
-                own[i, c, O_VS] += a_s * (q - own[i, c, O_VS])
-                if own[i, c, O_VL] == 0.0 or own[i, c, O_VS] < 2.0 * own[i, c, O_VL] or t - g[G_T0] < prm[P_WARMUP_S]:
-                    own[i, c, O_VL] += (a_l if t - g[G_T0] >= prm[P_WARMUP_S] else min(1.0, dt / max(t - g[G_T0], dt))) * (q - own[i, c, O_VL])
+                # the short spread: robust, the median |second difference| of the last OWN_RING
+                # samples (a spike, an outlier, is no noise), as a variance of the sample
+                ring[i, c, int(own[i, c, O_NRING]) % OWN_RING] = abs(dd)
+                own[i, c, O_NRING] += 1.0
+                if own[i, c, O_NRING] >= OWN_RING:
+                    med = np.median(ring[i, c])
+                    q = (_MAD * med) ** 2 / 6.0  # a second difference's variance is 6 times a white sample's
+                    a_l = min(1.0, dt / prm[P_TAU_S])
+                    own[i, c, O_VS] = q
+                    if own[i, c, O_VL] == 0.0 or q < 2.0 * own[i, c, O_VL] or t - g[G_T0] < prm[P_WARMUP_S]:
+                        own[i, c, O_VL] += (a_l if t - g[G_T0] >= prm[P_WARMUP_S] else min(1.0, dt / max(t - g[G_T0], dt))) * (q - own[i, c, O_VL])
             own[i, c, O_PREV] = v
             own[i, c, O_HAS] = 1.0
             if own[i, c, O_REP] >= prm[P_STUCK_N] and own[i, c, O_DONE] == 0.0:
@@ -349,6 +357,7 @@ class ImuVote:
         self._g = np.zeros(N_G)
         self._ms = np.zeros((MAX_IMUS, N_CH, N_M))
         self._own = np.zeros((MAX_IMUS, N_CH, N_O))
+        self._ring = np.zeros((MAX_IMUS, N_CH, OWN_RING))
         self._hr = np.zeros((MAX_IMUS, N_CH, IMU_HISTORY))
         self._hs = np.zeros((N_CH, IMU_HISTORY))
         self._ht = np.zeros(IMU_HISTORY)
@@ -372,7 +381,7 @@ class ImuVote:
             return []
         self.samples += 1
         before = self._before
-        n_ev = vote_step(self._g, self._ms, self._own, self._hr, self._hs, self._ht, self._prm, self.n_imus, float(t_s), x, self._ev)
+        n_ev = vote_step(self._g, self._ms, self._own, self._ring, self._hr, self._hs, self._ht, self._prm, self.n_imus, float(t_s), x, self._ev)
         events: list[DiagnosisEvent] = []
         three = self.n_imus >= 3
         for row in self._ev[:n_ev]:
