@@ -232,12 +232,16 @@ class ImuGroups:
     ``time_boot_ms`` (PX4 stamps the IMUs of one step alike; the shim does).
 
     The IMUs are those heard within ``settle_s`` of the first one (``instances``, e.g. (0, 1,
-    2)); after that, :meth:`add` of each message returns ``(t_s, gyros, accels)`` (rad/s and
-    m/s^2, one row per instance, in the order of ``instances``) when the last IMU of a time has
-    come, else None. A time that another overtakes before it is whole is dropped
-    (``incomplete``); an instance that joins later is ignored (``unexpected``); a time that
-    goes back starts afresh (``restarts``: the autopilot rebooted).
+    2)); after that, :meth:`add` of each message returns ``(t_s, gyros, accels)`` when the last
+    IMU of a time has come, else None: (n, 3) arrays in rad/s and m/s^2, a row per instance in
+    the order of ``instances``, views of one buffer that the next group overwrites. A time that
+    another overtakes before it is whole is dropped (``incomplete``); an instance that joins
+    later is ignored (``unexpected``); a time that goes back starts afresh (``restarts``: the
+    autopilot rebooted).
     """
+
+    #: SCALED_IMU's units to SI: gyro mrad/s, accelerometer mG
+    _SCALE = np.array([1e-3] * 3 + [1e-3 * _G] * 3)
 
     def __init__(self, settle_s: float = 1.0) -> None:
         self.settle_s = settle_s
@@ -247,13 +251,16 @@ class ImuGroups:
     def _start(self) -> None:
         """A new time line: which IMUs are there is learnt again."""
         self.instances: tuple[int, ...] | None = None
+        self._row: dict[int, int] = {}
         self._seen: set[int] = set()
         self._t0_ms: int | None = None
         self._t_ms: int | None = None
-        self._parts: dict[int, tuple[list[float], list[float]]] = {}
+        self._have = 0  # rows filled for the time _t_ms
+        self._raw = np.zeros((0, 6))
+        self._si = np.zeros((0, 6))
         self._last_ms = -1
 
-    def add(self, instance: int, time_ms: int, accel_mg, gyro_mrad_s) -> tuple[float, list[list[float]], list[list[float]]] | None:
+    def add(self, instance: int, time_ms: int, accel_mg, gyro_mrad_s) -> tuple[float, np.ndarray, np.ndarray] | None:
         if self._last_ms >= 0 and time_ms < self._last_ms - 1000:
             self.restarts += 1
             self._start()
@@ -264,22 +271,31 @@ class ImuGroups:
             if time_ms - self._t0_ms < 1000 * self.settle_s:
                 return None
             self.instances = tuple(sorted(self._seen))
-        if instance not in self.instances:
+            self._row = {i: r for r, i in enumerate(self.instances)}
+            self._raw = np.zeros((len(self.instances), 6))
+            self._si = np.zeros((len(self.instances), 6))
+        row = self._row.get(instance)
+        if row is None:
             self.unexpected += 1
             return None
         if self._t_ms != time_ms:
-            if self._t_ms is not None and self._parts and time_ms > self._t_ms:
-                self.incomplete += 1  # the last time never became whole
-            elif self._t_ms is not None and time_ms < self._t_ms:
+            if self._t_ms is not None and time_ms < self._t_ms:
                 return None  # late: its time was given up already
-            self._t_ms, self._parts = time_ms, {}
-        self._parts[instance] = scaled_imu_si(accel_mg, gyro_mrad_s)
-        if len(self._parts) < len(self.instances):
+            if self._have:
+                self.incomplete += 1  # the last time never became whole
+            self._t_ms, self._have = time_ms, 0
+        raw = self._raw[row]
+        raw[0], raw[1], raw[2] = gyro_mrad_s
+        raw[3], raw[4], raw[5] = accel_mg
+        self._have |= 1 << row
+        if self._have != (1 << len(self.instances)) - 1:
             return None
-        parts, self._parts = self._parts, {}
+        self._have = 0
         self._last_ms = time_ms
         self.groups += 1
-        return time_ms * 1e-3, [parts[i][0] for i in self.instances], [parts[i][1] for i in self.instances]
+        si = self._si
+        np.multiply(self._raw, self._SCALE, out=si)
+        return time_ms * 1e-3, si[:, :3], si[:, 3:]
 
 
 def attitude_target_message(sample: ImuSample) -> mavlink.MAVLink_attitude_target_message:

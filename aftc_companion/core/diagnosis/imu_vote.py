@@ -107,7 +107,14 @@ def _residuals(x, n, r, s):  # pragma: no cover - compiled
 def vote_step(g, ms, own, ring, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cover - compiled
     """One sample ``x`` (n IMUs x 6 channels, SI units) at ``t``: the residuals, their baselines,
     the decisions; events into ``ev`` (returns how many). Histories ``hr``/``hs``/``ht`` are rings
-    of IMU_HISTORY samples indexed by the sample count ``g[G_K]``."""
+    of IMU_HISTORY samples indexed by the sample count ``g[G_K]``. -1, and nothing changed, for
+    a sample that is no measurement: a value or the time not finite, the time not later."""
+    if not math.isfinite(t) or (g[G_K] > 0 and not t > g[G_TPREV]):
+        return -1
+    for i in range(n):
+        for c in range(N_CH):
+            if not math.isfinite(x[i, c]):
+                return -1
     cap = ht.size
     k = int(g[G_K])
     dt = t - g[G_TPREV] if k > 0 else 0.0
@@ -376,12 +383,12 @@ class ImuVote:
         x = self._x
         x[:, :3] = gyro
         x[:, 3:] = accel
-        if not (np.all(np.isfinite(x)) and math.isfinite(t_s) and (self.samples == 0 or t_s > self._g[G_TPREV])):
+        n_ev = vote_step(self._g, self._ms, self._own, self._ring, self._hr, self._hs, self._ht, self._prm, self.n_imus, float(t_s), x, self._ev)
+        if n_ev < 0:
             self.refused += 1
             return []
         self.samples += 1
         before = self._before
-        n_ev = vote_step(self._g, self._ms, self._own, self._ring, self._hr, self._hs, self._ht, self._prm, self.n_imus, float(t_s), x, self._ev)
         events: list[DiagnosisEvent] = []
         three = self.n_imus >= 3
         for row in self._ev[:n_ev]:
@@ -401,8 +408,9 @@ class ImuVote:
                     events += self._report(t_s, FaultKind.UNKNOWN, 0, c, -ratio, float(row[4]))
                 else:
                     events += self._report(t_s, FaultKind.NOISE, who if self.n_imus != 2 else self._noisy_imu(c), c, ratio, float(row[4]))
-        before[0] = before[1]
-        before[1] = x
+        if self.n_imus == 2:  # the samples around an outlier, for its IMU
+            before[0] = before[1]
+            before[1] = x
         if self._pending:
             for c in [c for c, (first, _) in self._pending.items() if t_s >= first + self.config.identify_s]:
                 _, alarms = self._pending.pop(c)
