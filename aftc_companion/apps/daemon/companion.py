@@ -119,6 +119,7 @@ class Companion:
         self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id, signing=signing)
         self._correction_frame = CorrectionFramer(self.endpoint)
         self._imu_groups = ImuGroups()  # SCALED_IMU/2/3 joined by time for the IMU vote
+        self._imu_streams_asked = False
         self._autopilot = (settings.system_id, settings.autopilot_component_id)
         self._assembler = SampleAssembler(*self._autopilot)
         self._phase = FlightPhase(*self._autopilot)
@@ -770,6 +771,12 @@ class Companion:
         if key == self._mode_reported:
             return
         self._mode_reported = key
+        if status.mode == MODE_FREE and self.settings.imu_vote and not self._imu_streams_asked:
+            # each IMU's own stream, at once (the stream-request task asks again while it is silent)
+            self._imu_streams_asked = True
+            interval_us = float(round(1e6 / self.settings.stream_rate_hz))
+            for mid in SCALED_IMU_IDS:
+                self._queue(mavlink.MAVLink_command_long_message(*self._autopilot, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), interval_us, 0, 0, 0, 0, 0))
         rate = d.rate_hz
         text = f"AFTC: {status.mode} diagnosis" + (f" ({status.reason})" if key[1] else (f" at {rate:.0f} Hz" if rate else ""))
         log.info("diagnosis: %s", text.removeprefix("AFTC: "), extra={"aftc": {"event": "mode", "mode": status.mode, "reason": status.reason, "rate_hz": rate}})
