@@ -166,11 +166,12 @@ def test_the_command_line_reestimates_and_says_so(tmp_path):
 
 
 @needs_logs
-def test_a_default_profile_log_is_refused_with_the_way_out_and_replayed_with_it(capsys):
+def test_a_default_profile_log_is_diagnosed_from_its_imu_without_asking(capsys):
+    """The minimum rate applies to the IMU (issue 22): the 20 Hz attitude is re-estimated from it, and said."""
     log = str(LOGS_DIR / DEFAULT_PROFILE)
-    assert cli.main(["replay", log, "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "attitude at 20 Hz" in err and "its IMU is at 250 Hz: --reestimate" in err
+    assert cli.main(["replay", log, "--to", "30"]) == 0
+    out = capsys.readouterr().out
+    assert "attitude 20 Hz" in out and "attitude logged at 20 Hz, below the 50 Hz the diagnosis needs: diagnosing the attitude re-estimated from the IMU at" in out
     assert cli.main(["replay", log, "--quiet", "--reestimate", "--to", "30"]) == 0
     assert cli.main(["replay", log, "--quiet", "--inject", "imu1.gyro_y=hard_over:3@27"]) == 2
     assert "one IMU" in capsys.readouterr().err
