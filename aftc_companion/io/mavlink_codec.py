@@ -222,9 +222,15 @@ def scaled_imu_units(gyro_rad_s, accel_m_s2) -> tuple[list[int], list[int]]:
     return [_int16(a * 1000.0 / _G) for a in accel_m_s2], [_int16(g * 1000.0) for g in gyro_rad_s]
 
 
+#: SCALED_IMU's units in SI: a mrad/s in rad/s, a mG in m/s^2 (one product each: ImuGroups
+#: scales by the same factors, so in process and over MAVLink the vote reads the same floats)
+_MRAD_S = 1e-3
+_MG_M_S2 = 1e-3 * _G
+
+
 def scaled_imu_si(accel_mg, gyro_mrad_s) -> tuple[list[float], list[float]]:
     """SCALED_IMU's fields back in SI units: (gyro in rad/s, accelerometer in m/s^2)."""
-    return [g * 1e-3 for g in gyro_mrad_s], [a * 1e-3 * _G for a in accel_mg]
+    return [g * _MRAD_S for g in gyro_mrad_s], [a * _MG_M_S2 for a in accel_mg]
 
 
 class ImuGroups:
@@ -240,8 +246,8 @@ class ImuGroups:
     autopilot rebooted).
     """
 
-    #: SCALED_IMU's units to SI: gyro mrad/s, accelerometer mG
-    _SCALE = np.array([1e-3] * 3 + [1e-3 * _G] * 3)
+    #: SCALED_IMU's units to SI, gyro then accelerometer (scaled_imu_si's factors)
+    _SCALE = np.array([_MRAD_S] * 3 + [_MG_M_S2] * 3)
 
     def __init__(self, settle_s: float = 1.0) -> None:
         self.settle_s = settle_s
