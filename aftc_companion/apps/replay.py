@@ -37,7 +37,7 @@ from pathlib import Path
 
 from typing import TYPE_CHECKING
 
-from aftc_companion.core.faults import FaultSpec, parse_fault
+from aftc_companion.core.faults import FaultSpec, parse_fault, sensor_words
 from aftc_companion.core.method import Method
 from aftc_companion.io.argparsing import EXIT_USAGE, arg_type, bounded
 
@@ -61,7 +61,6 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="print no timeline")
 
 
-_HIGHRES_IMU = 105  # MAVLINK_MSG_ID_HIGHRES_IMU
 
 
 def _say_event(say, e, revisions: list[dict]) -> None:
@@ -69,7 +68,7 @@ def _say_event(say, e, revisions: list[dict]) -> None:
     from aftc_companion.core.diagnosis import Detection, Observation, Revision
 
     sensor = getattr(e, "sensor", "pitch")  # a Revision is the pitch's
-    who = "" if sensor == "pitch" else f"imu{e.imu if e.imu is not None else '?'} {sensor} "
+    who = "" if sensor == "pitch" else sensor_words(sensor, e.imu) + " "
     if isinstance(e, Detection):
         size = "" if e.size_est is None else f" size {e.size_est:.4g}"
         say(f"{e.t_s:9.3f}  detected {who}{e.kind.label}{size}" + (f" (onset {e.onset_t_s:.3f})" if e.onset_t_s is not None else ""))
@@ -87,7 +86,7 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
     ``on_sample(sample, output, diagnoser)``, when given, is called after each sample's update
     (a recorder: ``aftc report`` draws the measured pitch, the witness and the corrected pitch)."""
     from aftc_companion.core.diagnosis import Diagnoser
-    from aftc_companion.io.mavlink_codec import FlightPhase, SampleAssembler
+    from aftc_companion.io.mavlink_codec import FlightPhase, SampleAssembler, mavlink
 
     say = (lambda text: print(text, file=out)) if out is not None else (lambda text: None)
     diag = Diagnoser(models, config)
@@ -105,7 +104,7 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
             phases.append({"t_s": t, "armed": phase.armed, "airborne": phase.airborne})
             say(f"{t:9.3f}  phase: armed {phase.armed}, airborne {phase.airborne}")
             continue
-        if m.get_msgId() == _HIGHRES_IMU:  # the log's IMU (one: sensor_combined's), each sample once, to the IMU vote
+        if m.get_msgId() == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU:  # the log's IMU (one: sensor_combined's), each sample once, to the IMU vote
             for e in diag.update_imus(m.time_usec * 1e-6, [[m.xgyro, m.ygyro, m.zgyro]], [[m.xacc, m.yacc, m.zacc]]):
                 _say_event(say, e, revisions)
         s = asm.add(m)

@@ -30,6 +30,7 @@ __all__ = [
     "SENSORS",
     "MAX_IMUS",
     "sensor_label",
+    "sensor_words",
     "parse_sensor",
 ]
 
@@ -194,6 +195,15 @@ def finite(text: str, what: str) -> float:
 
 _FAULT_RE = re.compile(r"^\s*(?:([A-Za-z0-9_.]+)\s*=\s*)?([A-Za-z_]+)\s*:\s*([^@\s]+)\s*@\s*([^\s]+)\s*$")
 _SENSOR_RE = re.compile(r"^(?:imu(\d+)\.)?([a-z_]+)$")
+
+
+def sensor_words(sensor: str, imu: int | None) -> str:
+    """How a text names a detection's sensor: an angle of the attitude output by its name
+    (``pitch``), an IMU channel with its IMU, ``imu1 gyro_y`` (``imu? gyro_y`` where the IMU vote
+    could not tell which)."""
+    if sensor not in IMU_CHANNELS:
+        return sensor
+    return f"imu{'?' if imu is None else imu} {sensor}"
 
 
 def parse_sensor(text: str) -> tuple[str, int | None]:

@@ -10,7 +10,7 @@ import json
 import sys
 
 from aftc_companion.core.diagnosis import DiagnoserConfig
-from aftc_companion.core.faults import IMU_CHANNELS, FaultSpec
+from aftc_companion.core.faults import FaultSpec, sensor_words
 from aftc_companion.core.forest import ModelArtifactError
 from aftc_companion.io.argparsing import EXIT_USAGE
 from aftc_companion.io.models import load_models
@@ -106,11 +106,7 @@ def _fault_words(f: dict) -> str:
 def _sensor_words(d: dict) -> str:
     """A detection's sensor before its kind: none for the pitch, ``imu1 gyro_y``, ``imu? gyro_y`` (the IMU unknown)."""
     sensor = d.get("sensor", "pitch")
-    if sensor == "pitch":
-        return ""
-    if sensor in IMU_CHANNELS:
-        return f"imu{d['imu'] if d.get('imu') is not None else '?'} {sensor} "
-    return f"{sensor} "
+    return "" if sensor == "pitch" else sensor_words(sensor, d.get("imu")) + " "
 
 
 def _print_summary(doc: dict) -> None:

@@ -6,6 +6,7 @@ import math
 from typing import TYPE_CHECKING
 
 from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.faults import sensor_words
 from aftc_companion.io.mavlink_codec import mavlink
 
 if TYPE_CHECKING:  # the reports need no diagnoser at import time (aftc --help stays light)
@@ -79,7 +80,7 @@ IMU_SEVERITY: dict[tuple[bool, FaultKind], int] = {
 
 def _imu_text(det: Detection) -> str:
     """``AFTC: imu0 gyro_y hard_over 3.1 deg/s @12.007s`` (``imu? gyro_y`` where the vote cannot tell which IMU)."""
-    who = f"imu{det.imu if det.imu is not None else '?'} {det.sensor}"
+    who = sensor_words(det.sensor, det.imu)
     unit = "deg/s" if det.sensor.startswith("gyro") else "m/s^2"
     size, kind = det.size_est, det.kind
     if size is None or not math.isfinite(size):
