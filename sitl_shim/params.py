@@ -231,6 +231,11 @@ class Px4SensingParams(BaseModel):
         )
         return self.model_copy(update={n: getattr(self, n) * factor for n in names})
 
+    def with_vibration(self, factor: float) -> Px4SensingParams:
+        """A copy with the gyro's and the accelerometer's vibration multiplied by ``factor`` (the
+        envelope of the endurance and held-out IMU suites: the real logs' levels x0.5-2)."""
+        return self.model_copy(update={n: getattr(self, n) * factor for n in ("gyro_vibration_rad_s", "accel_vibration_xy_m_s2", "accel_vibration_z_m_s2")})
+
 
 _ATT = "PX4 v1.12-v1.13 default, src/modules/mc_att_control/mc_att_control_params.c"
 _RATE = "PX4 default, src/modules/mc_rate_control/mc_rate_control_params.c (unchanged from v1.12 to main)"

@@ -132,12 +132,7 @@ def endurance_config(i: int, profile: str = "paper", rate_hz: float | None = Non
         p = sim.px4
         turbulence, vibration, thrust = (float(x) for x in envelope)
         sim = sim.model_copy(update={
-            "px4": p.model_copy(update={
-                "turbulence_moment_nm": p.turbulence_moment_nm * turbulence,
-                "gyro_vibration_rad_s": p.gyro_vibration_rad_s * vibration,
-                "accel_vibration_xy_m_s2": p.accel_vibration_xy_m_s2 * vibration,
-                "accel_vibration_z_m_s2": p.accel_vibration_z_m_s2 * vibration,
-            }),
+            "px4": p.with_vibration(vibration).model_copy(update={"turbulence_moment_nm": p.turbulence_moment_nm * turbulence}),
             "plant": sim.plant.model_copy(update={"thrust_coeff_n_s2": sim.plant.thrust_coeff_n_s2 * thrust}),
         })
     return ScenarioConfig(

@@ -91,12 +91,7 @@ def holdout_imu_config(kind: str, i: int, imus: int) -> ScenarioConfig:
         size = None
     faults = () if kind == "normal" else (FaultSpec.from_display(kind, size, t_f, sensor=channel, imu=imu),)
     sim = simulation_params(profile="px4", imus=imus)
-    p = sim.px4
-    sim = sim.model_copy(update={"px4": p.model_copy(update={
-        "gyro_vibration_rad_s": p.gyro_vibration_rad_s * vibration,
-        "accel_vibration_xy_m_s2": p.accel_vibration_xy_m_s2 * vibration,
-        "accel_vibration_z_m_s2": p.accel_vibration_z_m_s2 * vibration,
-    })})
+    sim = sim.model_copy(update={"px4": sim.px4.with_vibration(vibration)})
     seed = HOLDOUT_IMU_SEED_BASE + 10_000 * k + (5_000 if imus == 3 else 0) + i
     return ScenarioConfig(controller="aftc", seed=seed, duration_s=DURATION_S, reference=ref, gusts=gusts, faults=faults, sim=sim)
 
@@ -110,7 +105,8 @@ def _px4_caught(trace, fault: FaultSpec | None) -> dict | None:
     gyro = fault.sensor.startswith("gyro")
     d, t = trace.data, trace["time_s"]
     after = t >= fault.t_s
-    flags = d[:, (K.T_GYRO_FLAGS if gyro else K.T_ACC_FLAGS) : (K.T_GYRO_FLAGS if gyro else K.T_ACC_FLAGS) + 3]
+    first_flag = K.T_GYRO_FLAGS if gyro else K.T_ACC_FLAGS
+    flags = d[:, first_flag : first_flag + 3]
     verdict = d[:, K.T_GYRO_FAULTY if gyro else K.T_ACC_FAULTY]
     failover = d[:, K.T_GYRO_FAILOVER if gyro else K.T_ACC_FAILOVER]
     first = None
