@@ -37,6 +37,7 @@ from aftc_companion.core.diagnosis import MODE_FREE, WINDOW, Detection, Diagnose
 from aftc_companion.core.diagnosis.compensation import Correction
 from aftc_companion.core.diagnosis.warmup import warm_up
 from aftc_companion.core.fault_kind import FaultKind
+from aftc_companion.core.faults import IMU_CHANNELS
 from aftc_companion.core.kernels import mode as kernel_mode
 from aftc_companion.core.samples import ImuSample
 from aftc_companion.io import sample_lane
@@ -371,6 +372,14 @@ class Companion:
             self._check_kernel_drops()
             await asyncio.sleep(period)
 
+    def _ask_stream(self, mid: int, interval_us: float) -> None:
+        """Queue MAV_CMD_SET_MESSAGE_INTERVAL of message ``mid`` to the autopilot."""
+        self._queue(mavlink.MAVLink_command_long_message(*self._autopilot, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), interval_us, 0, 0, 0, 0, 0))
+
+    def _wants_imu_streams(self) -> bool:
+        """Each IMU's SCALED_IMU is wanted for the IMU vote: on, and the stream diagnosed model-free (a PX4's)."""
+        return self.settings.imu_vote and self.diagnoser.mode == MODE_FREE
+
     async def _stream_requests(self) -> None:
         interval_us = float(round(1e6 / self.settings.stream_rate_hz))
         retry = self.settings.stream_retry_s
@@ -379,7 +388,7 @@ class Companion:
         while True:
             now = self._clock()
             # each IMU's own stream, for the IMU vote, once the stream is diagnosed model-free (a PX4's)
-            imu_ids = SCALED_IMU_IDS if self.settings.imu_vote and self.diagnoser.mode == MODE_FREE else ()
+            imu_ids = SCALED_IMU_IDS if self._wants_imu_streams() else ()
             silent = [mid for mid in (*STREAM_MESSAGE_IDS, *imu_ids) if now - self._last_stream_wall.get(mid, -math.inf) > 2 * retry]
             required = any(mid in REQUIRED_MESSAGE_IDS for mid in silent)
             # a silent optional stream is asked for a few times, then left alone (the autopilot may not have it)
@@ -387,11 +396,11 @@ class Companion:
             phase_mid, phase_hz = PHASE_STREAM
             if self.settings.flight_phase == "wait" and now - self._last_stream_wall.get(phase_mid, -math.inf) > 2 * retry and tries.get(phase_mid, 0) < OPTIONAL_STREAM_TRIES:
                 tries[phase_mid] = tries.get(phase_mid, 0) + 1
-                self._queue(mavlink.MAVLink_command_long_message(*self._autopilot, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(phase_mid), float(round(1e6 / phase_hz)), 0, 0, 0, 0, 0))
+                self._ask_stream(phase_mid, float(round(1e6 / phase_hz)))
             if ask:
                 for mid in ask:
                     tries[mid] = tries.get(mid, 0) + 1
-                    self._queue(mavlink.MAVLink_command_long_message(*self._autopilot, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), interval_us, 0, 0, 0, 0, 0))
+                    self._ask_stream(mid, interval_us)
                 self.stats.stream_requests += 1
                 log.debug("requesting streams at %g Hz (silent: %s)", self.settings.stream_rate_hz, silent)
             self._flush()
@@ -771,12 +780,11 @@ class Companion:
         if key == self._mode_reported:
             return
         self._mode_reported = key
-        if status.mode == MODE_FREE and self.settings.imu_vote and not self._imu_streams_asked:
+        if self._wants_imu_streams() and not self._imu_streams_asked:
             # each IMU's own stream, at once (the stream-request task asks again while it is silent)
             self._imu_streams_asked = True
-            interval_us = float(round(1e6 / self.settings.stream_rate_hz))
             for mid in SCALED_IMU_IDS:
-                self._queue(mavlink.MAVLink_command_long_message(*self._autopilot, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), interval_us, 0, 0, 0, 0, 0))
+                self._ask_stream(mid, float(round(1e6 / self.settings.stream_rate_hz)))
         rate = d.rate_hz
         text = f"AFTC: {status.mode} diagnosis" + (f" ({status.reason})" if key[1] else (f" at {rate:.0f} Hz" if rate else ""))
         log.info("diagnosis: %s", text.removeprefix("AFTC: "), extra={"aftc": {"event": "mode", "mode": status.mode, "reason": status.reason, "rate_hz": rate}})
@@ -882,42 +890,33 @@ class Companion:
             if isinstance(e, Observation):
                 self._observed(e)
             elif isinstance(e, Detection):
-                self._report_imu(e)
-
-    def _report_imu(self, det: Detection) -> None:
-        """An IMU channel's fault: STATUSTEXT at the sensor's severity, the configured command;
-        nothing compensated (the vehicle flies on what PX4 selects)."""
-        self.detections.append(det)
-        self.stats.detections += 1
-        text = detection_text(det)
-        self._statustext(detection_severity(det), text)
-        log.warning("detection: %s", text, extra={"aftc": {"event": "detection", **det.to_json()}})
-        if self._fault_command is not None:
-            self._queue(self._fault_command)
-            self.stats.commands_sent += 1
-            log.warning("sent %s (command %d) for the confirmed %s of %s", self.settings.on_fault_command, self._fault_command.command, det.kind.label, det.sensor,
-                        extra={"aftc": {"event": "command", "command": self._fault_command.command}})
-        self._flush()
+                self._report(e)
 
     def _report(self, det: Detection) -> None:
+        """A confirmed detection: STATUSTEXT, the log, the configured command for a fault; the
+        attitude output's also stands (repeated) and marks what the vehicle flies on; an IMU
+        channel's (the IMU vote) compensates nothing: the vehicle flies on what PX4 selects."""
         self.detections.append(det)
         self.stats.detections += 1
         text = detection_text(det)
+        on_imu = det.sensor in IMU_CHANNELS
         # a withdrawal of a fault whose correction never went out changed nothing: INFO
         severity = detection_severity(det, compensated=self._flown_changed)
-        if det.kind.is_fault:
+        if det.kind.is_fault and not on_imu:
             self._flown_changed = False  # until a pitch other than the measured one is sent for it
         self._statustext(severity, text)
-        self._stand(det.kind, severity, text)
+        if not on_imu:
+            self._stand(det.kind, severity, text)
         log.log(
-            logging.WARNING if det.kind.is_fault else logging.INFO,
+            logging.WARNING if det.kind.is_fault or on_imu else logging.INFO,
             "detection: %s", text,
             extra={"aftc": {"event": "detection", **det.to_json()}},
         )
         if det.kind.is_fault and self._fault_command is not None:
             self._queue(self._fault_command)
             self.stats.commands_sent += 1
-            log.warning("sent %s (command %d) for the confirmed %s", self.settings.on_fault_command, self._fault_command.command, det.kind.label,
+            what = f"{det.kind.label} of {det.sensor}" if on_imu else det.kind.label
+            log.warning("sent %s (command %d) for the confirmed %s", self.settings.on_fault_command, self._fault_command.command, what,
                         extra={"aftc": {"event": "command", "command": self._fault_command.command}})
 
 
