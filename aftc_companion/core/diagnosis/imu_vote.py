@@ -66,9 +66,9 @@ _ACCEL_LIMIT_M_S2 = 32.766 * 9.80665
 N_CH = 6
 
 # per residual and channel (ms[stream, channel, field])
-(M_BSUM, M_BSIG, M_BN, M_BT0, M_W, M_SY, M_SS, M_SSS, M_SSY, M_SYY_RES, M_MU, M_GAMMA, M_VAR, M_SP, M_SN, M_T0P, M_T0N,
- M_STATE, M_VS, M_VL, M_RPREV, M_NOISE_T, M_PEND, M_PEND_E, M_PEND_T, M_PEND_R, M_PEND_S, M_READY) = range(28)
-N_M = 28
+(M_BSUM, M_BSIG, M_BN, M_W, M_SY, M_SS, M_SSS, M_SSY, M_MU, M_GAMMA, M_VAR, M_SP, M_SN, M_T0P, M_T0N,
+ M_STATE, M_VS, M_VL, M_RPREV, M_NOISE_T, M_PEND, M_PEND_E, M_PEND_T, M_PEND_R, M_PEND_S, M_READY) = range(26)
+N_M = 26
 # per IMU and channel (own[imu, channel, field])
 (O_PREV, O_REP, O_T0, O_DONE, O_VS, O_VL, O_DPREV, O_HAS, O_NOISE_T, O_NOISE_DONE, O_NRING) = range(11)
 N_O = 11
@@ -84,8 +84,15 @@ OWN_RING = 64
 _MAD = 1.4826  # median absolute value to standard deviation, Gaussian
 # the states of a residual's channel
 S_WATCH, S_ALARM, S_DONE = 0.0, 1.0, 2.0
-# events (ev[i] = code, stream or imu, channel, a, b)
+# events (ev[i] = code, residual or IMU, channel, a, b: a shift's onset; an outlier's size and time; a stuck value and its onset; noise's ratio and onset)
 E_SHIFT, E_OUTLIER, E_STUCK, E_NOISE = 1, 2, 3, 4
+
+
+@kernel()
+def _weight(dt, age, tau, warmup):  # pragma: no cover - compiled
+    """An exponential average's weight for a sample ``dt`` after the last: a plain running mean
+    during the warm-up (``age`` since the start below ``warmup``), time constant ``tau`` after."""
+    return min(1.0, dt / max(age, dt)) if age < warmup else min(1.0, dt / tau)
 
 
 @kernel()
@@ -144,10 +151,9 @@ def vote_step(g, ms, own, ring, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cov
                 if own[i, c, O_NRING] >= OWN_RING:
                     med = np.median(ring[i, c])
                     q = (_MAD * med) ** 2 / 6.0  # a second difference's variance is 6 times a white sample's
-                    a_l = min(1.0, dt / prm[P_TAU_S])
                     own[i, c, O_VS] = q
                     if own[i, c, O_VL] == 0.0 or q < 2.0 * own[i, c, O_VL] or t - g[G_T0] < prm[P_WARMUP_S]:
-                        own[i, c, O_VL] += (a_l if t - g[G_T0] >= prm[P_WARMUP_S] else min(1.0, dt / max(t - g[G_T0], dt))) * (q - own[i, c, O_VL])
+                        own[i, c, O_VL] += _weight(dt, t - g[G_T0], prm[P_TAU_S], prm[P_WARMUP_S]) * (q - own[i, c, O_VL])
             own[i, c, O_PREV] = v
             own[i, c, O_HAS] = 1.0
             if own[i, c, O_REP] >= prm[P_STUCK_N] and own[i, c, O_DONE] == 0.0:
@@ -161,7 +167,7 @@ def vote_step(g, ms, own, ring, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cov
                     n_ev += 1
     if n < 2:
         # one IMU: noise in a channel's own signal (its second difference: the motion's slope out),
-        # far above its baseline for noise_hold_s; the vehicle shaking moves the other sensor too
+        # far above its baseline for one_imu_noise_hold_s; the vehicle shaking moves the other sensor too
         if t - g[G_T0] >= prm[P_WARMUP_S]:
             for c in range(N_CH):
                 o = own[0, c]
@@ -245,10 +251,8 @@ def vote_step(g, ms, own, ring, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cov
                 d = rv - m[M_RPREV]
                 q = 0.5 * d * d
                 m[M_VS] += min(1.0, dt / prm[P_NOISE_TAU_S]) * (q - m[M_VS])
-                if warm:
-                    m[M_VL] += min(1.0, dt / max(t - g[G_T0], dt)) * (q - m[M_VL])
-                elif m[M_VS] < 2.0 * m[M_VL]:
-                    m[M_VL] += min(1.0, dt / prm[P_TAU_S]) * (q - m[M_VL])
+                if warm or m[M_VS] < 2.0 * m[M_VL]:
+                    m[M_VL] += _weight(dt, t - g[G_T0], prm[P_TAU_S], prm[P_WARMUP_S]) * (q - m[M_VL])
             m[M_RPREV] = rv
             if ready:
                 # noise: the short scale far above the long one, held
@@ -301,7 +305,6 @@ def vote_step(g, ms, own, ring, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cov
                         ev[n_ev, 1] = i
                         ev[n_ev, 2] = c
                         ev[n_ev, 3] = m[M_T0P] if sp >= prm[P_H] else m[M_T0N]
-                        ev[n_ev, 4] = 1.0 if sp >= prm[P_H] else -1.0
                         n_ev += 1
                     continue
             # the baseline: offset + mismatch x motion, exponentially weighted, frozen on a big block
@@ -394,8 +397,7 @@ class ImuVote:
         for row in self._ev[:n_ev]:
             code, who, c = int(row[0]), int(row[1]), int(row[2])  # who: the IMU (stuck) or the residual
             if code == E_SHIFT:
-                first, alarms = self._pending.setdefault(c, (t_s, {}))
-                alarms[who] = (t_s, float(row[3]))
+                self._pending.setdefault(c, (t_s, {}))[1][who] = (t_s, float(row[3]))
             elif code == E_STUCK:
                 events += self._stuck(t_s, who, c, float(row[3]), float(row[4]))
             elif code == E_OUTLIER:
@@ -434,7 +436,9 @@ class ImuVote:
             small = abs(size - 1.0) < cfg.min_gain if kind is FaultKind.SLOW_VARYING else False
         else:
             size = _display(c, size_si)
-            if kind is FaultKind.DRIFT:
+            if kind is FaultKind.STUCK:  # a dead channel, whatever value it holds
+                small = False
+            elif kind is FaultKind.DRIFT:
                 small = abs(size_si) < (cfg.min_gyro_drift_rad_s2 if gyro else cfg.min_accel_drift_m_s3)
             else:
                 small = abs(size_si) < (cfg.min_gyro_bias_rad_s if gyro else cfg.min_accel_bias_m_s2)
@@ -458,9 +462,7 @@ class ImuVote:
             self.saturated += 1
             return []
         self._close_channel(c)
-        det = Detection(t_s=t_s, kind=FaultKind.STUCK, size_est=_display(c, value), onset_t_s=onset_t_s, sensor=IMU_CHANNELS[c], imu=imu)
-        self.detections.append(det)
-        return [det]
+        return self._report(t_s, FaultKind.STUCK, imu, c, value, onset_t_s)
 
     def _spiked_imu(self, c: int) -> int:
         """An outlier's IMU with two: the one whose own signal left the line through its
