@@ -1,10 +1,13 @@
-"""The sample assembler as it was written in Python (until 2026-12-22), kept as the tests'
-oracle for the compiled one (``aftc_companion.io.sample_lane.assemble`` behind
-``mavlink_codec.SampleAssembler``): the same samples, counters and drops, message for message."""
+"""The sample assembler and the IMU join as they were written in Python (until 2026-12-22), kept
+as the tests' oracles for the compiled ones (``aftc_companion.io.sample_lane.assemble`` behind
+``mavlink_codec.SampleAssembler``, ``sample_lane.imu_join`` behind ``mavlink_codec.ImuGroups``):
+the same samples, groups, counters and drops, message for message."""
 
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 from aftc_companion.core.samples import PITCH_MOMENT_SCALE_NM, ImuSample, quaternion_to_euler
 from aftc_companion.io.mavlink_codec import (
@@ -20,6 +23,8 @@ from aftc_companion.io.mavlink_codec import (
     _IMU_ACC,
     _IMU_GYRO,
     _IMU_TIME,
+    _MG_M_S2,
+    _MRAD_S,
     _TGT_Q,
     SAMPLE_MESSAGE_IDS,
     mavlink,
@@ -179,3 +184,71 @@ class PythonSampleAssembler:
         return part
 
 
+class PythonImuGroups:
+    """SCALED_IMU, SCALED_IMU2 and SCALED_IMU3 joined into one sample of every IMU, by their
+    ``time_boot_ms`` (PX4 stamps the IMUs of one step alike; the shim does).
+
+    The IMUs are those heard within ``settle_s`` of the first one (``instances``, e.g. (0, 1,
+    2)); after that, :meth:`add` of each message returns ``(t_s, gyros, accels)`` when the last
+    IMU of a time has come, else None: (n, 3) arrays in rad/s and m/s^2, a row per instance in
+    the order of ``instances``, views of one buffer that the next group overwrites. A time that
+    another overtakes before it is whole is dropped (``incomplete``); an instance that joins
+    later is ignored (``unexpected``); a time that goes back starts afresh (``restarts``: the
+    autopilot rebooted).
+    """
+
+    _SCALE = np.array([_MRAD_S] * 3 + [_MG_M_S2] * 3)  # SCALED_IMU's units to SI, gyro then accelerometer
+
+    def __init__(self, settle_s: float = 1.0) -> None:
+        self.settle_s = settle_s
+        self.groups = self.incomplete = self.unexpected = self.restarts = 0
+        self._start()
+
+    def _start(self) -> None:
+        """A new time line: which IMUs are there is learnt again."""
+        self.instances: tuple[int, ...] | None = None
+        self._row: dict[int, int] = {}
+        self._seen: set[int] = set()
+        self._t0_ms: int | None = None
+        self._t_ms: int | None = None
+        self._have = 0  # rows filled for the time _t_ms
+        self._raw = np.zeros((0, 6))
+        self._si = np.zeros((0, 6))
+        self._last_ms = -1
+
+    def add(self, instance: int, time_ms: int, accel_mg, gyro_mrad_s) -> tuple[float, np.ndarray, np.ndarray] | None:
+        if self._last_ms >= 0 and time_ms < self._last_ms - 1000:
+            self.restarts += 1
+            self._start()
+        if self.instances is None:
+            if self._t0_ms is None:
+                self._t0_ms = time_ms
+            self._seen.add(instance)
+            if time_ms - self._t0_ms < 1000 * self.settle_s:
+                return None
+            self.instances = tuple(sorted(self._seen))
+            self._row = {i: r for r, i in enumerate(self.instances)}
+            self._raw = np.zeros((len(self.instances), 6))
+            self._si = np.zeros((len(self.instances), 6))
+        row = self._row.get(instance)
+        if row is None:
+            self.unexpected += 1
+            return None
+        if self._t_ms != time_ms:
+            if self._t_ms is not None and time_ms < self._t_ms:
+                return None  # late: its time was given up already
+            if self._have:
+                self.incomplete += 1  # the last time never became whole
+            self._t_ms, self._have = time_ms, 0
+        raw = self._raw[row]
+        raw[0], raw[1], raw[2] = gyro_mrad_s
+        raw[3], raw[4], raw[5] = accel_mg
+        self._have |= 1 << row
+        if self._have != (1 << len(self.instances)) - 1:
+            return None
+        self._have = 0
+        self._last_ms = time_ms
+        self.groups += 1
+        si = self._si
+        np.multiply(self._raw, self._SCALE, out=si)
+        return time_ms * 1e-3, si[:, :3], si[:, 3:]

@@ -110,10 +110,10 @@ def test_bad_samples_are_refused_and_change_nothing():
     v = ImuVote(3)
     g = [[0.0, 0.0, 0.0]] * 3
     a = [[0.0, 0.0, -9.8]] * 3
-    assert v.update(1.0, g, a) == [] and v.samples == 1
-    assert v.update(1.0, g, a) == [] and v.refused == 1  # not later
-    assert v.update(1.1, [[math.nan, 0, 0]] + g[1:], a) == [] and v.refused == 2
-    assert v.update(1.2, g, [[0.0, math.inf, -9.8]] + a[1:]) == [] and v.refused == 3
+    assert not v.update(1.0, g, a) and v.samples == 1
+    assert not v.update(1.0, g, a) and v.refused == 1  # not later
+    assert not v.update(1.1, [[math.nan, 0, 0]] + g[1:], a) and v.refused == 2
+    assert not v.update(1.2, g, [[0.0, math.inf, -9.8]] + a[1:]) and v.refused == 3
     d = Diagnoser(None, DiagnoserConfig())
     assert d.update_imus(1.0, g, a) == ()
     assert d.update_imus(1.1, g[:2], a[:2]) == () and d.imu_vote.refused == 1  # another number of IMUs

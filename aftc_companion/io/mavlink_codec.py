@@ -196,6 +196,7 @@ def highres_imu_message(sample: ImuSample, altitude_m: float | None = None, imu_
 
 #: SCALED_IMU, SCALED_IMU2, SCALED_IMU3: IMU 0, 1, 2 (PX4's vehicle_imu instances).
 SCALED_IMU_IDS = (mavlink.MAVLINK_MSG_ID_SCALED_IMU, mavlink.MAVLINK_MSG_ID_SCALED_IMU2, mavlink.MAVLINK_MSG_ID_SCALED_IMU3)
+assert SAMPLE_MESSAGE_IDS + SCALED_IMU_IDS == lane.LANE_IDS  # the sample lane's kinds, in this order
 _SCALED_IMU_CLASSES = (mavlink.MAVLink_scaled_imu_message, mavlink.MAVLink_scaled_imu2_message, mavlink.MAVLink_scaled_imu3_message)
 _G = 9.80665  # PX4's CONSTANTS_ONE_G
 
@@ -222,10 +223,12 @@ def scaled_imu_units(gyro_rad_s, accel_m_s2) -> tuple[list[int], list[int]]:
     return [_int16(a * 1000.0 / _G) for a in accel_m_s2], [_int16(g * 1000.0) for g in gyro_rad_s]
 
 
-#: SCALED_IMU's units in SI: a mrad/s in rad/s, a mG in m/s^2 (one product each: ImuGroups
-#: scales by the same factors, so in process and over MAVLink the vote reads the same floats)
-_MRAD_S = 1e-3
-_MG_M_S2 = 1e-3 * _G
+#: SCALED_IMU's units in SI: a mrad/s in rad/s, a mG in m/s^2 (one product each: the IMU join,
+#: sample_lane.imu_join, scales by the same factors, so in process and over MAVLink the vote
+#: reads the same floats)
+_MRAD_S = lane.MRAD_S
+_MG_M_S2 = lane.MG_M_S2
+assert _MG_M_S2 == 1e-3 * _G
 
 
 def scaled_imu_si(accel_mg, gyro_mrad_s) -> tuple[list[float], list[float]]:
@@ -240,68 +243,65 @@ class ImuGroups:
     The IMUs are those heard within ``settle_s`` of the first one (``instances``, e.g. (0, 1,
     2)); after that, :meth:`add` of each message returns ``(t_s, gyros, accels)`` when the last
     IMU of a time has come, else None: (n, 3) arrays in rad/s and m/s^2, a row per instance in
-    the order of ``instances``, views of one buffer that the next group overwrites. A time that
+    the order of ``instances``, views of one buffer that the next message overwrites. A time that
     another overtakes before it is whole is dropped (``incomplete``); an instance that joins
-    later is ignored (``unexpected``); a time that goes back starts afresh (``restarts``: the
-    autopilot rebooted).
-    """
+    later is ignored (``unexpected``); a time that goes back by more than a second starts
+    afresh (``restarts``: the autopilot rebooted).
 
-    #: SCALED_IMU's units to SI, gyro then accelerometer (scaled_imu_si's factors)
-    _SCALE = np.array([_MRAD_S] * 3 + [_MG_M_S2] * 3)
+    The arithmetic is :func:`~aftc_companion.io.sample_lane.imu_join`'s, on this object's arrays
+    (``state``, ``x``, ``raw``), which the daemon's sample lane shares: a SCALED_IMU that the
+    lane takes and one that the Python path hands to :meth:`add` go into the same join.
+    """
 
     def __init__(self, settle_s: float = 1.0) -> None:
         self.settle_s = settle_s
-        self.groups = self.incomplete = self.unexpected = self.restarts = 0
-        self._start()
-
-    def _start(self) -> None:
-        """A new time line: which IMUs are there is learnt again."""
-        self.instances: tuple[int, ...] | None = None
-        self._row: dict[int, int] = {}
-        self._seen: set[int] = set()
-        self._t0_ms: int | None = None
-        self._t_ms: int | None = None
-        self._have = 0  # rows filled for the time _t_ms
-        self._raw = np.zeros((0, 6))
-        self._si = np.zeros((0, 6))
-        self._last_ms = -1
+        self.state = lane.new_imu_join(settle_s)
+        self.x = np.zeros((lane.MAX_IMUS, 6))
+        self.raw = np.zeros(6, dtype=np.int64)
 
     def add(self, instance: int, time_ms: int, accel_mg, gyro_mrad_s) -> tuple[float, np.ndarray, np.ndarray] | None:
-        if self._last_ms >= 0 and time_ms < self._last_ms - 1000:
-            self.restarts += 1
-            self._start()
-        if self.instances is None:
-            if self._t0_ms is None:
-                self._t0_ms = time_ms
-            self._seen.add(instance)
-            if time_ms - self._t0_ms < 1000 * self.settle_s:
-                return None
-            self.instances = tuple(sorted(self._seen))
-            self._row = {i: r for r, i in enumerate(self.instances)}
-            self._raw = np.zeros((len(self.instances), 6))
-            self._si = np.zeros((len(self.instances), 6))
-        row = self._row.get(instance)
-        if row is None:
-            self.unexpected += 1
+        raw = self.raw
+        raw[0], raw[1], raw[2] = accel_mg
+        raw[3], raw[4], raw[5] = gyro_mrad_s
+        if lane.imu_join(self.state, self.x, int(instance), int(time_ms), raw) != 1:
             return None
-        if self._t_ms != time_ms:
-            if self._t_ms is not None and time_ms < self._t_ms:
-                return None  # late: its time was given up already
-            if self._have:
-                self.incomplete += 1  # the last time never became whole
-            self._t_ms, self._have = time_ms, 0
-        raw = self._raw[row]
-        raw[0], raw[1], raw[2] = gyro_mrad_s
-        raw[3], raw[4], raw[5] = accel_mg
-        self._have |= 1 << row
-        if self._have != (1 << len(self.instances)) - 1:
+        return self.joined()
+
+    def joined(self) -> tuple[float, np.ndarray, np.ndarray]:
+        """The group that the join (or the lane) just completed: ``(t_s, gyros, accels)``."""
+        t_s, x = self.joined_array()
+        return t_s, x[:, :3], x[:, 3:]
+
+    def joined_array(self) -> tuple[float, np.ndarray]:
+        """:meth:`joined` as ``(t_s, x)``, x (n, 6) C-contiguous: each IMU's gyro, then its
+        accelerometer (what ``Diagnoser.update_imu_array`` takes)."""
+        js = self.state
+        return float(js[lane.J_LAST_MS]) * 1e-3, self.x[: int(js[lane.J_N])]
+
+    @property
+    def instances(self) -> tuple[int, ...] | None:
+        """The IMUs joined, by instance (None while settling)."""
+        js = self.state
+        if js[lane.J_N] == 0:
             return None
-        self._have = 0
-        self._last_ms = time_ms
-        self.groups += 1
-        si = self._si
-        np.multiply(self._raw, self._SCALE, out=si)
-        return time_ms * 1e-3, si[:, :3], si[:, 3:]
+        seen = int(js[lane.J_SEEN])
+        return tuple(i for i in range(lane.MAX_IMUS) if seen >> i & 1)
+
+    @property
+    def groups(self) -> int:
+        return int(self.state[lane.J_GROUPS])
+
+    @property
+    def incomplete(self) -> int:
+        return int(self.state[lane.J_INCOMPLETE])
+
+    @property
+    def unexpected(self) -> int:
+        return int(self.state[lane.J_UNEXPECTED])
+
+    @property
+    def restarts(self) -> int:
+        return int(self.state[lane.J_RESTARTS])
 
 
 def attitude_target_message(sample: ImuSample) -> mavlink.MAVLink_attitude_target_message:

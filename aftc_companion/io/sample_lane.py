@@ -1,19 +1,25 @@
 """The sample assembler's arithmetic, compiled, and the daemon's lane from a datagram to a sample.
 
-Four kernels, built ahead of time with the core's (:mod:`aftc_companion.io.kernels`):
+Five kernels, built ahead of time with the core's (:mod:`aftc_companion.io.kernels`):
 
 :func:`assemble`
     One sample message into the assembler's state: the newest HIGHRES_IMU, ATTITUDE_TARGET
     and ACTUATOR_CONTROL_TARGET kept, and an ATTITUDE joined with them into a sample, on the
     stream's time line (:class:`~aftc_companion.io.mavlink_codec.SampleAssembler` is its Python
     face and documents the rules; this is the one implementation of them).
+:func:`imu_join`
+    One IMU's SCALED_IMU, SCALED_IMU2 or SCALED_IMU3 into the join of every IMU's sample of one
+    time (:class:`~aftc_companion.io.mavlink_codec.ImuGroups` is its Python face and documents
+    the rules), in SI units, for the IMU vote.
 :func:`lane_step`
     The daemon's datagram, frame by frame: a well-formed unsigned frame of a sample message
-    from the autopilot, its CRC checked, is decoded and assembled here; the walk stops at each
-    completed sample, at each attitude off the time line (both to be answered), and at any other
-    frame, which the daemon's Python handles as before (pymavlink, the counters). At 1 kHz the
-    four sample frames of a step had cost about 35 us of Python a sample between the socket and
-    the diagnoser; here it is one call.
+    or of a SCALED_IMU from the autopilot, its CRC checked, is decoded and assembled (joined)
+    here; the walk stops at each completed sample, at each attitude off the time line (both to
+    be answered), at each whole group of IMU samples (for the vote), and at any other frame,
+    which the daemon's Python handles as before (pymavlink, the counters). At 1 kHz the four
+    sample frames of a step had cost about 35 us of Python a sample between the socket and the
+    diagnoser; here it is one call. (The two or three SCALED_IMU frames of a px4 step had cost
+    about 100 us of Python through pymavlink and the Python join, measured 2026-12-22.)
 :func:`sequence_gap`
     The frames lost before one of the autopilot's, from its sequence number: the lane's count,
     and the daemon's for the frames its Python handles (signed ones, a tlog's).
@@ -36,13 +42,16 @@ from aftc_companion.core.kernels import kernel
 
 __all__ = [
     "assemble",
+    "imu_join",
     "lane_step",
     "sequence_gap",
     "correction_frame",
     "Walk",
     "new_state",
     "new_link",
+    "new_imu_join",
     "KIND_IDS",
+    "LANE_IDS",
     "N_STATE",
     "N_COUNTS",
     "N_LINK",
@@ -55,13 +64,19 @@ K_IMU, K_TARGET, K_CONTROL, K_ATTITUDE = range(4)
 #: MAVLink's ids of the kinds: HIGHRES_IMU, ATTITUDE_TARGET, ACTUATOR_CONTROL_TARGET, ATTITUDE
 #: (mavlink_codec.SAMPLE_MESSAGE_IDS, in its order)
 KIND_IDS = (105, 83, 140, 30)
+#: the lane's kinds: the sample messages', then SCALED_IMU, SCALED_IMU2, SCALED_IMU3 (IMU 0, 1, 2;
+#: mavlink_codec.SCALED_IMU_IDS, in its order)
+K_SCALED_IMU = 4
+LANE_IDS = KIND_IDS + (26, 116, 129)
+N_KINDS = len(LANE_IDS)
 #: assemble's codes: nothing to answer, a sample in ``out``, an attitude off the time line (its
 #: time in out[0], its pitch, roll, yaw in out[1:4]), a late attitude (dropped, not answered)
 A_NONE, A_SAMPLE, A_DROPPED, A_LATE = range(4)
 #: lane_step's codes: the datagram's end; a sample in ``out``; an attitude off the time line
 #: (as assemble's); a frame for the daemon's Python (its start and end returned); the rest of
-#: the datagram, from the start returned, for pymavlink (its boundaries cannot be trusted)
-L_END, L_SAMPLE, L_DROPPED, L_FRAME, L_REST = range(5)
+#: the datagram, from the start returned, for pymavlink (its boundaries cannot be trusted); a
+#: whole group of IMU samples in the join's ``x`` (its time in the join's state, J_LAST_MS)
+L_END, L_SAMPLE, L_DROPPED, L_FRAME, L_REST, L_IMUS = range(6)
 
 # the state: the newest of each joined stream (has, its time in s, its fields), then the time line
 (S_IMU_HAS, S_IMU_T, S_IMU_USEC, S_IMU_AX, S_IMU_AY, S_IMU_AZ, S_IMU_GX, S_IMU_GY, S_IMU_GZ,
@@ -79,7 +94,18 @@ N_PARAMS = 6
 # the link's own state for the lane: the autopilot's last sequence number (-1: none yet), frames
 # lost, frames taken, a mask of the sample kinds seen in this datagram, frames taken by kind
 (L_AP_SEQ, L_FRAMES_LOST, L_FRAMES_IN, L_SEEN, L_BY_KIND) = range(5)
-N_LINK = L_BY_KIND + 4
+N_LINK = L_BY_KIND + N_KINDS
+# the IMU join's state: the IMUs known (0 while settling), those heard while settling (a mask),
+# the first time heard (ms; -1 none), the time being joined (-1 none) and the rows it has (a
+# mask), the last whole time (-1 none), the settling (ms), the counters, and each instance's row
+# (-1: none)
+(J_N, J_SEEN, J_T0_MS, J_T_MS, J_HAVE, J_LAST_MS, J_SETTLE_MS, J_GROUPS, J_INCOMPLETE, J_UNEXPECTED, J_RESTARTS, J_ROW) = range(12)
+MAX_IMUS = 3
+N_JOIN = J_ROW + MAX_IMUS
+#: SCALED_IMU's units in SI: a mrad/s in rad/s, a mG in m/s^2 (one product each, the same as
+#: mavlink_codec.scaled_imu_si's: in process and over MAVLink the vote reads the same floats)
+MRAD_S = 1e-3
+MG_M_S2 = 1e-3 * 9.80665
 #: out: a sample's thirteen fields in ImuSample's order
 N_OUT = 13
 #: a MAVLink 2 frame's largest size without its signature (header, payload, CRC)
@@ -95,6 +121,16 @@ def new_link() -> np.ndarray:
     link = np.zeros(N_LINK, dtype=np.int64)
     link[L_AP_SEQ] = -1
     return link
+
+
+def new_imu_join(settle_s: float) -> np.ndarray:
+    """A fresh IMU join: no IMU known, nothing counted; the IMUs are those heard within
+    ``settle_s`` of the first."""
+    js = np.zeros(N_JOIN)
+    js[[J_T0_MS, J_T_MS, J_LAST_MS]] = -1.0  # as _join_start leaves them
+    js[J_ROW : J_ROW + MAX_IMUS] = -1.0
+    js[J_SETTLE_MS] = 1000.0 * settle_s
+    return js
 
 
 def new_state() -> np.ndarray:
@@ -217,6 +253,66 @@ def assemble(st, cnt, prm, kind, v, out):  # pragma: no cover - compiled
     return A_SAMPLE
 
 
+@kernel()
+def _join_start(js):  # pragma: no cover - compiled
+    """A new time line: which IMUs are there is learnt again (the counters kept)."""
+    js[J_N] = 0.0
+    js[J_SEEN] = 0.0
+    js[J_T0_MS] = -1.0
+    js[J_T_MS] = -1.0
+    js[J_HAVE] = 0.0
+    js[J_LAST_MS] = -1.0
+    for i in range(MAX_IMUS):
+        js[J_ROW + i] = -1.0
+
+
+@kernel("(f8[::1], f8[:, ::1], i8, i8, i8[::1]) -> i8")
+def imu_join(js, x, instance, time_ms, raw):  # pragma: no cover - compiled
+    """IMU ``instance``'s (0-2) SCALED_IMU at ``time_ms``, ``raw`` its xacc yacc zacc (mG) and
+    xgyro ygyro zgyro (mrad/s), into the join ``js``: returns 1 when the last IMU of the time
+    came (row r of ``x``: that IMU's gyro x y z in rad/s, accelerometer x y z in m/s^2, the rows
+    in the instances' order), else 0. ImuGroups documents the rules."""
+    last = js[J_LAST_MS]
+    if last >= 0.0 and time_ms < last - 1000.0:  # the time went back: the autopilot rebooted
+        js[J_RESTARTS] += 1.0
+        _join_start(js)
+    if js[J_N] == 0.0:  # settling: which IMUs are there
+        if js[J_T0_MS] < 0.0:
+            js[J_T0_MS] = time_ms
+        js[J_SEEN] = np.float64(np.int64(js[J_SEEN]) | (1 << instance))
+        if time_ms - js[J_T0_MS] < js[J_SETTLE_MS]:
+            return 0
+        n = 0
+        seen = np.int64(js[J_SEEN])
+        for i in range(MAX_IMUS):
+            if (seen >> i) & 1:
+                js[J_ROW + i] = n
+                n += 1
+        js[J_N] = n
+    row = np.int64(js[J_ROW + instance])
+    if row < 0:
+        js[J_UNEXPECTED] += 1.0  # joined after the settling
+        return 0
+    if js[J_T_MS] != time_ms:
+        if js[J_T_MS] >= 0.0 and time_ms < js[J_T_MS]:
+            return 0  # late: its time was given up already
+        if js[J_HAVE] != 0.0:
+            js[J_INCOMPLETE] += 1.0  # the last time never became whole
+        js[J_T_MS] = time_ms
+        js[J_HAVE] = 0.0
+    for i in range(3):
+        x[row, i] = np.float64(raw[3 + i]) * MRAD_S
+        x[row, 3 + i] = np.float64(raw[i]) * MG_M_S2
+    have = np.int64(js[J_HAVE]) | (1 << row)
+    if have != (1 << np.int64(js[J_N])) - 1:
+        js[J_HAVE] = have
+        return 0
+    js[J_HAVE] = 0.0
+    js[J_LAST_MS] = time_ms
+    js[J_GROUPS] += 1.0
+    return 1
+
+
 @kernel("(i8[::1], i8) -> i8")
 def sequence_gap(link, seq):  # pragma: no cover - compiled
     """The autopilot's frame numbered ``seq`` into ``link``: the frames lost on the way since the
@@ -281,13 +377,13 @@ def correction_frame(pay, pay_f4, pay_u8, n_pay, frame, time_usec, pitch, roll, 
     return _HEADER + n + 2
 
 
-@kernel("(u1[::1], i8, i8, i8, i8[::1], u1[::1], i8[::1], u1[::1], f4[::1], u4[::1], u8[::1], f8[::1], f8[::1], i8[::1], f8[::1], i8[::1], f8[::1]) -> (i8, i8, i8)")
-def lane_step(buf, pos, sysid, compid, ids, extras, sizes, pay, pay_f4, pay_u4, pay_u8, v, st, cnt, prm, link, out):  # pragma: no cover - compiled
+@kernel("(u1[::1], i8, i8, i8, i8[::1], u1[::1], i8[::1], u1[::1], f4[::1], u4[::1], u8[::1], f8[::1], f8[::1], i8[::1], f8[::1], i8[::1], f8[::1], f8[::1], f8[:, ::1], i8[::1]) -> (i8, i8, i8)")
+def lane_step(buf, pos, sysid, compid, ids, extras, sizes, pay, pay_f4, pay_u4, pay_u8, v, st, cnt, prm, link, out, js, imu_x, imu_raw):  # pragma: no cover - compiled
     """Walk ``buf`` from ``pos`` (see the module docstring); returns (an L_* code, the start of the
     frame it stopped at, where the walk goes on: after that frame; for L_REST the datagram's end).
-    ``ids``, ``extras``,
-    ``sizes``: the four sample ids in kind order, their CRC extras and payload sizes; ``pay`` a
-    256-byte scratch (``pay_f4``, ``pay_u4``, ``pay_u8`` its views) and ``v`` one for the fields."""
+    ``ids``, ``extras``, ``sizes``: the lane's ids in kind order (LANE_IDS), their CRC extras and
+    payload sizes; ``pay`` a 256-byte scratch (``pay_f4``, ``pay_u4``, ``pay_u8`` its views) and
+    ``v`` one for the fields; ``js``, ``imu_x``, ``imu_raw``: the IMU join (:func:`imu_join`)."""
     n = buf.shape[0]
     while pos < n:
         start = pos
@@ -305,7 +401,7 @@ def lane_step(buf, pos, sysid, compid, ids, extras, sizes, pay, pay_f4, pay_u4, 
             return L_REST, start, n
         mid = buf[pos + 7] | (buf[pos + 8] << 8) | (buf[pos + 9] << 16)
         kind = -1
-        for i in range(4):
+        for i in range(N_KINDS):
             if ids[i] == mid:
                 kind = i
         if kind < 0 or buf[pos + 5] != sysid or buf[pos + 6] != compid or length > sizes[kind]:
@@ -328,6 +424,14 @@ def lane_step(buf, pos, sysid, compid, ids, extras, sizes, pay, pay_f4, pay_u4, 
         size = sizes[kind]
         for i in range(size):
             pay[i] = buf[pos + _HEADER + i] if i < length else 0
+        if kind >= K_SCALED_IMU:  # SCALED_IMU/2/3: time_boot_ms, xacc yacc zacc xgyro ygyro zgyro (int16)
+            for i in range(6):
+                b = np.int64(pay[4 + 2 * i]) | (np.int64(pay[5 + 2 * i]) << 8)
+                imu_raw[i] = b - 65536 if b >= 32768 else b
+            pos = end
+            if imu_join(js, imu_x, kind - K_SCALED_IMU, np.int64(pay_u4[0]), imu_raw) == 1:
+                return L_IMUS, start, pos
+            continue
         if kind == 0:  # HIGHRES_IMU: time_usec, xacc yacc zacc, xgyro ygyro zgyro
             v[0] = np.float64(pay_u8[0])
             for i in range(6):
@@ -357,25 +461,27 @@ assert (L_SAMPLE, L_DROPPED) == (A_SAMPLE, A_DROPPED)  # a lane's code is the as
 
 
 class Walk:
-    """:func:`lane_step` for one assembler (its arrays: state, counters, parameters, ``out``) and
-    one link state (:func:`new_link`), taking the sample messages of ``system_id``/``component_id``.
+    """:func:`lane_step` for one assembler (its arrays: state, counters, parameters, ``out``), one
+    link state (:func:`new_link`) and one IMU join (``imus``, an
+    :class:`~aftc_companion.io.mavlink_codec.ImuGroups`: its arrays ``state``, ``x``, ``raw``),
+    taking the sample messages and the SCALED_IMUs of ``system_id``/``component_id``.
 
     ``step(buf, pos)`` returns lane_step's (code, the frame's start, where to go on), and
     ``stops(data)`` walks a whole datagram; for L_SAMPLE and L_DROPPED the assembler's
-    ``taken(code)`` reads what it left.
+    ``taken(code)`` reads what it left, for L_IMUS the join's ``joined()``.
     """
 
-    def __init__(self, assembler, link: np.ndarray, system_id: int, component_id: int) -> None:
+    def __init__(self, assembler, link: np.ndarray, system_id: int, component_id: int, imus) -> None:
         from pymavlink.dialects.v20 import common as mavlink
 
-        classes = [mavlink.mavlink_map[m] for m in KIND_IDS]
-        self._ids = np.array(KIND_IDS, dtype=np.int64)
+        classes = [mavlink.mavlink_map[m] for m in LANE_IDS]
+        self._ids = np.array(LANE_IDS, dtype=np.int64)
         self._extras = np.array([c.crc_extra for c in classes], dtype=np.uint8)
         self._sizes = np.array([c.unpacker.size for c in classes], dtype=np.int64)
         self._pay = np.zeros(256, dtype=np.uint8)
         self._v = np.zeros(8)
         self._fixed = (system_id, component_id, self._ids, self._extras, self._sizes, self._pay, self._pay.view(np.float32), self._pay.view(np.uint32), self._pay.view(np.uint64), self._v)
-        self._arrays = (assembler.state, assembler.counts, assembler.params, link, assembler.out)
+        self._arrays = (assembler.state, assembler.counts, assembler.params, link, assembler.out, imus.state, imus.x, imus.raw)
 
     def step(self, buf: np.ndarray, pos: int) -> tuple[int, int, int]:
         return lane_step(buf, pos, *self._fixed, *self._arrays)

@@ -142,7 +142,7 @@ class Companion:
         self._link = sample_lane.new_link()
         # the lane takes the autopilot's sample frames in one compiled call a datagram; not with
         # signing (the signature is checked in Python) nor a tlog (every frame is recorded)
-        self._lane = sample_lane.Walk(self._assembler, self._link, *self._autopilot) if signing is None and settings.tlog is None else None
+        self._lane = sample_lane.Walk(self._assembler, self._link, *self._autopilot, self._imu_groups) if signing is None and settings.tlog is None else None
         self.stats = CompanionStats()
         self.detections: list[Detection] = []
         self._tlog: TlogWriter | None = None
@@ -420,11 +420,18 @@ class Companion:
         self._flush()
 
     def _through_lane(self, data: bytes, t_rx: float) -> None:
-        """A datagram through the sample lane: the autopilot's sample frames assembled in compiled
-        code, each sample and each attitude off the time line answered as it comes, any other
-        frame (and what cannot be framed) handled as :meth:`_messages` handles it."""
+        """A datagram through the sample lane: the autopilot's sample frames assembled and its
+        SCALED_IMUs joined in compiled code, each sample and each attitude off the time line
+        answered as it comes, each whole group of IMU samples voted on, any other frame (and
+        what cannot be framed) handled as :meth:`_messages` handles it."""
         for code, start, end in self._lane.stops(data):
-            if code == sample_lane.L_SAMPLE or code == sample_lane.L_DROPPED:
+            if code == sample_lane.L_IMUS:
+                try:
+                    self._on_imus(*self._imu_groups.joined_array())
+                except Exception:  # malformed content must never end the service
+                    self.stats.handler_errors += 1
+                    log.exception("error handling an IMU sample")
+            elif code == sample_lane.L_SAMPLE or code == sample_lane.L_DROPPED:
                 try:
                     sample = self._assembler.taken(code)
                     if sample is not None:
@@ -443,21 +450,27 @@ class Companion:
         seen = int(link[sample_lane.L_SEEN])
         if seen:
             link[sample_lane.L_SEEN] = 0
-            for kind, mid in enumerate(SAMPLE_MESSAGE_IDS):
+            for kind, mid in enumerate(sample_lane.LANE_IDS):
                 if seen >> kind & 1:
                     self._last_stream_wall[mid] = t_rx
 
     def _fold_lane(self) -> None:
-        """The lane's frame counters into the stats and the endpoint's (read at the end)."""
+        """The lane's frame counters into the stats and the endpoint's, and the IMU join's (read
+        at the end)."""
         link = self._link
         counts = self.stats.sample_messages
-        for kind, mid in enumerate(SAMPLE_MESSAGE_IDS):
+        for kind, mid in enumerate(sample_lane.LANE_IDS):
             n = int(link[sample_lane.L_BY_KIND + kind])
             if n:
                 name = mavlink.mavlink_map[mid].msgname
-                counts[name] = counts.get(name, 0) + n
+                if mid in SCALED_IMU_IDS:
+                    self.stats.imu_messages += n
+                else:
+                    counts[name] = counts.get(name, 0) + n
                 self.endpoint.stats.by_type[name] += n
             link[sample_lane.L_BY_KIND + kind] = 0
+        self.stats.imu_groups = self._imu_groups.groups
+        self.stats.imu_incomplete = self._imu_groups.incomplete
         self.endpoint.stats.frames_in += int(link[sample_lane.L_FRAMES_IN])
         self.stats.frames_lost += int(link[sample_lane.L_FRAMES_LOST])
         link[sample_lane.L_FRAMES_IN] = link[sample_lane.L_FRAMES_LOST] = 0
@@ -593,11 +606,8 @@ class Companion:
             self._last_stream_wall[mid] = t_rx
             self.stats.imu_messages += 1
             groups = self._imu_groups
-            joined = groups.add(SCALED_IMU_IDS.index(mid), m.time_boot_ms, (m.xacc, m.yacc, m.zacc), (m.xgyro, m.ygyro, m.zgyro))
-            self.stats.imu_incomplete = groups.incomplete
-            if joined is not None:
-                self.stats.imu_groups += 1
-                self._on_imus(*joined)
+            if groups.add(SCALED_IMU_IDS.index(mid), m.time_boot_ms, (m.xacc, m.yacc, m.zacc), (m.xgyro, m.ygyro, m.zgyro)) is not None:
+                self._on_imus(*groups.joined_array())
         elif mid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE):
             if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and src == self._autopilot and not self._autopilot_seen:
                 self._autopilot_seen = True
@@ -880,11 +890,15 @@ class Companion:
         self._stand(det.kind, severity, text)
         log.warning("detection revised: %s (was %s)", text, rev.previous.kind.label, extra={"aftc": {"event": "revision", "was": rev.previous.kind.label, **det.to_json()}})
 
-    def _on_imus(self, t_s: float, gyros, accels) -> None:
-        """Every IMU's sample of one time into the IMU vote; its detections reported (the IMU as
-        the autopilot numbers it: SCALED_IMU is 0, SCALED_IMU2 1, SCALED_IMU3 2)."""
+    def _on_imus(self, t_s: float, x) -> None:
+        """Every IMU's sample of one time (``x``: a row per IMU, gyro then accelerometer) into
+        the IMU vote; its detections reported (the IMU as the autopilot numbers it: SCALED_IMU
+        is 0, SCALED_IMU2 1, SCALED_IMU3 2)."""
+        events = self.diagnoser.update_imu_array(t_s, x)
+        if not events:
+            return
         instances = self._imu_groups.instances
-        for e in self.diagnoser.update_imus(t_s, gyros, accels):
+        for e in events:
             if e.imu is not None and instances is not None and instances[e.imu] != e.imu:
                 e = dataclasses.replace(e, imu=instances[e.imu])
             if isinstance(e, Observation):

@@ -155,6 +155,15 @@ class Diagnoser:
         :attr:`unreported`). It votes while the diagnosis may decide (armed, airborne, settled,
         or no phase told) and starts afresh after (its baselines learnt in the air). Never raises on input: a sample with another number of IMUs, not
         finite, or not later than the last is refused (``imu_vote.refused``)."""
+        try:
+            x = np.hstack((np.asarray(gyro, dtype=float), np.asarray(accel, dtype=float)))
+        except ValueError:  # rows of other lengths, other counts
+            x = None
+        return self.update_imu_array(t_s, x)
+
+    def update_imu_array(self, t_s: float, x) -> tuple[DiagnosisEvent, ...]:
+        """:meth:`update_imus` of one (n, 6) float array, each IMU's gyro x y z then accelerometer
+        x y z (the daemon's IMU join hands its buffer over as it is)."""
         if self._phase != _NO_PHASE and not self._may_decide(t_s)[0]:
             # disarmed, landed or settling after takeoff: the IMUs' baselines of the ground are not
             # the air's (the motors' vibration); the vote starts afresh once the vehicle flies
@@ -163,19 +172,19 @@ class Diagnoser:
                 self._imu_vote = None
             return ()
         vote = self._imu_vote
+        shape = getattr(x, "shape", None)
         if vote is None:
-            vote = self._imu_vote = ImuVote(max(1, min(len(gyro), MAX_IMUS)), self.config.imu_vote)
-        if len(gyro) != vote.n_imus or len(accel) != vote.n_imus:
+            if shape is None or len(shape) != 2 or shape[1] != 6:
+                return ()
+            vote = self._imu_vote = ImuVote(max(1, min(shape[0], MAX_IMUS)), self.config.imu_vote)
+        if shape != (vote.n_imus, 6) or x.dtype != np.float64:
             vote.refused += 1
             return ()
-        try:
-            events = vote.update(t_s, gyro, accel)
-        except (ValueError, TypeError):  # not (n, 3) numbers
-            vote.refused += 1
-            return ()
+        events = vote.step(t_s, x if x.flags.c_contiguous else np.ascontiguousarray(x))
         if events:
             self._observed(events)
-        return tuple(events)
+            return tuple(events)
+        return ()
 
     @property
     def decision_pending(self) -> bool:

@@ -48,6 +48,7 @@ is reported on a channel, that channel is watched no more (no recovery yet).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from aftc_companion.core.diagnosis.config import ImuVoteConfig
@@ -70,8 +71,8 @@ N_CH = 6
  M_STATE, M_VS, M_VL, M_RPREV, M_NOISE_T, M_PEND, M_PEND_E, M_PEND_T, M_PEND_R, M_PEND_S, M_READY) = range(26)
 N_M = 26
 # per IMU and channel (own[imu, channel, field])
-(O_PREV, O_REP, O_T0, O_DONE, O_VS, O_VL, O_DPREV, O_HAS, O_NOISE_T, O_NOISE_DONE, O_NRING) = range(11)
-N_O = 11
+(O_PREV, O_REP, O_T0, O_DONE, O_VS, O_VL, O_DPREV, O_HAS, O_NOISE_T, O_NOISE_DONE, O_NRING, O_B1, O_B0) = range(13)
+N_O = 13  # O_B1, O_B0: the sample before this one and the one before it (an outlier's IMU with two)
 # the globals (g[...])
 (G_K, G_TPREV, G_T0, G_BLOCK_T0) = range(4)
 N_G = 4
@@ -79,7 +80,8 @@ N_G = 4
 (P_BLOCK_S, P_TAU_S, P_UPDATE_Z, P_K, P_H, P_WARMUP_S, P_OUT_Z, P_OUT_BACK_Z, P_STUCK_N, P_NOISE_RATIO, P_NOISE_HOLD_S,
  P_NOISE_TAU_S, P_GYRO_RIDGE, P_ACCEL_RIDGE, P_GYRO_FLOOR, P_ACCEL_FLOOR, P_ONE_NOISE_RATIO, P_ONE_HOLD_S, P_ONE_OTHER_RATIO) = range(19)
 N_P = 19
-#: samples of each IMU channel's own second differences whose median is its short spread
+#: samples of each IMU channel's own second differences whose median is its short spread (the
+#: ring holds them in arrival order, ring[..., :OWN_RING], and sorted, ring[..., OWN_RING:])
 OWN_RING = 64
 _MAD = 1.4826  # median absolute value to standard deviation, Gaussian
 # the states of a residual's channel
@@ -93,6 +95,26 @@ def _weight(dt, age, tau, warmup):  # pragma: no cover - compiled
     """An exponential average's weight for a sample ``dt`` after the last: a plain running mean
     during the warm-up (``age`` since the start below ``warmup``), time constant ``tau`` after."""
     return min(1.0, dt / max(age, dt)) if age < warmup else min(1.0, dt / tau)
+
+
+@kernel()
+def _slide(w, lo, filled, old, new):  # pragma: no cover - compiled
+    """The sorted window ``w[lo:lo + filled]``: ``old`` taken out (when the window is full,
+    ``filled`` OWN_RING), ``new`` put in its place in order; returns the window's size."""
+    m = filled
+    if filled >= OWN_RING:  # the oldest leaves: its place found, the rest moved down
+        p = lo
+        while p < lo + m - 1 and w[p] != old:
+            p += 1
+        for q in range(p, lo + m - 1):
+            w[q] = w[q + 1]
+        m -= 1
+    q = lo + m  # the new one moved down into its place
+    while q > lo and w[q - 1] > new:
+        w[q] = w[q - 1]
+        q -= 1
+    w[q] = new
+    return m + 1
 
 
 @kernel()
@@ -145,15 +167,22 @@ def vote_step(g, ms, own, ring, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cov
                 dd = d - own[i, c, O_DPREV]  # the second difference: the motion's slope taken out
                 own[i, c, O_DPREV] = d
                 # the short spread: robust, the median |second difference| of the last OWN_RING
-                # samples (a spike, an outlier, is no noise), as a variance of the sample
-                ring[i, c, int(own[i, c, O_NRING]) % OWN_RING] = abs(dd)
+                # samples (a spike, an outlier, is no noise), as a variance of the sample; the
+                # window kept sorted as it slides (np.median's (a + b) / 2 of the middle two)
+                filled = int(own[i, c, O_NRING])
+                j = filled % OWN_RING
+                w = ring[i, c]
+                _slide(w, OWN_RING, min(filled, OWN_RING), w[j], abs(dd))
+                w[j] = abs(dd)
                 own[i, c, O_NRING] += 1.0
                 if own[i, c, O_NRING] >= OWN_RING:
-                    med = np.median(ring[i, c])
+                    med = (w[OWN_RING + OWN_RING // 2 - 1] + w[OWN_RING + OWN_RING // 2]) / 2
                     q = (_MAD * med) ** 2 / 6.0  # a second difference's variance is 6 times a white sample's
                     own[i, c, O_VS] = q
                     if own[i, c, O_VL] == 0.0 or q < 2.0 * own[i, c, O_VL] or t - g[G_T0] < prm[P_WARMUP_S]:
                         own[i, c, O_VL] += _weight(dt, t - g[G_T0], prm[P_TAU_S], prm[P_WARMUP_S]) * (q - own[i, c, O_VL])
+            own[i, c, O_B0] = own[i, c, O_B1]
+            own[i, c, O_B1] = own[i, c, O_PREV] if own[i, c, O_HAS] != 0.0 else np.nan
             own[i, c, O_PREV] = v
             own[i, c, O_HAS] = 1.0
             if own[i, c, O_REP] >= prm[P_STUCK_N] and own[i, c, O_DONE] == 0.0:
@@ -352,6 +381,9 @@ def _display(channel: int, value: float) -> float:
     return math.degrees(value) if channel < 3 else value
 
 
+_NO_EVENTS: tuple = ()  # what a sample without events returns
+
+
 class ImuVote:
     """The IMUs of one vehicle against each other (module docstring). Feed every sample of every
     IMU, SI units, FRD: ``update(t_s, gyro, accel)`` with ``gyro``/``accel`` of shape (n, 3);
@@ -367,12 +399,11 @@ class ImuVote:
         self._g = np.zeros(N_G)
         self._ms = np.zeros((MAX_IMUS, N_CH, N_M))
         self._own = np.zeros((MAX_IMUS, N_CH, N_O))
-        self._ring = np.zeros((MAX_IMUS, N_CH, OWN_RING))
+        self._ring = np.zeros((MAX_IMUS, N_CH, 2 * OWN_RING))
         self._hr = np.zeros((MAX_IMUS, N_CH, IMU_HISTORY))
         self._hs = np.zeros((N_CH, IMU_HISTORY))
         self._ht = np.zeros(IMU_HISTORY)
         self._x = np.zeros((n_imus, N_CH))
-        self._before = np.full((2, n_imus, N_CH), np.nan)  # the two samples before this one (an outlier's IMU with two)
         self._ev = np.zeros((16, 5))
         #: the mean shifts awaiting identification, by channel: (the first alarm's time, {residual: (its alarm time, its CUSUM onset)})
         self._pending: dict[int, tuple[float, dict[int, tuple[float, float]]]] = {}
@@ -382,16 +413,22 @@ class ImuVote:
         self.refused = 0
         self.saturated = 0  # channels that repeated SCALED_IMU's range limit (not reported as stuck)
 
-    def update(self, t_s: float, gyro, accel) -> list[DiagnosisEvent]:
+    def update(self, t_s: float, gyro, accel) -> Sequence[DiagnosisEvent]:
         x = self._x
         x[:, :3] = gyro
         x[:, 3:] = accel
+        return self.step(t_s, x)
+
+    def step(self, t_s: float, x: np.ndarray) -> Sequence[DiagnosisEvent]:
+        """:meth:`update` of one sample as a C-contiguous (n, 6) float array: each IMU's gyro x y z,
+        then its accelerometer x y z (the daemon's IMU join hands its buffer over as it is)."""
         n_ev = vote_step(self._g, self._ms, self._own, self._ring, self._hr, self._hs, self._ht, self._prm, self.n_imus, float(t_s), x, self._ev)
         if n_ev < 0:
             self.refused += 1
-            return []
+            return _NO_EVENTS
         self.samples += 1
-        before = self._before
+        if n_ev == 0 and not self._pending:
+            return _NO_EVENTS
         events: list[DiagnosisEvent] = []
         three = self.n_imus >= 3
         for row in self._ev[:n_ev]:
@@ -410,9 +447,6 @@ class ImuVote:
                     events += self._report(t_s, FaultKind.UNKNOWN, 0, c, -ratio, float(row[4]))
                 else:
                     events += self._report(t_s, FaultKind.NOISE, who if self.n_imus != 2 else self._noisy_imu(c), c, ratio, float(row[4]))
-        if self.n_imus == 2:  # the samples around an outlier, for its IMU
-            before[0] = before[1]
-            before[1] = x
         if self._pending:
             for c in [c for c, (first, _) in self._pending.items() if t_s >= first + self.config.identify_s]:
                 _, alarms = self._pending.pop(c)
@@ -467,7 +501,8 @@ class ImuVote:
     def _spiked_imu(self, c: int) -> int:
         """An outlier's IMU with two: the one whose own signal left the line through its
         neighbours at the spike (the sample before this one) by three times the other's, else unknown."""
-        x0, x1, x2 = self._before[0, :, c], self._before[1, :, c], self._x[:, c]
+        own = self._own[: self.n_imus, c]
+        x0, x1, x2 = own[:, O_B0], own[:, O_B1], own[:, O_PREV]
         dev = np.abs(x1 - 0.5 * (x0 + x2))
         if not np.all(np.isfinite(dev)):
             return -1
