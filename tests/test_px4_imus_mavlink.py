@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -202,3 +203,64 @@ def test_sys_status_of_the_flight_follows_the_failover(three_imus):
     assert st.onboard_control_sensors_present & bad == bad and st.onboard_control_sensors_health & bad == 0
     good = mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO2 | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL2
     assert st.onboard_control_sensors_health & good == good
+
+
+PRIO_AT_STEP = 600  # the GCS's PARAM_SET goes out on the first sample at or after it
+
+
+@pytest.fixture(scope="module")
+def imu_disabled():
+    """A px4 lockstep flight with three IMUs: the GCS asks for SCALED_IMU (IMU 0) at 50 Hz, lists the parameters,
+    then sets CAL_GYRO0_PRIO to 0 at 0.6 s, as a PX4 user disables an IMU."""
+    veh = Vehicle(SimulationParams(profile="px4", rate_hz=RATE_HZ, imus=3), seed=SEED, reference=REFERENCE)
+    h = Harness(veh, MavlinkVehicleConfig(lockstep=True, duration_s=STEPS * DT_S, record_trace=True, lockstep_timeout_ms=LONG_TIMEOUT_MS))
+    found: dict = {}
+
+    async def gcs():
+        await h.gcs.send(command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SCALED_IMU, 20_000))
+        await h.gcs_until(lambda m: m.get_type() == "COMMAND_ACK")
+        await h.gcs.send(mavlink.MAVLink_param_request_list_message(1, 1))
+        listed = [await h.gcs_until(lambda m: m.get_type() == "PARAM_VALUE")]
+        while len(listed) < listed[0].param_count:
+            listed.append(await h.gcs_until(lambda m: m.get_type() == "PARAM_VALUE"))
+        found["listed"] = {m.param_id: struct.unpack("<i", struct.pack("<f", m.param_value))[0] for m in listed}
+        await h.gcs_until(lambda m: m.get_type() == "HIGHRES_IMU" and m.time_usec >= PRIO_AT_STEP * 1000)
+        zero = struct.unpack("<f", struct.pack("<i", 0))[0]
+        await h.gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"CAL_GYRO0_PRIO", zero, mavlink.MAV_PARAM_TYPE_INT32))
+        echo = await h.gcs_until(lambda m: m.get_type() == "PARAM_VALUE")
+        found["echo"] = (echo.param_id, struct.unpack("<i", struct.pack("<f", echo.param_value))[0])
+        await h.gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"SENS_IMU_MODE", zero, mavlink.MAV_PARAM_TYPE_INT32))
+        echo = await h.gcs_until(lambda m: m.get_type() == "PARAM_VALUE")
+        found["read_only"] = (echo.param_id, struct.unpack("<i", struct.pack("<f", echo.param_value))[0])
+        await h.drain_gcs()
+
+    async def scenario():
+        async with h.mv:
+            run = asyncio.ensure_future(h.mv.run())
+            tasks = [asyncio.ensure_future(_companion(h, [])), asyncio.ensure_future(gcs())]
+            await run
+            for t in tasks:
+                t.cancel()
+
+    _run(scenario())
+    return {"h": h, **found}
+
+
+def test_the_imu_priorities_are_listed_and_writable(imu_disabled):
+    listed = imu_disabled["listed"]
+    assert {k: v for k, v in listed.items() if "PRIO" in k} == {f"CAL_{s}{i}_PRIO": -1 for s in ("GYRO", "ACC") for i in range(3)}
+    assert listed["SENS_IMU_MODE"] == 1
+    assert imu_disabled["echo"] == ("CAL_GYRO0_PRIO", 0)
+    assert imu_disabled["read_only"] == ("SENS_IMU_MODE", 1)  # answered unchanged
+
+
+def test_a_priority_of_zero_stops_the_imu_within_a_second_and_the_voter_times_it_out(imu_disabled):
+    doc = vehicle_summary(imu_disabled["h"].mv, REFERENCE)
+    (off,) = doc["imus_off"]
+    assert (off["imu"], off["sensor"], off["cause"], off["t_s"]) == (0, "imu", "CAL_GYRO0_PRIO 0", pytest.approx(1.0, abs=DT_S))  # the next whole second
+    events = sorted((e["kind"], e["sensor"], e["imu"], e["reason"], e["selected"]) for e in doc["imu_events"])
+    assert events == [("failover", "accel", 0, "TIMEOUT", 1), ("failover", "gyro", 0, "TIMEOUT", 1)]  # the whole IMU stopped
+    assert all(1.040 <= e["t_s"] <= 1.040 + 3 * 4 * DT_S for e in doc["imu_events"])  # PX4's 40 ms timeout, on a published step
+    stamps = [m.time_boot_ms for m in imu_disabled["h"].gcs_log if m.get_type() == "SCALED_IMU"]
+    assert stamps and max(stamps) < 1000  # its SCALED_IMU (from vehicle_imu) went silent
+    assert doc["metrics"]["lost_control_t_s"] is None

@@ -2,9 +2,11 @@
 
 :class:`CommandHandler` answers, on the link a request came in on, COMMAND_LONG and
 COMMAND_INT (REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES, SET/GET_MESSAGE_INTERVAL,
-INJECT_FAILURE; every other command UNSUPPORTED), PARAM_REQUEST_LIST/READ/SET (a read-only
-set of two parameters), TIMESYNC requests and PING requests (``docs/mavlink.md``, "Other
-protocol"). :func:`heartbeat_message`, :func:`sys_status_message`,
+INJECT_FAILURE; every other command UNSUPPORTED), PARAM_REQUEST_LIST/READ/SET (a few INT32
+parameters: MAV_SYS_ID and SYS_FAILURE_EN read-only; in the px4 profile SENS_IMU_MODE 1,
+read-only, and each IMU's CAL_GYROn_PRIO and CAL_ACCn_PRIO, writable: a priority of 0 stops the
+IMU as PX4's VehicleIMU does, :class:`~sitl_shim.mavlink.failures.FaultInjector`), TIMESYNC
+requests and PING requests (``docs/mavlink.md``, "Other protocol"). :func:`heartbeat_message`, :func:`sys_status_message`,
 :func:`extended_sys_state_message` and :func:`autopilot_version_message` build the identity
 and flight-phase messages from plain values.
 """
@@ -106,6 +108,18 @@ def _int32_as_float(v: int) -> float:
     return struct.unpack("<f", struct.pack("<i", v))[0]
 
 
+def _float_as_int32(x: float) -> int:
+    """The int32 whose bytes a bytewise-encoded float field carries (PX4 copies the four bytes)."""
+    return struct.unpack("<i", struct.pack("<f", x))[0]
+
+
+def imu_priority_names(imus: int) -> list[tuple[str, int, str]]:
+    """The IMU priority parameters of a vehicle with ``imus`` IMUs: (name, IMU, sensor), e.g.
+    ("CAL_GYRO1_PRIO", 1, "gyro"). The calibration slot is taken as the IMU's instance, as PX4
+    numbers them when every IMU was calibrated together (docs/px4.md)."""
+    return [(f"CAL_{'GYRO' if sensor == 'gyro' else 'ACC'}{i}_PRIO", i, sensor) for sensor in ("gyro", "accel") for i in range(imus)]
+
+
 class CommandHandler:
     """Answers the requests addressed to the autopilot (see the module docstring).
 
@@ -132,10 +146,18 @@ class CommandHandler:
         self._status_message = status_message
         self._clock = clock
         self.boot_wall_s = clock()
-        self._params = (
-            ("MAV_SYS_ID", config.system_id),
-            ("SYS_FAILURE_EN", 1),  # PX4's switch for MAV_CMD_INJECT_FAILURE: always on here
-        )
+        self._params: list[list] = [
+            ["MAV_SYS_ID", config.system_id],
+            ["SYS_FAILURE_EN", 1],  # PX4's switch for MAV_CMD_INJECT_FAILURE: always on here
+        ]
+        #: the writable ones: name -> (IMU, sensor) of an IMU priority
+        self._priorities: dict[str, tuple[int, str]] = {}
+        sim = faults.vehicle.sim
+        if sim.profile == "px4":
+            self._params.append(["SENS_IMU_MODE", 1])  # PX4's hardware default: one estimator on the voted IMU
+            for name, imu, sensor in imu_priority_names(sim.imu_count):
+                self._params.append([name, -1])  # unset: the driver's default priority
+                self._priorities[name] = (imu, sensor)
 
     def _for_us(self, target: tuple[int, int]) -> bool:
         return target[0] in (0, self.config.system_id) and target[1] in (0, self.config.component_id)
@@ -215,7 +237,21 @@ class CommandHandler:
             else:
                 indices = [i for i, (p, _) in enumerate(self._params) if p == name]
             if mid == mavlink.MAVLINK_MSG_ID_PARAM_SET and indices:
-                log.info("PARAM_SET %s ignored: the parameters are read-only", name)
+                self._set_param(indices[0], name, float(m.param_value))
         for i in indices:
             pid, value = self._params[i]
             ls.endpoint.queue(mavlink.MAVLink_param_value_message(pid.encode(), _int32_as_float(value), mavlink.MAV_PARAM_TYPE_INT32, n, i))
+
+    def _set_param(self, index: int, name: str, value: float) -> None:
+        """PARAM_SET of parameter ``index``: an IMU priority takes the int32 of the value's bytes
+        (PX4 copies them, whatever the message's param_type; no range check, armed or not) and
+        goes to the fault injector, which applies it as VehicleIMU does; the others are
+        read-only (answered with their value unchanged)."""
+        where = self._priorities.get(name)
+        if where is None:
+            log.info("PARAM_SET %s ignored: read-only", name)
+            return
+        v = _float_as_int32(value)
+        self._params[index][1] = v
+        self.faults.set_priority(*where, v)
+        log.info("PARAM_SET %s = %d", name, v)

@@ -225,7 +225,7 @@ class Publisher:
         altitude_m: float,
         attitude_time_s: float | None = None,
         imu_id: int = 0,
-        imu_samples: Sequence[tuple[Sequence[float], Sequence[float]]] = (),
+        imu_samples: Sequence[tuple[Sequence[float], Sequence[float]] | None] = (),
         reference_roll_rad: float = 0.0,
     ) -> int:
         """Queue what is due at step time ``t_us`` on each link, ATTITUDE last; returns ``t_us``.
@@ -233,7 +233,8 @@ class Publisher:
         ``sample`` is the sample the step publishes (None on a px4 step that publishes none);
         ``reference_rad`` and ``reference_roll_rad`` the setpoint in force (ATTITUDE_TARGET, px4 profile: on any step);
         ``imu_id`` the IMU the sample's gyro comes from (HIGHRES_IMU's ``id``); ``imu_samples``
-        each IMU's own (gyro, accelerometer) sample of the step (SCALED_IMU, _IMU2, _IMU3).
+        each IMU's own (gyro, accelerometer) sample of the step (SCALED_IMU, _IMU2, _IMU3), None
+        for an IMU that is stopped (nothing sent for it).
         """
         if sample is not None:
             self.last_sample = (sample, altitude_m, attitude_time_s, imu_id)
@@ -249,12 +250,12 @@ class Publisher:
                         msg = built[mid] = self._build(mid, sample, altitude_m, attitude_time_s, t_us, reference_rad, imu_id, reference_roll_rad)
                     ls.endpoint.queue(msg)
             if sample is not None:
-                for i, (gyro, accel) in enumerate(imu_samples):
+                for i, own in enumerate(imu_samples):
                     mid = SCALED_IMU_IDS[i]
-                    if mid in ls.streams and ls.sim_due(mid, t_us):
+                    if own is not None and mid in ls.streams and ls.sim_due(mid, t_us):
                         msg = built.get(mid)
                         if msg is None:
-                            msg = built[mid] = scaled_imu_message(i, sample.time_s, gyro, accel)
+                            msg = built[mid] = scaled_imu_message(i, sample.time_s, *own)
                         ls.endpoint.queue(msg)
         return t_us
 

@@ -357,7 +357,13 @@ class MavlinkVehicle:
         sample = veh.sample() if veh.published else None
         t_us = round(float(row[K.T_TIME]) * 1e6)
         attitude_time_s = float(row[K.T_ATT_TIME]) if sample is not None else None
-        imus = [(row[K.T_IMU_PUB + 6 * i : K.T_IMU_PUB + 6 * i + 3], row[K.T_IMU_PUB + 6 * i + 3 : K.T_IMU_PUB + 6 * i + 6]) for i in range(veh.sim.imu_count)] if sample is not None else ()
+        # each IMU's own sample for its SCALED_IMU; None for an IMU whose gyro and accelerometer
+        # are both off (its vehicle_imu stopped, as a priority of 0 does: PX4's SCALED_IMUn is
+        # built from vehicle_imu and goes silent)
+        imus = [
+            None if all(veh.imu_off(i)) else (row[K.T_IMU_PUB + 6 * i : K.T_IMU_PUB + 6 * i + 3], row[K.T_IMU_PUB + 6 * i + 3 : K.T_IMU_PUB + 6 * i + 6])
+            for i in range(veh.sim.imu_count)
+        ] if sample is not None else ()
         pub.publish_step(t_us, float(row[K.T_REF]), sample, float(row[K.T_ALT_MEAS]), attitude_time_s, int(row[K.T_SEL_GYRO]), imus, float(row[K.T_REF_ROLL]))
         if sample is not None:
             self._published(t_us, sample)
