@@ -201,7 +201,7 @@ class PythonImuGroups:
 
     def __init__(self, settle_s: float = 1.0) -> None:
         self.settle_s = settle_s
-        self.groups = self.incomplete = self.unexpected = self.restarts = 0
+        self.groups = self.incomplete = self.unexpected = self.restarts = self.relearns = 0
         self._start()
 
     def _start(self) -> None:
@@ -215,10 +215,14 @@ class PythonImuGroups:
         self._raw = np.zeros((0, 6))
         self._si = np.zeros((0, 6))
         self._last_ms = -1
+        self._whole_ms = -1  # the last whole time, or the settling's end
 
     def add(self, instance: int, time_ms: int, accel_mg, gyro_mrad_s) -> tuple[float, np.ndarray, np.ndarray] | None:
         if self._last_ms >= 0 and time_ms < self._last_ms - 1000:
             self.restarts += 1
+            self._start()
+        elif self.instances is not None and time_ms - self._whole_ms > 1000:  # an IMU fell silent
+            self.relearns += 1
             self._start()
         if self.instances is None:
             if self._t0_ms is None:
@@ -227,6 +231,7 @@ class PythonImuGroups:
             if time_ms - self._t0_ms < 1000 * self.settle_s:
                 return None
             self.instances = tuple(sorted(self._seen))
+            self._whole_ms = time_ms
             self._row = {i: r for r, i in enumerate(self.instances)}
             self._raw = np.zeros((len(self.instances), 6))
             self._si = np.zeros((len(self.instances), 6))
@@ -248,6 +253,7 @@ class PythonImuGroups:
             return None
         self._have = 0
         self._last_ms = time_ms
+        self._whole_ms = time_ms
         self.groups += 1
         si = self._si
         np.multiply(self._raw, self._SCALE, out=si)

@@ -161,3 +161,9 @@ def test_scaled_imus_are_joined_by_time_once_the_imus_are_known():
     assert g.add(1, 1112, acc, gyr) is not None and g.groups == 2
     assert g.add(2, 1116, acc, gyr) is None and g.unexpected == 1  # joined after the settling
     assert g.add(0, 5, acc, gyr) is None and g.restarts == 1 and g.instances is None  # the autopilot rebooted
+    for t in (5, 109, 113):  # IMUs 0 and 1 again
+        g.add(0, t, acc, gyr), g.add(1, t, acc, gyr)
+    assert g.instances == (0, 1) and g.groups == 4
+    for t in range(117, 1400, 4):  # IMU 1 falls silent: no whole group for a second, the IMUs are learnt again
+        g.add(0, t, acc, gyr)
+    assert g.relearns == 1 and g.instances == (0,) and g.groups > 4

@@ -92,7 +92,7 @@ def _group(joined) -> tuple:
 
 
 def _join_counters(g) -> tuple:
-    return (g.groups, g.incomplete, g.unexpected, g.restarts, g.instances)
+    return (g.groups, g.incomplete, g.unexpected, g.restarts, g.relearns, g.instances)
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -110,7 +110,7 @@ def test_the_compiled_imu_join_is_the_python_one_message_for_message(seed):
             assert _group(a) == _group(b)  # the very floats
             made += 1
         assert _join_counters(ours) == _join_counters(oracle)
-    assert made > 300 and ours.incomplete > 0 and ours.restarts > 0
+    assert made > 150 and ours.incomplete > 0 and ours.restarts > 0 and ours.relearns > 0
 
 
 def _counters(asm) -> tuple:

@@ -246,7 +246,9 @@ class ImuGroups:
     the order of ``instances``, views of one buffer that the next message overwrites. A time that
     another overtakes before it is whole is dropped (``incomplete``); an instance that joins
     later is ignored (``unexpected``); a time that goes back by more than a second starts
-    afresh (``restarts``: the autopilot rebooted).
+    afresh (``restarts``: the autopilot rebooted), and so does a second without a whole group
+    while messages come (``relearns``: an IMU fell silent, disabled or dead; the IMUs left are
+    learnt again).
 
     The arithmetic is :func:`~aftc_companion.io.sample_lane.imu_join`'s, on this object's arrays
     (``state``, ``x``, ``raw``), which the daemon's sample lane shares: a SCALED_IMU that the
@@ -302,6 +304,10 @@ class ImuGroups:
     @property
     def restarts(self) -> int:
         return int(self.state[lane.J_RESTARTS])
+
+    @property
+    def relearns(self) -> int:
+        return int(self.state[lane.J_RELEARNS])
 
 
 def attitude_target_message(sample: ImuSample) -> mavlink.MAVLink_attitude_target_message:

@@ -97,9 +97,13 @@ N_PARAMS = 6
 N_LINK = L_BY_KIND + N_KINDS
 # the IMU join's state: the IMUs known (0 while settling), those heard while settling (a mask),
 # the first time heard (ms; -1 none), the time being joined (-1 none) and the rows it has (a
-# mask), the last whole time (-1 none), the settling (ms), the counters, and each instance's row
-# (-1: none)
-(J_N, J_SEEN, J_T0_MS, J_T_MS, J_HAVE, J_LAST_MS, J_SETTLE_MS, J_GROUPS, J_INCOMPLETE, J_UNEXPECTED, J_RESTARTS, J_ROW) = range(12)
+# mask), the last whole time (-1 none), the settling (ms), the counters, the last whole time or
+# the settling's end (ms), and each instance's row (-1: none)
+(J_N, J_SEEN, J_T0_MS, J_T_MS, J_HAVE, J_LAST_MS, J_SETTLE_MS, J_GROUPS, J_INCOMPLETE, J_UNEXPECTED, J_RESTARTS,
+ J_RELEARNS, J_WHOLE_MS, J_ROW) = range(14)
+#: no whole group for this long (ms of the IMUs' time) while messages come: an IMU fell silent
+#: (PX4 stopped it, or it died), and which IMUs are there is learnt again
+SILENT_MS = 1000.0
 MAX_IMUS = 3
 N_JOIN = J_ROW + MAX_IMUS
 #: SCALED_IMU's units in SI: a mrad/s in rad/s, a mG in m/s^2 (one product each, the same as
@@ -127,7 +131,7 @@ def new_imu_join(settle_s: float) -> np.ndarray:
     """A fresh IMU join: no IMU known, nothing counted; the IMUs are those heard within
     ``settle_s`` of the first."""
     js = np.zeros(N_JOIN)
-    js[[J_T0_MS, J_T_MS, J_LAST_MS]] = -1.0  # as _join_start leaves them
+    js[[J_T0_MS, J_T_MS, J_LAST_MS, J_WHOLE_MS]] = -1.0  # as _join_start leaves them
     js[J_ROW : J_ROW + MAX_IMUS] = -1.0
     js[J_SETTLE_MS] = 1000.0 * settle_s
     return js
@@ -262,6 +266,7 @@ def _join_start(js):  # pragma: no cover - compiled
     js[J_T_MS] = -1.0
     js[J_HAVE] = 0.0
     js[J_LAST_MS] = -1.0
+    js[J_WHOLE_MS] = -1.0
     for i in range(MAX_IMUS):
         js[J_ROW + i] = -1.0
 
@@ -276,6 +281,9 @@ def imu_join(js, x, instance, time_ms, raw):  # pragma: no cover - compiled
     if last >= 0.0 and time_ms < last - 1000.0:  # the time went back: the autopilot rebooted
         js[J_RESTARTS] += 1.0
         _join_start(js)
+    elif js[J_N] > 0.0 and time_ms - js[J_WHOLE_MS] > SILENT_MS:  # an IMU fell silent
+        js[J_RELEARNS] += 1.0
+        _join_start(js)
     if js[J_N] == 0.0:  # settling: which IMUs are there
         if js[J_T0_MS] < 0.0:
             js[J_T0_MS] = time_ms
@@ -289,6 +297,7 @@ def imu_join(js, x, instance, time_ms, raw):  # pragma: no cover - compiled
                 js[J_ROW + i] = n
                 n += 1
         js[J_N] = n
+        js[J_WHOLE_MS] = time_ms
     row = np.int64(js[J_ROW + instance])
     if row < 0:
         js[J_UNEXPECTED] += 1.0  # joined after the settling
@@ -309,6 +318,7 @@ def imu_join(js, x, instance, time_ms, raw):  # pragma: no cover - compiled
         return 0
     js[J_HAVE] = 0.0
     js[J_LAST_MS] = time_ms
+    js[J_WHOLE_MS] = time_ms
     js[J_GROUPS] += 1.0
     return 1
 

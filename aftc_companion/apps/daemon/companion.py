@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from aftc_companion.apps.daemon.failover import ImuFailover
 from aftc_companion.apps.daemon.reports import (
     CORRECTION_QUALITY_FAILED,
     NAME_CONF,
@@ -120,6 +121,7 @@ class Companion:
         self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id, signing=signing)
         self._correction_frame = CorrectionFramer(self.endpoint)
         self._imu_groups = ImuGroups()  # SCALED_IMU/2/3 joined by time for the IMU vote
+        self._imu_timelines_seen = (0.0, 0.0)  # the join's restarts and relearns the vote has seen
         self._imu_streams_asked = False
         self._autopilot = (settings.system_id, settings.autopilot_component_id)
         self._assembler = SampleAssembler(*self._autopilot)
@@ -159,6 +161,7 @@ class Companion:
         self._standing_said_at = -math.inf
         self._latency_sum_s = 0.0
         self._fault_command = fault_command(settings.on_fault_command, self._autopilot)
+        self._failover = ImuFailover(self._autopilot) if settings.imu_failover else None
         self._max_offset_rad = math.radians(settings.correction_max_offset_deg)
         self._saved_state = self._read_state()
         self._notifier = Notifier() if notifier is None else notifier
@@ -367,6 +370,8 @@ class Companion:
             self._queue(self._heartbeat())
             self.stats.heartbeats += 1
             self.repeat_standing_fault()
+            if self._failover is not None:
+                self._failover_due()
             self._flush()
             self._save_state()
             self._check_kernel_drops()
@@ -471,6 +476,9 @@ class Companion:
             link[sample_lane.L_BY_KIND + kind] = 0
         self.stats.imu_groups = self._imu_groups.groups
         self.stats.imu_incomplete = self._imu_groups.incomplete
+        self.stats.imu_relearns = self._imu_groups.relearns
+        if self._failover is not None:
+            self.stats.imu_failovers = [r.to_json() for r in self._failover.requests]
         self.endpoint.stats.frames_in += int(link[sample_lane.L_FRAMES_IN])
         self.stats.frames_lost += int(link[sample_lane.L_FRAMES_LOST])
         link[sample_lane.L_FRAMES_IN] = link[sample_lane.L_FRAMES_LOST] = 0
@@ -619,6 +627,8 @@ class Companion:
                 log.info("flight phase: armed %s, airborne %s", self._phase.armed, self._phase.airborne, extra={"aftc": {"event": "phase", "armed": self._phase.armed, "airborne": self._phase.airborne}})
         elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK:
             self._on_ack(m, src)
+        elif mid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE and src == self._autopilot and self._failover is not None:
+            self._on_param_value(m)
         return False
 
     def _on_ack(self, m: mavlink.MAVLink_command_ack_message, src: tuple[int, int]) -> None:
@@ -893,7 +903,14 @@ class Companion:
     def _on_imus(self, t_s: float, x) -> None:
         """Every IMU's sample of one time (``x``: a row per IMU, gyro then accelerometer) into
         the IMU vote; its detections reported (the IMU as the autopilot numbers it: SCALED_IMU
-        is 0, SCALED_IMU2 1, SCALED_IMU3 2)."""
+        is 0, SCALED_IMU2 1, SCALED_IMU3 2). A join that learnt its IMUs again (one fell silent,
+        the autopilot restarted) restarts the vote with the IMUs it now has."""
+        js = self._imu_groups.state
+        if js[sample_lane.J_RELEARNS] != self._imu_timelines_seen[1] or js[sample_lane.J_RESTARTS] != self._imu_timelines_seen[0]:
+            self._imu_timelines_seen = (js[sample_lane.J_RESTARTS], js[sample_lane.J_RELEARNS])
+            self.diagnoser.restart_imu_vote()
+            log.info("IMUs streamed now: %s; the IMU vote starts afresh", ", ".join(f"imu{i}" for i in self._imu_groups.instances or ()),
+                     extra={"aftc": {"event": "imus", "imus": list(self._imu_groups.instances or ())}})
         events = self.diagnoser.update_imu_array(t_s, x)
         if not events:
             return
@@ -926,12 +943,49 @@ class Companion:
             "detection: %s", text,
             extra={"aftc": {"event": "detection", **det.to_json()}},
         )
+        if on_imu and det.kind.is_fault and self._failover is not None:
+            self._fail_over(det)
         if det.kind.is_fault and self._fault_command is not None:
             self._queue(self._fault_command)
             self.stats.commands_sent += 1
             what = f"{det.kind.label} of {det.sensor}" if on_imu else det.kind.label
             log.warning("sent %s (command %d) for the confirmed %s", self.settings.on_fault_command, self._fault_command.command, what,
                         extra={"aftc": {"event": "command", "command": self._fault_command.command}})
+
+
+    # --- the IMU failover (imu_failover) -------------------------------------------------------
+
+    def _fail_over(self, det: Detection) -> None:
+        """A confirmed IMU channel fault: its IMU disabled by its priority parameter, where the
+        failover's rules allow (apps.daemon.failover)."""
+        fo = self._failover
+        msg = fo.consider(det.kind, det.sensor, det.imu, self._imu_groups.instances, self._clock())
+        if msg is None:
+            log.info("imu%s %s %s: not disabled (%s)", det.imu if det.imu is not None else "?", det.sensor, det.kind.label, fo.last_reason, extra={"aftc": {"event": "failover_skipped", "reason": fo.last_reason}})
+            return
+        self._queue(msg)
+        name = msg.param_id.decode() if isinstance(msg.param_id, bytes) else msg.param_id
+        log.warning("disabling imu%d: PARAM_SET %s 0", det.imu, name, extra={"aftc": {"event": "failover", "imu": det.imu, "parameter": name}})
+
+    def _on_param_value(self, m: mavlink.MAVLink_param_value_message) -> None:
+        r = self._failover.on_param_value(m)
+        if r is None:
+            return
+        if r.outcome == "confirmed":
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"AFTC: imu{r.imu} disabled ({r.parameter} 0)")
+            log.warning("imu%d disabled: the autopilot set %s to 0", r.imu, r.parameter, extra={"aftc": {"event": "failover_confirmed", **r.to_json()}})
+        else:
+            self._statustext(mavlink.MAV_SEVERITY_ERROR, f"AFTC: imu{r.imu} not disabled ({r.parameter} {r.answered_value})")
+            log.error("imu%d not disabled: the autopilot answered %s = %s", r.imu, r.parameter, r.answered_value, extra={"aftc": {"event": "failover_refused", **r.to_json()}})
+
+    def _failover_due(self) -> None:
+        """Once a heartbeat: an unanswered PARAM_SET asked again, or given up (ERROR)."""
+        again, given_up = self._failover.due(self._clock())
+        for msg in again:
+            self._queue(msg)
+        for r in given_up:
+            self._statustext(mavlink.MAV_SEVERITY_ERROR, f"AFTC: imu{r.imu} not disabled (no answer)")
+            log.error("imu%d not disabled: no PARAM_VALUE for %s after %d requests", r.imu, r.parameter, r.tries, extra={"aftc": {"event": "failover_unanswered", **r.to_json()}})
 
 
 def correction_quality(status: FaultStatus, changed: bool) -> int:

@@ -161,15 +161,21 @@ class Diagnoser:
             x = None
         return self.update_imu_array(t_s, x)
 
+    def restart_imu_vote(self) -> None:
+        """The IMUs changed (one fell silent, was disabled, came back): the vote starts afresh on
+        the next sample, with as many IMUs as it brings; what it found so far stays in
+        :attr:`detections`."""
+        if self._imu_vote is not None:
+            self._imu_record.extend(self._imu_vote.detections)
+            self._imu_vote = None
+
     def update_imu_array(self, t_s: float, x) -> tuple[DiagnosisEvent, ...]:
         """:meth:`update_imus` of one (n, 6) float array, each IMU's gyro x y z then accelerometer
         x y z (the daemon's IMU join hands its buffer over as it is)."""
         if self._phase != _NO_PHASE and not self._may_decide(t_s)[0]:
             # disarmed, landed or settling after takeoff: the IMUs' baselines of the ground are not
             # the air's (the motors' vibration); the vote starts afresh once the vehicle flies
-            if self._imu_vote is not None:
-                self._imu_record.extend(self._imu_vote.detections)
-                self._imu_vote = None
+            self.restart_imu_vote()
             return ()
         vote = self._imu_vote
         shape = getattr(x, "shape", None)
