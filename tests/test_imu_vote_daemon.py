@@ -57,6 +57,10 @@ def test_the_ground_station_reads_it_at_the_accelerometers_severity(flight):
     (severity, text), = texts
     assert severity == mavlink.MAV_SEVERITY_ERROR
     assert re.fullmatch(r"AFTC: imu2 accel_x hard_over 0\.\d+ m/s\^2 @\d+\.\d{3}s", text), text
+    # and its NAMED_VALUE: no IMU channel at fault until the detection, imu2's accel_x after it
+    masks = [(m.time_boot_ms, m.value) for m in flight["gcs"] if m.get_type() == "NAMED_VALUE_INT" and m.name == "aftc_imu"]
+    (det,) = flight["summary"]["detections"]
+    assert {v for t, v in masks if t < 1000 * det["t_s"] - 100} == {0} and {v for t, v in masks if t > 1000 * det["t_s"] + 200} == {1 << 15}
 
 
 FAILOVER_FAULT = "imu0.gyro_y=hard_over:3@5"  # on the IMU the vehicle flies on

@@ -142,6 +142,20 @@ def test_a_fault_heard_first_as_a_repeat_is_marked_late():
     assert "late" not in e.fields  # said with its decision
 
 
+def test_the_imu_channels_at_fault_are_shown_from_their_named_value():
+    from aftc_companion.apps.daemon.reports import imu_fault_bit, imu_fault_names
+    from aftc_companion.apps.monitor import _fault_line
+
+    mask = imu_fault_bit(0, 1) | imu_fault_bit(None, 5)
+    assert imu_fault_names(mask) == ["imu0 gyro_y", "imu? accel_z"] and imu_fault_bit(2, 3) == 1 << 15
+    fleet = Fleet()
+    _events(fleet, (0.0, COMPANION, "HEARTBEAT", _hb(4)), (0.0, COMPANION, "NAMED_VALUE_INT", {"name": "aftc_kind", "time_boot_ms": 100, "value": 0}))
+    v = fleet.vehicles[1]
+    assert _fault_line(v) == "none (normal)" and v.imu_mask is None
+    _events(fleet, (0.1, COMPANION, "NAMED_VALUE_INT", {"name": "aftc_imu", "time_boot_ms": 200, "value": mask}))
+    assert _fault_line(v) == "none (normal); IMU: imu0 gyro_y, imu? accel_z"
+
+
 def test_link_loss_companion_loss_and_restart_by_the_clock():
     fleet = Fleet(link_timeout_s=3.0)
     _events(fleet, (0.0, 1, "ATTITUDE", None), (0.0, COMPANION, "HEARTBEAT", _hb(4)))

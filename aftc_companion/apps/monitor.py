@@ -251,6 +251,7 @@ class VehicleState:
         self.companion_lost_at: float | None = None
         self.kind: FaultKind | None = None  # aftc_kind: the fault compensated
         self.size: float | None = None
+        self.imu_mask: int | None = None  # aftc_imu: the IMU channels with a confirmed fault (None: no IMU vote heard)
         self.confidence: float | None = None
         self.last_report: Event | None = None  # the last detection-like event
         self.mode: str | None = None  # the diagnosis' mode, from its text
@@ -307,6 +308,8 @@ class VehicleState:
                 self.kind = None
         elif name == "aftc_size":
             self.size = v if math.isfinite(v) else None
+        elif name == "aftc_imu":
+            self.imu_mask = int(v) if math.isfinite(v) else None
         elif name == "aftc_conf":
             self.confidence = v if math.isfinite(v) else None
         elif name in ("aftc_meas", "aftc_corr"):
@@ -479,13 +482,18 @@ def _vehicle_kind(heartbeat: dict) -> str:
 
 
 def _fault_line(v: VehicleState) -> str:
+    imus = ""
+    if v.imu_mask:  # the IMU vote's channels at fault (aftc_imu)
+        from aftc_companion.apps.daemon.reports import imu_fault_names
+
+        imus = "; IMU: " + ", ".join(imu_fault_names(v.imu_mask))
     if v.kind is None:
-        return "no report yet"
+        return "no report yet" + imus
     if not v.kind.is_fault:
-        return "none (normal)" if v.kind is FaultKind.NORMAL else v.kind.label
+        return ("none (normal)" if v.kind is FaultKind.NORMAL else v.kind.label) + imus
     size = "" if v.size is None else (f" x{v.size:.3f}" if v.kind is FaultKind.SLOW_VARYING else f" {v.size:.2f} deg")
     conf = "" if v.confidence is None else f" (p {v.confidence:.2f} at confirmation)"
-    return f"{v.kind.label}{size}{conf}"
+    return f"{v.kind.label}{size}{conf}{imus}"
 
 
 def _plot(v: VehicleState, width: int, height: int):

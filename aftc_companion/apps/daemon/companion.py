@@ -23,6 +23,7 @@ from aftc_companion.apps.daemon.reports import (
     CORRECTION_QUALITY_FAILED,
     NAME_CONF,
     NAME_CORR,
+    NAME_IMU,
     NAME_KIND,
     NAME_MEAS,
     NAME_SIZE,
@@ -30,6 +31,7 @@ from aftc_companion.apps.daemon.reports import (
     detection_severity,
     detection_text,
     fault_command,
+    imu_fault_bit,
     statustext_messages,
 )
 from aftc_companion.apps.daemon.settings import CompanionSettings
@@ -122,6 +124,7 @@ class Companion:
         self._correction_frame = CorrectionFramer(self.endpoint)
         self._imu_groups = ImuGroups()  # SCALED_IMU/2/3 joined by time for the IMU vote
         self._imu_timelines_seen = (0.0, 0.0)  # the join's restarts and relearns the vote has seen
+        self._imu_mask = 0  # aftc_imu: the IMU channels with a confirmed fault (reports.imu_fault_bit)
         self._imu_streams_asked = False
         self._autopilot = (settings.system_id, settings.autopilot_component_id)
         self._assembler = SampleAssembler(*self._autopilot)
@@ -875,6 +878,9 @@ class Companion:
         self._queue(mavlink.MAVLink_named_value_float_message(t_ms, NAME_MEAS, float32_or_nan(math.degrees(pitch_rad))))
         self._queue(mavlink.MAVLink_named_value_float_message(t_ms, NAME_CORR, corr))
         self.stats.named_values += 5
+        if self._imu_streams_asked:  # the IMU vote runs: its channels at fault too
+            self._queue(mavlink.MAVLink_named_value_int_message(t_ms, NAME_IMU, self._imu_mask))
+            self.stats.named_values += 1
 
     def _statustext(self, severity: int, text: str) -> None:
         self._chunk_id = self._chunk_id % 0xFFFF + 1
@@ -943,8 +949,10 @@ class Companion:
             "detection: %s", text,
             extra={"aftc": {"event": "detection", **det.to_json()}},
         )
-        if on_imu and det.kind.is_fault and self._failover is not None:
-            self._fail_over(det)
+        if on_imu and det.kind.is_fault:
+            self._imu_mask |= imu_fault_bit(det.imu, IMU_CHANNELS.index(det.sensor))
+            if self._failover is not None:
+                self._fail_over(det)
         if det.kind.is_fault and self._fault_command is not None:
             self._queue(self._fault_command)
             self.stats.commands_sent += 1

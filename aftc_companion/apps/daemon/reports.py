@@ -17,6 +17,7 @@ __all__ = [
     "IMU_SEVERITY",
     "NAME_CONF",
     "NAME_CORR",
+    "NAME_IMU",
     "NAME_KIND",
     "NAME_MEAS",
     "NAME_SIZE",
@@ -27,6 +28,8 @@ __all__ = [
     "detection_severity",
     "detection_text",
     "fault_command",
+    "imu_fault_bit",
+    "imu_fault_names",
     "statustext_messages",
 ]
 
@@ -169,3 +172,17 @@ NAME_SIZE = _named_value_name("aftc_size")
 NAME_CONF = _named_value_name("aftc_conf")
 NAME_MEAS = _named_value_name("aftc_meas")  # the sample's measured pitch (deg)
 NAME_CORR = _named_value_name("aftc_corr")  # the corrected pitch for it (deg; NaN: the diagnoser gave none)
+NAME_IMU = _named_value_name("aftc_imu")  # the IMU channels with a confirmed fault: imu_fault_bit's mask
+
+
+def imu_fault_bit(imu: int | None, channel: int) -> int:
+    """The bit of ``aftc_imu`` for IMU channel ``channel`` (0-5: gyro x y z, accel x y z) of IMU
+    ``imu`` (0-2): 6 x imu + channel; of an IMU unknown (the vote of two IMUs): 18 + channel."""
+    return 1 << ((18 if imu is None else 6 * imu) + channel)
+
+
+def imu_fault_names(mask: int) -> list[str]:
+    """The channels of an ``aftc_imu`` mask, e.g. ["imu0 gyro_y", "imu? accel_z"]."""
+    from aftc_companion.core.faults import IMU_CHANNELS
+
+    return [f"imu{'?' if b >= 18 else b // 6} {IMU_CHANNELS[b % 6]}" for b in range(24) if mask >> b & 1]
