@@ -129,6 +129,7 @@ def test_detection_text_and_severity(kind, size, text, severity):
         (Detection(6.2, FaultKind.SLOW_VARYING, 1.2008, sensor="gyro_x", imu=1), "AFTC: imu1 gyro_x slow_varying x1.2 @6.200s", mavlink.MAV_SEVERITY_CRITICAL),
         (Detection(5.004, FaultKind.OUTLIER, 2.048, sensor="accel_z", imu=1), "AFTC: imu1 accel_z outlier 2.05 m/s^2 @5.004s", mavlink.MAV_SEVERITY_WARNING),
         (Detection(6.5, FaultKind.NOISE, 2.08, sensor="gyro_y", imu=1), "AFTC: imu1 gyro_y noise x2.08 @6.500s", mavlink.MAV_SEVERITY_WARNING),
+        (Detection(10.12, FaultKind.NORMAL, None, sensor="gyro_y", imu=1), "AFTC: imu1 gyro_y back to normal @10.120s", mavlink.MAV_SEVERITY_NOTICE),
     ],
 )
 def test_an_imu_channels_detection_names_its_imu_and_channel_at_the_sensors_severity(det, text, severity):

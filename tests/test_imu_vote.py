@@ -167,3 +167,52 @@ def test_scaled_imus_are_joined_by_time_once_the_imus_are_known():
     for t in range(117, 1400, 4):  # IMU 1 falls silent: no whole group for a second, the IMUs are learnt again
         g.add(0, t, acc, gyr)
     assert g.relearns == 1 and g.instances == (0,) and g.groups > 4
+
+
+def _with(flight, imu: int, channel: int, t0: float, t1: float, change):
+    """``flight`` with IMU ``imu``'s ``channel`` (0-5: gyro x y z, accel x y z) changed by
+    ``change(value, value at t0)`` from ``t0`` to ``t1`` (an IMU the vehicle does not fly on, so
+    its flight is the same)."""
+    out, held = [], None
+    for t, g, a in flight:
+        x = [list(g[i]) + list(a[i]) for i in range(len(g))]
+        if t0 <= t < t1:
+            held = x[imu][channel] if held is None else held
+            x[imu][channel] = change(x[imu][channel], held)
+        out.append((t, [r[:3] for r in x], [r[3:] for r in x]))
+    return out
+
+
+def _run(flight, n_imus: int) -> ImuVote:
+    v = ImuVote(n_imus)
+    for t, g, a in flight:
+        v.update(t, g, a)
+    return v
+
+
+def test_a_channel_that_recovers_is_said_back_and_watched_again():
+    bias = math.radians(1.0)
+    flight = _with(_flight(3), 1, 1, 5.0, 7.0, lambda v, _: v + bias)
+    flight = _with(flight, 2, 1, 11.5, 99.0, lambda v, _: v - bias)  # then IMU 2's same channel fails
+    v = _run(flight, 3)
+    (fault, back, second) = v.detections
+    assert (fault.kind, fault.sensor, fault.imu) == (FaultKind.HARD_OVER, "gyro_y", 1) and 5.0 < fault.t_s < 5.6
+    assert (back.kind, back.sensor, back.imu, back.size_est) == (FaultKind.NORMAL, "gyro_y", 1, None)
+    assert 7.0 + 3.0 <= back.t_s < 7.0 + 4.5 and 7.0 <= back.onset_t_s < 7.6  # back since the bias ended, said recover_s later
+    assert (second.kind, second.sensor, second.imu) == (FaultKind.HARD_OVER, "gyro_y", 2) and 11.5 < second.t_s < 12.1
+
+
+def test_a_stuck_channel_that_moves_again_recovers_and_one_that_stays_does_not():
+    flight = _flight(3)
+    v = _run(_with(flight, 1, 1, 5.0, 6.0, lambda _, held: held), 3)
+    (stuck, back) = v.detections
+    assert (stuck.kind, stuck.imu, back.kind, back.imu) == (FaultKind.STUCK, 1, FaultKind.NORMAL, 1) and 9.0 <= back.t_s < 10.5
+    (stuck,) = _run(_with(flight, 1, 1, 5.0, 99.0, lambda _, held: held), 3).detections  # stuck to the end: never back
+    assert stuck.kind is FaultKind.STUCK
+
+
+def test_with_two_imus_the_channel_recovers_as_it_failed_its_imu_unknown():
+    bias = math.radians(1.0)
+    v = _run(_with(_flight(2), 1, 1, 5.0, 7.0, lambda v, _: v + bias), 2)
+    (fault, back) = v.detections
+    assert (fault.kind, fault.imu, back.kind, back.sensor, back.imu) == (FaultKind.HARD_OVER, None, FaultKind.NORMAL, "gyro_y", None)

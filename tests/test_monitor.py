@@ -142,6 +142,20 @@ def test_a_fault_heard_first_as_a_repeat_is_marked_late():
     assert "late" not in e.fields  # said with its decision
 
 
+def test_the_imu_votes_recovery_and_failover_texts_are_read_back():
+    assert parse_report("AFTC: imu1 gyro_y back to normal @10.120s") == parse_report("AFTC: imu1 gyro_y back to normal @10.120s")
+    r = parse_report("AFTC: imu? accel_z back to normal @10.120s")
+    assert (r.event, r.kind, r.sensor, r.imu, r.t_s) == ("recovery", FaultKind.NORMAL, "accel_z", None, 10.12)
+    r = parse_report("AFTC: imu0 disabled (CAL_GYRO0_PRIO 0)")
+    assert (r.event, r.detail, r.imu) == ("failover", "CAL_GYRO0_PRIO", 0)
+    r = parse_report("AFTC: imu2 not disabled (no answer)")
+    assert (r.event, r.detail, r.imu) == ("failover_failed", "no answer", 2)
+    fleet = Fleet()
+    _events(fleet, (0.0, COMPANION, "HEARTBEAT", _hb(4)))
+    (e,) = fleet.on_message(T0 + 1.0, 1, COMPANION, "STATUSTEXT", _text("AFTC: imu0 disabled (CAL_GYRO0_PRIO 0)", 4))
+    assert e.to_json()["imu"] == 0 and e.describe() == "AFTC: imu0 disabled (CAL_GYRO0_PRIO 0) [WARNING]"
+
+
 def test_the_imu_channels_at_fault_are_shown_from_their_named_value():
     from aftc_companion.apps.daemon.reports import imu_fault_bit, imu_fault_names
     from aftc_companion.apps.monitor import _fault_line

@@ -142,6 +142,10 @@ _PATTERNS: tuple[tuple[re.Pattern, Callable[[re.Match], Report]], ...] = (
     (re.compile(rf"^AFTC: (now )?({_FAULT_LABELS})(?: (x)?({_NUM})(?: deg)?)? @({_NUM})s$"),
      lambda m: Report("reread" if m[1] else "detection", FaultKind.from_label(m[2]), None if m[4] is None else float(m[4]),
                       None if m[4] is None else ("gain" if m[3] else "deg"), float(m[5]))),
+    (re.compile(rf"^AFTC: imu(\d|\?) (gyro_[xyz]|accel_[xyz]) back to normal @({_NUM})s$"),
+     lambda m: Report("recovery", FaultKind.NORMAL, t_s=float(m[3]), sensor=m[2], imu=None if m[1] == "?" else int(m[1]))),
+    (re.compile(r"^AFTC: imu(\d) disabled \((CAL_\w+_PRIO) 0\)$"), lambda m: Report("failover", detail=m[2], imu=int(m[1]))),
+    (re.compile(r"^AFTC: imu(\d) not disabled \((.*)\)$"), lambda m: Report("failover_failed", detail=m[2], imu=int(m[1]))),
     (re.compile(rf"^AFTC: ({_FAULT_LABELS}) withdrawn, was noise @({_NUM})s$"), lambda m: Report("withdrawal", FaultKind.from_label(m[1]), t_s=float(m[2]))),
     (re.compile(rf"^AFTC: back to normal @({_NUM})s$"), lambda m: Report("recovery", FaultKind.NORMAL, t_s=float(m[1]))),
     (re.compile(rf"^AFTC: unknown anomaly, not a sensor fault @({_NUM})s$"), lambda m: Report("anomaly", FaultKind.UNKNOWN, t_s=float(m[1]))),
@@ -189,7 +193,7 @@ class Event:
         """One line for the dashboard's log."""
         f = self.fields
         text = f.get("text")
-        if self.event in ("detection", "reread", "withdrawal", "recovery", "anomaly", "restored", "gap", "drops",
+        if self.event in ("detection", "reread", "withdrawal", "recovery", "anomaly", "restored", "gap", "drops", "failover", "failover_failed",
                           "autopilot_restart", "numerical_failure", "diagnosis", "statustext"):
             sev = f.get("severity")
             who = "" if f.get("component") in (None, COMPANION_COMPONENT_ID) or self.event != "statustext" else f"comp {f['component']}: "
@@ -442,6 +446,8 @@ class Fleet:
             fields["detail"] = report.detail
         if report.sensor is not None:
             fields["sensor"] = report.sensor
+            fields["imu"] = report.imu
+        elif report.imu is not None:  # the IMU failover's
             fields["imu"] = report.imu
         event = report.event
         if event in ("detection", "reread", "restored"):

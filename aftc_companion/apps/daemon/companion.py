@@ -949,6 +949,8 @@ class Companion:
             "detection: %s", text,
             extra={"aftc": {"event": "detection", **det.to_json()}},
         )
+        if on_imu and det.kind is FaultKind.NORMAL:  # the channel recovered
+            self._imu_mask &= ~imu_fault_bit(det.imu, IMU_CHANNELS.index(det.sensor))
         if on_imu and det.kind.is_fault:
             self._imu_mask |= imu_fault_bit(det.imu, IMU_CHANNELS.index(det.sensor))
             if self._failover is not None:

@@ -78,12 +78,15 @@ IMU_SEVERITY: dict[tuple[bool, FaultKind], int] = {
     **{(True, k): mavlink.MAV_SEVERITY_CRITICAL for k in (FaultKind.HARD_OVER, FaultKind.SLOW_VARYING, FaultKind.STUCK, FaultKind.DRIFT)},
     **{(False, k): mavlink.MAV_SEVERITY_ERROR for k in (FaultKind.HARD_OVER, FaultKind.SLOW_VARYING, FaultKind.STUCK, FaultKind.DRIFT)},
     **{(g, k): mavlink.MAV_SEVERITY_WARNING for g in (True, False) for k in (FaultKind.OUTLIER, FaultKind.NOISE, FaultKind.UNKNOWN)},
+    **{(g, FaultKind.NORMAL): mavlink.MAV_SEVERITY_NOTICE for g in (True, False)},  # a failed channel back, as the pitch's "back to normal"
 }
 
 
 def _imu_text(det: Detection) -> str:
     """``AFTC: imu0 gyro_y hard_over 3.1 deg/s @12.007s`` (``imu? gyro_y`` where the vote cannot tell which IMU)."""
     who = sensor_words(det.sensor, det.imu)
+    if det.kind is FaultKind.NORMAL:  # a failed channel recovered (the vote watches it again)
+        return f"AFTC: {who} back to normal @{det.t_s:.3f}s"
     unit = "deg/s" if det.sensor.startswith("gyro") else "m/s^2"
     size, kind = det.size_est, det.kind
     if size is None or not math.isfinite(size):

@@ -68,8 +68,9 @@ N_CH = 6
 
 # per residual and channel (ms[stream, channel, field])
 (M_BSUM, M_BSIG, M_BN, M_W, M_SY, M_SS, M_SSS, M_SSY, M_MU, M_GAMMA, M_VAR, M_SP, M_SN, M_T0P, M_T0N,
- M_STATE, M_VS, M_VL, M_RPREV, M_NOISE_T, M_PEND, M_PEND_E, M_PEND_T, M_PEND_R, M_PEND_S, M_READY) = range(26)
-N_M = 26
+ M_STATE, M_VS, M_VL, M_RPREV, M_NOISE_T, M_PEND, M_PEND_E, M_PEND_T, M_PEND_R, M_PEND_S, M_READY,
+ M_REC_N, M_REC_SUM, M_REC_IMU, M_REC_BAD) = range(30)
+N_M = 30  # M_REC_*: a failed channel's recovery: blocks in a row back, the sum of their z, the IMU whose value must not repeat (-1 none), a repeat seen in the block
 # per IMU and channel (own[imu, channel, field])
 (O_PREV, O_REP, O_T0, O_DONE, O_VS, O_VL, O_DPREV, O_HAS, O_NOISE_T, O_NOISE_DONE, O_NRING, O_B1, O_B0) = range(13)
 N_O = 13  # O_B1, O_B0: the sample before this one and the one before it (an outlier's IMU with two)
@@ -78,16 +79,19 @@ N_O = 13  # O_B1, O_B0: the sample before this one and the one before it (an out
 N_G = 4
 # the parameters (prm[...])
 (P_BLOCK_S, P_TAU_S, P_UPDATE_Z, P_K, P_H, P_WARMUP_S, P_OUT_Z, P_OUT_BACK_Z, P_STUCK_N, P_NOISE_RATIO, P_NOISE_HOLD_S,
- P_NOISE_TAU_S, P_GYRO_RIDGE, P_ACCEL_RIDGE, P_GYRO_FLOOR, P_ACCEL_FLOOR, P_ONE_NOISE_RATIO, P_ONE_HOLD_S, P_ONE_OTHER_RATIO) = range(19)
-N_P = 19
+ P_NOISE_TAU_S, P_GYRO_RIDGE, P_ACCEL_RIDGE, P_GYRO_FLOOR, P_ACCEL_FLOOR, P_ONE_NOISE_RATIO, P_ONE_HOLD_S, P_ONE_OTHER_RATIO,
+ P_RECOVER_Z, P_RECOVER_BLOCK_Z, P_RECOVER_S) = range(22)
+N_P = 22
 #: samples of each IMU channel's own second differences whose median is its short spread (the
 #: ring holds them in arrival order, ring[..., :OWN_RING], and sorted, ring[..., OWN_RING:])
 OWN_RING = 64
 _MAD = 1.4826  # median absolute value to standard deviation, Gaussian
-# the states of a residual's channel
-S_WATCH, S_ALARM, S_DONE = 0.0, 1.0, 2.0
-# events (ev[i] = code, residual or IMU, channel, a, b: a shift's onset; an outlier's size and time; a stuck value and its onset; noise's ratio and onset)
-E_SHIFT, E_OUTLIER, E_STUCK, E_NOISE = 1, 2, 3, 4
+# the states of a residual's channel: watched, alarmed (awaiting identification), failed (not
+# watched), failed and watched for its recovery (the fault's residual only)
+S_WATCH, S_ALARM, S_DONE, S_RECOVER = 0.0, 1.0, 2.0, 3.0
+# events (ev[i] = code, residual or IMU, channel, a, b: a shift's onset; an outlier's size and time; a stuck value and its onset; noise's ratio and onset;
+# a recovery's IMU (-1 none) and the time it has been back since)
+E_SHIFT, E_OUTLIER, E_STUCK, E_NOISE, E_RECOVERED = 1, 2, 3, 4, 5
 
 
 @kernel()
@@ -115,6 +119,27 @@ def _slide(w, lo, filled, old, new):  # pragma: no cover - compiled
         q -= 1
     w[q] = new
     return m + 1
+
+
+@kernel()
+def _reopen(ms, own, n, c):  # pragma: no cover - compiled
+    """Channel ``c`` recovered: every residual and IMU of it watched again, from a clean CUSUM
+    (the baselines are those learnt before the fault)."""
+    for j in range(ms.shape[0]):
+        m = ms[j, c]
+        m[M_STATE] = S_WATCH
+        m[M_SP] = 0.0
+        m[M_SN] = 0.0
+        m[M_NOISE_T] = 0.0
+        m[M_PEND] = 0.0
+        m[M_REC_N] = 0.0
+        m[M_REC_SUM] = 0.0
+        m[M_REC_IMU] = -1.0
+        m[M_REC_BAD] = 0.0
+    for i in range(n):
+        own[i, c, O_DONE] = 0.0
+        own[i, c, O_NOISE_T] = 0.0
+        own[i, c, O_NOISE_DONE] = 0.0
 
 
 @kernel()
@@ -244,6 +269,8 @@ def vote_step(g, ms, own, ring, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cov
             rv = r[i, c]
             if m[M_STATE] == S_DONE:
                 continue
+            if m[M_STATE] == S_RECOVER and m[M_REC_IMU] >= 0.0 and own[int(m[M_REC_IMU]), c, O_REP] >= 0.25 * prm[P_STUCK_N]:
+                m[M_REC_BAD] = 1.0  # the value repeats: still stuck
             pred = m[M_MU] + m[M_GAMMA] * s[c]
             e = rv - pred
             sd = max(math.sqrt(m[M_VL]), floor)
@@ -318,6 +345,31 @@ def vote_step(g, ms, own, ring, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cov
             z = 0.0
             if m[M_READY] > 0.0 and m[M_VAR] > 0.0:
                 z = res / math.sqrt(m[M_VAR])
+            if m[M_STATE] == S_RECOVER:
+                # a failed channel back: its blocks near the baseline of before the fault (frozen
+                # meanwhile), its sample scale back, its value not repeating, for recover_s
+                calm = abs(z) < prm[P_RECOVER_BLOCK_Z] and m[M_VS] < 2.0 * max(m[M_VL], floor * floor) and m[M_REC_BAD] == 0.0
+                m[M_REC_BAD] = 0.0
+                if calm:
+                    m[M_REC_N] += 1.0
+                    m[M_REC_SUM] += z
+                else:
+                    m[M_REC_N] = 0.0
+                    m[M_REC_SUM] = 0.0
+                if m[M_REC_N] * prm[P_BLOCK_S] >= prm[P_RECOVER_S] - 1e-9:
+                    if abs(m[M_REC_SUM] / m[M_REC_N]) >= prm[P_RECOVER_Z]:  # near, not back: a new stretch
+                        m[M_REC_N] = 0.0
+                        m[M_REC_SUM] = 0.0
+                        continue
+                    if n_ev < ev.shape[0]:
+                        ev[n_ev, 0] = E_RECOVERED
+                        ev[n_ev, 1] = i
+                        ev[n_ev, 2] = c
+                        ev[n_ev, 3] = m[M_REC_IMU]
+                        ev[n_ev, 4] = t - m[M_REC_N] * prm[P_BLOCK_S]
+                        n_ev += 1
+                    _reopen(ms, own, n, c)
+                continue
             if not warm and m[M_READY] > 0.0:
                 sp = max(0.0, m[M_SP] + z - prm[P_K])
                 sn = max(0.0, m[M_SN] - z - prm[P_K])
@@ -373,6 +425,7 @@ def _params(cfg: ImuVoteConfig) -> np.ndarray:
     p[P_ONE_NOISE_RATIO] = cfg.one_imu_noise_ratio ** 2
     p[P_ONE_HOLD_S] = cfg.one_imu_noise_hold_s
     p[P_ONE_OTHER_RATIO] = cfg.one_imu_other_ratio ** 2
+    p[P_RECOVER_Z], p[P_RECOVER_BLOCK_Z], p[P_RECOVER_S] = cfg.recover_z, cfg.recover_block_z, cfg.recover_s
     return p
 
 
@@ -407,6 +460,7 @@ class ImuVote:
         self._ev = np.zeros((16, 5))
         #: the mean shifts awaiting identification, by channel: (the first alarm's time, {residual: (its alarm time, its CUSUM onset)})
         self._pending: dict[int, tuple[float, dict[int, tuple[float, float]]]] = {}
+        self._reported: dict[int, tuple[bool, int]] = {}  # closed channels: by a Detection (True) or an Observation, and the IMU (-1 unknown)
         self.detections: list[Detection] = []
         self.observations: list[Observation] = []
         self.samples = 0
@@ -440,24 +494,47 @@ class ImuVote:
             elif code == E_OUTLIER:
                 events += self._report(t_s, FaultKind.OUTLIER, who if three else self._spiked_imu(c), c, float(row[3]), float(row[4]))
             elif code == E_NOISE:
-                self._close_channel(c)
                 ratio = float(row[3])
                 if self.n_imus == 1 and ratio < 0:  # the gyro and the accelerometer both: the vehicle shakes, no sensor's fault
+                    self._close_channel(c)
                     self._own[0, :, O_NOISE_DONE] = 1.0  # said once for the IMU
                     events += self._report(t_s, FaultKind.UNKNOWN, 0, c, -ratio, float(row[4]))
                 else:
-                    events += self._report(t_s, FaultKind.NOISE, who if self.n_imus != 2 else self._noisy_imu(c), c, ratio, float(row[4]))
+                    imu = who if self.n_imus != 2 else self._noisy_imu(c)
+                    self._close_channel(c, who, imu)
+                    events += self._report(t_s, FaultKind.NOISE, imu, c, ratio, float(row[4]))
+            elif code == E_RECOVERED:
+                events += self._recovered(t_s, c, float(row[4]))
         if self._pending:
             for c in [c for c, (first, _) in self._pending.items() if t_s >= first + self.config.identify_s]:
                 _, alarms = self._pending.pop(c)
                 events += self._identify(t_s, c, alarms)
         return events
 
-    def _close_channel(self, c: int) -> None:
+    def _close_channel(self, c: int, stream: int = -1, imu: int = -1) -> None:
         """A fault found on channel ``c`` of one IMU: the channel's residuals, every IMU's (each
-        against a median or a pair that the fault now moves), are watched no more."""
-        self._ms[:, c, M_STATE] = S_DONE
+        against a median or a pair that the fault now moves), are watched no more for faults;
+        the fault's own residual ``stream`` (with two IMUs their pair's, 0) is watched for the
+        channel's recovery (``imu`` the IMU whose value must not repeat, -1 none). With one IMU
+        there is no residual to recover by."""
+        ms = self._ms
+        ms[:, c, M_STATE] = S_DONE
         self._pending.pop(c, None)
+        if stream >= 0 and self.n_imus >= 2:
+            m = ms[stream if self.n_imus >= 3 else 0, c]
+            m[M_STATE] = S_RECOVER
+            m[M_REC_N] = m[M_REC_SUM] = m[M_REC_BAD] = 0.0
+            m[M_REC_IMU] = imu
+
+    def _recovered(self, t_s: float, c: int, since_t_s: float) -> list[DiagnosisEvent]:
+        """Channel ``c`` back since ``since_t_s``: a Detection of kind normal of the fault's IMU
+        (``onset_t_s`` since when), the channel watched again on every IMU."""
+        said, imu = self._reported.pop(c, (False, -1))
+        if not said:  # closed by a change below the reportable size: reopened unsaid
+            return []
+        det = Detection(t_s=t_s, kind=FaultKind.NORMAL, size_est=None, onset_t_s=since_t_s, sensor=IMU_CHANNELS[c], imu=None if imu < 0 else imu)
+        self.detections.append(det)
+        return [det]
 
     # --- the reports ---------------------------------------------------------------------
     def _report(self, t_s: float, kind: FaultKind, imu: int, c: int, size_si: float, onset_t_s: float, se_si: float = math.nan) -> list[DiagnosisEvent]:
@@ -478,6 +555,8 @@ class ImuVote:
                 small = abs(size_si) < (cfg.min_gyro_bias_rad_s if gyro else cfg.min_accel_bias_m_s2)
         sensor = IMU_CHANNELS[c]
         imu_or_none = None if imu < 0 else imu
+        if kind is not FaultKind.OUTLIER:  # the channel closes with it: its recovery is said if this was, of this IMU
+            self._reported[c] = (not small, imu)
         if small:
             gain = kind in (FaultKind.SLOW_VARYING, FaultKind.NOISE)
             dev = size - 1.0 if gain else size
@@ -495,7 +574,7 @@ class ImuVote:
         if abs(value) >= (_GYRO_LIMIT_RAD_S if c < 3 else _ACCEL_LIMIT_M_S2):
             self.saturated += 1
             return []
-        self._close_channel(c)
+        self._close_channel(c, imu, imu)
         return self._report(t_s, FaultKind.STUCK, imu, c, value, onset_t_s)
 
     def _spiked_imu(self, c: int) -> int:
@@ -522,10 +601,12 @@ class ImuVote:
         most is the fault's IMU; then the channel is closed."""
         fits = [(self._fit(stream, c, *alarm), stream) for stream, alarm in alarms.items()]
         fits = [(f, stream) for f, stream in fits if f is not None]
-        self._close_channel(c)
         if not fits:
+            self._close_channel(c)
             return []
         (kind, _, size, se, onset), stream = max(fits, key=lambda e: e[0][1])
+        # a gain leaves no trace in steady flight to tell its recovery by: not watched for one
+        self._close_channel(c, -1 if kind is FaultKind.SLOW_VARYING else stream)
         return self._report(t_s, kind, stream if self.n_imus >= 3 else -1, c, size, onset, se)
 
     def _fit(self, stream: int, c: int, alarm_t_s: float, cusum_onset_t_s: float) -> tuple[FaultKind, float, float, float, float] | None:
