@@ -216,3 +216,26 @@ def test_with_two_imus_the_channel_recovers_as_it_failed_its_imu_unknown():
     v = _run(_with(_flight(2), 1, 1, 5.0, 7.0, lambda v, _: v + bias), 2)
     (fault, back) = v.detections
     assert (fault.kind, fault.imu, back.kind, back.sensor, back.imu) == (FaultKind.HARD_OVER, None, FaultKind.NORMAL, "gyro_y", None)
+
+
+def test_in_the_loop_the_failover_stops_the_flown_imu_and_the_vehicle_flies_on_another():
+    from aftc_companion.core.diagnosis import DiagnoserConfig
+    from aftc_companion.research.closed_loop import run_aftc
+    from sitl_shim import kernel as K
+
+    def fly(faults, failover):
+        cfg = ScenarioConfig(seed=7, duration_s=14.0, sim=SimulationParams(profile="px4", imus=3), faults=faults, reference=REFERENCE[:3], controller="aftc")
+        res = run_aftc(cfg, None, DiagnoserConfig(), airborne_at_s=0.0, failover=failover)
+        d = res.trace.data
+        late = d[:, K.T_TIME] >= 13.0  # the estimator, off by the bias it integrated until the failover at 6 s, has converged again
+        return res, math.degrees(float(np.sqrt(np.mean((d[late, K.T_PITCH_TRUE] - d[late, K.T_REF]) ** 2)))), d[-1, K.T_SEL_GYRO]
+
+    fault = (parse_fault("imu0.gyro_y=hard_over:3@5"),)
+    res, err_fo, selected = fly(fault, True)
+    (req,) = res.failover.requests
+    assert (req.imu, req.parameter, req.outcome) == (0, "CAL_GYRO0_PRIO", "confirmed") and 5.0 < req.first_s < 5.5
+    assert selected == 1 and res.failover.live == (1, 2)
+    assert [(d.kind, d.sensor, d.imu) for d in res.failover.detections] == [(FaultKind.HARD_OVER, "gyro_y", 0)]  # nothing from the stopped IMU
+    _, err_fault, selected_fault = fly(fault, False)
+    _, err_twin, _ = fly((), False)
+    assert selected_fault == 0 and err_fault > 5.0 and err_fo < 0.5 + 2 * err_twin, (err_fault, err_fo, err_twin)  # deg

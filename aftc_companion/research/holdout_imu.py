@@ -27,6 +27,15 @@ error flag or the selector's verdict on the faulty sensor's IMU after the onset)
 named the IMU of, and its median delay. PX4 names no channel and no class. Fault-free runs
 give the share with any IMU detection. There are no paper figures for IMU faults: the paper
 diagnoses the pitch output only.
+
+**Tolerance** (three IMUs): every fault run on IMU 0, the one the vehicle flies on, is flown
+again with the daemon's opt-in IMU failover in the loop
+(:class:`~aftc_companion.research.closed_loop.ImuFailoverLoop`: the IMU named failed gets its
+priority 0, which the shim applies as PX4's VehicleIMU does, from the next whole second, and its
+voter fails over), and once more without the fault (its twin). Per class it prints the share
+failed over (to the right IMU), how long after the onset the failover was asked, and the median
+tracking error from the onset on (RMS of pitch and roll to their references) of the twin, of the
+run with the fault and of the run with the failover.
 """
 
 from __future__ import annotations
@@ -122,6 +131,15 @@ def _px4_caught(trace, fault: FaultSpec | None) -> dict | None:
     return first
 
 
+def _tracking_rms_deg(trace, from_s: float) -> float:
+    """The attitude's tracking error from ``from_s`` on: RMS of the true pitch's and roll's
+    distance to their references (deg)."""
+    d = trace.data
+    w = d[:, K.T_TIME] >= from_s
+    e2 = (d[w, K.T_PITCH_TRUE] - d[w, K.T_REF]) ** 2 + (d[w, K.T_ROLL_TRUE] - d[w, K.T_REF_ROLL]) ** 2
+    return math.degrees(math.sqrt(float(np.mean(e2)))) if e2.size else math.nan
+
+
 def _run(args) -> dict:
     from aftc_companion.core.diagnosis import DiagnoserConfig
     from aftc_companion.research.closed_loop import run_aftc
@@ -137,6 +155,29 @@ def _run(args) -> dict:
         "detections": imu_dets,
         "unreported": [o for o in res.unreported if o.get("sensor") in IMU_CHANNELS],
         "px4": _px4_caught(res.trace, fault),
+        "tracking_rms_deg": _tracking_rms_deg(res.trace, fault.t_s) if fault else None,
+    }
+
+
+def _run_tolerance(args) -> dict:
+    """A run whose fault is on the IMU the vehicle flies on, flown again with the daemon's IMU
+    failover in the loop, and without the fault (its twin): the tracking error of each."""
+    from aftc_companion.core.diagnosis import DiagnoserConfig
+    from aftc_companion.research.closed_loop import run_aftc
+
+    kind, i, imus = args
+    cfg = holdout_imu_config(kind, i, imus)
+    fault = cfg.faults[0]
+    res = run_aftc(cfg, None, DiagnoserConfig(), airborne_at_s=airborne_at(cfg), failover=True)
+    twin_cfg = cfg.model_copy(update={"faults": ()})
+    twin = run_aftc(twin_cfg, None, DiagnoserConfig(), airborne_at_s=airborne_at(twin_cfg))
+    reqs = [r for r in res.failover.requests if r.outcome == "confirmed"]
+    return {
+        "kind": kind, "i": i, "imus": imus,
+        "failover": reqs[0].to_json() if reqs else None,
+        "failover_right_imu": bool(reqs) and reqs[0].imu == fault.imu,
+        "tracking_rms_deg": _tracking_rms_deg(res.trace, fault.t_s),
+        "twin_tracking_rms_deg": _tracking_rms_deg(twin.trace, fault.t_s),
     }
 
 
@@ -192,8 +233,11 @@ def run_holdout_imu_suite(runs: int = 40, workers: int | None = None, imus: tupl
     """Fly ``runs`` runs per class and IMU count; print the table; return the JSON document."""
     workers = workers or os.cpu_count() or 1
     jobs = [(kind, i, n) for n in imus for kind in IMU_KINDS for i in range(runs)]
+    # tolerance: the runs of three IMUs whose fault is on IMU 0, the one the vehicle flies on
+    flown = [job for job in jobs if job[2] == 3 and job[0] != "normal" and holdout_imu_config(*job).faults[0].imu == 0]
     t0 = time.perf_counter()
     results = run_jobs(_run, jobs, workers, scheduler=scheduler, models=False)
+    tolerance = run_jobs(_run_tolerance, flown, workers, scheduler=scheduler, models=False) if flown else []
     wall = time.perf_counter() - t0
     rows = []
     for n in imus:
@@ -210,5 +254,38 @@ def run_holdout_imu_suite(runs: int = 40, workers: int | None = None, imus: tupl
             p(f"  {row['fault']:13s}  {_fmt(row['accuracy_pct'], '7.1f')} %  {_fmt(row['isolation_pct'], '7.1f')} %  {_fmt(row['detected_pct'], '6.1f')} %  "
               f"{_fmt(row['delay_median_s'], '6.3f')} / {_fmt(row['delay_p95_s'], '6.3f')}  {_fmt(row['size_error_median_pct'], '6.1f')} %  {_fmt(row['early_pct'], '4.1f')} %   "
               f"{_fmt(row['px4_caught_pct'], '6.1f')} %  {_fmt(row['px4_imu_named_pct'], '6.1f')} %  {_fmt(row['px4_delay_median_s'], '6.3f')}")
-    p(f"\nsuite: {len(jobs)} runs on {executor_label(workers, scheduler)} in {wall:.0f} s")
-    return {"suite": "holdout-imu", "runs_per_class": runs, "imus": list(imus), "rows": rows, "runs": results, "wall_s": wall, "executor": executor_label(workers, scheduler), "seed_base": HOLDOUT_IMU_SEED_BASE}
+    tol_rows = _tolerance_rows(results, tolerance)
+    if tol_rows:
+        p("\nTolerance, 3 IMUs, the faults of IMU 0 (the one the vehicle flies on), flown again with the daemon's opt-in failover (imu_failover) in the loop")
+        p("and without the fault (the twin); tracking error from the onset on, RMS of pitch and roll to their references (deg), medians:")
+        p(f"  {'class':13s}  runs  failed over  right IMU  asked after (s)   twin  with the fault  with failover")
+        for r in tol_rows:
+            p(f"  {r['fault']:13s}  {r['runs']:4d}  {_fmt(r['failover_pct'], '.1f'):>9s} %  {_fmt(r['right_imu_pct'], '.1f'):>7s} %  {_fmt(r['failover_delay_median_s'], '.3f'):>15s}  "
+              f"{_fmt(r['twin_rms_deg'], '.2f'):>5s}  {_fmt(r['fault_rms_deg'], '.2f'):>14s}  {_fmt(r['failover_rms_deg'], '.2f'):>13s}")
+    p(f"\nsuite: {len(jobs) + 2 * len(flown)} runs on {executor_label(workers, scheduler)} in {wall:.0f} s")
+    return {"suite": "holdout-imu", "runs_per_class": runs, "imus": list(imus), "rows": rows, "tolerance": tol_rows, "runs": results, "tolerance_runs": tolerance,
+            "wall_s": wall, "executor": executor_label(workers, scheduler), "seed_base": HOLDOUT_IMU_SEED_BASE}
+
+
+def _tolerance_rows(results: list[dict], tolerance: list[dict]) -> list[dict]:
+    """Per class: the runs of IMU 0's faults, how many failed over (to the right IMU), after
+    how long, and the median tracking errors of the twin, the faulted run and the failed-over one."""
+    by_key = {(r["kind"], r["i"], r["imus"]): r for r in results}
+    rows = []
+    for kind in IMU_KINDS[1:]:
+        tol = [t for t in tolerance if t["kind"] == kind]
+        if not tol:
+            continue
+        faulted = [by_key[(t["kind"], t["i"], t["imus"])] for t in tol]
+        delays = [t["failover"]["first_s"] - f["fault"]["t_s"] for t, f in zip(tol, faulted) if t["failover"] is not None]
+        med = lambda xs: statistics.median(xs) if xs else None  # noqa: E731
+        rows.append({
+            "imus": 3, "fault": kind, "runs": len(tol),
+            "failover_pct": _pct(sum(t["failover"] is not None for t in tol), len(tol)),
+            "right_imu_pct": _pct(sum(t["failover_right_imu"] for t in tol), len(tol)),
+            "failover_delay_median_s": med(delays),
+            "twin_rms_deg": med([t["twin_tracking_rms_deg"] for t in tol]),
+            "fault_rms_deg": med([f["tracking_rms_deg"] for f in faulted]),
+            "failover_rms_deg": med([t["tracking_rms_deg"] for t in tol]),
+        })
+    return rows
