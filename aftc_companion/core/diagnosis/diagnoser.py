@@ -481,7 +481,8 @@ class Diagnoser:
         stuck, active, comp = engine.stuck, engine.active, engine.compensating
         key = (stuck, active, gated, comp, self._mode, decide, reason)
         prev = self._free_key
-        if prev is not None and all(a is b for a, b in zip(key, prev)):
+        if (prev is not None and stuck is prev[0] and active is prev[1] and gated is prev[2] and comp is prev[3]
+                and key[4] is prev[4] and decide is prev[5] and reason is prev[6]):
             # nothing but the time changed (the correction objects are immutable)
             status = status_at(self._status, s.time_s)
         else:
