@@ -182,3 +182,41 @@ def test_a_motor_failure_is_no_imu_fault(name, ours_models):
     most an unknown: the gyro and the accelerometer both)."""
     doc = _replay(name, ours_models)
     assert [d for d in doc["detections"] if d["sensor"] != "pitch" and d["kind"] != "unknown"] == []
+
+
+def test_a_tlog_with_every_imus_stream_is_voted_on_as_the_daemon_does(tmp_path):
+    """A daemon's tlog holds SCALED_IMU, SCALED_IMU2 and SCALED_IMU3 beside the samples: replayed,
+    the vote joins them by time and names the IMU (here a px4 flight of three IMUs, IMU 2's
+    accelerometer x biased 0.8 m/s^2 from 5 s, written as the shim streams it)."""
+    from aftc_companion.io.mavlink_codec import scaled_imu_message
+    from aftc_companion.research.closed_loop import imu_samples
+    from sitl_shim import kernel as K
+    from sitl_shim.params import SimulationParams
+    from sitl_shim.scenario import ScenarioConfig, run_scenario
+
+    cfg = ScenarioConfig(seed=3, duration_s=9.0, sim=SimulationParams(profile="px4", imus=3), faults=(parse_fault("imu2.accel_x=hard_over:0.8@5"),))
+    res = run_scenario(cfg)
+    data, pub = res.trace.data, res.trace.published
+    mav = mavlink.MAVLink(None, 1, 1)
+    path = tmp_path / "three.tlog"
+
+    with open(path, "wb") as fh:
+        for k in range(len(data)):
+            if not pub[k]:
+                continue
+            row = data[k]
+            t = float(row[K.T_TIME])
+            gyros, accels = imu_samples(row, 3)
+            att = mavlink.MAVLink_attitude_message(round(t * 1000), float(row[K.T_ROLL_MEAS]), float(row[K.T_PITCH_MEAS]), float(row[K.T_YAW_MEAS]), *gyros[0])
+            imu = mavlink.MAVLink_highres_imu_message(round(t * 1e6), *accels[0], *gyros[0], 0, 0, 0, 0, 0, 0, 0, 0x3F, 0)
+            msgs = [imu, att] + [scaled_imu_message(i, t, gyros[i], accels[i]) for i in range(3)]
+            for m in msgs:
+                frame = m.pack(mav)
+                mav.seq = (mav.seq + 1) % 256
+                fh.write(struct.pack(">Q", 1_700_000_000_000_000 + round(t * 1e6)) + frame)
+    log = read_flight_log(path)
+    assert log.scaled_imus == 3
+    doc = replay(log, DiagnoserConfig(), None)
+    assert doc["vote_imus"] == [0, 1, 2]
+    (det,) = [d for d in doc["detections"] if d["sensor"] != "pitch"]
+    assert (det["sensor"], det["imu"], det["kind"]) == ("accel_x", 2, "hard_over") and det["size_est"] == pytest.approx(0.8, abs=0.08)

@@ -85,8 +85,9 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
 
     ``on_sample(sample, output, diagnoser)``, when given, is called after each sample's update
     (a recorder: ``aftc report`` draws the measured pitch, the witness and the corrected pitch)."""
-    from aftc_companion.core.diagnosis import Diagnoser
-    from aftc_companion.io.mavlink_codec import FlightPhase, SampleAssembler, mavlink
+    from aftc_companion.core.diagnosis import Detection, Diagnoser
+    from aftc_companion.io.imu_feed import ImuFeed
+    from aftc_companion.io.mavlink_codec import SCALED_IMU_IDS, FlightPhase, SampleAssembler, mavlink
 
     say = (lambda text: print(text, file=out)) if out is not None else (lambda text: None)
     diag = Diagnoser(models, config)
@@ -96,6 +97,10 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
     revisions: list[dict] = []
     mode, reason = None, None
     diagnosing_s, last_t, last_diag = 0.0, math.nan, False
+    # the IMU vote: a tlog's SCALED_IMU/2/3 when it holds two or more (the daemon's join, its IMU
+    # numbers), else the log's one IMU (a ULog's sensor_combined, each sample once)
+    feed = ImuFeed(diag) if log.scaled_imus >= 2 else None
+    imu_events: list = []  # the vote's, numbered as the autopilot numbers its IMUs
     for t, m in log.messages:
         if t < t_from or t > t_to:
             continue
@@ -104,8 +109,15 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
             phases.append({"t_s": t, "armed": phase.armed, "airborne": phase.airborne})
             say(f"{t:9.3f}  phase: armed {phase.armed}, airborne {phase.airborne}")
             continue
-        if m.get_msgId() == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU:  # the log's IMU (one: sensor_combined's), each sample once, to the IMU vote
+        if feed is not None:
+            if m.get_msgId() in SCALED_IMU_IDS:
+                for e in feed.add(m.get_msgId(), m.time_boot_ms, (m.xacc, m.yacc, m.zacc), (m.xgyro, m.ygyro, m.zgyro)):
+                    imu_events.append(e)
+                    _say_event(say, e, revisions)
+                continue
+        elif m.get_msgId() == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU:  # the log's IMU (one: sensor_combined's), each sample once, to the IMU vote
             for e in diag.update_imus(m.time_usec * 1e-6, [[m.xgyro, m.ygyro, m.zgyro]], [[m.xacc, m.yacc, m.zacc]]):
+                imu_events.append(e)
                 _say_event(say, e, revisions)
         s = asm.add(m)
         if s is None:
@@ -136,7 +148,8 @@ def replay(log: FlightLog, config: DiagnoserConfig, models, *, t_from: float = 0
         hole_steps=diag.hole_steps,
         diagnosing_s=diagnosing_s,
         phases=phases,
-        detections=[d.to_json() for d in diag.detections],
+        detections=[d.to_json() for d in sorted([d for d in diag.detections if d.imu is None and d.sensor in ("pitch", "roll", "yaw")] + [e for e in imu_events if isinstance(e, Detection)], key=lambda d: d.t_s)],
+        vote_imus=list(feed.groups.instances or ()) if feed is not None else ([0] if log.imu_rate_hz else []),  # the IMUs the vote compared
         revisions=revisions,
         unreported=[o.to_json() for o in diag.observations],
     )

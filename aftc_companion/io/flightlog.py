@@ -70,6 +70,7 @@ class FlightLog:
     #: the IMU and what an estimator needs, for a re-estimation (:mod:`aftc_companion.io.reestimation`)
     imu_series: ImuSeries | None = field(default=None, repr=False)
     reestimated: bool = False  # the attitude was re-estimated from the (faulted) IMU
+    scaled_imus: int = 0  # a tlog's IMU streams, SCALED_IMU, _IMU2, _IMU3: with two or more the IMU vote takes them
 
     def to_json(self) -> dict:
         return {
@@ -267,7 +268,7 @@ def _px4_version(release) -> str | None:
 
 # --- tlog ------------------------------------------------------------------------------
 
-_TLOG_TYPES = ("ATTITUDE", "HIGHRES_IMU", "SCALED_IMU", "ATTITUDE_TARGET", "ACTUATOR_CONTROL_TARGET", "HEARTBEAT", "EXTENDED_SYS_STATE")
+_TLOG_TYPES = ("ATTITUDE", "HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "ATTITUDE_TARGET", "ACTUATOR_CONTROL_TARGET", "HEARTBEAT", "EXTENDED_SYS_STATE")
 
 
 def _read_tlog(path: Path) -> FlightLog:
@@ -302,14 +303,17 @@ def _read_tlog(path: Path) -> FlightLog:
     t0 = float(att_t.min())
     msgs: list[tuple[float, mavlink.MAVLink_message]] = []
     last_t = t0
+    # without HIGHRES_IMU the samples take SCALED_IMU's (converted); SCALED_IMU/2/3 stay as
+    # they are too, for the IMU vote (a daemon's tlog holds all of them)
+    scaled_as_highres = not any(m.get_type() == "HIGHRES_IMU" for _, m in stamped)
     for t, m in stamped:  # messages without a stamp take the time of the one before
-        if m.get_type() == "SCALED_IMU":
-            m = mavlink.MAVLink_highres_imu_message(
-                int(m.time_boot_ms) * 1000, m.xacc * _SCALED_IMU_MG, m.yacc * _SCALED_IMU_MG, m.zacc * _SCALED_IMU_MG,
-                m.xgyro * _SCALED_IMU_MRAD, m.ygyro * _SCALED_IMU_MRAD, m.zgyro * _SCALED_IMU_MRAD, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F, 0,
-            )
         if math.isfinite(t):
             last_t = t
+        if scaled_as_highres and m.get_type() == "SCALED_IMU":
+            msgs.append((max(0.0, last_t - t0), mavlink.MAVLink_highres_imu_message(
+                int(m.time_boot_ms) * 1000, m.xacc * _SCALED_IMU_MG, m.yacc * _SCALED_IMU_MG, m.zacc * _SCALED_IMU_MG,
+                m.xgyro * _SCALED_IMU_MRAD, m.ygyro * _SCALED_IMU_MRAD, m.zgyro * _SCALED_IMU_MRAD, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F, 0,
+            )))
         msgs.append((max(0.0, last_t - t0), m))
     _shift_tlog_clock(msgs, t0)
     kinds = {}
@@ -326,6 +330,7 @@ def _read_tlog(path: Path) -> FlightLog:
         setpoint_rate_hz=rate("ATTITUDE_TARGET"),
         control_rate_hz=rate("ACTUATOR_CONTROL_TARGET"),
         imu_series=_tlog_series(msgs),
+        scaled_imus=sum(1 for name in ("SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3") if name in kinds),
     )
 
 

@@ -45,6 +45,7 @@ from aftc_companion.core.kernels import mode as kernel_mode
 from aftc_companion.core.samples import ImuSample
 from aftc_companion.io import sample_lane
 from aftc_companion.io.hot_frames import HotMessage, hot_message_class
+from aftc_companion.io.imu_feed import ImuFeed
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
 from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, SCALED_IMU_IDS, CorrectionFramer, FlightPhase, ImuGroups, SampleAssembler, float32_or_nan, mavlink
 from aftc_companion.io.models import load_models
@@ -122,8 +123,8 @@ class Companion:
         signing = Signing.from_file(settings.signing_key_file, accept_unsigned=settings.accept_unsigned) if settings.signing_key_file is not None else None
         self.endpoint = MavlinkEndpoint(link, settings.system_id, settings.component_id, signing=signing)
         self._correction_frame = CorrectionFramer(self.endpoint)
-        self._imu_groups = ImuGroups()  # SCALED_IMU/2/3 joined by time for the IMU vote
-        self._imu_timelines_seen = (0.0, 0.0)  # the join's restarts and relearns the vote has seen
+        self._imu_groups = ImuGroups()  # SCALED_IMU/2/3 joined by time for the IMU vote (the sample lane shares it)
+        self._imu_feed = ImuFeed(self.diagnoser, self._imu_groups, on_imus=self._imus_changed)
         self._imu_mask = 0  # aftc_imu: the IMU channels with a confirmed fault (reports.imu_fault_bit)
         self._imu_streams_asked = False
         self._autopilot = (settings.system_id, settings.autopilot_component_id)
@@ -435,7 +436,7 @@ class Companion:
         for code, start, end in self._lane.stops(data):
             if code == sample_lane.L_IMUS:
                 try:
-                    self._on_imus(*self._imu_groups.joined_array())
+                    self._on_imus(self._imu_feed.joined())
                 except Exception:  # malformed content must never end the service
                     self.stats.handler_errors += 1
                     log.exception("error handling an IMU sample")
@@ -616,9 +617,7 @@ class Companion:
                 return False
             self._last_stream_wall[mid] = t_rx
             self.stats.imu_messages += 1
-            groups = self._imu_groups
-            if groups.add(SCALED_IMU_IDS.index(mid), m.time_boot_ms, (m.xacc, m.yacc, m.zacc), (m.xgyro, m.ygyro, m.zgyro)) is not None:
-                self._on_imus(*groups.joined_array())
+            self._on_imus(self._imu_feed.add(mid, m.time_boot_ms, (m.xacc, m.yacc, m.zacc), (m.xgyro, m.ygyro, m.zgyro)))
         elif mid in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE):
             if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and src == self._autopilot and not self._autopilot_seen:
                 self._autopilot_seen = True
@@ -906,28 +905,19 @@ class Companion:
         self._stand(det.kind, severity, text)
         log.warning("detection revised: %s (was %s)", text, rev.previous.kind.label, extra={"aftc": {"event": "revision", "was": rev.previous.kind.label, **det.to_json()}})
 
-    def _on_imus(self, t_s: float, x) -> None:
-        """Every IMU's sample of one time (``x``: a row per IMU, gyro then accelerometer) into
-        the IMU vote; its detections reported (the IMU as the autopilot numbers it: SCALED_IMU
-        is 0, SCALED_IMU2 1, SCALED_IMU3 2). A join that learnt its IMUs again (one fell silent,
-        the autopilot restarted) restarts the vote with the IMUs it now has."""
-        js = self._imu_groups.state
-        if js[sample_lane.J_RELEARNS] != self._imu_timelines_seen[1] or js[sample_lane.J_RESTARTS] != self._imu_timelines_seen[0]:
-            self._imu_timelines_seen = (js[sample_lane.J_RESTARTS], js[sample_lane.J_RELEARNS])
-            self.diagnoser.restart_imu_vote()
-            log.info("IMUs streamed now: %s; the IMU vote starts afresh", ", ".join(f"imu{i}" for i in self._imu_groups.instances or ()),
-                     extra={"aftc": {"event": "imus", "imus": list(self._imu_groups.instances or ())}})
-        events = self.diagnoser.update_imu_array(t_s, x)
-        if not events:
-            return
-        instances = self._imu_groups.instances
+    def _on_imus(self, events) -> None:
+        """The IMU vote's events of a group of every IMU's sample (:class:`ImuFeed`: the IMU as the
+        autopilot numbers it, SCALED_IMU 0, SCALED_IMU2 1, SCALED_IMU3 2) reported."""
         for e in events:
-            if e.imu is not None and instances is not None and instances[e.imu] != e.imu:
-                e = dataclasses.replace(e, imu=instances[e.imu])
             if isinstance(e, Observation):
                 self._observed(e)
             elif isinstance(e, Detection):
                 self._report(e)
+
+    @staticmethod
+    def _imus_changed(instances) -> None:
+        log.info("IMUs streamed now: %s; the IMU vote starts afresh", ", ".join(f"imu{i}" for i in instances),
+                 extra={"aftc": {"event": "imus", "imus": list(instances)}})
 
     def _report(self, det: Detection) -> None:
         """A confirmed detection: STATUSTEXT, the log, the configured command for a fault; the
