@@ -185,17 +185,7 @@ class PythonSampleAssembler:
 
 
 class PythonImuGroups:
-    """SCALED_IMU, SCALED_IMU2 and SCALED_IMU3 joined into one sample of every IMU, by their
-    ``time_boot_ms`` (PX4 stamps the IMUs of one step alike; the shim does).
-
-    The IMUs are those heard within ``settle_s`` of the first one (``instances``, e.g. (0, 1,
-    2)); after that, :meth:`add` of each message returns ``(t_s, gyros, accels)`` when the last
-    IMU of a time has come, else None: (n, 3) arrays in rad/s and m/s^2, a row per instance in
-    the order of ``instances``, views of one buffer that the next group overwrites. A time that
-    another overtakes before it is whole is dropped (``incomplete``); an instance that joins
-    later is ignored (``unexpected``); a time that goes back starts afresh (``restarts``: the
-    autopilot rebooted).
-    """
+    """ImuGroups as it was written in Python: the same groups and counters (its docstring says the rules)."""
 
     _SCALE = np.array([_MRAD_S] * 3 + [_MG_M_S2] * 3)  # SCALED_IMU's units to SI, gyro then accelerometer
 
