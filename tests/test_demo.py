@@ -92,6 +92,30 @@ def test_a_detected_fault_is_no_pass_when_the_vehicle_flew_worse(change, needle)
     assert not verdict and verdict.failures == (needle,) and verdict.line.startswith("FAILED (exit 1): ")
 
 
+def _imu_fault_run(detected_imu, failovers, moves):
+    vehicle = _vehicle_summary()
+    vehicle["faults"] = [{"kind": "hard_over", "size": 3.0, "unit": "deg/s", "t_s": ONSET_S, "sensor": "gyro_y", "imu": 0, "source": "scripted", "cleared_t_s": None}]
+    vehicle["imu_events"] = [{"t_s": 2.04, "kind": "failover", "sensor": s, "imu": 0, "reason": "TIMEOUT", "selected": 1} for s in moves]
+    daemon = _daemon_summary()
+    daemon["detections"] = [{"t_s": ONSET_S + 0.25, "kind": "hard_over", "size_est": 2.98, "size_final": 2.98, "sensor": "gyro_y", "imu": detected_imu}]
+    daemon["stats"]["imu_failovers"] = failovers
+    out = io.StringIO()
+    return demo.report(vehicle, daemon, out, failover=True), out.getvalue()
+
+
+def test_with_the_failover_an_imu_fault_passes_only_when_the_vehicle_left_that_imu():
+    confirmed = [{"imu": 0, "parameter": "CAL_GYRO0_PRIO", "t_s": ONSET_S + 0.25, "tries": 1, "outcome": "confirmed", "answered_value": 0}]
+    verdict, text = _imu_fault_run(0, confirmed, ("gyro", "accel"))
+    assert verdict, text
+    assert "of imu0 gyro_y" in text and "for imu1 at 2.040 s (TIMEOUT)" in text
+    failures = lambda *a: _imu_fault_run(*a)[0].failures  # noqa: E731
+    assert failures(0, [], ()) == ("imu0 not disabled",)
+    assert failures(0, [{**confirmed[0], "outcome": "unanswered", "tries": 3}], ()) == ("imu0 failover unanswered",)
+    assert failures(0, confirmed, ()) == ("the vehicle did not leave imu0",)
+    assert failures(1, confirmed, ("gyro",)) == (f"hard_over at {ONSET_S:g} s read as hard_over of imu1 gyro_y",)  # the wrong IMU
+    assert failures(None, [], ()) == ()  # two IMUs cannot name a bias's: no failover asked, none judged
+
+
 def test_a_false_detection_before_the_fault_fails_the_demo():
     verdict, _ = _report(_vehicle_summary(), _daemon_summary(("slow_varying", 0.7), ("hard_over", 1.52)))
     assert not verdict and verdict.failures == ("1 false detection before the fault",)

@@ -233,7 +233,7 @@ def test_in_the_loop_the_failover_stops_the_flown_imu_and_the_vehicle_flies_on_a
     fault = (parse_fault("imu0.gyro_y=hard_over:3@5"),)
     res, err_fo, selected = fly(fault, True)
     (req,) = res.failover.requests
-    assert (req.imu, req.parameter, req.outcome) == (0, "CAL_GYRO0_PRIO", "confirmed") and 5.0 < req.first_s < 5.5
+    assert (req.imu, req.parameter, req.outcome) == (0, "CAL_GYRO0_PRIO", "confirmed") and 5.0 < req.t_s < 5.5
     assert selected == 1 and res.failover.live == (1, 2)
     assert [(d.kind, d.sensor, d.imu) for d in res.failover.detections] == [(FaultKind.HARD_OVER, "gyro_y", 0)]  # nothing from the stopped IMU
     _, err_fault, selected_fault = fly(fault, False)

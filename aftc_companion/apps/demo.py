@@ -67,6 +67,8 @@ def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--onboard-local-port", type=bounded(0, 65535, "onboard-local-port", int), default=14580, metavar="PORT", help="the vehicle's onboard link local port (default 14580)")
     parser.add_argument("--profile", choices=("paper", "px4"), default="paper", help="the vehicle's sensing: paper (1 kHz, default) or px4 (an attitude estimate streamed as PX4 does: 250 Hz, no ACTUATOR_CONTROL_TARGET)")
     parser.add_argument("--rate-hz", type=bounded(50.0, 1000.0, "rate-hz"), default=None, metavar="HZ", help="px4 profile: the attitude and IMU stream rate (default 250)")
+    parser.add_argument("--imus", type=bounded(1, 3, "imus", int), default=None, metavar="N", help="px4 profile: the vehicle's IMUs, 1-3 (default 2); a fault of imuN.CHANNEL needs that IMU")
+    parser.add_argument("--imu-failover", action="store_true", help="px4 profile: the daemon's opt-in IMU failover (imu_failover): an IMU the vote names as failed is disabled by its priority parameter, and the verdict asks that the vehicle left it")
     parser.add_argument("--workdir", metavar="DIR", default=None, help="keep the trace, summaries and tlog here (default: a temporary directory, removed)")
     parser.add_argument("--quiet", action="store_true", help="do not echo the children's log lines")
     parser.add_argument("--cpu-quota", type=bounded(0.01, 1.0, "cpu-quota"), default=None, metavar="SHARE", help="run the companion as on a slower computer: under a CPU quota of SHARE of one core (a cgroup's CPU bandwidth, docs/evaluation.md; root; a one-line error where the kernel offers none)")
@@ -85,11 +87,18 @@ def run_demo(args: argparse.Namespace) -> int:
     vehicle_args = ["--duration", f"{args.duration:g}", "--seed", str(args.seed), "--log-level", "warning"]
     vehicle_args += ["--lockstep", "--lockstep-timeout-ms", "5000"] if args.lockstep else []
     vehicle_args += ["--profile", args.profile] + (["--rate-hz", f"{args.rate_hz:g}"] if args.rate_hz is not None else [])
+    imus = getattr(args, "imus", None)
+    failover = getattr(args, "imu_failover", False)
+    if (imus is not None or failover) and args.profile != "px4":
+        print(f"{prog}: error: argument {'--imus' if imus is not None else '--imu-failover'}: the px4 profile only (--profile px4)", file=sys.stderr)
+        return EXIT_USAGE
+    if imus is not None:
+        vehicle_args += ["--imus", str(imus)]
     for f in faults:
         vehicle_args += ["--fault", f.text()]
     if args.reference is not None:
         vehicle_args += ["--reference", ",".join(f"{math.degrees(r):.9g}@{t:g}" for t, r in args.reference)]
-    daemon_args = ["--method", args.method, "--tlog", str(workdir / "companion.tlog"), "--log-level", "info"]
+    daemon_args = ["--method", args.method, "--tlog", str(workdir / "companion.tlog"), "--log-level", "info"] + (["--imu-failover"] if failover else [])
     signing = getattr(args, "signing", True)
     if signing:  # a fresh key for this flight, readable by this user only
         key_path = workdir / "signing.key"
@@ -132,7 +141,7 @@ def run_demo(args: argparse.Namespace) -> int:
         vehicle = read_summary(pair.vehicle_summary_path, "vehicle")
         daemon = read_summary(pair.daemon_summary_path, "companion")
         print()
-        verdict = report(vehicle, daemon)
+        verdict = report(vehicle, daemon, failover=failover)
         if args.workdir:
             print(f"files:     {pair.trace_path}, {pair.vehicle_summary_path}, {pair.daemon_summary_path}, {workdir / 'companion.tlog'}")
         print("result:    " + verdict.line)
@@ -167,6 +176,24 @@ def _fmt(v: float | None, unit: str, digits: int = 3) -> str:
     return "n/a" if v is None else f"{v:.{digits}f}{unit}"
 
 
+def _judge_failover(imu: int, ds: Mapping, vehicle: Mapping, out: TextIO) -> list[str]:
+    """The failover of IMU ``imu``: the daemon's request confirmed, and the vehicle's voter off it."""
+    reqs = [r for r in ds.get("imu_failovers", []) if r["imu"] == imu]
+    if not reqs:
+        print(f"  failover: imu{imu} NOT ASKED to stop", file=out)
+        return [f"imu{imu} not disabled"]
+    r = reqs[0]
+    print(f"  failover: {r['parameter']} 0 asked for the detection at {r['t_s']:.3f} s, {r['outcome']} after {r['tries']} request(s)", file=out)
+    moves = [e for e in vehicle.get("imu_events", []) if e["kind"] == "failover" and e["imu"] == imu]
+    for e in moves:
+        print(f"  vehicle:  its voter left imu{imu}'s {e['sensor']} for imu{e['selected']} at {e['t_s']:.3f} s ({e['reason']})", file=out)
+    if r["outcome"] != "confirmed":
+        return [f"imu{imu} failover {r['outcome']}"]
+    if not moves:
+        return [f"the vehicle did not leave imu{imu}"]
+    return []
+
+
 @dataclass(frozen=True)
 class Verdict:
     """The demo's verdict, computed from what happened; true when nothing failed."""
@@ -183,7 +210,7 @@ class Verdict:
         return "FAILED (exit 1): " + "; ".join(self.failures)
 
 
-def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> Verdict:
+def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None, *, failover: bool = False) -> Verdict:
     """Print what happened from the vehicle's and the daemon's summary JSON, and judge it.
 
     The faults judged are those the vehicle went through (its ``faults``); a run with none
@@ -193,6 +220,10 @@ def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> Verd
     the vehicle ended compensated (steady-state error below
     :data:`COMPENSATED_SSE_DEG` of the true against the commanded pitch, control never
     lost), and at least :data:`MIN_FLOWN_SHARE` of its steps flew on the companion's pitch.
+    A fault of an IMU channel must be found on that channel, and of that IMU where the vote
+    names one (two IMUs cannot name a bias's); with ``failover`` (the daemon's
+    ``imu_failover``), an IMU named failed must have been disabled (confirmed) and the vehicle's
+    voter must have left it.
     """
     out = sys.stdout if out is None else out
     failures: list[str] = []
@@ -216,8 +247,9 @@ def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> Verd
         failures.append("no fault went through the vehicle")
     for i, f in enumerate(ordered):
         t_next = ordered[i + 1]["t_s"] if i + 1 < len(ordered) else math.inf
-        hits = [d for d in detections if f["t_s"] - ONSET_TOLERANCE_S <= d["t_s"] < t_next]
-        right = [d for d in hits if d["kind"] == f["kind"]]
+        hits = [d for d in detections if f["t_s"] - ONSET_TOLERANCE_S <= d["t_s"] < t_next and d["kind"] != "normal"]
+        on_imu = f.get("imu") is not None
+        right = [d for d in hits if d["kind"] == f["kind"] and (not on_imu or (d.get("sensor") == f["sensor"] and d.get("imu") in (f["imu"], None)))]
         print(f"fault:     {FaultSpec.from_json(f).text()} ({f['source']})", file=out)
         if not hits:
             print("  NOT DETECTED", file=out)
@@ -226,9 +258,13 @@ def report(vehicle: Mapping, daemon: Mapping, out: TextIO | None = None) -> Verd
         d = (right or hits)[0]
         size = "" if d.get("size_est") is None else f", size {d['size_est']:.4g}" + (f" (refined {d['size_final']:.4g})" if d.get("size_final") is not None else "")
         print(f"  decision {d['kind']} at {d['t_s']:.3f} s, {1e3 * (d['t_s'] - f['t_s']):.0f} ms after the onset{size}", file=out)
+        if on_imu:
+            print(f"  of imu{d.get('imu') if d.get('imu') is not None else '?'} {d.get('sensor')}", file=out)
         if not right:
-            print(f"  WRONG CLASS: expected {f['kind']}", file=out)
-            failures.append(f"{f['kind']} at {f['t_s']:g} s read as {d['kind']}")
+            print(f"  WRONG {'CHANNEL OR CLASS' if on_imu else 'CLASS'}: expected {f['kind']}" + (f" of imu{f['imu']} {f['sensor']}" if on_imu else ""), file=out)
+            failures.append(f"{f['kind']} at {f['t_s']:g} s read as {d['kind']}" + (f" of imu{d.get('imu')} {d.get('sensor')}" if on_imu else ""))
+        elif on_imu and failover and d.get("imu") is not None:
+            failures += _judge_failover(d["imu"], ds, vehicle, out)
     first_onset = ordered[0]["t_s"] if ordered else math.inf
     early = [d for d in detections if d["t_s"] < first_onset - ONSET_TOLERANCE_S]
     for d in early:

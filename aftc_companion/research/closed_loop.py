@@ -124,7 +124,7 @@ class ImuFailoverLoop:
             self.detections.append(e)
             if not (isinstance(e, Detection) and e.kind.is_fault):
                 continue
-            if self.rules.consider(e.kind, e.sensor, e.imu, live, t_s) is not None:
+            if self.rules.consider(e.kind, e.sensor, e.imu, live, t_s, t_s) is not None:
                 self.rules.requests[-1].outcome = "confirmed"
                 self.rules.requests[-1].answered_value = 0
                 self.injector.set_priority(e.imu, "gyro" if e.sensor.startswith("gyro") else "accel", 0)

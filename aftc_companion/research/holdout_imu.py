@@ -277,7 +277,7 @@ def _tolerance_rows(results: list[dict], tolerance: list[dict]) -> list[dict]:
         if not tol:
             continue
         faulted = [by_key[(t["kind"], t["i"], t["imus"])] for t in tol]
-        delays = [t["failover"]["first_s"] - f["fault"]["t_s"] for t, f in zip(tol, faulted) if t["failover"] is not None]
+        delays = [t["failover"]["t_s"] - f["fault"]["t_s"] for t, f in zip(tol, faulted) if t["failover"] is not None]
         med = lambda xs: statistics.median(xs) if xs else None  # noqa: E731
         rows.append({
             "imus": 3, "fault": kind, "runs": len(tol),

@@ -959,7 +959,7 @@ class Companion:
         """A confirmed IMU channel fault: its IMU disabled by its priority parameter, where the
         failover's rules allow (apps.daemon.failover)."""
         fo = self._failover
-        msg = fo.consider(det.kind, det.sensor, det.imu, self._imu_groups.instances, self._clock())
+        msg = fo.consider(det.kind, det.sensor, det.imu, self._imu_groups.instances, self._clock(), det.t_s)
         if msg is None:
             log.info("imu%s %s %s: not disabled (%s)", det.imu if det.imu is not None else "?", det.sensor, det.kind.label, fo.last_reason, extra={"aftc": {"event": "failover_skipped", "reason": fo.last_reason}})
             return

@@ -48,19 +48,21 @@ def _bytewise_int32(x: float) -> int:
 
 @dataclass
 class FailoverRequest:
-    """One IMU being disabled: its parameter, when it was asked first and last (s, the daemon's
-    clock), how often, and how it ended (None: waiting; ``confirmed``, ``refused``, ``unanswered``)."""
+    """One IMU being disabled: its parameter, the vehicle's time of the detection that asked it
+    (``t_s``), when it was asked first and last (s, the daemon's clock), how often, and how it
+    ended (None: waiting; ``confirmed``, ``refused``, ``unanswered``)."""
 
     imu: int
     parameter: str
     first_s: float
     last_s: float
+    t_s: float | None = None
     tries: int = 1
     outcome: str | None = None
     answered_value: int | None = None
 
     def to_json(self) -> dict:
-        return {"imu": self.imu, "parameter": self.parameter, "first_s": round(self.first_s, 3), "tries": self.tries, "outcome": self.outcome, "answered_value": self.answered_value}
+        return {"imu": self.imu, "parameter": self.parameter, "t_s": self.t_s, "tries": self.tries, "outcome": self.outcome, "answered_value": self.answered_value}
 
 
 @dataclass
@@ -82,9 +84,10 @@ class ImuFailover:
         """The IMUs asked to stop and not refused (confirmed, or still waiting)."""
         return {r.imu for r in self.requests if r.outcome in (None, "confirmed")}
 
-    def consider(self, kind: FaultKind, sensor: str | None, imu: int | None, imus: tuple[int, ...] | None, now_s: float) -> mavlink.MAVLink_param_set_message | None:
-        """The PARAM_SET that disables ``imu`` for a confirmed ``kind`` on its channel ``sensor``,
-        or None (why in :attr:`last_reason`)."""
+    def consider(self, kind: FaultKind, sensor: str | None, imu: int | None, imus: tuple[int, ...] | None, now_s: float, t_s: float | None = None) -> mavlink.MAVLink_param_set_message | None:
+        """The PARAM_SET that disables ``imu`` for a confirmed ``kind`` on its channel ``sensor``
+        (``now_s`` the daemon's clock, ``t_s`` the detection's time on the vehicle's), or None
+        (why in :attr:`last_reason`)."""
         self.last_reason = None
         if kind not in FAILOVER_KINDS:
             self.last_reason = f"no failover for {kind.label}"
@@ -101,7 +104,7 @@ class ImuFailover:
         if self.last_reason is not None:
             return None
         name = priority_parameter(imu, sensor)
-        self.requests.append(FailoverRequest(imu, name, now_s, now_s))
+        self.requests.append(FailoverRequest(imu, name, now_s, now_s, t_s))
         return self._message(name)
 
     def _message(self, name: str) -> mavlink.MAVLink_param_set_message:

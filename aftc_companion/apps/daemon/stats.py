@@ -27,7 +27,7 @@ class CompanionStats:
     imu_groups: int = 0  # of them, samples of every IMU at one time given to the IMU vote
     imu_incomplete: int = 0  # times some IMU's message never came for (dropped)
     imu_relearns: int = 0  # an IMU fell silent (a second without a whole group): the IMUs learnt again, the vote restarted
-    imu_failovers: list[dict] = field(default_factory=list)  # imu_failover: each IMU asked to stop, {imu, parameter, first_s, tries, outcome, answered_value}
+    imu_failovers: list[dict] = field(default_factory=list)  # imu_failover: each IMU asked to stop, {imu, parameter, t_s (the detection's, vehicle time), tries, outcome, answered_value}
     samples: int = 0  # assembled ImuSamples
     invalid_samples: int = 0  # refused by the diagnoser (non-finite, time not increasing)
     unjoined: dict[str, int] = field(default_factory=dict)  # samples made without a recent value of this stream

@@ -488,6 +488,8 @@ class ImuVote:
         for row in self._ev[:n_ev]:
             code, who, c = int(row[0]), int(row[1]), int(row[2])  # who: the IMU (stuck) or the residual
             if code == E_SHIFT:
+                if self._ms[who, c, M_STATE] != S_ALARM:  # the channel closed since, in this very sample (a stuck value found first)
+                    continue
                 self._pending.setdefault(c, (t_s, {}))[1][who] = (t_s, float(row[3]))
             elif code == E_STUCK:
                 events += self._stuck(t_s, who, c, float(row[3]), float(row[4]))
