@@ -952,7 +952,6 @@ class Companion:
             log.warning("sent %s (command %d) for the confirmed %s", self.settings.on_fault_command, self._fault_command.command, what,
                         extra={"aftc": {"event": "command", "command": self._fault_command.command}})
 
-
     # --- the IMU failover (imu_failover) -------------------------------------------------------
 
     def _fail_over(self, det: Detection) -> None:
