@@ -438,6 +438,11 @@ class Vehicle:
         self._row = np.zeros(len(trace_names(self.sim)))
         self._k = 0
         self._sensed = False
+        # the IMUs' priority parameters (set_imu_priority): due changes, values applied, IMUs they stopped
+        self._priorities: list[tuple[float, int, str, int]] = []
+        self._prio: dict[tuple[int, str], int] = {}
+        self._prio_stopped: set[int] = set()
+        self._injected_off: set[tuple[int, str]] = set()  # set_imu_off's (MAV_CMD_INJECT_FAILURE's)
         for f in faults:
             self.inject_fault(f)
 
@@ -512,17 +517,60 @@ class Vehicle:
     def set_imu_off(self, imu: int, gyro: bool = True, accel: bool = True, off: bool = True) -> None:
         """Turn IMU ``imu``'s gyro and/or accelerometer off (no new data: PX4's validator times it out) or on again.
 
-        The px4 profile only (its IMUs are PX4's); MAV_CMD_INJECT_FAILURE's FAILURE_TYPE_OFF.
+        The px4 profile only (its IMUs are PX4's); MAV_CMD_INJECT_FAILURE's FAILURE_TYPE_OFF. An
+        IMU stopped by its priority (:meth:`set_imu_priority`) stays stopped when turned on.
         """
         if not self._px4:
             raise ValueError("IMUs are turned off in the px4 profile only")
         if not 0 <= imu < self.sim.imu_count:
             raise ValueError(f"IMU {imu}: this vehicle has {self.sim.imu_count}")
+        for sensor, on_it in (("gyro", gyro), ("accel", accel)):
+            if on_it:
+                (self._injected_off.add if off else self._injected_off.discard)((imu, sensor))
+        self._apply_off(imu)
+
+    def _apply_off(self, imu: int) -> None:
+        """IMU ``imu``'s sensors off where injected off, or all while its priority stops it."""
         b = K.S_IMU + imu * K.N_SI
-        if gyro:
-            self._sens[b + K.SI_GOFF] = 1.0 if off else 0.0
-        if accel:
-            self._sens[b + K.SI_AOFF] = 1.0 if off else 0.0
+        stopped = imu in self._prio_stopped
+        self._sens[b + K.SI_GOFF] = 1.0 if stopped or (imu, "gyro") in self._injected_off else 0.0
+        self._sens[b + K.SI_AOFF] = 1.0 if stopped or (imu, "accel") in self._injected_off else 0.0
+
+    def set_imu_priority(self, imu: int, sensor: str, value: int) -> None:
+        """IMU ``imu``'s CAL_GYROn_PRIO (``sensor`` "gyro") or CAL_ACCn_PRIO ("accel") set to
+        ``value`` now, as PX4's VehicleIMU takes it, armed or not: applied by
+        :meth:`apply_imu_priorities` from the first whole second of the flight after now (it reads
+        its parameters through a one-second SubscriptionInterval). A disabled gyro or
+        accelerometer (a priority of 0, or below other than -1, unset) stops the IMU altogether:
+        neither sensor gives data; enabled again, it runs again. The px4 profile only."""
+        if not self._px4:
+            raise ValueError("IMU priorities are the px4 profile's")
+        if not 0 <= imu < self.sim.imu_count or sensor not in ("gyro", "accel"):
+            raise ValueError(f"IMU {imu} {sensor}: this vehicle has {self.sim.imu_count} IMUs of a gyro and an accel")
+        self._priorities.append((math.floor(self.time_s + 1e-9) + 1.0, imu, sensor, int(value)))
+
+    @staticmethod
+    def priority_enabled(value: int) -> bool:
+        """PX4's reading of a priority: -1 unset (the driver's default, 50 or 75), enabled above 0."""
+        return value == -1 or value > 0
+
+    def apply_imu_priorities(self) -> list[tuple[int, bool, str]]:
+        """The priorities due by now applied (call before the step senses): for each IMU that
+        stopped or ran again, (imu, stopped, cause), the cause e.g. ``CAL_GYRO0_PRIO 0``."""
+        changed = []
+        t_s = self.time_s
+        while self._priorities and self._priorities[0][0] <= t_s + 1e-9:
+            _, imu, sensor, value = self._priorities.pop(0)
+            self._prio[(imu, sensor)] = value
+            off = [s for s in ("gyro", "accel") if not self.priority_enabled(self._prio.get((imu, s), -1))]
+            if off and imu not in self._prio_stopped:
+                self._prio_stopped.add(imu)
+                changed.append((imu, True, " ".join(f"CAL_{'GYRO' if s == 'gyro' else 'ACC'}{imu}_PRIO {self._prio[(imu, s)]}" for s in off)))
+            elif not off and imu in self._prio_stopped:
+                self._prio_stopped.discard(imu)
+                changed.append((imu, False, ""))
+            self._apply_off(imu)
+        return changed
 
     def imu_off(self, imu: int) -> tuple[bool, bool]:
         """(gyro off, accelerometer off) of IMU ``imu``."""

@@ -7,7 +7,7 @@ import struct
 
 import pytest
 
-from aftc_companion.apps.daemon.failover import ImuFailover, priority_parameter
+from aftc_companion.io.imu_failover import ImuFailover, priority_parameter
 from aftc_companion.core.fault_kind import FaultKind
 from aftc_companion.io.mavlink_codec import mavlink
 

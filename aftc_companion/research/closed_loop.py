@@ -23,6 +23,7 @@ from sitl_shim.vehicle import Vehicle
 
 from aftc_companion.core.diagnosis import Detection, Diagnoser, DiagnoserConfig, DiagnoserModels
 from aftc_companion.core.samples import correction_roundtrip, quantize_sample
+from aftc_companion.io.imu_failover import ImuFailover
 from aftc_companion.io.mavlink_codec import scaled_imu_si, scaled_imu_units
 
 __all__ = ["ImuFailoverLoop", "aftc_loop", "aftc_step", "airborne_at", "imu_samples", "run_aftc"]
@@ -82,22 +83,19 @@ def imu_samples(row: np.ndarray, n_imus: int) -> tuple[list[list[float]], list[l
 
 
 class ImuFailoverLoop:
-    """The daemon's opt-in IMU failover (:mod:`aftc_companion.apps.daemon.failover`) in the loop:
+    """The daemon's opt-in IMU failover (:mod:`aftc_companion.io.imu_failover`) in the loop:
     a confirmed IMU channel fault the vote names, by the daemon's rules, sets that IMU's priority
-    to 0 on the shim's vehicle, which applies it as PX4's VehicleIMU does (the shim's
-    :class:`~sitl_shim.mavlink.failures.FaultInjector`: the IMU stops from the next whole second,
-    its voter times it out and fails over); the autopilot's answer is taken as given (the shim
-    echoes at once). A stopped IMU is fed to the vote no more (its SCALED_IMU goes silent), and
+    to 0 on the shim's vehicle, which applies it as PX4's VehicleIMU does
+    (:meth:`~sitl_shim.vehicle.Vehicle.set_imu_priority`: the IMU stops from the next whole
+    second, its voter times it out and fails over); the autopilot's answer is taken as given (the
+    shim echoes at once). A stopped IMU is fed to the vote no more (its SCALED_IMU goes silent), and
     the vote starts afresh on those left, as the daemon's join learns them again.
 
     ``requests`` the failover's (``FailoverRequest``); ``detections`` the IMU vote's, each with the
     IMU as the vehicle numbers it (the vote's own rows after a failover are the IMUs left)."""
 
     def __init__(self, vehicle: Vehicle) -> None:
-        from aftc_companion.apps.daemon.failover import ImuFailover
-        from sitl_shim.mavlink.failures import FaultInjector
-
-        self.injector = FaultInjector(vehicle)
+        self.vehicle = vehicle
         self.rules = ImuFailover((1, 1))
         self.live = tuple(range(vehicle.sim.imu_count))
         self.detections: list = []
@@ -108,7 +106,7 @@ class ImuFailoverLoop:
 
     def before_sense(self) -> None:
         """Apply the priorities due at this step (before the step senses)."""
-        self.injector.begin_step()
+        self.vehicle.apply_imu_priorities()
 
     def vote(self, veh: Vehicle, diag: Diagnoser, t_s: float, row: np.ndarray) -> None:
         """The step's samples of the IMUs still running into the vote; its faults failed over."""
@@ -127,7 +125,7 @@ class ImuFailoverLoop:
             if self.rules.consider(e.kind, e.sensor, e.imu, live, t_s, t_s) is not None:
                 self.rules.requests[-1].outcome = "confirmed"
                 self.rules.requests[-1].answered_value = 0
-                self.injector.set_priority(e.imu, "gyro" if e.sensor.startswith("gyro") else "accel", 0)
+                veh.set_imu_priority(e.imu, "gyro" if e.sensor.startswith("gyro") else "accel", 0)
 
 
 def aftc_step(veh: Vehicle, diag: Diagnoser, failover: ImuFailoverLoop | None = None) -> np.ndarray:

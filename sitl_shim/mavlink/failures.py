@@ -13,11 +13,10 @@
 
 :class:`FaultInjector` applies accepted commands to the :class:`sitl_shim.vehicle.Vehicle` at
 the start of the next step, announces every fault (scripted ones at their onset) by
-STATUSTEXT, and keeps the history of what was injected for the summary JSON. It also applies
-an IMU's priority parameters (CAL_GYROn_PRIO, CAL_ACCn_PRIO) as PX4's VehicleIMU does in flight
-(docs/px4.md, "Disabling an IMU in flight"): a priority of 0 stops that IMU altogether, from the
-first whole second of the flight after the PARAM_SET (VehicleIMU reads its parameters at most
-once a second), and the voter, which ignores the change while armed, times it out.
+STATUSTEXT, and keeps the history of what was injected for the summary JSON. It also hands an
+IMU's priority parameters (CAL_GYROn_PRIO, CAL_ACCn_PRIO) to the vehicle, which applies them as
+PX4's VehicleIMU does in flight (:meth:`sitl_shim.vehicle.Vehicle.set_imu_priority`; docs/px4.md,
+"Disabling an IMU in flight"), and records the IMUs they stop.
 """
 
 from __future__ import annotations
@@ -200,8 +199,6 @@ class FaultInjector:
         self._scripted = sorted(((onset_step(f.t_s, dt), fault_text(f, f.t_s), f) for f in vehicle.faults), key=lambda e: e[:2])
         self._history: list[InjectedFault] = []
         self._offs: list[dict] = []  # FAILURE_TYPE_OFF on an IMU: {t_s, imu, sensor, cleared_t_s}; a priority's: sensor "imu", cause
-        self._priorities: list[tuple[float, int, str, int]] = []  # (applied from, IMU, "gyro" | "accel", value), in order
-        self._prio: dict[tuple[int, str], int] = {}  # the priorities VehicleIMU applied (absent: -1, unset)
 
     @property
     def history(self) -> tuple[InjectedFault, ...]:
@@ -226,42 +223,26 @@ class FaultInjector:
         """Apply the queued actions (and the priorities now due) from this step on."""
         texts = [self._apply(action) for action in self._pending]
         self._pending.clear()
-        if self._priorities:
-            t_s = self.vehicle.time_s
-            while self._priorities and self._priorities[0][0] <= t_s + 1e-9:
-                _, imu, sensor, value = self._priorities.pop(0)
-                self._apply_priority(imu, sensor, value, t_s)
+        self._apply_priorities()
         return texts
 
     def set_priority(self, imu: int, sensor: Literal["gyro", "accel"], value: int) -> None:
-        """IMU ``imu``'s CAL_GYROn_PRIO or CAL_ACCn_PRIO set to ``value`` now: applied from the first
-        whole second of the flight after now (PX4's VehicleIMU reads its parameters through a
-        one-second SubscriptionInterval), armed or not."""
-        self._priorities.append((math.floor(self.vehicle.time_s + 1e-9) + 1.0, imu, sensor, value))
+        """IMU ``imu``'s CAL_GYROn_PRIO or CAL_ACCn_PRIO set to ``value`` now: the vehicle applies
+        it as PX4's VehicleIMU does (:meth:`~sitl_shim.vehicle.Vehicle.set_imu_priority`)."""
+        self.vehicle.set_imu_priority(imu, sensor, value)
 
-    @staticmethod
-    def enabled(value: int) -> bool:
-        """PX4's reading of a priority: -1 unset (the default, 50 or 75), enabled above 0."""
-        return value == -1 or value > 0
-
-    def _apply_priority(self, imu: int, sensor: str, value: int, t_s: float) -> None:
-        """VehicleIMU's ParametersUpdate: a disabled gyro or accelerometer stops the IMU's
-        vehicle_imu altogether (both sensors give nothing more); enabled again, it comes back."""
-        self._prio[(imu, sensor)] = value
-        on = all(self.enabled(self._prio.get((imu, s), -1)) for s in ("gyro", "accel"))
-        was_off = any(o["imu"] == imu and o["sensor"] == "imu" and o["cleared_t_s"] is None for o in self._offs)
-        if not on and not was_off:
-            self.vehicle.set_imu_off(imu)
-            cause = " ".join(f"CAL_{'GYRO' if s == 'gyro' else 'ACC'}{imu}_PRIO {self._prio[(imu, s)]}" for s in ("gyro", "accel") if (imu, s) in self._prio and not self.enabled(self._prio[(imu, s)]))
-            self._offs.append({"t_s": t_s, "imu": imu, "sensor": "imu", "cleared_t_s": None, "cause": cause})
-            log.info("imu%d stopped at t=%.3f s (%s)", imu, t_s, cause)
-        elif on and was_off:
-            injected = {o["sensor"] for o in self._offs if o["imu"] == imu and o["sensor"] != "imu" and o["cleared_t_s"] is None}
-            self.vehicle.set_imu_off(imu, gyro="gyro" not in injected, accel="accel" not in injected, off=False)  # an injected OFF stays off
-            for o in self._offs:
-                if o["imu"] == imu and o["sensor"] == "imu" and o["cleared_t_s"] is None:
-                    o["cleared_t_s"] = t_s
-            log.info("imu%d running again at t=%.3f s", imu, t_s)
+    def _apply_priorities(self) -> None:
+        """The priorities due now, applied by the vehicle, recorded in :attr:`imus_off`."""
+        t_s = self.vehicle.time_s
+        for imu, stopped, cause in self.vehicle.apply_imu_priorities():
+            if stopped:
+                self._offs.append({"t_s": t_s, "imu": imu, "sensor": "imu", "cleared_t_s": None, "cause": cause})
+                log.info("imu%d stopped at t=%.3f s (%s)", imu, t_s, cause)
+            else:
+                for o in self._offs:
+                    if o["imu"] == imu and o["sensor"] == "imu" and o["cleared_t_s"] is None:
+                        o["cleared_t_s"] = t_s
+                log.info("imu%d running again at t=%.3f s", imu, t_s)
 
     def announcements(self, k: int) -> list[tuple[int, str]]:
         """Scripted faults whose onset step is ``k`` or earlier and not yet announced."""

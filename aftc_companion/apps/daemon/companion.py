@@ -18,7 +18,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from aftc_companion.apps.daemon.failover import ImuFailover
 from aftc_companion.apps.daemon.reports import (
     CORRECTION_QUALITY_FAILED,
     NAME_CONF,
@@ -45,6 +44,7 @@ from aftc_companion.core.kernels import mode as kernel_mode
 from aftc_companion.core.samples import ImuSample
 from aftc_companion.io import sample_lane
 from aftc_companion.io.hot_frames import HotMessage, hot_message_class
+from aftc_companion.io.imu_failover import ImuFailover
 from aftc_companion.io.imu_feed import ImuFeed
 from aftc_companion.io.link import Link, MavlinkEndpoint, Signing
 from aftc_companion.io.mavlink_codec import CORRECTION_QUALITY_TRUSTED, REQUIRED_MESSAGE_IDS, SAMPLE_MESSAGE_IDS, SCALED_IMU_IDS, CorrectionFramer, FlightPhase, ImuGroups, SampleAssembler, float32_or_nan, mavlink
@@ -956,7 +956,7 @@ class Companion:
 
     def _fail_over(self, det: Detection) -> None:
         """A confirmed IMU channel fault: its IMU disabled by its priority parameter, where the
-        failover's rules allow (apps.daemon.failover)."""
+        failover's rules allow (io.imu_failover)."""
         fo = self._failover
         msg = fo.consider(det.kind, det.sensor, det.imu, self._imu_groups.instances, self._clock(), det.t_s)
         if msg is None:

@@ -1,5 +1,6 @@
-"""The opt-in IMU failover (``imu_failover``): an IMU that the vote names as failed is disabled
-as a PX4 user would disable it, by its priority parameter.
+"""The daemon's opt-in IMU failover (``imu_failover``): an IMU that the vote names as failed is
+disabled as a PX4 user would disable it, by its priority parameter (the rules and the MAVLink
+of it; the daemon sends, the in-process loop of the research applies them the same way).
 
 A confirmed fault of an IMU channel (a bias or hard-over, a gain, a drift, a stuck channel,
 noise) whose IMU the vote names, on a vehicle with two or more IMUs of which another is still
