@@ -91,8 +91,26 @@ def test_a_short_campaign_runs_and_each_flight_can_be_flown_again_alone(tmp_path
     assert alone["detections"] == fly((2, "px4", None, None, 60.0))["detections"]
 
 
+def test_an_interrupted_campaign_resumes_from_its_rows_file(tmp_path):
+    """Each flight's row lands in the rows file as it is flown; a campaign that finds some of its
+    flights there flies only the others, and sums to the campaign flown at once."""
+    rows = tmp_path / "rows.jsonl"
+    part = run_endurance_suite(2 * 60 / 3600, profile="px4", workers=1, out=io.StringIO(), flight_s=60.0, progress=False, rows=rows)
+    assert part["resumed_flights"] == 0 and len(rows.read_text().splitlines()) == 2
+    rows.write_text(rows.read_text() + '{"flight": 2, "torn', encoding="utf-8")  # the write the interruption cut
+    out = io.StringIO()
+    whole = run_endurance_suite(3 * 60 / 3600, profile="px4", workers=1, out=out, flight_s=60.0, progress=False, rows=rows)
+    assert whole["resumed_flights"] == 2 and "resumed: 2 of the 3 flights" in out.getvalue() and "suite: 1 flights flown" in out.getvalue()
+    at_once = run_endurance_suite(3 * 60 / 3600, profile="px4", workers=1, out=io.StringIO(), flight_s=60.0, progress=False)
+    keep = ("flights", "flight_hours", "fault_free_hours", "false_alarms", "alarms", "detection", "faults", "unreported")
+    assert {k: whole[k] for k in keep} == {k: at_once[k] for k in keep}
+    other = run_endurance_suite(60 / 3600, profile="px4", imus=3, workers=1, out=io.StringIO(), flight_s=60.0, progress=False, rows=rows)
+    assert other["resumed_flights"] == 0  # another campaign's rows are not this one's
+
+
 @pytest.mark.parametrize(("argv", "needle"), [
     (["evaluate", "--suite", "paper", "--hours", "1"], "--hours: only with --suite endurance"),
+    (["evaluate", "--suite", "paper", "--rows", "x.jsonl"], "--rows: only with --suite endurance"),
     (["evaluate", "--suite", "endurance", "--imus", "3"], "--imus: only with --profile px4"),
     (["evaluate", "--suite", "endurance", "--runs", "3"], "the endurance suite flies --hours"),
     (["simulate", "--endurance-flight", "3", "--seed", "4"], "--seed: not with --endurance-flight"),

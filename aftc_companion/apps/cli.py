@@ -81,6 +81,7 @@ def _add_evaluate(ev: argparse.ArgumentParser) -> None:
     ev.add_argument("--hours", type=bounded(0.001, 8000.0, "hours"), default=None, metavar="H", help="endurance: flight hours to fly (default 1)")
     ev.add_argument("--flight-s", type=bounded(60.0, 3600.0, "flight-s"), default=None, metavar="S", help="endurance: length of each flight (default 300)")
     ev.add_argument("--imus", type=bounded(1, 3, "imus", int), default=None, metavar="N", help="endurance: IMUs of the px4 profile's vehicle, 1-3 (default 2); holdout-imu: only this many (default 1 and 3)")
+    ev.add_argument("--rows", metavar="PATH", default=None, help="endurance: append each flight's row to this JSON-lines file as it lands; the campaign's flights already in it are not flown again (an interrupted campaign resumes)")
     ev.add_argument("--dask-scaling", action="store_true", help="endurance: fly --hours on a Dask LocalCluster of 1 and then 2 workers and print the speed-up (the distributed extra)")
     ev.add_argument("--runs", type=bounded(1, 10000, "runs", int), default=None, metavar="N", help="noise seeds per fault size (paper, default 100; monte-carlo, default 5, at most 100), runs per class (holdout, default 100; holdout-imu, default 40) or flights (harm, default 210)")
     # campaigns (docs/campaigns.md)
@@ -211,7 +212,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 
             doc = run_dask_scaling(args.hours or 0.5, profile=args.profile, rate_hz=args.rate_hz, imus=args.imus, flight_s=args.flight_s or FLIGHT_S)
         else:
-            doc = run_endurance_suite(args.hours or 1.0, profile=args.profile, rate_hz=args.rate_hz, imus=args.imus, workers=args.workers, scheduler=args.scheduler, flight_s=args.flight_s or FLIGHT_S)
+            doc = run_endurance_suite(args.hours or 1.0, profile=args.profile, rate_hz=args.rate_hz, imus=args.imus, workers=args.workers, scheduler=args.scheduler, flight_s=args.flight_s or FLIGHT_S,
+                                      rows=Path(args.rows) if args.rows else None)
     elif args.suite == "monte-carlo":
         from aftc_companion.research.montecarlo import SETUPS, run_monte_carlo
 
@@ -272,6 +274,8 @@ def _check(sub: argparse.ArgumentParser, args: argparse.Namespace, extra: list[s
                 sub.error(f"argument --{opt}: only with --suite monte-carlo")
         if args.dask_scaling and (args.suite != "endurance" or args.scheduler is not None or args.workers is not None):
             sub.error("argument --dask-scaling: only with --suite endurance, and without --scheduler or --workers (it starts its own clusters)")
+        if args.rows is not None and (args.suite != "endurance" or args.dask_scaling):
+            sub.error("argument --rows: only with --suite endurance (not with --dask-scaling)")
         for opt in ("hours", "flight_s", "imus"):
             if args.suite != "endurance" and getattr(args, opt) is not None and not (opt == "imus" and args.suite == "holdout-imu"):
                 sub.error(f"argument --{opt.replace('_', '-')}: only with --suite endurance" + (" or holdout-imu" if opt == "imus" else ""))

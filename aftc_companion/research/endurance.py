@@ -35,11 +35,13 @@ and the command that flies that flight alone (``aftc simulate --endurance-flight
 from __future__ import annotations
 
 import io
+import json
 import math
 import os
 import sys
 import time
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
@@ -168,6 +170,7 @@ def _flight(args) -> dict:
         "seed": cfg.seed,
         "profile": profile,
         "rate_hz": cfg.sim.stream_rate_hz,
+        "imus": cfg.sim.imu_count,
         "duration_s": cfg.duration_s,
         "fault": None if fault is None else fault.to_json(),
         "detections": [d.to_json() for d in diag.detections],
@@ -258,24 +261,62 @@ def summarise(flights: list[dict]) -> dict:
     }
 
 
+def _flown_before(rows: Path, n: int, profile: str, rate_hz: float | None, imus: int | None, flight_s: float) -> dict[int, dict]:
+    """The flights of this campaign (its first ``n``, the same profile, rate, IMUs and length)
+    already in the rows file, by index; a torn last line (an interrupted write) is skipped."""
+    if not rows.exists():
+        return {}
+    probe = endurance_config(0, profile, rate_hz, imus, flight_s)
+    same = (profile, probe.sim.stream_rate_hz, probe.sim.imu_count, probe.duration_s)
+    done: dict[int, dict] = {}
+    for line in rows.read_text(encoding="utf-8").splitlines():
+        try:
+            r = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(r, dict) and (r.get("profile"), r.get("rate_hz"), r.get("imus"), r.get("duration_s")) == same and 0 <= r.get("flight", -1) < n:
+            done[r["flight"]] = r
+    return done
+
+
 def run_endurance_suite(hours: float, profile: str = "paper", rate_hz: float | None = None, imus: int | None = None, workers: int | None = None, scheduler: str | None = None,
-                        models_dir=None, out=sys.stdout, progress: bool | None = None, flight_s: float = FLIGHT_S) -> dict:
+                        models_dir=None, out=sys.stdout, progress: bool | None = None, flight_s: float = FLIGHT_S, rows: Path | None = None) -> dict:
     """Fly ``hours`` of endurance flights (``ceil(hours * 3600 / flight_s)`` of them), print the
-    false alarms per flight hour and the detection power; return the JSON document."""
+    false alarms per flight hour and the detection power; return the JSON document.
+
+    ``rows``: a JSON-lines file that each flight's row is appended to as it lands; the flights of
+    the same campaign already in it are not flown again (an interrupted campaign resumes where
+    it stopped: each flight is fixed by its index, its seed and the campaign's settings)."""
     from aftc_companion.research.training import progress_bar
 
     n = max(1, math.ceil(hours * 3600.0 / flight_s))
     if n > MAX_FLIGHTS:
         raise ValueError(f"--hours {hours:g}: at most {MAX_FLIGHTS * flight_s / 3600:g} hours ({MAX_FLIGHTS} flights of {flight_s:g} s)")
     workers = workers or os.cpu_count() or 1
-    jobs = [(i, profile, rate_hz, imus, flight_s) for i in range(n)]
+    before = _flown_before(rows, n, profile, rate_hz, imus, flight_s) if rows is not None else {}
+    jobs = [(i, profile, rate_hz, imus, flight_s) for i in range(n) if i not in before]
     t0 = time.perf_counter()
-    with progress_bar(n, f"endurance {profile}", progress, unit="flight") as bar:
-        flights = run_jobs(_flight, jobs, workers, models_dir, scheduler=scheduler, on_result=lambda _: bar.update(1))
+    sink = open(rows, "a", encoding="utf-8") if rows is not None else None  # noqa: SIM115 - closed below
+
+    def landed(r: dict) -> None:
+        if sink is not None:
+            sink.write(json.dumps(r) + "\n")
+            sink.flush()
+        bar.update(1)
+
+    try:
+        with progress_bar(len(jobs), f"endurance {profile}", progress, unit="flight") as bar:
+            flown = run_jobs(_flight, jobs, workers, models_dir, scheduler=scheduler, on_result=landed) if jobs else []
+    finally:
+        if sink is not None:
+            sink.close()
     wall = time.perf_counter() - t0
+    flights = sorted([*before.values(), *flown], key=lambda f: f["flight"])
     doc = summarise(flights)
     rate = flights[0]["rate_hz"]
-    doc.update(suite="endurance", profile=profile, rate_hz=rate, imus=imus, flight_s=flight_s, wall_s=wall, flight_hours_per_wall_hour=doc["flight_hours"] / (wall / 3600.0),
+    flown_hours = sum(f["duration_s"] for f in flown) / 3600.0
+    doc.update(suite="endurance", profile=profile, rate_hz=rate, imus=imus, flight_s=flight_s, wall_s=wall,
+               flight_hours_per_wall_hour=flown_hours / (wall / 3600.0) if flown else None, resumed_flights=len(before),
                executor=executor_label(workers, scheduler), cpu_s=sum(f["cpu_s"] for f in flights), seed_base=ENDURANCE_SEED_BASE)
     p = lambda *a: print(*a, file=out)  # noqa: E731
     p(f"Endurance: {n} flights of {flight_s / 60:g} min, {profile} profile at {rate:g} Hz"
@@ -293,7 +334,10 @@ def run_endurance_suite(hours: float, profile: str = "paper", rate_hz: float | N
         p(f"  alarm: flight {a['flight']} (seed {a['seed']}) {a['kind']} at {a['t_s']:.3f} s{' (withdrawn)' if a['withdrawn_later'] else ''}: {a['reflow']}")
     if len(doc["alarms"]) > 20:
         p(f"  ... {len(doc['alarms']) - 20} more alarms in the JSON")
-    p(f"\nsuite: {n} flights on {executor_label(workers, scheduler)} in {wall:.0f} s: {doc['flight_hours_per_wall_hour']:.1f} flight hours per wall hour")
+    if before:
+        p(f"\nresumed: {len(before)} of the {n} flights from {rows}, flown before")
+    speed = f": {doc['flight_hours_per_wall_hour']:.1f} flight hours per wall hour" if flown else ""
+    p(f"\nsuite: {len(flown)} flights flown on {executor_label(workers, scheduler)} in {wall:.0f} s{speed}")
     return doc
 
 
