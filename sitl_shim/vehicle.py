@@ -34,7 +34,7 @@ import numpy as np
 from aftc_companion.core.control import leso_gains, pd_gains
 from aftc_companion.core.samples import ImuSample
 from sitl_shim import kernel as K
-from aftc_companion.core.faults import SENSORS, FaultSpec
+from aftc_companion.core.faults import SENSORS, FaultSpec, priority_parameter
 from sitl_shim.params import SimulationParams
 from sitl_shim.publication import PublicationSchedule
 from sitl_shim.imu_selection import validator_reset
@@ -565,7 +565,7 @@ class Vehicle:
             off = [s for s in ("gyro", "accel") if not self.priority_enabled(self._prio.get((imu, s), -1))]
             if off and imu not in self._prio_stopped:
                 self._prio_stopped.add(imu)
-                changed.append((imu, True, " ".join(f"CAL_{'GYRO' if s == 'gyro' else 'ACC'}{imu}_PRIO {self._prio[(imu, s)]}" for s in off)))
+                changed.append((imu, True, " ".join(f"{priority_parameter(imu, s)} {self._prio[(imu, s)]}" for s in off)))
             elif not off and imu in self._prio_stopped:
                 self._prio_stopped.discard(imu)
                 changed.append((imu, False, ""))

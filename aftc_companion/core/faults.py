@@ -32,6 +32,7 @@ __all__ = [
     "sensor_label",
     "sensor_words",
     "parse_sensor",
+    "priority_parameter",
 ]
 
 #: Display unit of the size of each fault kind of the attitude output (the CLI and JSON contract).
@@ -50,6 +51,14 @@ IMU_CHANNELS: tuple[str, ...] = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel
 SENSORS: tuple[str, ...] = ATTITUDE_SENSORS + IMU_CHANNELS
 #: Pixhawk-class boards carry up to three IMUs (PX4's sensors module: up to 4; we model 3).
 MAX_IMUS = 3
+
+
+def priority_parameter(imu: int, sensor: str) -> str:
+    """PX4's priority parameter of IMU ``imu``'s gyro or accelerometer (``sensor`` "gyro",
+    "accel", or one of its channels): ``gyro_y`` of IMU 1 -> ``CAL_GYRO1_PRIO``, ``accel`` of
+    IMU 0 -> ``CAL_ACC0_PRIO`` (the calibration slot taken as the IMU's instance, as PX4 numbers
+    them when every IMU was calibrated together: docs/px4.md)."""
+    return f"CAL_{'GYRO' if sensor.startswith('gyro') else 'ACC'}{imu}_PRIO"
 
 _MAX_ANGLE_RAD = math.radians(180.0)
 _MAX_GYRO_RAD_S = math.radians(2000.0)  # an IMU's largest full scale

@@ -38,14 +38,12 @@ import numpy as np
 
 from aftc_companion.core.faults import FaultSpec
 from aftc_companion.core.samples import pitch_to_quaternion, quaternion_to_euler
-from aftc_companion.io.mavlink_codec import mavlink
+from aftc_companion.io.mavlink_codec import mavlink, scaled_imu_si
 from aftc_companion.io.reestimation import ImuSeries, logged_imu_message
 
 __all__ = ["FlightLog", "FlightLogError", "read_flight_log", "inject_faults"]
 
 _ARMING_STATE_ARMED = 2  # PX4 vehicle_status.arming_state
-_SCALED_IMU_MG = 9.80665e-3  # SCALED_IMU: mG -> m/s^2
-_SCALED_IMU_MRAD = 1e-3  # SCALED_IMU: mrad/s -> rad/s
 _ATTITUDE_DELAY_S = 0.0003  # a streamed ATTITUDE's stamp is its publication, about 0.3 ms after its IMU sample
 
 
@@ -310,9 +308,9 @@ def _read_tlog(path: Path) -> FlightLog:
         if math.isfinite(t):
             last_t = t
         if scaled_as_highres and m.get_type() == "SCALED_IMU":
+            gyro, accel = scaled_imu_si((m.xacc, m.yacc, m.zacc), (m.xgyro, m.ygyro, m.zgyro))
             msgs.append((max(0.0, last_t - t0), mavlink.MAVLink_highres_imu_message(
-                int(m.time_boot_ms) * 1000, m.xacc * _SCALED_IMU_MG, m.yacc * _SCALED_IMU_MG, m.zacc * _SCALED_IMU_MG,
-                m.xgyro * _SCALED_IMU_MRAD, m.ygyro * _SCALED_IMU_MRAD, m.zgyro * _SCALED_IMU_MRAD, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F, 0,
+                int(m.time_boot_ms) * 1000, *accel, *gyro, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F, 0,
             )))
         msgs.append((max(0.0, last_t - t0), m))
     _shift_tlog_clock(msgs, t0)

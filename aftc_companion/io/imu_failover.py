@@ -21,30 +21,16 @@ device's: a board whose slots were filled in another order needs a look at CAL_*
 
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass, field
 
 from aftc_companion.core.fault_kind import FaultKind
-from aftc_companion.io.mavlink_codec import mavlink
+from aftc_companion.core.faults import priority_parameter
+from aftc_companion.io.mavlink_codec import bytewise_int32, int32_bytewise, mavlink
 
 __all__ = ["ImuFailover", "FailoverRequest", "FAILOVER_KINDS", "priority_parameter"]
 
 #: The kinds of an IMU channel's fault for which the IMU is disabled.
 FAILOVER_KINDS = frozenset({FaultKind.HARD_OVER, FaultKind.SLOW_VARYING, FaultKind.DRIFT, FaultKind.STUCK, FaultKind.NOISE})
-
-
-def priority_parameter(imu: int, sensor: str) -> str:
-    """The priority parameter of IMU ``imu``'s gyro or accelerometer channel ``sensor``
-    (``gyro_y`` -> ``CAL_GYRO1_PRIO`` for IMU 1)."""
-    return f"CAL_{'GYRO' if sensor.startswith('gyro') else 'ACC'}{imu}_PRIO"
-
-
-def _int32_bytewise(v: int) -> float:
-    return struct.unpack("<f", struct.pack("<i", v))[0]
-
-
-def _bytewise_int32(x: float) -> int:
-    return struct.unpack("<i", struct.pack("<f", x))[0]
 
 
 @dataclass
@@ -109,7 +95,7 @@ class ImuFailover:
         return self._message(name)
 
     def _message(self, name: str) -> mavlink.MAVLink_param_set_message:
-        return mavlink.MAVLink_param_set_message(self.target[0], self.target[1], name.encode("ascii"), _int32_bytewise(0), mavlink.MAV_PARAM_TYPE_INT32)
+        return mavlink.MAVLink_param_set_message(self.target[0], self.target[1], name.encode("ascii"), int32_bytewise(0), mavlink.MAV_PARAM_TYPE_INT32)
 
     def on_param_value(self, m: mavlink.MAVLink_param_value_message) -> FailoverRequest | None:
         """The autopilot's PARAM_VALUE: the waiting request it answers, now ``confirmed`` (the
@@ -117,7 +103,7 @@ class ImuFailover:
         name = m.param_id.decode("ascii", "replace").rstrip("\x00") if isinstance(m.param_id, bytes) else str(m.param_id).rstrip("\x00")
         for r in self.requests:
             if r.outcome is None and r.parameter == name:
-                r.answered_value = _bytewise_int32(float(m.param_value)) if m.param_type == mavlink.MAV_PARAM_TYPE_INT32 else round(float(m.param_value))
+                r.answered_value = bytewise_int32(float(m.param_value)) if m.param_type == mavlink.MAV_PARAM_TYPE_INT32 else round(float(m.param_value))
                 r.outcome = "confirmed" if r.answered_value == 0 else "refused"
                 return r
         return None

@@ -62,6 +62,8 @@ __all__ = [
     "CORRECTION_QUALITY_TRUSTED",
     "time_usec_of",
     "float32_or_nan",
+    "int32_bytewise",
+    "bytewise_int32",
     "attitude_message",
     "highres_imu_message",
     "scaled_imu_message",
@@ -140,6 +142,17 @@ def float32_or_nan(x: float) -> float:
     million-case fuzz); unlike :func:`_wire`, which keeps a sample's sign as +-inf."""
     x = float(x)
     return x if abs(x) <= _FLT_MAX or math.isnan(x) else math.nan
+
+
+def int32_bytewise(v: int) -> float:
+    """An INT32 parameter's value as PX4 encodes it in PARAM_VALUE / PARAM_SET (bytewise): the
+    float whose four bytes are the int32's."""
+    return struct.unpack("<f", struct.pack("<i", v))[0]
+
+
+def bytewise_int32(x: float) -> int:
+    """The int32 whose bytes a bytewise-encoded float field carries (PX4 copies the four bytes)."""
+    return struct.unpack("<i", struct.pack("<f", x))[0]
 
 
 def time_usec_of(sample: ImuSample) -> int:

@@ -34,6 +34,7 @@ and the command that flies that flight alone (``aftc simulate --endurance-flight
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -296,20 +297,16 @@ def run_endurance_suite(hours: float, profile: str = "paper", rate_hz: float | N
     before = _flown_before(rows, n, profile, rate_hz, imus, flight_s) if rows is not None else {}
     jobs = [(i, profile, rate_hz, imus, flight_s) for i in range(n) if i not in before]
     t0 = time.perf_counter()
-    sink = open(rows, "a", encoding="utf-8") if rows is not None else None  # noqa: SIM115 - closed below
+    with (open(rows, "a", encoding="utf-8") if rows is not None else contextlib.nullcontext()) as sink, \
+            progress_bar(len(jobs), f"endurance {profile}", progress, unit="flight") as bar:
 
-    def landed(r: dict) -> None:
-        if sink is not None:
-            sink.write(json.dumps(r) + "\n")
-            sink.flush()
-        bar.update(1)
+        def landed(r: dict) -> None:
+            if sink is not None:
+                sink.write(json.dumps(r) + "\n")
+                sink.flush()
+            bar.update(1)
 
-    try:
-        with progress_bar(len(jobs), f"endurance {profile}", progress, unit="flight") as bar:
-            flown = run_jobs(_flight, jobs, workers, models_dir, scheduler=scheduler, on_result=landed) if jobs else []
-    finally:
-        if sink is not None:
-            sink.close()
+        flown = run_jobs(_flight, jobs, workers, models_dir, scheduler=scheduler, on_result=landed) if jobs else []
     wall = time.perf_counter() - t0
     flights = sorted([*before.values(), *flown], key=lambda f: f["flight"])
     doc = summarise(flights)

@@ -5,7 +5,7 @@ COMMAND_INT (REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES, SET/GET_MESSAGE_IN
 INJECT_FAILURE; every other command UNSUPPORTED), PARAM_REQUEST_LIST/READ/SET (a few INT32
 parameters: MAV_SYS_ID and SYS_FAILURE_EN read-only; in the px4 profile SENS_IMU_MODE 1,
 read-only, and each IMU's CAL_GYROn_PRIO and CAL_ACCn_PRIO, writable: a priority of 0 stops the
-IMU as PX4's VehicleIMU does, :class:`~sitl_shim.mavlink.failures.FaultInjector`), TIMESYNC
+IMU as PX4's VehicleIMU does, :meth:`~sitl_shim.vehicle.Vehicle.set_imu_priority`), TIMESYNC
 requests and PING requests (``docs/mavlink.md``, "Other protocol"). :func:`heartbeat_message`, :func:`sys_status_message`,
 :func:`extended_sys_state_message` and :func:`autopilot_version_message` build the identity
 and flight-phase messages from plain values.
@@ -14,11 +14,11 @@ and flight-phase messages from plain values.
 from __future__ import annotations
 
 import logging
-import struct
 from collections.abc import Callable
 
 from aftc_companion import __version__
-from aftc_companion.io.mavlink_codec import mavlink
+from aftc_companion.core.faults import priority_parameter
+from aftc_companion.io.mavlink_codec import bytewise_int32, int32_bytewise, mavlink
 from sitl_shim.mavlink.config import MavlinkVehicleConfig, param_int
 from sitl_shim.mavlink.failures import FaultInjector, fault_from_failure
 from sitl_shim.mavlink.streams import LinkState, Publisher
@@ -103,21 +103,10 @@ def autopilot_version_message(system_id: int) -> mavlink.MAVLink_autopilot_versi
     return mavlink.MAVLink_autopilot_version_message(_CAPABILITIES, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, _UID | system_id, [0] * 18)
 
 
-def _int32_as_float(v: int) -> float:
-    """PX4's bytewise parameter encoding: the int32's bytes in the float field."""
-    return struct.unpack("<f", struct.pack("<i", v))[0]
-
-
-def _float_as_int32(x: float) -> int:
-    """The int32 whose bytes a bytewise-encoded float field carries (PX4 copies the four bytes)."""
-    return struct.unpack("<i", struct.pack("<f", x))[0]
-
-
 def imu_priority_names(imus: int) -> list[tuple[str, int, str]]:
     """The IMU priority parameters of a vehicle with ``imus`` IMUs: (name, IMU, sensor), e.g.
-    ("CAL_GYRO1_PRIO", 1, "gyro"). The calibration slot is taken as the IMU's instance, as PX4
-    numbers them when every IMU was calibrated together (docs/px4.md)."""
-    return [(f"CAL_{'GYRO' if sensor == 'gyro' else 'ACC'}{i}_PRIO", i, sensor) for sensor in ("gyro", "accel") for i in range(imus)]
+    ("CAL_GYRO1_PRIO", 1, "gyro")."""
+    return [(priority_parameter(i, sensor), i, sensor) for sensor in ("gyro", "accel") for i in range(imus)]
 
 
 class CommandHandler:
@@ -240,18 +229,18 @@ class CommandHandler:
                 self._set_param(indices[0], name, float(m.param_value))
         for i in indices:
             pid, value = self._params[i]
-            ls.endpoint.queue(mavlink.MAVLink_param_value_message(pid.encode(), _int32_as_float(value), mavlink.MAV_PARAM_TYPE_INT32, n, i))
+            ls.endpoint.queue(mavlink.MAVLink_param_value_message(pid.encode(), int32_bytewise(value), mavlink.MAV_PARAM_TYPE_INT32, n, i))
 
     def _set_param(self, index: int, name: str, value: float) -> None:
         """PARAM_SET of parameter ``index``: an IMU priority takes the int32 of the value's bytes
         (PX4 copies them, whatever the message's param_type; no range check, armed or not) and
-        goes to the fault injector, which applies it as VehicleIMU does; the others are
+        goes through the fault injector to the vehicle, which applies it as VehicleIMU does; the others are
         read-only (answered with their value unchanged)."""
         where = self._priorities.get(name)
         if where is None:
             log.info("PARAM_SET %s ignored: read-only", name)
             return
-        v = _float_as_int32(value)
+        v = bytewise_int32(value)
         self._params[index][1] = v
         self.faults.set_priority(*where, v)
         log.info("PARAM_SET %s = %d", name, v)

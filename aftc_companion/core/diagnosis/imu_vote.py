@@ -42,7 +42,10 @@ m/s^2 for a bias, an outlier (as published: PX4's sample is the mean of the raw 
 the last, so a raw spike appears divided by their number) and a stuck value, the gain, the
 drift's deg/s per s or m/s^2 per s, and the noise's ratio of standard deviations. A change
 below ``min_*`` is an :class:`~.status.Observation`, counted and not reported. After a fault
-is reported on a channel, that channel is watched no more (no recovery yet).
+on a channel, that channel is watched no more for faults, on any IMU, but the fault's own
+residual is watched for its recovery (``recover_*``: back near the baseline of before the fault,
+its scale back, a stuck value moving again): then a Detection of kind normal, and the channel
+is watched again. Not for a gain, nor with one IMU.
 """
 
 from __future__ import annotations
@@ -90,7 +93,7 @@ _MAD = 1.4826  # median absolute value to standard deviation, Gaussian
 # watched), failed and watched for its recovery (the fault's residual only)
 S_WATCH, S_ALARM, S_DONE, S_RECOVER = 0.0, 1.0, 2.0, 3.0
 # events (ev[i] = code, residual or IMU, channel, a, b: a shift's onset; an outlier's size and time; a stuck value and its onset; noise's ratio and onset;
-# a recovery's IMU (-1 none) and the time it has been back since)
+# a recovery's b: the time it has been back since)
 E_SHIFT, E_OUTLIER, E_STUCK, E_NOISE, E_RECOVERED = 1, 2, 3, 4, 5
 
 
@@ -104,7 +107,7 @@ def _weight(dt, age, tau, warmup):  # pragma: no cover - compiled
 @kernel()
 def _slide(w, lo, filled, old, new):  # pragma: no cover - compiled
     """The sorted window ``w[lo:lo + filled]``: ``old`` taken out (when the window is full,
-    ``filled`` OWN_RING), ``new`` put in its place in order; returns the window's size."""
+    ``filled`` OWN_RING), ``new`` put in its place in order."""
     m = filled
     if filled >= OWN_RING:  # the oldest leaves: its place found, the rest moved down
         p = lo
@@ -118,7 +121,6 @@ def _slide(w, lo, filled, old, new):  # pragma: no cover - compiled
         w[q] = w[q - 1]
         q -= 1
     w[q] = new
-    return m + 1
 
 
 @kernel()
@@ -365,7 +367,7 @@ def vote_step(g, ms, own, ring, hr, hs, ht, prm, n, t, x, ev):  # pragma: no cov
                         ev[n_ev, 0] = E_RECOVERED
                         ev[n_ev, 1] = i
                         ev[n_ev, 2] = c
-                        ev[n_ev, 3] = m[M_REC_IMU]
+                        ev[n_ev, 3] = 0.0
                         ev[n_ev, 4] = t - m[M_REC_N] * prm[P_BLOCK_S]
                         n_ev += 1
                     _reopen(ms, own, n, c)
